@@ -1,0 +1,1 @@
+"""Zenoh bus: key expressions, message types and nodes."""

@@ -1,0 +1,1 @@
+"""Device, drone, motion-capture and simulator drivers (bus nodes)."""

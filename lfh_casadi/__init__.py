@@ -1,0 +1,1 @@
+"""lfh_casadi: Learning from Haptics with a CasADi CBF-QP and a bilevel Ipopt fit."""

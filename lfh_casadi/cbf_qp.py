@@ -1,0 +1,273 @@
+r"""The CBF-QP and its parametric sensitivities as named CasADi Functions.
+
+For a double integrator in ``d`` dimensions and up to ``m_max`` constraint
+rows, :func:`force_function` returns a ``casadi.Function``
+
+    ``lfh_force_d{d}_m{m}(x_v, u_ref, h, g, H, k1, k2, mask, k_f)
+    -> (u_cbf, F, mu, status)``
+
+that solves
+
+.. math::
+
+    u_{cbf} = \arg\min_u \tfrac12 \|u - u_{ref}\|^2 \quad
+    \text{s.t.}\quad x_v^T H_i x_v + g_i^T u + k_{2,i} g_i^T x_v + k_{1,i} h_i \ge 0
+
+for every row ``i`` with ``mask[i] = 1`` and returns the haptic force
+``F = k_f (u_cbf - u_ref)`` and the multipliers ``mu`` of the rows as given
+(``u_cbf = u_ref + sum_i mu_i g_i``).
+
+Inputs (column vectors / matrices, SI units):
+
+==========  =========  =====================================================
+name        shape      meaning
+==========  =========  =====================================================
+``x_v``     (d, 1)     velocity [m/s]
+``u_ref``   (d, 1)     reference acceleration [m/s^2]
+``h``       (m, 1)     barrier values [m]
+``g``       (m, d)     barrier gradients dh/dx_p, one row per constraint
+``H``       (m, d*d)   barrier Hessians, each row-major flattened
+``k1``      (m, 1)     clearance gain of each row [1/s^2]
+``k2``      (m, 1)     approach-rate gain of each row [1/s]
+``mask``    (m, 1)     1 = row in use, 0 = unused slot
+``k_f``     (1, 1)     force gain [N/(m/s^2)]
+==========  =========  =====================================================
+
+The rule for everything that is not a clean QP (see :class:`Status`):
+
+* **bad input** -- a non-finite or absurd (``|x| > LIMIT``) ``x_v``,
+  ``u_ref`` or ``k_f``, or a negative ``k_f``: zero force, zero multipliers,
+  ``u_cbf = 0`` (when ``u_ref`` itself is unusable) or ``u_ref``;
+  status bit ``BAD_INPUT``.
+* **degenerate row** -- a used row with ``||g|| <= G_EPS``, a non-finite or
+  absurd entry, or a negative gain: the row is ignored (its ``mu`` is 0);
+  status bit ``DEGENERATE``.  Duplicated or near-parallel rows are *not*
+  degenerate: the solver handles them.
+* **infeasible** -- the used rows admit no ``u``: the answer of the relaxed
+  QP ``min 1/2 ||u - u_ref||^2 + W/2 ||s||^2  s.t. rows + s >= 0``
+  (``W = RELAX_WEIGHT``), which is always feasible, finite and continuous;
+  status bit ``RELAXED``.  ``mu`` are then the relaxed multipliers.
+* **solver failure** -- a non-finite solver result: zero force, status bit
+  ``SOLVER_FAILED``.
+
+Rows are scaled to unit ``||g||`` before the solve, which leaves ``u_cbf``
+unchanged and keeps the solver well conditioned.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+
+import casadi as ca
+import numpy as np
+
+#: Largest magnitude accepted for any input entry; beyond it the entry counts
+#: as non-finite (positions, speeds, gains and curvatures of a drone are far
+#: below it, and products of three such values stay finite in double).
+LIMIT = 1e8
+#: Rows whose gradient norm is at most this are degenerate (ignored).
+G_EPS = 1e-9
+#: Weight of the slack in the relaxed QP used when the rows are infeasible.
+RELAX_WEIGHT = 1e6
+#: Relative tolerance of the feasibility check of the hard QP's answer.
+FEAS_TOL = 1e-7
+#: Multipliers above this (on unit rows, relative to 1 + |u_ref|) count as active.
+ACTIVE_TOL = 1e-9
+
+#: The QP plugin: ``daqp`` (dual active set) generates self-contained C.
+QP_PLUGIN = "daqp"
+
+
+class Status(enum.IntFlag):
+    """Status bits of one force evaluation (``status`` output, as a float)."""
+
+    OK = 0
+    #: the constraint set was infeasible; the relaxed answer is returned
+    RELAXED = 1
+    #: at least one used row was degenerate and ignored
+    DEGENERATE = 2
+    #: x_v, u_ref or k_f unusable; zero force
+    BAD_INPUT = 4
+    #: the QP solver returned a non-finite answer; zero force
+    SOLVER_FAILED = 8
+
+
+INPUT_NAMES = ("x_v", "u_ref", "h", "g", "H", "k1", "k2", "mask", "k_f")
+OUTPUT_NAMES = ("u_cbf", "F", "mu", "status")
+SENS_OUTPUT_NAMES = ("u_cbf", "F", "mu", "status", "dF_dk1", "dF_dk2")
+
+
+def _finite(x: ca.MX) -> ca.MX:
+    """1 where ``|x| < LIMIT`` (0 for NaN, inf and absurd values), elementwise."""
+    return ca.fabs(x) < LIMIT
+
+
+def _all(x: ca.MX) -> ca.MX:
+    """1 if every element of the 0/1 expression ``x`` is 1."""
+    return ca.mmin(ca.vec(x)) > 0.5 if x.numel() > 0 else ca.MX(1)
+
+
+def _clean(x: ca.MX) -> ca.MX:
+    """``x`` with non-finite or absurd entries replaced by 0."""
+    return ca.if_else(_finite(x), x, 0)
+
+
+def _check_dims(d: int, m_max: int) -> None:
+    if d not in (2, 3):
+        raise ValueError(f"dimension d={d!r} is not supported; expected 2 or 3")
+    if not isinstance(m_max, (int, np.integer)) or m_max < 1:
+        raise ValueError(f"m_max={m_max!r} must be a positive integer (constraint slots)")
+
+
+def _symbols(d: int, m: int) -> list[ca.MX]:
+    shapes = {
+        "x_v": (d, 1), "u_ref": (d, 1), "h": (m, 1), "g": (m, d), "H": (m, d * d),
+        "k1": (m, 1), "k2": (m, 1), "mask": (m, 1), "k_f": (1, 1),
+    }
+    return [ca.MX.sym(n, *shapes[n]) for n in INPUT_NAMES]
+
+
+def _conic(name: str, nx: int, m: int) -> ca.Function:
+    qp = {"h": ca.Sparsity.diag(nx), "a": ca.Sparsity.dense(m, nx)}
+    return ca.conic(name, QP_PLUGIN, qp, {"error_on_fail": False})
+
+
+@functools.lru_cache(maxsize=None)
+def _relax_switch(d: int, m: int) -> ca.Function:
+    """Switch(c, u1, lam1, A, b, u_ref): [u1; lam1] if c == 0, else the relaxed QP."""
+    u1, lam1 = ca.MX.sym("u1", d), ca.MX.sym("lam1", m)
+    A, b, ur = ca.MX.sym("A", m, d), ca.MX.sym("b", m), ca.MX.sym("u_ref", d)
+    keep = ca.Function(f"lfh_keep_d{d}_m{m}", [u1, lam1, A, b, ur], [ca.vertcat(u1, lam1)])
+    soft = _conic(f"lfh_relaxed_qp_d{d}_m{m}", d + m, m)
+    Hs = ca.diag(ca.vertcat(ca.DM.ones(d), RELAX_WEIGHT * ca.DM.ones(m)))
+    r2 = soft(h=Hs, g=ca.vertcat(-ur, ca.DM.zeros(m)), a=ca.horzcat(A, -ca.DM.eye(m)),
+              lba=-ca.inf, uba=b, lbx=-ca.inf, ubx=ca.inf)
+    relax = ca.Function(f"lfh_relax_d{d}_m{m}", [u1, lam1, A, b, ur],
+                        [ca.vertcat(r2["x"][:d], r2["lam_a"])])
+    return ca.Function.if_else(f"lfh_relax_switch_d{d}_m{m}", relax, keep)
+
+
+def _graph(d: int, m: int, with_sens: bool):
+    """Build the expression graph; returns (inputs, outputs)."""
+    x_v, u_ref, h, g, H, k1, k2, mask, k_f = syms = _symbols(d, m)
+
+    good_in = ca.logic_and(
+        ca.logic_and(_all(_finite(x_v)), _all(_finite(u_ref))),
+        ca.logic_and(_finite(k_f), k_f >= 0),
+    )
+    xv, ur, kf = _clean(x_v), _clean(u_ref), _clean(k_f)
+
+    hc, gc, Hc, k1c, k2c = (_clean(v) for v in (h, g, H, k1, k2))
+    row_fin = ca.logic_and(
+        ca.logic_and(_finite(h), _finite(k1)), ca.logic_and(_finite(k2), k1 >= 0)
+    )
+    row_fin = ca.logic_and(row_fin, k2 >= 0)
+    for c in range(d):
+        row_fin = ca.logic_and(row_fin, _finite(g[:, c]))
+    for c in range(d * d):
+        row_fin = ca.logic_and(row_fin, _finite(H[:, c]))
+    gnorm = ca.sqrt(ca.sum2(gc**2))
+    used = mask > 0.5
+    ok = ca.logic_and(ca.logic_and(used, row_fin), gnorm > G_EPS)
+    degenerate = ca.mmax(ca.logic_and(used, ca.logic_not(ok)))
+
+    safe_norm = ca.if_else(ok, gnorm, 1)
+    n = gc / ca.repmat(safe_norm, 1, d)                      # unit rows
+    # B_i = x_v' H_i x_v + k2 g_i' x_v + k1 h_i
+    quad = ca.vertcat(*[
+        ca.mtimes([xv.T, ca.reshape(Hc[i, :], d, d).T, xv]) for i in range(m)
+    ])
+    B = quad + k2c * ca.mtimes(gc, xv) + k1c * hc
+    b = ca.if_else(ok, B / safe_norm, ca.inf)                  # row: -n u <= b
+    A = -n * ca.repmat(ok, 1, d)
+
+    # hard QP
+    hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
+    r1 = hard(h=ca.DM.eye(d), g=-ur, a=A, lba=-ca.inf, uba=b,
+              lbx=-ca.inf, ubx=ca.inf)
+    u1, lam1 = r1["x"], r1["lam_a"]
+    viol = ca.mmax(ca.if_else(ok, ca.mtimes(A, u1) - b, -ca.inf))
+    feasible = viol <= FEAS_TOL * (1 + ca.mmax(ca.if_else(ok, ca.fabs(b), 0)))
+
+    # relaxed QP, evaluated only when the hard answer violates a row: a
+    # Switch between two Functions of the *values* (u1, lam1, A, b, u_ref),
+    # so the hard QP is not evaluated a second time inside the branch.
+    sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, b, ur)
+    u, lam = sol[:d], sol[d:]
+
+    solved_ok = ca.logic_and(_all(_finite(u)), _all(_finite(lam)))
+    live = ca.logic_and(good_in, solved_ok)
+    lam = ca.if_else(ok, lam, 0)
+    ur_ok = _all(_finite(u_ref))
+    u_out = ca.if_else(live, u, ca.if_else(ur_ok, ur, ca.DM.zeros(d)))
+    F = ca.if_else(live, kf * (u - ur), ca.DM.zeros(d))
+    mu = ca.if_else(live, lam / safe_norm, ca.DM.zeros(m))
+    status = (
+        ca.if_else(ca.logic_and(live, ca.logic_not(feasible)), 1, 0)
+        + 2 * degenerate
+        + 4 * ca.logic_not(good_in)
+        + 8 * ca.logic_and(good_in, ca.logic_not(solved_ok))
+    )
+    outs = [u_out, F, mu, status]
+    if not with_sens:
+        return syms, outs
+
+    # Sensitivities from the KKT differential on the active set S:
+    #   du + A_S' dlam_S = 0,   A_S du - delta dlam_S = db_S
+    # (delta = 1/W for the relaxed QP, a tiny regulariser for the hard QP).
+    act = ca.logic_and(ok, lam > ACTIVE_TOL * (1 + ca.norm_2(ur)))
+    delta = ca.if_else(feasible, 1e-12, 1.0 / RELAX_WEIGHT)
+    K = ca.blockcat([
+        [ca.DM.eye(d), A.T],
+        [A * ca.repmat(act, 1, d), -ca.diag(ca.if_else(act, delta, 1.0))],
+    ])
+    db_dk1 = ca.if_else(act, hc / safe_norm, 0)
+    db_dk2 = ca.if_else(act, ca.mtimes(gc, xv) / safe_norm, 0)
+    rhs = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk1))
+    rhs2 = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk2))
+    solved = ca.solve(K, ca.horzcat(rhs, rhs2), "qr", {})
+    du_dk1, du_dk2 = solved[:d, :m], solved[:d, m:]
+    gate = ca.if_else(live, kf, 0)
+    outs += [gate * du_dk1, gate * du_dk2]
+    return syms, outs
+
+
+@functools.lru_cache(maxsize=None)
+def force_function(d: int = 3, m_max: int = 16) -> ca.Function:
+    """Named CasADi Function ``lfh_force_d{d}_m{m_max}``: the CBF-QP force.
+
+    Parameters
+    ----------
+    d
+        Spatial dimension, 2 or 3.
+    m_max
+        Number of constraint slots; unused slots have ``mask = 0``.
+
+    Returns
+    -------
+    casadi.Function
+        ``(x_v, u_ref, h, g, H, k1, k2, mask, k_f) -> (u_cbf, F, mu, status)``;
+        see the module docstring for shapes and the status rule.
+    """
+    _check_dims(d, m_max)
+    syms, outs = _graph(d, int(m_max), with_sens=False)
+    return ca.Function(f"lfh_force_d{d}_m{m_max}", syms, outs,
+                       list(INPUT_NAMES), list(OUTPUT_NAMES))
+
+
+@functools.lru_cache(maxsize=None)
+def sensitivity_function(d: int = 3, m_max: int = 16) -> ca.Function:
+    """Named CasADi Function ``lfh_force_sens_d{d}_m{m_max}``.
+
+    Same inputs as :func:`force_function`; outputs
+    ``(u_cbf, F, mu, status, dF_dk1, dF_dk2)`` where ``dF_dk1[:, i]`` is the
+    derivative of the force with respect to row ``i``'s ``k1`` (shape d x m).
+    The derivative is the one-sided one of the active set the solver found
+    (rows with zero multiplier count as inactive); it is zero for ignored rows
+    and whenever the force is forced to zero.
+    """
+    _check_dims(d, m_max)
+    syms, outs = _graph(d, int(m_max), with_sens=True)
+    return ca.Function(f"lfh_force_sens_d{d}_m{m_max}", syms, outs,
+                       list(INPUT_NAMES), list(SENS_OUTPUT_NAMES))
