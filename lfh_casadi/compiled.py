@@ -1,0 +1,141 @@
+"""Compile named CasADi Functions to a shared library and load them back.
+
+The generated C is self-contained: the ``daqp`` QP plugin is linked from the
+static ``libdaqpstat.a`` that ships inside the casadi wheel, so the library
+depends only on libc and libm.  Libraries are cached under
+``$LFH_CACHE`` (default ``~/.cache/lfh_casadi``) by a hash of the
+functions' serialized form, the CasADi version and the compiler flags, so a
+second process reuses the first one's build.
+
+When no C compiler works, :func:`compiled` returns the interpreted Function
+and logs one warning: results are identical, only slower.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+from .errors import CompilerUnavailable
+
+log = logging.getLogger(__name__)
+
+#: Optimizing flags used for every build.
+CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno")
+
+
+def casadi_dir() -> Path:
+    """Folder of the installed casadi package (headers and static daqp)."""
+    return Path(ca.__file__).resolve().parent
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries are kept (``$LFH_CACHE`` overrides)."""
+    return Path(os.environ.get("LFH_CACHE", Path.home() / ".cache" / "lfh_casadi"))
+
+
+def find_compiler() -> str:
+    """Path of the system C compiler (``$CC``, ``cc``, ``gcc`` or ``clang``).
+
+    Raises
+    ------
+    CompilerUnavailable
+        If none is on the PATH.
+    """
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)  # type: ignore[return-value]
+    raise CompilerUnavailable(
+        "no C compiler found (tried $CC, cc, gcc, clang); install gcc or set CC"
+    )
+
+
+def link_args() -> list[str]:
+    """Include and link arguments for code that uses the daqp plugin."""
+    cdir = casadi_dir()
+    return [f"-I{cdir / 'include'}", str(cdir / "libdaqpstat.a"), "-lm"]
+
+
+def generate_c(functions: list[ca.Function], path: Path, with_header: bool = True) -> Path:
+    """Write the C code of ``functions`` to ``path`` (and ``.h`` beside it)."""
+    path = Path(path)
+    gen = ca.CodeGenerator(path.name, {"with_header": with_header})
+    for fn in functions:
+        gen.add(fn)
+    gen.generate(str(path.parent) + os.sep)
+    return path
+
+
+def build_library(functions: list[ca.Function], out_dir: Path, stem: str) -> Path:
+    """Generate and compile ``functions`` into ``out_dir/lib{stem}.so``.
+
+    Raises
+    ------
+    CompilerUnavailable
+        If there is no compiler or the build fails.
+    """
+    cc = find_compiler()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    src = generate_c(functions, out_dir / f"{stem}.c")
+    lib = out_dir / f"lib{stem}.so"
+    tmp = out_dir / f".lib{stem}.{os.getpid()}.so"
+    cmd = [cc, *CFLAGS, str(src), "-o", str(tmp), *link_args()]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise CompilerUnavailable(f"compiling {src} failed:\n{proc.stderr.strip()[:2000]}")
+    os.replace(tmp, lib)  # atomic: a concurrent reader sees the old or the new file
+    return lib
+
+
+def _key(functions: list[ca.Function]) -> str:
+    h = hashlib.sha256()
+    h.update(ca.__version__.encode())
+    h.update(" ".join(CFLAGS).encode())
+    for fn in functions:
+        h.update(fn.serialize().encode())
+    return h.hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_once(reason: str) -> None:
+    log.warning("using the interpreted CasADi function (slower): %s", reason)
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled to C and loaded with ``casadi.external`` (cached on disk).
+
+    Falls back to ``fn`` itself, with one warning, when no compiler works or
+    when ``LFH_NO_COMPILE=1``.
+    """
+    if os.environ.get("LFH_NO_COMPILE") == "1":
+        _warn_once("LFH_NO_COMPILE=1")
+        return fn
+    return _compiled(fn.name(), fn.serialize())
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(name: str, serialized: str) -> ca.Function:
+    fn = ca.Function.deserialize(serialized)
+    key = _key([fn])
+    out = cache_dir() / f"{name}-{key}"
+    lib = out / f"lib{name}.so"
+    try:
+        if not lib.exists():
+            with tempfile.TemporaryDirectory(dir=cache_dir().parent if cache_dir().parent.exists() else None) as tmpd:
+                built = build_library([fn], Path(tmpd), name)
+                out.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(built, out / f".{lib.name}.{os.getpid()}")
+                os.replace(out / f".{lib.name}.{os.getpid()}", lib)
+        return ca.external(name, str(lib))
+    except (CompilerUnavailable, OSError, RuntimeError) as exc:
+        _warn_once(str(exc).splitlines()[0])
+        return fn
