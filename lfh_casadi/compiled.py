@@ -17,6 +17,7 @@ import functools
 import hashlib
 import logging
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -64,13 +65,30 @@ def link_args() -> list[str]:
     return [f"-I{cdir / 'include'}", str(cdir / "libdaqpstat.a"), "-lm"]
 
 
+#: CasADi's generated QP wrapper returns an error from the whole Function
+#: when the QP solver reports failure, even with ``error_on_fail=False``
+#: (the interpreted Function honours that option).  Our graphs check the QP
+#: answer themselves (feasibility, finiteness) and switch to the relaxed QP,
+#: so the generated code is patched to behave like the interpreted Function.
+_FAIL_SNIPPET = re.compile(r"if \(!d_qp\.success\) \{\s*return -1;\s*\}")
+
+
 def generate_c(functions: list[ca.Function], path: Path, with_header: bool = True) -> Path:
-    """Write the C code of ``functions`` to ``path`` (and ``.h`` beside it)."""
+    """Write the C code of ``functions`` to ``path`` (and ``.h`` beside it).
+
+    The QP wrappers are patched so that a QP the solver reports as failed
+    does not abort the Function (see ``_FAIL_SNIPPET``).
+    """
     path = Path(path)
     gen = ca.CodeGenerator(path.name, {"with_header": with_header})
     for fn in functions:
         gen.add(fn)
     gen.generate(str(path.parent) + os.sep)
+    src = path.read_text()
+    patched, count = _FAIL_SNIPPET.subn(
+        "/* lfh_casadi: QP failure is handled by the graph (see compiled.py) */", src)
+    if count:
+        path.write_text(patched)
     return path
 
 
