@@ -134,3 +134,71 @@ def solve(session: Session, theta: np.ndarray, sensitivities: bool = False,
     d2 = cat["d2"][:, :, : session.m] if sensitivities and cat["d2"] is not None else None
     return Forces(u_cbf=cat["u"], force=cat["F"], mu=mu, status=cat["st"].astype(np.int64),
                   dF_dk1=d1, dF_dk2=d2)
+
+
+class StepSolver:
+    """Solve one CBF-QP at a time with preallocated buffers (simulators, loops).
+
+    Wraps the compiled force function through ``casadi.Function.buffer`` so a
+    call costs a few microseconds plus the Python around it.
+
+    Parameters
+    ----------
+    d, m_max
+        Dimension and number of constraint slots.
+    k_f
+        Force gain.
+    """
+
+    def __init__(self, d: int, m_max: int, k_f: float) -> None:
+        self.d, self.m = d, m_max
+        fn = compiled(force_function(d, m_max))
+        self._fn = fn  # keep the Function alive while its buffer is used
+        self._buf, self._call = fn.buffer()
+        self._in = [np.zeros(d), np.zeros(d), np.zeros(m_max), np.zeros(m_max * d),
+                    np.zeros(m_max * d * d), np.zeros(m_max), np.zeros(m_max), np.zeros(m_max),
+                    np.array([float(k_f)])]
+        self._out = [np.zeros(d), np.zeros(d), np.zeros(m_max), np.zeros(1)]
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buf.set_res(i, memoryview(a))
+
+    def solve(self, x_v: np.ndarray, u_ref: np.ndarray, rows, k1: np.ndarray,
+              k2: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Force for one instant.
+
+        Parameters
+        ----------
+        x_v, u_ref
+            (d,) velocity and reference acceleration.
+        rows
+            a :class:`~lfh_casadi.constraints.ConstraintSet`; rows beyond
+            ``m_max`` are dropped (the closest ones, smallest ``h``, are kept).
+        k1, k2
+            (m,) gains of each row.
+
+        Returns
+        -------
+        force, mu, status
+            (d,) force, (m,) multipliers of the rows kept, status bits.
+        """
+        d, m = self.d, self.m
+        order = np.argsort(rows.h)[:m] if rows.m > m else np.arange(rows.m)
+        r = len(order)
+        x_in = self._in
+        x_in[0][:] = x_v
+        x_in[1][:] = u_ref
+        for a in x_in[2:8]:
+            a[:] = 0.0
+        x_in[2][:r] = rows.h[order]
+        # CasADi is column-major: g (m, d) is stored column by column
+        x_in[3].reshape(d, m)[:, :r] = rows.grad[order].T
+        x_in[4].reshape(d * d, m)[:, :r] = rows.hess[order].reshape(r, d * d).T
+        x_in[5][:r] = np.asarray(k1)[order]
+        x_in[6][:r] = np.asarray(k2)[order]
+        x_in[7][:r] = 1.0
+        self._call()
+        mu = np.zeros(rows.m)
+        mu[order] = self._out[2][:r]
+        return self._out[1].copy(), mu, int(self._out[3][0])

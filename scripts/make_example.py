@@ -1,0 +1,25 @@
+"""Regenerate the bundled example session ``lfh_casadi/data/example.lfhs``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lfh_casadi import session as session_mod
+from lfh_casadi.synthetic import make_session
+
+
+def main() -> None:
+    """Write the seeded example session."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "lfh_casadi" / "data" / "example.lfhs")
+    ap.add_argument("--samples", type=int, default=600)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    s, theta_star = make_session(args.samples, seed=args.seed)
+    session_mod.save(s, args.out)
+    print(f"wrote {args.out}: {s.n} samples, {s.annotations.m} edits; hidden theta*:\n{theta_star}")
+
+
+if __name__ == "__main__":
+    main()
