@@ -1,0 +1,319 @@
+/*
+ * lfh_force.c -- handwritten wrapper around the CasADi-generated force
+ * function: converts the row-major C arrays of lfh_force.h to CasADi's
+ * column-major inputs, sanitises, saturates |F| <= f_max, and serves the
+ * QP solver's malloc/free from an arena inside the caller's work memory.
+ *
+ * The arena works by link-time wrapping: the library is linked with
+ * -Wl,--wrap=malloc -Wl,--wrap=free, so the calls of the generated code and
+ * of the static daqp library reach __wrap_malloc / __wrap_free below.  While
+ * a thread is inside lfh_force_eval() its requests are bump-allocated from
+ * that call's work block (free is then a no-op); outside a call they go to
+ * the system allocator unchanged.
+ */
+#include "lfh_force.h"
+#include "lfh_force_config.h" /* generated: LFH_DIM, LFH_M_MAX, LFH_FN, ... */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#define LFH_CAT_(a, b) a##b
+#define LFH_CAT(a, b) LFH_CAT_(a, b)
+#define LFH_FN_WORK LFH_CAT(LFH_FN, _work)
+
+#define LFH_D LFH_DIM
+#define LFH_M LFH_M_MAX
+#define LFH_MAGIC 0x4c464846u /* "LFHF" */
+#define LFH_ALIGN_UP(x) (((x) + (size_t)LFH_FORCE_WORK_ALIGN - 1) & \
+                         ~((size_t)LFH_FORCE_WORK_ALIGN - 1))
+
+/* CasADi input / output slots (see cbf_qp.py). */
+enum { IN_XV, IN_UREF, IN_H, IN_G, IN_HESS, IN_K1, IN_K2, IN_MASK, IN_KF, N_IN };
+enum { OUT_U, OUT_F, OUT_MU, OUT_STATUS, N_OUT };
+
+struct lfh_force_work {
+  uint32_t magic;
+  /* arena */
+  char *arena;
+  size_t arena_cap, arena_used, arena_peak;
+  long heap_fallbacks;
+  /* CasADi work vectors */
+  const casadi_real **arg;
+  casadi_real **res;
+  casadi_int *iw;
+  casadi_real *w;
+  /* column-major inputs and outputs of the generated function */
+  casadi_real in[2 * LFH_D + LFH_M * (5 + LFH_D + LFH_D * LFH_D) + 1];
+  casadi_real out[2 * LFH_D + LFH_M + 1];
+};
+
+/* Offsets of the inputs inside work->in. */
+#define OFF_XV 0
+#define OFF_UREF (OFF_XV + LFH_D)
+#define OFF_H (OFF_UREF + LFH_D)
+#define OFF_G (OFF_H + LFH_M)
+#define OFF_HESS (OFF_G + LFH_M * LFH_D)
+#define OFF_K1 (OFF_HESS + LFH_M * LFH_D * LFH_D)
+#define OFF_K2 (OFF_K1 + LFH_M)
+#define OFF_MASK (OFF_K2 + LFH_M)
+#define OFF_KF (OFF_MASK + LFH_M)
+
+static _Thread_local struct lfh_force_work *lfh_active = NULL;
+
+/* ---------------------------------------------------------------- arena */
+
+void *__real_malloc(size_t size);
+void __real_free(void *ptr);
+void *__wrap_malloc(size_t size);
+void __wrap_free(void *ptr);
+
+void *__wrap_malloc(size_t size) {
+  struct lfh_force_work *w = lfh_active;
+  if (w) {
+    size_t start = (w->arena_used + 15u) & ~(size_t)15u;
+    if (size <= w->arena_cap && start <= w->arena_cap - size) {
+      w->arena_used = start + size;
+      if (w->arena_used > w->arena_peak) w->arena_peak = w->arena_used;
+      return w->arena + start;
+    }
+    w->heap_fallbacks++; /* does not fit: counted, served by the system */
+  }
+  return __real_malloc(size);
+}
+
+void __wrap_free(void *ptr) {
+  struct lfh_force_work *w = lfh_active;
+  if (ptr == NULL) return;
+  if (w && (char *)ptr >= w->arena && (char *)ptr < w->arena + w->arena_cap)
+    return; /* arena memory is reclaimed when the call ends */
+  __real_free(ptr);
+}
+
+/* ----------------------------------------------------------- work memory */
+
+static void sizes(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw,
+                  casadi_int *sz_w) {
+  *sz_arg = *sz_res = *sz_iw = *sz_w = 0;
+  LFH_FN_WORK(sz_arg, sz_res, sz_iw, sz_w);
+  if (*sz_arg < N_IN) *sz_arg = N_IN;
+  if (*sz_res < N_OUT) *sz_res = N_OUT;
+}
+
+int lfh_force_api_version(void) { return LFH_FORCE_API_VERSION; }
+int lfh_force_dim(void) { return LFH_D; }
+int lfh_force_m_max(void) { return LFH_M; }
+const char *lfh_force_name(void) { return LFH_FN_NAME; }
+
+size_t lfh_force_work_size(void) {
+  casadi_int a, r, i, w;
+  sizes(&a, &r, &i, &w);
+  return LFH_ALIGN_UP(sizeof(struct lfh_force_work)) +
+         LFH_ALIGN_UP((size_t)a * sizeof(casadi_real *)) +
+         LFH_ALIGN_UP((size_t)r * sizeof(casadi_real *)) +
+         LFH_ALIGN_UP((size_t)i * sizeof(casadi_int)) +
+         LFH_ALIGN_UP((size_t)w * sizeof(casadi_real)) +
+         LFH_ALIGN_UP((size_t)LFH_ARENA_BYTES);
+}
+
+lfh_force_work *lfh_force_work_init(void *buf, size_t size) {
+  casadi_int a, r, i, w;
+  struct lfh_force_work *wk = (struct lfh_force_work *)buf;
+  char *p = (char *)buf;
+  if (!buf || ((uintptr_t)buf % LFH_FORCE_WORK_ALIGN) != 0 ||
+      size < lfh_force_work_size())
+    return NULL;
+  sizes(&a, &r, &i, &w);
+  memset(wk, 0, sizeof *wk);
+  p += LFH_ALIGN_UP(sizeof(struct lfh_force_work));
+  wk->arg = (const casadi_real **)(void *)p;
+  p += LFH_ALIGN_UP((size_t)a * sizeof(casadi_real *));
+  wk->res = (casadi_real **)(void *)p;
+  p += LFH_ALIGN_UP((size_t)r * sizeof(casadi_real *));
+  wk->iw = (casadi_int *)(void *)p;
+  p += LFH_ALIGN_UP((size_t)i * sizeof(casadi_int));
+  wk->w = (casadi_real *)(void *)p;
+  p += LFH_ALIGN_UP((size_t)w * sizeof(casadi_real));
+  wk->arena = p;
+  wk->arena_cap = LFH_ALIGN_UP((size_t)LFH_ARENA_BYTES);
+  wk->magic = LFH_MAGIC;
+  return wk;
+}
+
+lfh_force_work *lfh_force_work_create(void) {
+  size_t n = lfh_force_work_size();
+  void *buf = aligned_alloc(LFH_FORCE_WORK_ALIGN, LFH_ALIGN_UP(n));
+  lfh_force_work *wk = lfh_force_work_init(buf, n);
+  if (!wk) free(buf);
+  return wk;
+}
+
+void lfh_force_work_destroy(lfh_force_work *work) {
+  if (work) {
+    work->magic = 0;
+    free(work);
+  }
+}
+
+long lfh_force_arena_stats(const lfh_force_work *work, size_t *peak,
+                           size_t *cap) {
+  if (!work || work->magic != LFH_MAGIC) return -1;
+  if (peak) *peak = work->arena_peak;
+  if (cap) *cap = work->arena_cap;
+  return work->heap_fallbacks;
+}
+
+/* ------------------------------------------------------------ evaluation */
+
+/* Euclidean norm without overflow or underflow for any finite v. */
+static double norm_d(const double *v) {
+  double s = 0.0, t = 0.0;
+  int j;
+  for (j = 0; j < LFH_D; ++j) s = fmax(s, fabs(v[j]));
+  if (!(s > 0.0) || !isfinite(s)) return s;
+  for (j = 0; j < LFH_D; ++j) t += (v[j] / s) * (v[j] / s);
+  return s * sqrt(t);
+}
+
+static void zero(double *v, int n) {
+  int j;
+  if (v)
+    for (j = 0; j < n; ++j) v[j] = 0.0;
+}
+
+int lfh_force_eval(lfh_force_work *work, const double *x_v,
+                   const double *u_ref, int n_rows, const double *h,
+                   const double *g, const double *H, const double *k1,
+                   const double *k2, const unsigned char *mask, double k_f,
+                   double f_max, double *F, double *u_cbf, double *mu) {
+  casadi_real *in, *out;
+  int i, j, k, status, flag;
+  double nf;
+
+  if (!F) return LFH_BAD_ARGUMENT;
+  zero(F, LFH_D);
+  if (!work || work->magic != LFH_MAGIC || n_rows < 0 || n_rows > LFH_M ||
+      (n_rows > 0 && (!h || !g || !k1 || !k2)))
+    return LFH_BAD_ARGUMENT;
+  in = work->in;
+  out = work->out;
+
+  /* Copy the inputs to CasADi's column-major layout; slots >= n_rows are
+   * unused (mask 0, zeros elsewhere).  Values are not inspected here: the
+   * generated function classifies every entry itself. */
+  memset(in, 0, sizeof work->in);
+  for (j = 0; j < LFH_D; ++j) {
+    in[OFF_XV + j] = x_v ? x_v[j] : NAN;
+    in[OFF_UREF + j] = u_ref ? u_ref[j] : NAN;
+  }
+  for (i = 0; i < n_rows; ++i) {
+    in[OFF_H + i] = h[i];
+    in[OFF_K1 + i] = k1[i];
+    in[OFF_K2 + i] = k2[i];
+    in[OFF_MASK + i] = (mask == NULL || mask[i] != 0) ? 1.0 : 0.0;
+    for (j = 0; j < LFH_D; ++j) in[OFF_G + j * LFH_M + i] = g[i * LFH_D + j];
+    if (H)
+      for (k = 0; k < LFH_D * LFH_D; ++k)
+        in[OFF_HESS + k * LFH_M + i] = H[i * LFH_D * LFH_D + k];
+  }
+  in[OFF_KF] = k_f;
+
+  work->arg[IN_XV] = in + OFF_XV;
+  work->arg[IN_UREF] = in + OFF_UREF;
+  work->arg[IN_H] = in + OFF_H;
+  work->arg[IN_G] = in + OFF_G;
+  work->arg[IN_HESS] = in + OFF_HESS;
+  work->arg[IN_K1] = in + OFF_K1;
+  work->arg[IN_K2] = in + OFF_K2;
+  work->arg[IN_MASK] = in + OFF_MASK;
+  work->arg[IN_KF] = in + OFF_KF;
+  work->res[OUT_U] = out;
+  work->res[OUT_F] = out + LFH_D;
+  work->res[OUT_MU] = out + 2 * LFH_D;
+  work->res[OUT_STATUS] = out + 2 * LFH_D + LFH_M;
+
+  work->arena_used = 0;
+  work->arena_peak = 0;
+  work->heap_fallbacks = 0;
+  lfh_active = work;
+  flag = LFH_FN(work->arg, work->res, work->iw, work->w, 0);
+  lfh_active = NULL;
+
+  if (flag != 0) {
+    status = LFH_SOLVER_FAILED;
+    for (j = 0; j < LFH_D; ++j) out[j] = in[OFF_UREF + j];
+    zero(out + LFH_D, LFH_D + LFH_M);
+  } else {
+    double s = out[2 * LFH_D + LFH_M];
+    status = (s >= 0.0 && s < 16.0) ? (int)s : LFH_SOLVER_FAILED;
+  }
+
+  /* f_max: NaN or negative is bad input; +inf means no saturation. */
+  if (!(f_max >= 0.0)) {
+    if (!(status & LFH_BAD_INPUT)) /* u_ref is usable: u_cbf = u_ref */
+      for (j = 0; j < LFH_D; ++j) out[j] = in[OFF_UREF + j];
+    status |= LFH_BAD_INPUT;
+    zero(out + LFH_D, LFH_D + LFH_M);
+  }
+  /* Last line of defence: nothing non-finite leaves the call. */
+  for (j = 0; j < LFH_D; ++j)
+    if (!isfinite(out[LFH_D + j])) {
+      status |= LFH_SOLVER_FAILED;
+      zero(out + LFH_D, LFH_D + LFH_M);
+      break;
+    }
+  for (j = 0; j < LFH_D; ++j) F[j] = out[LFH_D + j];
+  nf = norm_d(F);
+  if (nf > f_max) {
+    double scale = f_max / nf;
+    for (j = 0; j < LFH_D; ++j) F[j] *= scale;
+    /* rounding can leave |F| a few ulps above f_max: shrink once more */
+    if (norm_d(F) > f_max)
+      for (j = 0; j < LFH_D; ++j) F[j] *= (1.0 - 4.0 * 2.220446049250313e-16);
+    status |= LFH_SATURATED;
+  }
+  if (u_cbf)
+    for (j = 0; j < LFH_D; ++j)
+      u_cbf[j] = isfinite(out[j]) ? out[j] : 0.0;
+  if (mu)
+    for (i = 0; i < n_rows; ++i) {
+      double v = out[2 * LFH_D + i];
+      mu[i] = isfinite(v) ? v : 0.0;
+    }
+  return status;
+}
+
+static double now_ns(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
+}
+
+int lfh_force_eval_batch(lfh_force_work *work, long n_problems, int n_rows,
+                         const double *x_v, const double *u_ref,
+                         const double *h, const double *g, const double *H,
+                         const double *k1, const double *k2,
+                         const unsigned char *mask, const double *k_f,
+                         const double *f_max, double *F, double *u_cbf,
+                         double *mu, int *status, double *elapsed_ns) {
+  long p;
+  const long d = LFH_D, n = n_rows;
+  if (!work || work->magic != LFH_MAGIC || n_problems < 0 || n_rows < 0 ||
+      n_rows > LFH_M || !x_v || !u_ref || !k_f || !f_max || !F || !status ||
+      (n_rows > 0 && (!h || !g || !k1 || !k2)))
+    return LFH_BAD_ARGUMENT;
+  for (p = 0; p < n_problems; ++p) {
+    double t0 = 0.0;
+    if (elapsed_ns) t0 = now_ns();
+    status[p] = lfh_force_eval(
+        work, x_v + p * d, u_ref + p * d, n_rows, h ? h + p * n : NULL,
+        g ? g + p * n * d : NULL, H ? H + p * n * d * d : NULL,
+        k1 ? k1 + p * n : NULL, k2 ? k2 + p * n : NULL,
+        mask ? mask + p * n : NULL, k_f[p], f_max[p], F + p * d,
+        u_cbf ? u_cbf + p * d : NULL, mu ? mu + p * n : NULL);
+    if (elapsed_ns) elapsed_ns[p] = now_ns() - t0;
+  }
+  return 0;
+}
