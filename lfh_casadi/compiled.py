@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import Sequence
 
 import casadi as ca
 
@@ -100,17 +101,37 @@ def build_library(functions: list[ca.Function], out_dir: Path, stem: str) -> Pat
     CompilerUnavailable
         If there is no compiler or the build fails.
     """
-    cc = find_compiler()
+    find_compiler()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     src = generate_c(functions, out_dir / f"{stem}.c")
-    lib = out_dir / f"lib{stem}.so"
-    tmp = out_dir / f".lib{stem}.{os.getpid()}.so"
-    cmd = [cc, *CFLAGS, str(src), "-o", str(tmp), *link_args()]
+    return compile_library([src], out_dir / f"lib{stem}.so")
+
+
+def compile_library(sources: Sequence[Path], lib: Path, extra_args: Sequence[str] = (),
+                    link: Sequence[str] | None = None) -> Path:
+    """Compile C ``sources`` into the shared library ``lib`` with :data:`CFLAGS`.
+
+    ``extra_args`` go after the sources (include dirs, linker options);
+    ``link`` replaces :func:`link_args` (e.g. a local copy of daqp).  The
+    library is written to a temporary name and renamed, so a concurrent
+    reader sees the old or the new file.
+
+    Raises
+    ------
+    CompilerUnavailable
+        If there is no compiler or the build fails.
+    """
+    cc = find_compiler()
+    lib = Path(lib)
+    tmp = lib.with_name(f".{lib.name}.{os.getpid()}")
+    cmd = [cc, *CFLAGS, *map(str, sources), "-o", str(tmp), *extra_args,
+           *(link_args() if link is None else link)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise CompilerUnavailable(f"compiling {src} failed:\n{proc.stderr.strip()[:2000]}")
-    os.replace(tmp, lib)  # atomic: a concurrent reader sees the old or the new file
+        names = ", ".join(Path(s).name for s in sources)
+        raise CompilerUnavailable(f"compiling {names} failed:\n{proc.stderr.strip()[:2000]}")
+    os.replace(tmp, lib)
     return lib
 
 
