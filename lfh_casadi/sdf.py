@@ -18,15 +18,15 @@ trilinear) interpolation of those node fields.  The interpolated gradient is
 therefore *not* the exact derivative of the interpolated value; both are
 second-order accurate where the distance is smooth.
 
-Error bounds (``h`` = grid spacing, ``rho`` = local radius of curvature of the
-level set, measured by ``tests/test_sdf.py`` for a sphere of radius ``R``
-with ``R/h >= 10``): where the distance is smooth (outside a convex obstacle,
-away from the medial axis inside it) the value, gradient and Hessian errors
-are ``O(h^2)``: ``|value error| <= d h^2 / (8 rho)``, ``|gradient error| <=
-c h^2 / rho^2`` and ``|Hessian error| <= c h^2 / rho^3`` with ``c`` about 1.
-Across a kink of the distance (the medial axis inside, edges of a box where
-the Hessian jumps) the value error is still ``<= h`` but the Hessian error is
-``O(1)`` within one or two cells of the kink.
+Error bounds (``h`` = grid spacing, ``rho`` = radius of curvature of the
+level set; measured by ``tests/test_sdf.py`` for a sphere with ``R/h = 10``
+at ``rho`` in ``[R/2, 2R]``): where the distance is smooth (outside a convex
+obstacle, away from the medial axis inside it) all three are ``O(h^2)``:
+``|value error| <= (d - 1) h^2 / (8 rho)``, ``|gradient error| <= 0.6 h^2 /
+rho^2`` and ``||Hessian error||_2 <= 1.5 h^2 / rho^3``.  Across a kink of the
+distance (the medial axis inside, the face/edge borders of a box where the
+Hessian jumps) the value error stays below ``h/2`` but the Hessian error is
+``O(1/rho)`` within two cells of the kink.
 
 An :class:`SdfObstacle` places its grid in the world with a
 :class:`~lfh_casadi.rigid.RigidPose` (e.g. from motion capture): the query
@@ -262,7 +262,8 @@ class SdfGrid:
 
     @staticmethod
     def from_occupancy(occupied: np.ndarray, spacing: float,
-                       origin: Iterable[float] | None = None) -> "SdfGrid":
+                       origin: Iterable[float] | None = None,
+                       smoothing_cells: float = 0.0) -> "SdfGrid":
         r"""Signed Euclidean distance transform of an occupancy grid.
 
         Cell ``(i, j[, k])`` is a cube of side ``spacing`` centred at
@@ -293,6 +294,16 @@ class SdfGrid:
             Cell size [m].
         origin
             Centre of cell ``(0, ..., 0)`` in the obstacle frame [m]; default 0.
+        smoothing_cells
+            Standard deviation [cells] of a Gaussian filter applied to the signed
+            distances (``0`` = none).  The transform of a voxelised shape is a
+            staircase at the scale of one cell, so its finite-difference
+            derivatives are noisy (measured for a sphere of radius ``16 h``:
+            gradient direction error up to 20-30 degrees within ``3 h`` of the
+            surface, Hessian error ``O(1/h)``).  With ``1.5`` the gradient error
+            drops to about 8 degrees and the Hessian error to about ``1.5/R``,
+            at the cost of a value error of about ``0.6 h`` near the surface and
+            up to ``2 h`` at kinks (the medial axis).
         """
         occ = np.asarray(occupied)
         if occ.dtype != bool:
@@ -306,10 +317,15 @@ class SdfGrid:
                 f"{int(occ.sum())} occupied of {occ.size}")
         if not (math.isfinite(spacing) and spacing > 0):
             raise ValidationError("spacing", f"must be a finite number > 0, got {spacing!r}")
+        if not (math.isfinite(smoothing_cells) and smoothing_cells >= 0):
+            raise ValidationError(
+                "smoothing_cells", f"must be a finite number >= 0, got {smoothing_cells!r}")
         d_out = ndimage.distance_transform_edt(~occ, sampling=spacing)
         d_in = ndimage.distance_transform_edt(occ, sampling=spacing)
         half = 0.5 * spacing
         sdf = np.where(occ, -(d_in - half), d_out - half)
+        if smoothing_cells > 0:
+            sdf = ndimage.gaussian_filter(sdf, smoothing_cells, mode="nearest")
         org = np.zeros(occ.ndim) if origin is None else np.asarray(origin, dtype=float)
         return SdfGrid(sdf, org, spacing)
 
