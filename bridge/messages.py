@@ -139,8 +139,9 @@ def _quat(name: str, value: Any) -> np.ndarray:
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > 1e-3:
         raise ValidationError(name, f"expected a unit quaternion (x, y, z, w), got norm {norm:.6g}")
-    q = q / norm
-    q.flags.writeable = False
+    if abs(norm - 1.0) > 1e-15:  # leave (near-)unit input bit-exact
+        q = q / norm
+        q.flags.writeable = False
     return q
 
 
@@ -825,8 +826,8 @@ MESSAGE_TYPES: dict[str, type] = {
 def encode(msg: Message) -> bytes:
     """CDR bytes (little endian, with encapsulation header) of a bus message."""
     if type(msg) not in MESSAGE_TYPES.values():
-        raise ValidationError("msg", f"expected one of {[c.__name__ for c in MESSAGE_TYPES.values()]},"
-                                     f" got {type(msg).__name__}")
+        names = [c.__name__ for c in MESSAGE_TYPES.values()]
+        raise ValidationError("msg", f"expected one of {names}, got {type(msg).__name__}")
     return bytes(typestore().serialize_cdr(msg._to_ros(), msg.ros_type))
 
 
