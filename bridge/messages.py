@@ -82,7 +82,12 @@ def msg_definitions() -> dict[str, str]:
     out = {}
     for name in LFH_TYPES:
         path = MSG_PACKAGE_DIR / "msg" / (name.rsplit("/", 1)[1] + ".msg")
-        out[name] = path.read_text(encoding="utf-8")
+        try:
+            out[name] = path.read_text(encoding="utf-8")
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(
+                f"{path} is missing: the lfh_msgs .msg files must be installed with the "
+                "bridge package (package data bridge/msg/lfh_msgs/msg/*.msg)") from exc
     return out
 
 
