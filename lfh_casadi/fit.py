@@ -14,7 +14,8 @@ only non-convexity is the relaxed complementarity.  Ipopt solves a sequence
 of ``tau`` values, each warm-started from the last; the first start point is
 the exact QP solution at the start ``theta`` (a feasible point).  Several
 starts are screened on the exact loss (cheap batched QPs) and the best ones
-solved; each result is re-evaluated with exact QPs and polished on the exact
+solved (above ``large_rows`` rows only the best one goes to Ipopt, the
+others are polished only); each result is re-evaluated with exact QPs and polished on the exact
 loss by bounded least squares with the exact sensitivities.  The reported
 loss is always the exact one.
 
@@ -36,6 +37,9 @@ import scipy.sparse as sp
 from .objective import Problem
 
 log = logging.getLogger(__name__)
+
+#: expand the NLP to SX (faster evaluation, slower construction)
+EXPAND = False
 
 
 @dataclass
@@ -67,6 +71,9 @@ class BilevelSettings:
     max_iter: int = 300
     #: polish the result on the exact loss
     polish: bool = True
+    #: above this many rows only the best screened start is solved with Ipopt;
+    #: the other starts are polished on the exact loss only (keeps N = 10^5 in budget)
+    large_rows: int = 20000
     seed: int = 0
 
 
@@ -145,12 +152,13 @@ class _BilevelNLP:
         tau = ca.MX.sym("tau")
         g_cc = lam * slack - tau
         nlp = {"x": x, "p": tau, "f": obj, "g": ca.vertcat(g_eq, g_cc)}
-        opts = {"print_time": False, "ipopt": {
+        opts = {"print_time": False, "expand": EXPAND, "ipopt": {
             "print_level": 0, "sb": "yes", "max_iter": settings.max_iter, "tol": 1e-8,
             "acceptable_tol": 1e-6, "mu_strategy": "adaptive", "warm_start_init_point": "yes",
             "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
             "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": 1e-4,
         }}
+        self.nlp_def, self.opts = nlp, opts
         self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, opts)
         lo, hi = problem.bounds
         self.lbx = np.concatenate([np.full(2 * P, lo), np.zeros(2 * R)])
@@ -231,15 +239,16 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
     losses = np.array([problem.loss(c) for c in cands])
     order = np.argsort(losses)
     starts = [cands[i] for i in order[: settings.n_starts]]
-    if not any(np.array_equal(s, cands[0]) for s in starts):
-        starts.append(cands[0])  # theta0 is always one start
     nlp = _BilevelNLP(problem, settings)
     best = (np.inf, None, None)
     runs = []
     for k, xs in enumerate(starts):
         if progress:
             progress(f"bilevel start {k + 1}/{len(starts)}")
-        xb, info = nlp.solve(xs)
+        if k == 0 or nlp.R <= settings.large_rows:
+            xb, info = nlp.solve(xs)
+        else:
+            xb, info = np.asarray(xs, dtype=float), {"ipopt": "skipped (large problem): polish only"}
         lb = problem.loss(xb)
         run = {"start_loss": float(losses[order[k]]) if k < len(order) else None,
                "bilevel_loss": lb, **info}

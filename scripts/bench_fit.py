@@ -1,0 +1,158 @@
+"""Benchmark of the gain fit: seconds, peak memory and quality against a dense search.
+
+For seeded synthetic sessions (analytic spheres, boxes and cylinders in four
+groups, a scripted operator, a hidden preferred theta per group that
+produces the edits) of about 360, 3 600 and 36 000 samples, it fits each
+variant with each method in a fresh process (so the peak resident memory is
+that fit's own) and prints a table:
+
+* ``fit s``     - wall time of the fit (bilevel: screening, Ipopt, polish);
+* ``peak MiB``  - peak resident memory of the process that ran the fit;
+* ``loss``      - the exact objective at the result (weighted MSE + λ‖Θ−Θ0‖²);
+* ``MSE``       - unweighted MSE on the informative samples (the metric);
+* ``search``    - the exact objective of the best Θ a derivative-free search
+  found (random points in log-Ω, then Powell and Nelder–Mead from the
+  best three, all in log coordinates);
+* ``vs search`` - (loss − search) / search in percent: ≤ 1 % is the target.
+
+Targets (issue): N ≈ 360, 4 groups, topk: bilevel ≤ 2 s; N ≈ 36 000:
+≤ 60 s and ≤ 4 GiB; bilevel within 1 % of the search and never worse than
+DiffQP.  Sessions are cached in ``--cache`` (default ``.bench-cache/``).
+
+Run: ``.venv/bin/python scripts/bench_fit.py [--sizes 360 3600 36000]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _session(n: int, seed: int, cache: Path):
+    from lfh_casadi import session as session_mod
+    from lfh_casadi.synthetic import make_session
+
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"synthetic-n{n}-s{seed}.lfhs"
+    if not path.exists():
+        s, _ = make_session(n, seed=seed)
+        session_mod.save(s, path)
+    return session_mod.load(path)
+
+
+def _fit_job(args: tuple) -> dict:
+    n, seed, cache, variant, method = args
+    from lfh_casadi import fit as fit_mod
+    from lfh_casadi.objective import build_problem, metrics
+
+    s = _session(n, seed, Path(cache))
+    prob = build_problem(s, variant)
+    prob.loss(prob.x0())  # compile / load the solver before timing
+    t0 = time.perf_counter()
+    res = (fit_mod.fit_bilevel if method == "bilevel" else fit_mod.fit_diffqp)(prob)
+    secs = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"n": s.n, "n_inf": int(prob.idx.size), "variant": variant, "method": method,
+            "seconds": secs, "peak_mib": peak, "loss": res.loss,
+            "mse": metrics(prob, res.theta)["mse"], "nominal_loss": prob.loss(prob.x0()),
+            "x": res.x.tolist()}
+
+
+def _search_job(args: tuple) -> dict:
+    """Derivative-free search on the exact objective (random points, then Powell and Nelder-Mead)."""
+    n, seed, cache, variant, evals, extra = args
+    import scipy.optimize
+
+    from lfh_casadi.objective import build_problem
+
+    s = _session(n, seed, Path(cache))
+    prob = build_problem(s, variant)
+    lo, hi = prob.bounds
+    dim = 2 * prob.n_pairs
+    rng = np.random.default_rng(123)
+    n_rand = max(8, evals // 3)
+    pts = np.exp(rng.uniform(np.log(lo), np.log(hi), size=(n_rand, dim)))
+    pts = np.vstack([prob.x0()[None], pts] + [np.asarray(e)[None] for e in extra])
+    vals = np.array([prob.loss(p) for p in pts])
+    best_x, best_v = pts[np.argmin(vals)], float(vals.min())
+    budget = evals - n_rand
+    starts = [pts[i] for i in np.argsort(vals)[:3]]
+
+    def f(z):
+        return prob.loss(np.clip(np.exp(z), lo, hi))
+
+    zb = (np.log(lo), np.log(hi))
+    for x0 in starts:
+        for method in ("Powell", "Nelder-Mead"):
+            r = scipy.optimize.minimize(f, np.log(np.clip(x0, lo, hi)), method=method,
+                                        bounds=[zb] * dim,
+                                        options={"maxfev": max(20, budget // (2 * len(starts))),
+                                                 "xtol": 1e-7, "ftol": 1e-12} if method == "Powell"
+                                        else {"maxfev": max(20, budget // (2 * len(starts))),
+                                              "xatol": 1e-7, "fatol": 1e-12})
+            if r.fun < best_v:
+                best_v, best_x = float(r.fun), np.clip(np.exp(r.x), lo, hi)
+            x0 = np.clip(np.exp(r.x), lo, hi)
+    return {"n": s.n, "variant": variant, "search_loss": best_v, "search_x": best_x.tolist()}
+
+
+def main() -> int:
+    """Run the benchmark and print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[360, 3600, 36000])
+    ap.add_argument("--variants", nargs="+", default=["global", "topk", "grouped", "topk-semantic", "topk-gp"])
+    ap.add_argument("--methods", nargs="+", default=["bilevel", "diffqp"])
+    ap.add_argument("--search-evals", type=int, default=3000,
+                    help="exact-loss evaluations of the derivative-free search (N <= 4000)")
+    ap.add_argument("--large-search-evals", type=int, default=400,
+                    help="the same for larger sessions (each evaluation solves every QP)")
+    ap.add_argument("--large-variants", nargs="+", default=["global", "topk"],
+                    help="variants run for N > 4000")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--cache", type=Path, default=Path(".bench-cache"))
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+
+    ctx = mp.get_context("spawn")
+    rows = []
+    for n in args.sizes:
+        print(f"[bench_fit] N={n}: generating / loading the session", file=sys.stderr, flush=True)
+        with ctx.Pool(1) as pool:
+            pool.apply(_session, (n, args.seed, args.cache))
+        variants = args.variants if n <= 4000 else args.large_variants
+        for variant in variants:
+            fits = []
+            for method in args.methods:
+                with ctx.Pool(1, maxtasksperchild=1) as pool:
+                    fits.append(pool.apply(_fit_job, ((n, args.seed, str(args.cache), variant, method),)))
+                print(f"[bench_fit] N={n} {variant} {method}: {fits[-1]['seconds']:.2f} s",
+                      file=sys.stderr, flush=True)
+            evals = args.search_evals if n <= 4000 else args.large_search_evals
+            with ctx.Pool(1) as pool:
+                srch = pool.apply(_search_job, ((n, args.seed, str(args.cache), variant, evals, []),))
+            for f in fits:
+                f["search_loss"] = srch["search_loss"]
+                f["vs_search_pct"] = 100.0 * (f["loss"] - srch["search_loss"]) / max(srch["search_loss"], 1e-300)
+                rows.append(f)
+    hdr = (f"{'N':>6} {'n_inf':>6} {'variant':<14} {'method':<8} {'fit s':>7} {'peak MiB':>9} "
+           f"{'nominal':>10} {'loss':>10} {'MSE':>10} {'search':>10} {'vs search':>9}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        print(f"{r['n']:>6} {r['n_inf']:>6} {r['variant']:<14} {r['method']:<8} {r['seconds']:>7.2f} "
+              f"{r['peak_mib']:>9.0f} {r['nominal_loss']:>10.5f} {r['loss']:>10.5f} {r['mse']:>10.5f} "
+              f"{r['search_loss']:>10.5f} {r['vs_search_pct']:>8.2f}%")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
