@@ -44,14 +44,16 @@ The rule for everything that is not a clean QP (see :class:`Status`):
   status bit ``DEGENERATE``.  Duplicated or near-parallel rows are *not*
   degenerate: the solver handles them.
 * **infeasible** -- the used rows admit no ``u``: the answer of the relaxed
-  QP ``min 1/2 ||u - u_ref||^2 + W/2 ||s||^2  s.t. rows + s >= 0``
-  (``W = RELAX_WEIGHT``), which is always feasible, finite and continuous;
-  status bit ``RELAXED``.  ``mu`` are then the relaxed multipliers.
+  QP ``min 1/2 ||u - u_ref||^2 + W/2 ||s||^2  s.t. rows/||g_i|| + s >= 0``
+  (``W = RELAX_WEIGHT``, one slack per unit-scaled row, so the answer does
+  not depend on the scale of ``h``), which is always feasible, finite and
+  continuous; status bit ``RELAXED``.  ``mu`` are then the relaxed
+  multipliers (``mu_i ||g_i|| = W s_i``).
 * **solver failure** -- a non-finite solver result: zero force, status bit
   ``SOLVER_FAILED``.
 
-Rows are scaled to unit ``||g||`` before the solve, which leaves ``u_cbf``
-unchanged and keeps the solver well conditioned.
+Rows are scaled to unit ``||g||`` before the solve, which leaves the hard
+QP's ``u_cbf`` unchanged and keeps the solver well conditioned.
 """
 
 from __future__ import annotations
