@@ -239,7 +239,8 @@ class FpvConstraintSource:
             raise ValidationError(
                 "intrinsics", f"expected CameraIntrinsics, got {type(intrinsics).__name__}")
         if not isinstance(settings, FpvSettings):
-            raise ValidationError("settings", f"expected FpvSettings, got {type(settings).__name__}")
+            raise ValidationError(
+                "settings", f"expected FpvSettings, got {type(settings).__name__}")
         self._intrinsics = intrinsics
         self._settings = settings
         self._roi = self._roi_geometry()
@@ -340,7 +341,7 @@ class FpvConstraintSource:
         out_label, out_group, out_d, out_idx, out_range, out_n = [], [], [], [], [], []
         if lab_v.size:
             lo, hi = int(lab_v.min()), int(lab_v.max())
-            for label, group in zip(self._labels.tolist(), self._groups.tolist()):
+            for label, group in zip(self._labels.tolist(), self._groups.tolist(), strict=True):
                 if label < lo or label > hi:
                     continue
                 sel = np.flatnonzero(lab_v == label)

@@ -116,7 +116,7 @@ class RigidPose:
 
     @staticmethod
     def identity(d: int = 3) -> "RigidPose":
-        """The identity pose in ``d`` dimensions."""
+        """Return the identity pose in ``d`` dimensions."""
         if d not in (2, 3):
             raise ValidationError("d", f"expected 2 or 3, got {d!r}")
         return RigidPose(np.eye(d), np.zeros(d))
@@ -153,7 +153,7 @@ class RigidPose:
         return (p - self.translation) @ self.rotation
 
     def inverse(self) -> "RigidPose":
-        """The world-to-local pose."""
+        """Return the world-to-local pose."""
         return RigidPose(self.rotation.T, -self.rotation.T @ self.translation)
 
     def compose(self, inner: "RigidPose") -> "RigidPose":

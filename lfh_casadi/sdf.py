@@ -179,7 +179,7 @@ class SdfGrid:
         grads = [np.gradient(v, h, axis=k, edge_order=2) for k in range(d)]
         iu, ju = np.triu_indices(d)
         hess = []
-        for a, b in zip(iu, ju):
+        for a, b in zip(iu, ju, strict=True):
             if a == b:
                 hess.append(_second_difference(v, h, int(a)))
             else:
@@ -413,7 +413,8 @@ class SdfGrid:
         inv = 1.0 / self.spacing
         base = 0
         tt = []
-        for qk, ok, top, stride in zip(q.tolist(), ix.origin, ix.top_list, ix.stride_list):
+        for qk, ok, top, stride in zip(q.tolist(), ix.origin, ix.top_list, ix.stride_list,
+                                       strict=True):
             sk = (qk - ok) * inv
             if not (-_EDGE_TOL <= sk <= top + _EDGE_TOL):   # also False for NaN
                 nan = np.full((1, d), np.nan)
@@ -424,7 +425,7 @@ class SdfGrid:
         w = []
         for bits in ix.corner_tuples:
             wc = 1.0
-            for bk, tk in zip(bits, tt):
+            for bk, tk in zip(bits, tt, strict=True):
                 wc *= tk if bk else 1.0 - tk
             w.append(wc)
         out = np.dot(w, self._fields[base + ix.corner_flat])
@@ -469,7 +470,7 @@ class SdfObstacle:
         object.__setattr__(self, "pose", pose)
 
     def with_pose(self, pose: RigidPose) -> "SdfObstacle":
-        """The same obstacle (sharing its grid) at another pose."""
+        """Return the same obstacle (sharing its grid) at another pose."""
         return SdfObstacle(self.name, self.grid, self.group, pose)
 
     def evaluate(self, p_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -554,19 +555,21 @@ class SdfScene:
                 "name", f"obstacle {obstacle.name!r} is already in the scene; names must be unique")
         if self._d is not None and obstacle.grid.d != self._d:
             raise ValidationError(
-                "grid", f"obstacle {obstacle.name!r} is {obstacle.grid.d}-D, the scene is {self._d}-D")
+                "grid", f"obstacle {obstacle.name!r} is {obstacle.grid.d}-D, the scene is "
+                f"{self._d}-D; build every grid of a scene in the same dimension")
         act = self._settings.activation_distance
         if obstacle.grid.boundary_min < act:
             raise ValidationError(
-                "grid", f"of obstacle {obstacle.name!r} reaches only {obstacle.grid.boundary_min:.3g}"
-                f" m from the obstacle at its border, less than activation_distance = {act} m, "
+                "grid", f"of obstacle {obstacle.name!r} reaches only "
+                f"{obstacle.grid.boundary_min:.3g} m from the obstacle at its border, less than "
+                f"activation_distance = {act} m, "
                 "so an active row could fall off the grid; rebuild it with a margin of at least "
                 "the activation distance")
         self._obstacles[obstacle.name] = obstacle
         self._d = obstacle.grid.d
 
     def obstacle(self, name: str) -> SdfObstacle:
-        """The obstacle called ``name``."""
+        """Return the obstacle called ``name``."""
         try:
             return self._obstacles[name]
         except KeyError:

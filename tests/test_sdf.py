@@ -130,7 +130,7 @@ def test_single_point_and_batch_queries_agree(sphere_grid_3d: SdfGrid) -> None:
     batch = sphere_grid_3d.evaluate(p)
     for i in range(p.shape[0]):
         one = sphere_grid_3d.evaluate(p[i])
-        for a, b in zip(batch, one):
+        for a, b in zip(batch, one, strict=True):
             np.testing.assert_allclose(a[i], b[0], atol=1e-12)
 
 
