@@ -164,6 +164,8 @@ class Cylinder:
             idx = np.flatnonzero(inside)
             dist[idx] = np.maximum(qr[idx], qz[idx])
             grad[idx[use_side], :2] = nr[idx[use_side]]
+            # nearest to the side wall: rho - R, curved like the outside wall
+            hess[idx[use_side]] = t[idx[use_side]] / safe[idx[use_side], None, None]
             grad[idx[~use_side], 2] = sz[idx[~use_side]]
         return dist, grad, hess
 

@@ -341,3 +341,21 @@ def test_grid_input_is_validated() -> None:
         SdfGrid.from_primitive(Sphere((0.0, 0.0, 0.0), 10.0), 0.01, margin=1.0)
     with pytest.raises(ValidationError, match=r"\(n, 3\)"):
         SdfGrid.from_primitive(Sphere((0.0, 0.0, 0.0), 1.0), 0.2, 0.5).evaluate(np.zeros((4, 2)))
+
+
+@pytest.mark.parametrize("prim", [Sphere((0.1, 0.2, 0.3), 0.5),
+                                  Box((0.1, -0.2, 0.3), (0.4, 0.3, 0.2)),
+                                  Cylinder((0.0, 0.0, 0.0), 0.5, 0.4),
+                                  Box((0.0, 0.0), (0.4, 0.3))],
+                         ids=["sphere", "box", "cylinder", "rectangle"])
+def test_reference_primitives_hessians_are_derivatives_of_their_gradients(prim) -> None:
+    # the analytic references must be right, inside included (regression: the
+    # Cylinder's Hessian was zero inside near the side wall)
+    d = len(prim.center)
+    p = np.random.default_rng(12).uniform(-1.2, 1.2, size=(3000, d))
+    eps = 1e-6
+    _, grad, hess = prim.distance(p)
+    fd = np.stack([(prim.distance(p + eps * e)[1] - prim.distance(p - eps * e)[1]) / (2 * eps)
+                   for e in np.eye(d)], axis=2)
+    err = np.abs(hess - fd).max(axis=(1, 2))
+    assert np.quantile(err, 0.995) < 1e-4      # the rest straddle a kink within eps
