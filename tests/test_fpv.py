@@ -153,6 +153,10 @@ def test_the_percentile_is_taken_over_euclidean_ranges_of_the_roi(convention: st
          for p in (0.0, 5.0, 50.0, 100.0)]
     assert d == sorted(d)
     assert d[0] == pytest.approx(rng_img[rows_, cols_].min(), rel=1e-5)
+    # the closest point of a tilted wall is the foot of the perpendicular
+    nrm = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    np.testing.assert_allclose(det.constraints.grad[0], -nrm, atol=1.0 / SMALL.fx)
+    assert d[0] == pytest.approx(4.0, rel=1e-4)        # hit_plane normalises the normal
 
 
 def test_a_low_percentile_ignores_a_few_spurious_close_pixels() -> None:

@@ -359,3 +359,20 @@ def test_reference_primitives_hessians_are_derivatives_of_their_gradients(prim) 
                    for e in np.eye(d)], axis=2)
     err = np.abs(hess - fd).max(axis=(1, 2))
     assert np.quantile(err, 0.995) < 1e-4      # the rest straddle a kink within eps
+
+
+def test_a_2d_scene_from_an_occupancy_grid_moves_with_its_pose() -> None:
+    h = 0.05
+    occ = np.zeros((60, 60), dtype=bool)
+    occ[20:40, 25:35] = True                           # a 1.0 m x 0.5 m rectangle
+    grid = SdfGrid.from_occupancy(occ, h, origin=(-29.5 * h, -29.5 * h))   # centred at 0
+    scene = SdfScene([SdfObstacle("crate", grid, group=5)],
+                     SdfSceneSettings(d_safe=0.2, activation_distance=0.9))
+    rows, names = scene.rows(np.array([0.0, 0.75]))    # 0.5 m above the long face
+    assert names == ("crate",) and rows.d == 2 and rows.group.tolist() == [5]
+    assert rows.h[0] == pytest.approx(0.5 - 0.2, abs=0.5 * h)
+    np.testing.assert_allclose(rows.grad[0], [0.0, 1.0], atol=0.05)
+    scene.set_pose("crate", RigidPose.from_yaw(np.pi / 2, [2.0, 0.0]))
+    rows = scene.constraints(np.array([2.0 + 1.0, 0.0]))  # the long face now faces +x
+    assert rows.m == 1 and rows.h[0] == pytest.approx(0.75 - 0.2, abs=0.5 * h)
+    np.testing.assert_allclose(rows.grad[0], [1.0, 0.0], atol=0.05)
