@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -251,7 +252,10 @@ def _validate(s: Session) -> None:
         raise ValidationError("k_f", f"expected a number, got {s.k_f!r}", src) from None
     if not (np.isfinite(k_f) and k_f > 0):
         raise ValidationError("k_f", f"force gain must be finite and > 0, got {k_f!r}", src)
-    lo, hi = (float(v) for v in np.asarray(s.theta_bounds, dtype=float).reshape(-1)[:2])
+    bounds = _arr(s.theta_bounds, "theta_bounds", src).reshape(-1)
+    if bounds.shape != (2,):
+        raise ValidationError("theta_bounds", f"expected [k_min, k_max], got {s.theta_bounds!r}", src)
+    lo, hi = (float(v) for v in bounds)
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
         raise ValidationError("theta_bounds", f"expected 0 < k_min < k_max, got {s.theta_bounds!r}", src)
     dt_ref = None if s.dt_ref is None else float(s.dt_ref)
@@ -314,7 +318,7 @@ def load_npz(path: str | Path) -> Session:
             arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ValidationError("path", "file not found", str(path)) from None
-    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+    except (ValueError, OSError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
         raise ValidationError("path", f"not a readable .npz file ({exc})", str(path)) from None
     return from_arrays(arrays, source=str(path))
 
@@ -396,7 +400,7 @@ def load(path: str | Path) -> Session:
     except zipfile.BadZipFile:
         raise ValidationError("path", "not a session file (.lfhs or .npz); "
                               "convert recordings with lfh fit RECORDING", str(path)) from None
-    except (ValueError, json.JSONDecodeError) as exc:
+    except (ValueError, OSError, EOFError, zlib.error) as exc:  # JSONDecodeError is a ValueError
         raise ValidationError("path", f"corrupt session file ({exc})", str(path)) from None
     if not is_lfhs:
         return load_npz(path)
@@ -404,6 +408,9 @@ def load(path: str | Path) -> Session:
 
 
 def _from_lfhs(meta: dict, arrays: dict, source: str) -> Session:
+    if not isinstance(meta, dict):
+        raise ValidationError("format", f"session.json must hold an object, got {type(meta).__name__}",
+                              source)
     if meta.get("format") != FORMAT_NAME:
         raise ValidationError("format", f"expected {FORMAT_NAME!r}, got {meta.get('format')!r}", source)
     if meta.get("version") != FORMAT_VERSION:
@@ -436,8 +443,15 @@ def _from_lfhs(meta: dict, arrays: dict, source: str) -> Session:
     ann = meta.get("annotations")
     annotations = None
     if ann:
-        annotations = Annotations(ann["t"], ann["rho"], ann.get("length_scale", DEFAULT_GP_LENGTH_SCALE),
-                                  ann.get("noise", DEFAULT_GP_NOISE))
+        try:
+            annotations = Annotations(ann["t"], ann["rho"],
+                                      float(ann.get("length_scale", DEFAULT_GP_LENGTH_SCALE)),
+                                      float(ann.get("noise", DEFAULT_GP_NOISE)))
+        except ValidationError as exc:
+            raise ValidationError(exc.field, str(exc).split(": ", 1)[-1], source) from None
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValidationError("annotations", f"expected {{t: [...], rho: [...]}} ({exc!r})",
+                                  source) from None
     return Session(
         t=arrays["t"], x_p=arrays["x_p"], x_v=arrays["x_v"], x_vd=arrays["x_vd"],
         u_ref=arrays["u_ref"], h=h, grad_h=grad, hess_h=hess, group=group,

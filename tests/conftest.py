@@ -169,3 +169,34 @@ def small_session():
     from lfh_casadi import synthetic
 
     return synthetic.make_session(300, seed=3)
+
+
+def tiny_arrays(n: int = 6, m: int = 3, d: int = 3, seed: int = 0) -> dict[str, np.ndarray]:
+    """A small session in the plain-array .npz layout: 2 groups, compact slots, edits."""
+    rng = np.random.default_rng(seed)
+    counts = np.array([(j % (m + 1)) for j in range(n)])
+    counts[0] = m                                   # the widest sample fills every slot
+    group = -np.ones((n, m), dtype=np.int64)
+    for j, c in enumerate(counts):
+        group[j, :c] = rng.integers(0, 2, size=c)
+    used = group >= 0
+    hess = rng.normal(size=(n, m, d, d))
+    return {
+        "t": np.cumsum(rng.uniform(0.01, 0.02, size=n)),
+        "x_p": rng.normal(size=(n, d)), "x_v": rng.normal(size=(n, d)),
+        "x_vd": rng.normal(size=(n, d)), "u_ref": rng.normal(size=(n, d)),
+        "h": np.where(used, rng.normal(size=(n, m)), 0.0),
+        "grad_h": np.where(used[..., None], rng.normal(size=(n, m, d)), 0.0),
+        "hess_h": np.where(used[..., None, None], hess + hess.transpose(0, 1, 3, 2), 0.0),
+        "group": group, "group_names": np.array(["person", "tree"]),
+        "theta0": np.array([[1.0, 2.0], [0.5, 1.5]]), "k_f": np.array(1.25),
+        "theta_bounds": np.array([0.1, 10.0]), "dt_ref": np.array(0.4),
+        "annot_t": np.array([0.02, 0.05]), "annot_rho": np.array([1.5, 0.3]),
+        "gp_length_scale": np.array(0.2), "gp_noise": np.array(1e-3),
+    }
+
+
+@pytest.fixture
+def arrays() -> dict[str, np.ndarray]:
+    """A fresh :func:`tiny_arrays` dict (tests may modify it)."""
+    return tiny_arrays()
