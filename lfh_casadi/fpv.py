@@ -181,7 +181,7 @@ class FpvSettings:
                 f"{self.depth_convention!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)   # array fields: identity equality
 class FpvDetections:
     """The rows of one frame and what produced them (row ``j`` = entry ``j``).
 

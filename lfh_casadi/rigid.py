@@ -81,7 +81,7 @@ def quaternion_to_matrix(quat: object, order: Literal["wxyz", "xyzw"] = "wxyz") 
     ])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)   # array fields: identity equality
 class RigidPose:
     """Local-to-world rigid transform ``p_world = rotation @ p_local + translation``.
 

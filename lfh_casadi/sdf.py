@@ -133,7 +133,7 @@ class _GridIndex:
                           tuple(tuple(int(b) for b in row) for row in bits), take)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)   # array fields: identity equality
 class SdfGrid:
     """Signed distances on a regular isotropic grid in an obstacle's own frame.
 
