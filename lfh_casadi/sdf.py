@@ -133,7 +133,7 @@ class _GridIndex:
                           tuple(tuple(int(b) for b in row) for row in bits), take)
 
 
-@dataclass(frozen=True, eq=False)   # array fields: identity equality
+@dataclass(frozen=True, eq=False, repr=False)   # arrays: identity equality, short repr
 class SdfGrid:
     """Signed distances on a regular isotropic grid in an obstacle's own frame.
 
@@ -328,6 +328,10 @@ class SdfGrid:
             sdf = ndimage.gaussian_filter(sdf, smoothing_cells, mode="nearest")
         org = np.zeros(occ.ndim) if origin is None else np.asarray(origin, dtype=float)
         return SdfGrid(sdf, org, spacing)
+
+    def __repr__(self) -> str:
+        return (f"SdfGrid(shape={self.shape}, spacing={self.spacing:g}, "
+                f"origin={self.origin.tolist()}, boundary_min={self._boundary_min:.3g})")
 
     # ------------------------------------------------------------------ queries
     @property
