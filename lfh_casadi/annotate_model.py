@@ -429,6 +429,13 @@ class AnnotationModel:
             self._var = self._variance(np.arange(self.n))
         return self.rho_hat(), self._var
 
+    def sigma2_at(self, index: int) -> float:
+        """Posterior variance at one sample (O(M^2))."""
+        if not self._et:
+            return 1.0
+        k = self._rows[:, index]
+        return float(max(0.0, 1.0 - k @ np.einsum("ab,b->a", self._kinv, k)))
+
     @property
     def band_index(self) -> np.ndarray:
         """Samples the ±2σ band is evaluated at (every sample up to :data:`BAND_POINTS`)."""

@@ -1,0 +1,494 @@
+"""The matplotlib window of ``lfh annotate``: view and controller.
+
+:class:`AnnotateView` draws an :class:`~lfh_casadi.annotate_model.AnnotationModel`
+and turns keys, clicks and widgets into calls on it.  The window shows, at
+the cursor instant, the FPV frame (or a placeholder), the force in the xy,
+xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below, same
+scale), and two timelines over the whole flight: force magnitude (nominal,
+edited, edit points, ±2σ band) and the scale ``rho`` itself (GP mean, ±2σ,
+edits).
+
+Every changing artist is *animated*: a change restores the cached static
+background and redraws only those artists (blitting), so an edit on a
+10^4-sample flight costs a few milliseconds; a full draw happens only when
+axis limits must grow or the window is resized.  See ``docs/annotate.md``
+for the key bindings (also in :data:`HELP` and the window title).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.backend_bases import KeyEvent, MouseEvent
+from matplotlib.patches import Polygon
+from matplotlib.widgets import Button, Slider
+
+from .annotate_model import (LENGTH_SCALE_FACTOR, RHO_MAX, RHO_STEP, AnnotationModel, FrameSource,
+                             frame_lookup)
+
+log = logging.getLogger(__name__)
+
+#: one-line key help (window title, bottom of the window, docs/annotate.md)
+HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause · ↑/↓ ρ±0.1 at cursor · "
+        "a add edit (ρ slider) · d/delete remove nearest edit · u undo delete · "
+        "[ / ] r ÷/× 1.25 · s save · q quit · click timeline: seek, drag a ρ point: set it, "
+        "right-click: remove nearest edit")
+
+C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
+PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
+#: playback frames per second of the play timer
+PLAY_FPS = 25
+
+
+class AnnotateView:
+    """The editor window on a model.
+
+    Parameters
+    ----------
+    model
+        The editor state.
+    frames
+        FPV frame source (see :func:`~lfh_casadi.annotate_model.frame_lookup`).
+    title
+        Name shown in the window title (e.g. the session file).
+    fig
+        A figure to draw into (default: a new pyplot figure without toolbar).
+    """
+
+    def __init__(self, model: AnnotationModel, frames: FrameSource | None = None,
+                 title: str = "", fig=None) -> None:
+        self.model = model
+        self.frames: Callable[[float], np.ndarray | None] | None = frame_lookup(frames, model.t_now)
+        self.playing = False
+        self.status = ""
+        self._play_t0 = (0.0, 0.0)   # (wall clock, flight time) when play started
+        self._drag: str | None = None  # "seek" or "rho" while a mouse button is held
+        self._syncing = False
+        self._bg = None
+        self._frame_obj = None
+        self._lims = (0.0, 0.0, 0.0)  # force-plane half width, |F| top, rho top
+        if fig is None:
+            with plt.rc_context({"toolbar": "None"}):
+                fig = plt.figure(figsize=(15, 9), dpi=100)
+        self.fig = fig
+        self.canvas = fig.canvas
+        self._build()
+        manager = getattr(self.canvas, "manager", None)
+        if manager is not None:
+            # the editor owns the keys (matplotlib's defaults use s, q, left, right, ...)
+            if getattr(manager, "key_press_handler_id", None) is not None:
+                self.canvas.mpl_disconnect(manager.key_press_handler_id)
+            manager.set_window_title(f"lfh annotate {title} — {HELP}")
+        self._cids = [
+            self.canvas.mpl_connect("draw_event", self._on_draw),
+            self.canvas.mpl_connect("key_press_event", self.on_key),
+            self.canvas.mpl_connect("button_press_event", self.on_press),
+            self.canvas.mpl_connect("motion_notify_event", self.on_motion),
+            self.canvas.mpl_connect("button_release_event", self.on_release),
+        ]
+        self.timer = self.canvas.new_timer(interval=int(1000 / PLAY_FPS))
+        self.timer.add_callback(self.tick)
+        self.refresh()
+
+    # ------------------------------------------------------------- layout
+
+    def _build(self) -> None:
+        m, fig = self.model, self.fig
+        self._animated: list = []
+        t = m.t
+        # FPV panel
+        self.ax_fpv = fig.add_axes([0.03, 0.555, 0.30, 0.37])
+        self.ax_fpv.set_xticks([])
+        self.ax_fpv.set_yticks([])
+        self.ax_fpv.set_title("FPV camera", fontsize=10)
+        self.fpv_image = None
+        if self.frames is None:
+            self.ax_fpv.set_facecolor("0.92")
+            self.ax_fpv.text(0.5, 0.5, "no camera frames\nin this recording", ha="center",
+                             va="center", color="0.4", transform=self.ax_fpv.transAxes)
+        else:
+            img = self.frames(m.t_now)
+            self.fpv_image = self.ax_fpv.imshow(np.zeros((2, 2, 3)) if img is None else img,
+                                                animated=True)
+            self._frame_obj = img
+            self._animated.append(self.fpv_image)
+        # force planes: original (top row) and edited (bottom row), same scale
+        self.ax_plane: list[list] = [[], []]
+        self.quiver: list[list] = [[], []]
+        self.ghost = []
+        x0, y0, w, h, gap = 0.385, 0.555, 0.175, 0.17, 0.025
+        for row, label in enumerate((r"original $F_0$", r"edited $\hat\rho\,F_0$")):
+            for col, (name, i, j) in enumerate(PLANES):
+                ax = fig.add_axes([x0 + col * (w + gap), y0 + (1 - row) * (h + 0.03), w, h])
+                ax.set_aspect("equal", adjustable="box")
+                ax.tick_params(labelsize=7, pad=1)
+                ax.axhline(0, color="0.85", lw=0.8)
+                ax.axvline(0, color="0.85", lw=0.8)
+                if row == 0:
+                    ax.set_title(f"{name} plane [N]", fontsize=9)
+                if col == 0:
+                    ax.set_ylabel(label, fontsize=9)
+                self.ax_plane[row].append(ax)
+                if j >= m.force0_n.shape[1]:
+                    ax.text(0.5, 0.5, "2-D session", ha="center", va="center", color="0.5",
+                            transform=ax.transAxes)
+                    self.quiver[row].append(None)
+                    continue
+                if row == 1:  # the original, faint, under the edited arrow
+                    g = ax.quiver([0], [0], [0], [0], angles="xy", scale_units="xy", scale=1,
+                                  color=C_NOM, alpha=0.3, width=0.02, animated=True)
+                    self.ghost.append(g)
+                    self._animated.append(g)
+                q = ax.quiver([0], [0], [0], [0], angles="xy", scale_units="xy", scale=1,
+                              color=C_NOM if row == 0 else C_EDIT, width=0.02, animated=True)
+                self.quiver[row].append(q)
+                self._animated.append(q)
+        # timelines
+        self.ax_mag = fig.add_axes([0.055, 0.30, 0.925, 0.205])
+        self.ax_rho = fig.add_axes([0.055, 0.175, 0.925, 0.11], sharex=self.ax_mag)
+        ax = self.ax_mag
+        ax.plot(t, m.norm0_n, color=C_NOM, lw=1.0, label=r"nominal $|F_0|$")
+        self.band_mag = Polygon(np.zeros((1, 2)), closed=True, color=C_EDIT, alpha=0.13, lw=0,
+                                animated=True, label=r"$\pm 2\sigma$")
+        ax.add_patch(self.band_mag)
+        (self.line_edit,) = ax.plot(t, m.norm0_n, color=C_EDIT, lw=1.3, animated=True,
+                                    label=r"edited $\hat\rho\,|F_0|$")
+        (self.pts_mag,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
+                                  animated=True, label="edits")
+        self.cur_mag = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
+        ax.set_ylabel("|F| [N]")
+        ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncol=4, frameon=False,
+                  borderaxespad=0.2)
+        ax.tick_params(labelbottom=False)
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+        ax = self.ax_rho
+        ax.axhline(1.0, color="0.7", lw=0.8, ls="--")
+        self.band_rho = Polygon(np.zeros((1, 2)), closed=True, color=C_CURSOR, alpha=0.15, lw=0,
+                                animated=True)
+        ax.add_patch(self.band_rho)
+        (self.line_rho,) = ax.plot(t, np.ones(m.n), color=C_CURSOR, lw=1.2, animated=True)
+        (self.pts_rho,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
+                                  animated=True)
+        self.cur_rho = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
+        ax.set_ylabel("ρ")
+        ax.set_xlabel("t [s]")
+        self._animated += [self.band_mag, self.line_edit, self.pts_mag, self.cur_mag,
+                           self.band_rho, self.line_rho, self.pts_rho, self.cur_rho]
+        # widgets
+        lo, hi = m.length_scale_range
+        self.s_time = Slider(fig.add_axes([0.10, 0.105, 0.50, 0.022]), "time [s]", float(t[0]),
+                             float(max(t[-1], t[0] + 1e-9)), valinit=float(t[0]))
+        self.s_rho = Slider(fig.add_axes([0.10, 0.075, 0.50, 0.022]), "ρ at cursor", 0.0, RHO_MAX,
+                            valinit=m.rho_pending)
+        self.s_r = Slider(fig.add_axes([0.10, 0.045, 0.50, 0.022]), "r [s] (log)",
+                          float(np.log10(lo)), float(np.log10(hi)),
+                          valinit=float(np.log10(m.length_scale)))
+        for s in (self.s_time, self.s_rho, self.s_r):
+            s.drawon = False
+            s.label.set_fontsize(9)
+            s.valtext.set_fontsize(9)
+            for a in (s.poly, getattr(s, "_handle", None), s.valtext):
+                if a is not None:
+                    a.set_animated(True)
+                    self._animated.append(a)
+        self.s_time.on_changed(self._on_time_slider)
+        self.s_rho.on_changed(self._on_rho_slider)
+        self.s_r.on_changed(self._on_r_slider)
+        self.buttons = {}
+        names = (("play", "▶ play"), ("add", "add edit"), ("delete", "delete"),
+                 ("undo", "undo"), ("save", "save"))
+        for k, (key, label) in enumerate(names):
+            b = Button(fig.add_axes([0.685 + k * 0.06, 0.07, 0.055, 0.045]), label,
+                       color="0.88", hovercolor="0.88")  # no hover redraws
+            b.drawon = False
+            b.label.set_fontsize(9)
+            self.buttons[key] = b
+        self.buttons["play"].label.set_animated(True)
+        self._animated.append(self.buttons["play"].label)
+        self.buttons["play"].on_clicked(lambda _e: self.toggle_play())
+        self.buttons["add"].on_clicked(lambda _e: self.add_edit())
+        self.buttons["delete"].on_clicked(lambda _e: self.delete_nearest())
+        self.buttons["undo"].on_clicked(lambda _e: self.undo_delete())
+        self.buttons["save"].on_clicked(lambda _e: self.save())
+        # text
+        self.info = fig.text(0.03, 0.965, "", fontsize=10, family="monospace", animated=True)
+        self.status_text = fig.text(0.685, 0.035, "", fontsize=8, color="0.3", animated=True)
+        fig.text(0.03, 0.008, HELP, fontsize=7.5, color="0.35")
+        self._animated += [self.info, self.status_text]
+
+    # ------------------------------------------------------------ drawing
+
+    def _update_limits(self) -> bool:
+        """Grow (or shrink a lot) the axis limits; True if they changed."""
+        m = self.model
+        edited = m.edited_norm_n
+        fmax = max(float(m.norm0_n.max(initial=0.0)), float(edited.max(initial=0.0)), 1e-9)
+        rho_top = max(3.2, max((r for _, r in m.edits), default=0.0) + 0.3)
+        old_f, old_top, old_rho = self._lims
+        need = (fmax > old_f / 1.1 or fmax < 0.5 * old_f / 1.1 or rho_top != old_rho)
+        if not need:
+            return False
+        plane = 1.15 * fmax
+        self._lims = (plane, 1.1 * fmax, rho_top)
+        for row in self.ax_plane:
+            for ax in row:
+                ax.set_xlim(-plane, plane)
+                ax.set_ylim(-plane, plane)
+        self.ax_mag.set_ylim(0.0, 1.1 * fmax)
+        self.ax_rho.set_ylim(0.0, rho_top)
+        return True
+
+    def _update_artists(self) -> None:
+        m = self.model
+        i = m.index
+        t = m.t
+        rho_hat = m.rho_hat()
+        edited = rho_hat * m.norm0_n
+        self.line_edit.set_ydata(edited)
+        self.line_rho.set_ydata(rho_hat)
+        idx, var = m.band()
+        two_sigma = 2.0 * np.sqrt(var)
+        tb = t[idx]
+        lo_r, hi_r = rho_hat[idx] - two_sigma, rho_hat[idx] + two_sigma
+        self.band_rho.set_xy(np.column_stack([np.r_[tb, tb[::-1]], np.r_[lo_r, hi_r[::-1]]]))
+        nb = m.norm0_n[idx]
+        self.band_mag.set_xy(np.column_stack([np.r_[tb, tb[::-1]],
+                                              np.r_[np.maximum(lo_r, 0) * nb, (hi_r * nb)[::-1]]]))
+        edits = m.edits
+        et = np.array([e[0] for e in edits])
+        er = np.array([e[1] for e in edits])
+        if edits:
+            k = np.array([m.nearest_index(x) for x in et])
+            self.pts_mag.set_data(et, er * m.norm0_n[k])
+        else:
+            self.pts_mag.set_data([], [])
+        self.pts_rho.set_data(et, er)
+        for line in (self.cur_mag, self.cur_rho):
+            line.set_xdata([t[i], t[i]])
+        f0 = m.force0_n[i]
+        fe = rho_hat[i] * f0
+        for row, f in ((0, f0), (1, fe)):
+            for col, (_, a, b) in enumerate(PLANES):
+                q = self.quiver[row][col]
+                if q is not None:
+                    q.set_UVC([f[a]], [f[b]])
+        for g, (_, a, b) in zip(self.ghost, PLANES):
+            g.set_UVC([f0[a]], [f0[b]])
+        if self.fpv_image is not None:
+            img = self.frames(m.t_now)
+            if img is not None and img is not self._frame_obj:
+                self.fpv_image.set_data(img)
+                self._frame_obj = img
+        mark = f"edit here ρ={m.rho_at_cursor():.2f}" if m.edit_at_cursor() is not None else ""
+        self.info.set_text(
+            f"t = {m.t_now:8.3f} s  [{i + 1}/{m.n}]   |F0| = {m.norm0_n[i]:6.3f} N   "
+            f"GP ρ = {rho_hat[i]:5.2f} ± {2 * np.sqrt(m.sigma2_at(i)):4.2f} (2σ)   "
+            f"|F| = {edited[i]:6.3f} N   edits: {m.m:3d}   r = {m.length_scale:.3g} s   {mark}")
+        self._sync_widgets()
+        saved = f"autosave → {m.out}" if (m.autosave and m.out) else (
+            f"saved → {m.last_saved}" if m.last_saved else "not saved")
+        if m.dirty and not m.autosave:
+            saved = "UNSAVED (press s) " + (f"→ {m.out}" if m.out else "")
+        self.status_text.set_text(f"{saved}\n{self.status}")
+        self.buttons["play"].label.set_text("❚❚ pause" if self.playing else "▶ play")
+
+    def _sync_widgets(self) -> None:
+        m = self.model
+        self._syncing = True
+        try:
+            for s, v in ((self.s_time, m.t_now), (self.s_rho, m.rho_pending),
+                         (self.s_r, float(np.log10(m.length_scale)))):
+                s.eventson = False
+                s.set_val(v)
+                s.eventson = True
+            self.s_r.valtext.set_text(f"{m.length_scale:.3g}")
+        finally:
+            self._syncing = False
+
+    def _on_draw(self, event) -> None:
+        # a full draw (first show, resize, limits): keep the static background
+        if event is not None and event.canvas is not self.canvas:
+            return
+        self._bg = self.canvas.copy_from_bbox(self.fig.bbox)
+        self._draw_animated()
+
+    def _draw_animated(self) -> None:
+        for a in self._animated:
+            self.fig.draw_artist(a)
+
+    def refresh(self) -> None:
+        """Redraw after a change: blit the animated artists, or a full draw if needed."""
+        grew = self._update_limits()
+        self._update_artists()
+        if grew or self._bg is None:
+            self.canvas.draw()
+            return
+        self.canvas.restore_region(self._bg)
+        self._draw_animated()
+        self.canvas.blit(self.fig.bbox)
+
+    def snapshot(self, path) -> None:
+        """Save the window as an image (animated artists included)."""
+        for a in self._animated:
+            a.set_animated(False)
+        try:
+            self.fig.savefig(path, dpi=self.fig.dpi)
+        finally:
+            for a in self._animated:
+                a.set_animated(True)
+            self._bg = None
+            self.refresh()
+
+    # --------------------------------------------------------- controller
+
+    def delete_nearest(self, t: float | None = None) -> None:
+        """Delete the edit nearest to ``t`` (default: the cursor)."""
+        gone = self.model.delete_nearest(t)
+        self.status = ("nothing to delete" if gone is None
+                       else f"deleted edit t={gone[0]:.3f} s ρ={gone[1]:.2f} (u: undo)")
+        self.refresh()
+
+    def undo_delete(self) -> None:
+        """Restore the last deleted edit."""
+        back = self.model.undo_delete()
+        self.status = "nothing to undo" if back is None else f"restored edit t={back[0]:.3f} s ρ={back[1]:.2f}"
+        self.refresh()
+
+    def add_edit(self) -> None:
+        """Add an edit at the cursor with the ρ slider's value."""
+        self.model.add_edit()
+        self.status = f"edit at t={self.model.t_now:.3f} s ρ={self.model.rho_pending:.2f}"
+        self.refresh()
+
+    def save(self) -> None:
+        """Save the edits to the model's ``out`` file."""
+        try:
+            path = self.model.save()
+            self.status = f"saved {self.model.m} edits to {path}"
+        except Exception as exc:  # shown in the window, the editor keeps running
+            log.error("save failed: %s", exc)
+            self.status = f"save failed: {exc}"
+        self.refresh()
+
+    def toggle_play(self) -> None:
+        """Start or stop playback at real time."""
+        self.playing = not self.playing
+        if self.playing:
+            if self.model.index >= self.model.n - 1:
+                self.model.set_index(0)
+            self._play_t0 = (time.perf_counter(), self.model.t_now)
+            self.timer.start()
+        else:
+            self.timer.stop()
+        self.refresh()
+
+    def tick(self, elapsed: float | None = None) -> None:
+        """Advance playback (timer callback); ``elapsed`` [s] overrides the wall clock."""
+        if not self.playing:
+            return
+        wall0, t0 = self._play_t0
+        dt = time.perf_counter() - wall0 if elapsed is None else elapsed
+        self.model.seek(t0 + dt)
+        if self.model.index >= self.model.n - 1:
+            self.playing = False
+            self.timer.stop()
+        self.refresh()
+
+    def on_key(self, event: KeyEvent) -> None:
+        """Key bindings (see :data:`HELP`)."""
+        m = self.model
+        key = event.key
+        actions = {
+            "left": lambda: m.step(-1), "right": lambda: m.step(1),
+            "shift+left": lambda: m.step(-10), "shift+right": lambda: m.step(10),
+            "home": lambda: m.set_index(0), "end": lambda: m.set_index(m.n - 1),
+            "up": lambda: m.nudge_rho(RHO_STEP), "down": lambda: m.nudge_rho(-RHO_STEP),
+            "shift+up": lambda: m.nudge_rho(RHO_STEP), "shift+down": lambda: m.nudge_rho(-RHO_STEP),
+            "[": lambda: m.scale_length_scale(1.0 / LENGTH_SCALE_FACTOR),
+            "]": lambda: m.scale_length_scale(LENGTH_SCALE_FACTOR),
+        }
+        if key in actions:
+            if self.playing and key in ("left", "right", "shift+left", "shift+right", "home", "end"):
+                self.toggle_play()
+            actions[key]()
+            self.refresh()
+        elif key in ("a", "A"):
+            self.add_edit()
+        elif key in ("d", "delete", "backspace"):
+            self.delete_nearest()
+        elif key in ("u", "ctrl+z"):
+            self.undo_delete()
+        elif key == " ":
+            self.toggle_play()
+        elif key in ("s", "ctrl+s"):
+            self.save()
+        elif key in ("q", "escape"):
+            self.close()
+
+    def close(self) -> None:
+        """Close the window (edits were autosaved if enabled)."""
+        self.timer.stop()
+        if self.model.dirty and not self.model.autosave:
+            log.warning("quitting with %d unsaved change(s)", self.model.version)
+        plt.close(self.fig)
+
+    def _timeline_axes(self, event: MouseEvent) -> bool:
+        return event.inaxes in (self.ax_mag, self.ax_rho) and event.xdata is not None
+
+    def on_press(self, event: MouseEvent) -> None:
+        """Click on a timeline: seek; drag a point on the ρ timeline: set that edit's ρ."""
+        if not self._timeline_axes(event):
+            return
+        m = self.model
+        if event.button == 3:
+            self.delete_nearest(event.xdata)
+            return
+        if event.button != 1:
+            return
+        if event.inaxes is self.ax_rho and m.m:
+            # grab an edit point within 8 px
+            xy = self.ax_rho.transData.transform(np.array(m.edits))
+            dist = np.hypot(xy[:, 0] - event.x, xy[:, 1] - event.y)
+            k = int(np.argmin(dist))
+            if dist[k] <= 8.0:
+                m.seek(m.edits[k][0])
+                self._drag = "rho"
+                m.set_rho(event.ydata)
+                self.refresh()
+                return
+        self._drag = "seek"
+        m.seek(event.xdata)
+        self.refresh()
+
+    def on_motion(self, event: MouseEvent) -> None:
+        """Drag: keep seeking, or keep setting the grabbed edit's ρ."""
+        if self._drag is None or event.inaxes not in (self.ax_mag, self.ax_rho) or event.xdata is None:
+            return
+        if self._drag == "seek":
+            if self.model.seek(event.xdata):
+                self.refresh()
+        elif self._drag == "rho" and event.inaxes is self.ax_rho:
+            if self.model.set_rho(event.ydata):
+                self.refresh()
+
+    def on_release(self, _event: MouseEvent) -> None:
+        """End a drag."""
+        self._drag = None
+
+    def _on_time_slider(self, val: float) -> None:
+        if not self._syncing and self.model.seek(val):
+            self.refresh()
+
+    def _on_rho_slider(self, val: float) -> None:
+        if not self._syncing:
+            self.model.set_rho(val)
+            self.refresh()
+
+    def _on_r_slider(self, val: float) -> None:
+        if not self._syncing:
+            self.model.set_length_scale(10.0 ** val)
+            self.refresh()

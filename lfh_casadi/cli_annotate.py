@@ -1,0 +1,111 @@
+"""``lfh annotate``: the replay-based preference editor (a matplotlib window).
+
+Opens a session (or any file :func:`lfh_casadi.session_io.load_any` reads),
+solves its nominal force at ``theta0`` and lets the user scale the force at a
+few instants; the edits are written to ``--out`` (TOML, the file
+``lfh fit --annotations`` reads) after every change.  Key bindings: see
+``docs/annotate.md`` or :data:`lfh_casadi.annotate_view.HELP`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import LfhError, ValidationError
+
+#: backends that cannot open a window
+_NON_INTERACTIVE = {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"}
+
+
+def register(sub) -> None:
+    """Add the ``annotate`` parser."""
+    p = sub.add_parser("annotate", help="replay a flight and edit the force (preference editor)",
+                       description="Replay a recorded flight, scale the haptic force at a few "
+                                   "instants and save the edits for lfh fit --annotations.")
+    p.add_argument("session", type=Path, metavar="SESSION_OR_RECORDING",
+                   help="session file (.lfhs, .npz layout) or recording")
+    p.add_argument("--out", type=Path, default=None,
+                   help="edits TOML to write (default: SESSION.annotations.toml in the current "
+                        "folder); if it exists, the editor resumes from it")
+    p.add_argument("--annotations", type=Path, default=None,
+                   help="edits TOML to start from (default: --out if it exists, else the "
+                        "session's own edits)")
+    p.add_argument("--frames", type=Path, default=None,
+                   help="FPV frames: .npz with 't' (K,) [s] and 'images' (K, H, W[, 3])")
+    p.add_argument("--no-autosave", action="store_true",
+                   help="write --out only when s is pressed (default: after every change)")
+    p.add_argument("--at", type=float, default=None, help="start the cursor at this time [s]")
+    p.add_argument("--screenshot", type=Path, default=None,
+                   help="render the editor to this image and exit (no window)")
+    p.set_defaults(func=run)
+
+
+def default_out(session_path: Path) -> Path:
+    """``<stem>.annotations.toml`` in the current folder."""
+    return Path.cwd() / f"{session_path.stem}.annotations.toml"
+
+
+def load_frames(path: Path) -> list[tuple[float, np.ndarray]]:
+    """Frames from an ``.npz`` with ``t`` (K,) and ``images`` (K, H, W[, C])."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            t, images = z["t"], z["images"]
+    except FileNotFoundError:
+        raise ValidationError("path", "file not found", str(path)) from None
+    except KeyError as exc:
+        raise ValidationError(str(exc).strip("'"), "expected arrays 't' and 'images'", str(path)) from None
+    except (ValueError, OSError) as exc:
+        raise ValidationError("path", f"not a readable .npz file ({exc})", str(path)) from None
+    if t.ndim != 1 or images.shape[0] != t.shape[0]:
+        raise ValidationError("images", f"expected {t.shape[0]} images, got shape {images.shape}", str(path))
+    return [(float(tk), images[k]) for k, tk in enumerate(t)]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``lfh annotate``."""
+    import matplotlib
+
+    if args.screenshot is not None:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .annotate_model import AnnotationModel
+    from .annotate_view import HELP, AnnotateView
+    from .files import load_annotations
+    from .session_io import load_any
+
+    if args.screenshot is None and plt.get_backend().lower() in _NON_INTERACTIVE:
+        raise LfhError(f"no interactive matplotlib backend (got {plt.get_backend()!r}; is DISPLAY "
+                       "set and tkinter or Qt installed?); use --screenshot FILE.png to render "
+                       "without a window")
+    session = load_any(args.session)
+    out = args.out if args.out is not None else default_out(args.session)
+    start = args.annotations
+    if start is None and out.exists():
+        start = out
+    annotations = load_annotations(start) if start is not None else None
+    model = AnnotationModel.from_session(session, annotations, out=out,
+                                         autosave=not args.no_autosave)
+    if args.at is not None:
+        model.seek(args.at)
+    frames = load_frames(args.frames) if args.frames else None
+    view = AnnotateView(model, frames=frames, title=args.session.name)
+    if args.screenshot is not None:
+        view.snapshot(args.screenshot)
+        print(f"wrote {args.screenshot}")
+        return 0
+    where = "from " + str(start) if start is not None else (
+        "the session's own edits" if session.annotations is not None else "no edits")
+    print(f"lfh annotate: {session.n} samples, {model.m} edits ({where}); "
+          f"edits are {'saved to' if model.autosave else 'saved on s to'} {out}\n{HELP}",
+          file=sys.stderr)
+    plt.show()
+    if model.dirty:
+        print("lfh annotate: changes since the last s were not saved (--no-autosave)", file=sys.stderr)
+    elif model.last_saved is not None:
+        print(f"lfh annotate: {model.m} edits in {model.last_saved}", file=sys.stderr)
+    return 0
