@@ -69,6 +69,10 @@ class BilevelSettings:
     n_starts: int = 2
     #: Ipopt iteration limit per tau
     max_iter: int = 300
+    #: Ipopt tolerance of the intermediate tau
+    stage_tol: float = 1e-5
+    #: Ipopt tolerance of the last tau
+    final_tol: float = 1e-8
     #: polish the result on the exact loss
     polish: bool = True
     #: above this many rows only the best screened start is solved with Ipopt;
@@ -152,14 +156,19 @@ class _BilevelNLP:
         tau = ca.MX.sym("tau")
         g_cc = lam * slack - tau
         nlp = {"x": x, "p": tau, "f": obj, "g": ca.vertcat(g_eq, g_cc)}
-        opts = {"print_time": False, "expand": EXPAND, "ipopt": {
-            "print_level": 0, "sb": "yes", "max_iter": settings.max_iter, "tol": 1e-8,
-            "acceptable_tol": 1e-6, "mu_strategy": "adaptive", "warm_start_init_point": "yes",
-            "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
-            "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": 1e-4,
-        }}
-        self.nlp_def, self.opts = nlp, opts
-        self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, opts)
+        def options(tol: float) -> dict:
+            return {"print_time": False, "expand": EXPAND, "ipopt": {
+                "print_level": 0, "sb": "yes", "max_iter": settings.max_iter, "tol": tol,
+                "acceptable_tol": 100 * tol, "mu_strategy": "adaptive",
+                "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
+                "warm_start_mult_bound_push": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9,
+                "mu_init": 1e-4,
+            }}
+
+        self.nlp_def, self.opts = nlp, options(settings.final_tol)
+        # intermediate tau only need to move towards the right basin: loose tolerance
+        self.solver_loose = ca.nlpsol("lfh_bilevel_loose", "ipopt", nlp, options(settings.stage_tol))
+        self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, self.opts)
         lo, hi = problem.bounds
         self.lbx = np.concatenate([np.full(2 * P, lo), np.zeros(2 * R)])
         self.ubx = np.concatenate([np.full(2 * P, hi), np.full(2 * R, np.inf)])
@@ -184,13 +193,14 @@ class _BilevelNLP:
         x0 = self.start_point(xt)
         lam_g, lam_x = None, None
         stats = []
-        for tau in self.settings.taus:
+        for k, tau in enumerate(self.settings.taus):
+            solver = self.solver if k == len(self.settings.taus) - 1 else self.solver_loose
             args = dict(x0=x0, p=tau * self.scale2, lbx=self.lbx, ubx=self.ubx,
                         lbg=self.lbg, ubg=self.ubg)
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
-            sol = self.solver(**args)
-            st = self.solver.stats()
+            sol = solver(**args)
+            st = solver.stats()
             stats.append({"tau": tau, "status": st["return_status"], "iter": st["iter_count"]})
             if not np.all(np.isfinite(np.array(sol["x"]))):
                 break
