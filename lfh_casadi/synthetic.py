@@ -2,10 +2,11 @@
 
 Used by the fit benchmark, the tests and the bundled example session.  A
 world is a set of labelled analytic obstacles (spheres, boxes, cylinders
-from :mod:`lfh_casadi.primitives`); the scripted operator flies a loop of
-waypoints through it with a stylus that sets ``x_vd`` and yields compliantly
-to the force it feels; the drone tracks ``x_vd`` (first-order velocity
-response with drag).  A scripted annotator holds a hidden preferred ``theta``
+from :mod:`lfh_casadi.primitives`); the scripted operator of
+:mod:`lfh_casadi.operator` flies a loop of waypoints through it with a
+stylus that sets ``x_vd`` and yields compliantly to the force it feels; the
+drone tracks ``x_vd`` (first-order velocity response with drag).  The
+MuJoCo simulator (:mod:`drivers.sim`) flies the same operator and annotator.  A scripted annotator holds a hidden preferred ``theta``
 per group and edits the nominal force at a few instants of large nominal
 force: ``rho_i = |F(theta*)| / |F(theta0)|`` there.
 """
@@ -17,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .constraints import ConstraintSet
-from .forces import StepSolver, solve
+from .forces import solve
+from .operator import ScriptedOperator, StylusSettings, VelocityTracking, record_flight
 from .primitives import Box, Cylinder, Primitive, Sphere
 from .session import Annotations, Session
 
@@ -120,50 +122,31 @@ def make_world(seed: int = 0, n_obstacles: int = 12, d: int = 3, groups=GROUPS,
     return World(tuple(obstacles), tuple(groups), wp)
 
 
+class _AnalyticDrone:
+    """The analytic world as a :class:`~lfh_casadi.operator.Plant` (velocity tracking, no camera)."""
+
+    def __init__(self, world: World, cfg: FlightConfig) -> None:
+        self.world, self.cfg = world, cfg
+        self.dynamics = VelocityTracking(cfg.tau_v, cfg.drag)
+        self.x_p = world.waypoints[0].astype(float).copy()
+        self.x_v = np.zeros(world.waypoints.shape[1])
+
+    def constraints(self) -> ConstraintSet:
+        return self.world.constraints(self.x_p, self.cfg.d_safe, self.cfg.activation)
+
+    def step(self, x_vd_m_s: np.ndarray) -> "_AnalyticDrone":
+        self.x_p, self.x_v = self.dynamics.step(self.x_p, self.x_v, x_vd_m_s, self.cfg.dt)
+        return self
+
+
 def fly(world: World, theta: np.ndarray, n_samples: int, cfg: FlightConfig = FlightConfig(),
         seed: int = 0) -> Session:
     """Fly the loop with gains ``theta`` (G, 2) and record ``n_samples`` samples."""
-    rng = np.random.default_rng(seed)
-    d = world.waypoints.shape[1]
-    theta = np.asarray(theta, dtype=float)
-    solver = StepSolver(d, cfg.m_max, cfg.k_f)
-    x_p = world.waypoints[0].astype(float).copy()
-    x_v = np.zeros(d)
-    force = np.zeros(d)
-    target = 1
-    wobble = np.zeros(d)
-    m = cfg.m_max
-    rec = {k: np.zeros((n_samples, d)) for k in ("x_p", "x_v", "x_vd", "u_ref")}
-    H = np.zeros((n_samples, m))
-    G = np.zeros((n_samples, m, d))
-    HS = np.zeros((n_samples, m, d, d))
-    GR = -np.ones((n_samples, m), dtype=np.int64)
-    for j in range(n_samples):
-        goal = world.waypoints[target]
-        delta = goal - x_p
-        dist = np.linalg.norm(delta)
-        if dist < 0.7:
-            target = (target + 1) % len(world.waypoints)
-        wobble = 0.98 * wobble + 0.02 * rng.normal(scale=0.8, size=d)
-        x_vd = cfg.speed * delta / max(dist, 1e-9) * min(1.0, dist / 0.5) + wobble
-        x_vd = x_vd + cfg.compliance * force          # the operator yields to the force
-        u_ref = (x_vd - x_v) / cfg.dt_ref
-        rows = world.constraints(x_p, cfg.d_safe, cfg.activation)
-        if rows.m > m:
-            keep = np.argsort(rows.h)[:m]
-            rows = ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
-        k1, k2 = theta[rows.group, 0], theta[rows.group, 1]
-        force, _, _ = solver.solve(x_v, u_ref, rows, k1, k2)
-        rec["x_p"][j], rec["x_v"][j], rec["x_vd"][j], rec["u_ref"][j] = x_p, x_v, x_vd, u_ref
-        r = rows.m
-        H[j, :r], G[j, :r], HS[j, :r], GR[j, :r] = rows.h, rows.grad, rows.hess, rows.group
-        # the drone executes the operator's command (velocity tracking)
-        acc = (x_vd - x_v) / cfg.tau_v - cfg.drag * x_v
-        x_p = x_p + cfg.dt * x_v + 0.5 * cfg.dt**2 * acc
-        x_v = x_v + cfg.dt * acc
-    return Session(t=np.arange(n_samples) * cfg.dt, h=H, grad_h=G, hess_h=HS, group=GR,
-                   group_names=world.group_names, theta0=theta, k_f=cfg.k_f,
-                   theta_bounds=cfg.theta_bounds, dt_ref=cfg.dt_ref, **rec)
+    drone = _AnalyticDrone(world, cfg)
+    operator = ScriptedOperator(world.waypoints, StylusSettings(cfg.speed, cfg.compliance), seed)
+    return record_flight(drone, drone, operator, theta, n_samples, dt=cfg.dt, dt_ref=cfg.dt_ref,
+                         k_f=cfg.k_f, m_max=cfg.m_max, group_names=world.group_names,
+                         theta_bounds=cfg.theta_bounds)
 
 
 @dataclass(frozen=True)
