@@ -41,6 +41,7 @@ def progress_printer(quiet: bool):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh fit``."""
+    from .errors import ValidationError
     from .files import load_annotations
     from .report import table, write_outputs
     from .session_io import load_any
@@ -50,6 +51,11 @@ def run(args: argparse.Namespace) -> int:
     if args.annotations:
         session = session.with_annotations(load_annotations(args.annotations))
     settings = FitSettings(k=args.k, lam=args.lam)
+    try:  # fail before the fit, not after it, when the output folder cannot be made
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValidationError("--out", f"cannot create the output folder ({exc.strerror})",
+                              str(args.out)) from None
     if progress:
         progress(f"loaded {session.n} samples, {session.n_groups} groups from {args.session}")
     report = fit_session(session, args.variant, args.method, settings, progress)
