@@ -234,9 +234,7 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
   work->res[OUT_MU] = out + 2 * LFH_D;
   work->res[OUT_STATUS] = out + 2 * LFH_D + LFH_M;
 
-  work->arena_used = 0;
-  work->arena_peak = 0;
-  work->heap_fallbacks = 0;
+  work->arena_used = 0; /* peak and fallbacks accumulate over calls */
   lfh_active = work;
   flag = LFH_FN(work->arg, work->res, work->iw, work->w, 0);
   lfh_active = NULL;
@@ -266,12 +264,11 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
     }
   for (j = 0; j < LFH_D; ++j) F[j] = out[LFH_D + j];
   nf = norm_d(F);
-  if (nf > f_max) {
-    double scale = f_max / nf;
+  if (f_max >= 0.0 && nf > f_max) {
+    /* aim 8 ulps below f_max so that |F| <= f_max holds for any rounding
+     * of the norm (the caller's, too) */
+    double scale = (f_max / nf) * (1.0 - 8.0 * 2.220446049250313e-16);
     for (j = 0; j < LFH_D; ++j) F[j] *= scale;
-    /* rounding can leave |F| a few ulps above f_max: shrink once more */
-    if (norm_d(F) > f_max)
-      for (j = 0; j < LFH_D; ++j) F[j] *= (1.0 - 4.0 * 2.220446049250313e-16);
     status |= LFH_SATURATED;
   }
   if (u_cbf)
@@ -283,6 +280,24 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
       mu[i] = isfinite(v) ? v : 0.0;
     }
   return status;
+}
+
+int lfh_force_eval_packed(lfh_force_work *work, int n_rows, int with_H,
+                          const double *in, const unsigned char *mask,
+                          double *out) {
+  const double *h, *k1, *k2, *g;
+  if (!in || !out || n_rows < 0 || n_rows > LFH_M) {
+    if (out) zero(out, LFH_D);
+    return LFH_BAD_ARGUMENT;
+  }
+  h = in + 2 * LFH_D + 2;
+  k1 = h + n_rows;
+  k2 = k1 + n_rows;
+  g = k2 + n_rows;
+  return lfh_force_eval(work, in, in + LFH_D, n_rows, h, g,
+                        with_H ? g + n_rows * LFH_D : NULL, k1, k2, mask,
+                        in[2 * LFH_D], in[2 * LFH_D + 1], out, out + LFH_D,
+                        out + 2 * LFH_D);
 }
 
 static double now_ns(void) {

@@ -16,7 +16,7 @@
  *             s.t.  x_v' H_i x_v + g_i' u + k2_i g_i' x_v + k1_i h_i >= 0
  *
  * and returns the haptic force F = k_f (u_cbf - u_ref), scaled down to
- * |F| <= f_max if needed (direction kept).  u_cbf and the multipliers mu are
+ * |F| = f_max (1 - 2e-15) if it is larger than f_max (direction kept).  u_cbf and the multipliers mu are
  * those of the QP (they are not changed by the saturation of F).
  *
  * Units (SI): x_v [m/s], u_ref [m/s^2], h [m], g [1], H [1/m], k1 [1/s^2],
@@ -135,6 +135,17 @@ LFH_API int lfh_force_eval(lfh_force_work *work,
                            double *F, double *u_cbf, double *mu);
 
 /**
+ * lfh_force_eval() with the inputs packed in one array, for language
+ * bindings (fewer arguments to marshal).  in[] holds, back to back:
+ *     x_v[d], u_ref[d], k_f, f_max, h[n], k1[n], k2[n], g[n*d],
+ *     and H[n*d*d] if with_H != 0                       (n = n_rows)
+ * out[] receives F[d], u_cbf[d], mu[n].  mask may be NULL.
+ */
+LFH_API int lfh_force_eval_packed(lfh_force_work *work, int n_rows,
+                                  int with_H, const double *in,
+                                  const unsigned char *mask, double *out);
+
+/**
  * Evaluate n_problems independent steps, each with n_rows rows, laid out
  * back to back (problem p's x_v starts at x_v + p*d, its g at
  * g + p*n_rows*d, and so on; k_f[p], f_max[p]; H and mask may be NULL).
@@ -153,10 +164,12 @@ LFH_API int lfh_force_eval_batch(lfh_force_work *work, long n_problems,
                                  double *elapsed_ns);
 
 /**
- * Diagnostics of the last call with this work block: bytes of the arena
- * used by the QP solver's internal requests (*peak), arena capacity (*cap)
+ * Allocation diagnostics of every call made with this work block since
+ * lfh_force_work_init(): the largest number of arena bytes one call used
+ * for the QP solver's internal requests (*peak), the arena capacity (*cap),
  * and how many requests did not fit and went to the system allocator
- * (returned; 0 means the call did not allocate).  Pointers may be NULL.
+ * (returned; 0 means no call allocated; -1 for an invalid work block).
+ * Pointers may be NULL.
  */
 LFH_API long lfh_force_arena_stats(const lfh_force_work *work, size_t *peak,
                                    size_t *cap);
