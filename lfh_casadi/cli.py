@@ -20,6 +20,7 @@ from .errors import LfhError
 COMMANDS: dict[str, str] = {
     "fit": "lfh_casadi.cli_fit",
     "demo": "lfh_casadi.cli_demo",
+    "codegen": "lfh_casadi.cli_codegen",
     "annotate": "lfh_casadi.cli_annotate",
 }
 
