@@ -270,6 +270,8 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         runs.append(run)
         if lb < best[0]:
             best = (lb, xb, k)
+    if losses[order[0]] < best[0]:  # never return worse than the best screened start
+        best = (float(losses[order[0]]), cands[order[0]].copy(), None)
     x = best[1]
     return FitResult(problem.theta_full(x), x, float(best[0]), "bilevel",
                      time.perf_counter() - t0,

@@ -86,7 +86,7 @@ class Annotations:
         return int(self.t.shape[0])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Session:
     """One recorded flight (see the module docstring).
 
