@@ -22,6 +22,10 @@ COMMANDS: dict[str, str] = {
     "demo": "lfh_casadi.cli_demo",
     "codegen": "lfh_casadi.cli_codegen",
     "annotate": "lfh_casadi.cli_annotate",
+    "run": "lfh_casadi.cli_run",
+    "record": "lfh_casadi.cli_record",
+    "up": "lfh_casadi.cli_up",
+    "status": "lfh_casadi.cli_status",
 }
 
 

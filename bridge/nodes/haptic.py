@@ -1,0 +1,458 @@
+"""The haptic loop as a bus node (``lfh run haptic``).
+
+Wire format
+-----------
+Subscribes ``cmd_vel`` (device rate, >= 1 kHz), ``state``, ``constraints``
+and ``gains``; publishes ``force`` and ``sample`` once per received
+``cmd_vel``, and ``status/haptic``. Every step (decode, CBF-QP, encode) runs
+in the ``cmd_vel`` callback: the force is published before the sample is
+built, so the sample's encoding does not delay it. The force's and the
+sample's ``stamp_ns`` are the ``cmd_vel`` stamp the step answers (a
+receiver matches them and measures the latency); ``Sample.t`` is the loop
+time since start.
+
+Math
+----
+``u_ref = (x_vd - x_v) / dt_ref``; the generated C solver
+(:func:`lfh_casadi.binding.load`) returns ``F = k_f (u_cbf - u_ref)`` with
+``|F| <= f_max``. Per-group gains become per-row gains through each row's
+group index. At most ``m_max`` rows enter the QP (the smallest ``h``).
+
+Safety rules
+------------
+* A step never raises and never publishes a non-finite force or one above
+  ``f_max``: any failure gives ``F = 0`` and a counted fault.
+* **stale inputs**: when the last ``state`` or ``constraints`` is older than
+  ``stale_s`` (receive time; default 0.1 s), or none was received, the force
+  ramps to zero over ``ramp_s`` (and back up when they are fresh again); the
+  sample then carries :data:`STATUS_WATCHDOG`.
+* **device lost**: no ``cmd_vel`` for ``device_timeout_s`` -> a zero force and
+  a stop command (zero ``cmd_vel``, which the drone driver executes; it is
+  not delivered to this node's own subscriber), repeated every
+  ``stop_repeat_s`` while the device is silent.
+* Faults are counted on the status key (``fault/*``, ``watchdog/*``,
+  ``rows/*``, ``gains/*``, ``dropped/<key>/<reason>``).
+
+Gains hot reload: a ``Gains`` message, or a change of ``gains_file`` (a
+``gains-*.toml`` from ``lfh fit``, polled twice a second), replaces the gains
+of the groups it names; an update naming an unknown group is rejected whole.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.errors import ValidationError
+
+from .. import messages as M
+from ..config import BusSettings
+from ..keys import Keys
+from .base import Node, RateMeter
+
+log = logging.getLogger(__name__)
+
+#: Sample status bit: a watchdog scaled this step's force (stale state or constraints).
+STATUS_WATCHDOG = 64
+#: Sample status bit of a non-finite QP input.
+STATUS_BAD_INPUT = 4
+#: Sample status bit of a solver failure.
+STATUS_SOLVER_FAILED = 8
+
+
+@dataclass(frozen=True)
+class HapticSettings:
+    """Settings of the haptic loop (the ``[haptic]`` table of a rig file)."""
+
+    #: spatial dimension d (2 or 3)
+    dim: int = 3
+    #: constraint rows the QP takes (the closest ones are kept)
+    m_max: int = 16
+    #: force gain k_f [N/(m/s^2)]
+    k_f: float = 1.0
+    #: force limit |F| <= f_max [N]
+    f_max: float = 10.0
+    #: time constant of u_ref = (x_vd - x_v) / dt_ref [s]
+    dt_ref: float = 0.5
+    #: state / constraints older than this ramp the force to zero [s]
+    stale_s: float = 0.1
+    #: time for the force to ramp from full to zero (and back) [s]
+    ramp_s: float = 0.1
+    #: no cmd_vel for this long -> zero force and a stop command [s]
+    device_timeout_s: float = 0.05
+    #: period of the repeated stop command while the device is silent [s]
+    stop_repeat_s: float = 0.1
+    #: gains of rows whose group the loop has no gains for (k1, k2)
+    default_gains: tuple[float, float] = (1.0, 2.0)
+    #: gains-*.toml to watch and hot-reload (None: none)
+    gains_file: str | None = None
+    #: frame of the published force
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValidationError("dim", f"expected 2 or 3, got {self.dim!r}")
+        if not (isinstance(self.m_max, int) and 1 <= self.m_max <= 64):
+            raise ValidationError("m_max", f"expected an int in [1, 64], got {self.m_max!r}")
+        for name in ("k_f", "f_max", "dt_ref", "stale_s", "ramp_s", "device_timeout_s",
+                     "stop_repeat_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
+        k = tuple(self.default_gains)
+        if len(k) != 2 or not all(isinstance(x, (int, float)) and x > 0 for x in k):
+            raise ValidationError("default_gains", f"expected (k1, k2) > 0, got {k!r}")
+        object.__setattr__(self, "default_gains", (float(k[0]), float(k[1])))
+
+    @classmethod
+    def from_mapping(cls, table: dict[str, Any]) -> HapticSettings:
+        """Settings from a TOML table; unknown keys raise naming them."""
+        return _from_mapping(cls, table, "haptic")
+
+
+def _from_mapping(cls: type, table: dict[str, Any], where: str) -> Any:
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ValidationError(f"{where}.{unknown[0]}", f"unknown setting; expected one of "
+                                                       f"{sorted(known)}")
+    table = dict(table)
+    if table.get("gains_file") == "":
+        table["gains_file"] = None
+    if "default_gains" in table:
+        table["default_gains"] = tuple(table["default_gains"])
+    return cls(**table)
+
+
+class HapticLoop(Node):
+    """The haptic-loop node (see the module docstring).
+
+    Parameters
+    ----------
+    keys
+        The robot's keys.
+    gains
+        Nominal gains per group (index order = group index of the rows).
+    settings
+        Loop settings.
+    bus
+        Session settings.
+    solver
+        A force solver with the interface of :func:`lfh_casadi.binding.load`
+        (default: loaded for ``(dim, m_max)``).
+    """
+
+    def __init__(self, keys: Keys, gains: M.Gains, settings: HapticSettings = HapticSettings(),
+                 bus: BusSettings | None = None, solver: Any = None,
+                 status_period_s: float = 1.0) -> None:
+        super().__init__("haptic", keys, bus, period_s=0.002, status_period_s=status_period_s)
+        self.settings = settings
+        if solver is None:
+            from lfh_casadi import binding
+
+            solver = binding.load(settings.dim, settings.m_max)
+        if solver.dim != settings.dim or solver.m_max < settings.m_max:
+            raise ValidationError("solver", f"expected a solver for dim={settings.dim}, "
+                                            f"m_max>={settings.m_max}, got {solver.dim}, "
+                                            f"{solver.m_max}")
+        self.solver = solver
+        self._lock = threading.Lock()
+        self._names: list[str] = list(gains.group_names)
+        self._k1 = np.array(gains.k1, dtype=float)
+        self._k2 = np.array(gains.k2, dtype=float)
+        self._gains_source = gains.source or "nominal"
+        self._gains_msg = gains
+        d = settings.dim
+        self._empty_rows = M.ConstraintArray(ConstraintSet.empty(d), 0, settings.frame_id)
+        self._state: M.State | None = None
+        self._state_rx = -math.inf
+        self._cons: M.ConstraintArray | None = None
+        self._cons_rx = -math.inf
+        self._cons_used: tuple[Any, M.ConstraintArray, ConstraintSet] | None = None
+        self._last_cmd_rx: float | None = None
+        self._device_lost = True
+        self._next_stop = 0.0
+        self._scale = 0.0
+        self._last_step = None
+        self.seq = 0
+        self.t0 = time.monotonic()
+        self.rates = {k: RateMeter() for k in ("step", "cmd_vel", "state", "constraints")}
+        self._step_us: list[float] = []
+        self._gains_mtime: float | None = None
+        self._next_gains_poll = 0.0
+        self.last_force = np.zeros(d)
+
+    # -------------------------------------------------------------- setup
+
+    def _declare(self, session: Any) -> None:
+        import zenoh
+
+        k = self.keys
+        self._force_pub = session.declare_publisher(k.force.key, express=True,
+                                                    priority=zenoh.Priority.REAL_TIME)
+        self._sample_pub = session.declare_publisher(k.sample.key, express=True)
+        # the stop command goes to the drone driver, never back to this node
+        self._stop_pub = session.declare_publisher(
+            k.cmd_vel.key, express=True, allowed_destination=zenoh.Locality.REMOTE)
+        self.subscribe(k.cmd_vel.key, self._on_cmd, "cmd_vel", remote_only=True)
+        self.subscribe(k.state.key, self._on_state, "state")
+        self.subscribe(k.constraints.key, self._on_constraints, "constraints")
+        self.subscribe(k.gains.key, self._on_gains, "gains")
+        if self.settings.gains_file:
+            self._poll_gains_file(force=True)
+
+    # -------------------------------------------------------------- inputs
+
+    def _on_state(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is None:
+            return
+        with self._lock:
+            self._state, self._state_rx = msg, time.monotonic()
+            self.rates["state"].tick()
+
+    def _on_constraints(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is None:
+            return
+        if msg.dim != self.settings.dim:
+            self.fault("rows/dim_mismatch", f"constraints in {msg.dim} dimensions, the loop "
+                                            f"runs in {self.settings.dim}")
+            return
+        with self._lock:
+            self._cons, self._cons_rx = msg, time.monotonic()
+            self.rates["constraints"].tick()
+
+    def _on_gains(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is not None:
+            self.apply_gains(msg.as_dict(), msg.source or "message")
+
+    def apply_gains(self, gains: dict[str, tuple[float, float]], source: str) -> bool:
+        """Replace the gains of the groups named in ``gains``; whether it was accepted."""
+        with self._lock:
+            unknown = sorted(set(gains) - set(self._names))
+            if unknown:
+                self.fault("gains/rejected", f"from {source}: unknown groups {unknown}; "
+                                             f"the loop has {self._names}")
+                return False
+            for name, (k1, k2) in gains.items():
+                i = self._names.index(name)
+                self._k1[i], self._k2[i] = float(k1), float(k2)
+            self._gains_source = source
+            self._rebuild_gains()
+        self.counters.add("gains/applied")
+        log.info("%s: gains from %s applied: %s", self.name, source, gains)
+        return True
+
+    def _rebuild_gains(self) -> None:
+        self._gains_msg = M.Gains(tuple(self._names), self._k1.copy(), self._k2.copy(),
+                                  self._gains_source, time.time_ns())
+
+    def gains(self) -> M.Gains:
+        """The gains in use."""
+        with self._lock:
+            return self._gains_msg
+
+    def _ensure_groups(self, top: int) -> None:
+        """Give groups ``len(names) .. top`` the default gains (rows of unknown groups)."""
+        while len(self._names) <= top:
+            self._names.append(f"group_{len(self._names)}")
+            self._k1 = np.append(self._k1, self.settings.default_gains[0])
+            self._k2 = np.append(self._k2, self.settings.default_gains[1])
+            self.fault("rows/unknown_group", f"row group {top} has no gains; using "
+                                             f"{self.settings.default_gains}")
+        self._rebuild_gains()
+
+    def _poll_gains_file(self, force: bool = False) -> None:
+        from lfh_casadi.files import load_gains
+
+        path = Path(self.settings.gains_file)  # type: ignore[arg-type]
+        try:
+            mtime = path.stat().st_mtime_ns
+        except OSError:
+            if force:
+                self.fault("gains/file_missing", f"{path} does not exist (yet)")
+            return
+        if mtime == self._gains_mtime:
+            return
+        self._gains_mtime = mtime
+        try:
+            gains = load_gains(path)
+        except ValidationError as exc:
+            self.fault("gains/rejected", f"{exc}")
+            return
+        self.apply_gains(gains, f"file:{path.name}")
+
+    # -------------------------------------------------------------- the step
+
+    def _on_cmd(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is None:
+            return
+        t_start = time.perf_counter()
+        now = time.monotonic()
+        with self._lock:
+            self.rates["cmd_vel"].tick()
+            self._last_cmd_rx = now
+            if self._device_lost and self.seq > 0:
+                self.counters.add("watchdog/device_recovered")
+            self._device_lost = False
+            try:
+                force, smp = self._step(msg, now)
+            except Exception:  # noqa: BLE001 - the loop must never crash
+                self.fault("fault/step", exc_info=True)
+                force, smp = np.zeros(self.settings.dim), None
+            self.last_force = force
+            seq = self.seq
+            self.seq += 1
+            self.rates["step"].tick()
+        try:
+            self._force_pub.put(M.encode(M.Force(force, stamp_ns=msg.stamp_ns,
+                                                 frame_id=self.settings.frame_id)))
+        except Exception:  # noqa: BLE001
+            self.fault("fault/publish_force", exc_info=True)
+        if smp is not None:
+            try:
+                self._sample_pub.put(M.encode(smp(seq)))
+            except Exception:  # noqa: BLE001
+                self.fault("fault/publish_sample", exc_info=True)
+        self._step_us.append((time.perf_counter() - t_start) * 1e6)
+
+    def _rows(self) -> tuple[M.ConstraintArray, ConstraintSet]:
+        """The rows the QP takes (at most m_max, the smallest h), cached per message."""
+        cons = self._cons
+        if cons is None:
+            return self._empty_rows, self._empty_rows.constraints
+        cached = self._cons_used
+        if cached is not None and cached[0] is cons:
+            return cached[1], cached[2]
+        rows = cons.constraints
+        used = cons
+        if rows.m > self.settings.m_max:
+            keep = np.sort(np.argsort(rows.h, kind="stable")[:self.settings.m_max])
+            rows = ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
+            used = M.ConstraintArray(rows, cons.stamp_ns, cons.frame_id)
+            self.fault("rows/truncated", f"{cons.constraints.m} rows, the QP takes "
+                                         f"{self.settings.m_max}")
+        if rows.m and rows.group.max() >= len(self._names):
+            self._ensure_groups(int(rows.group.max()))
+        self._cons_used = (cons, used, rows)
+        return used, rows
+
+    def _step(self, cmd: M.VelocityCommand, now: float) -> tuple[np.ndarray, Any]:
+        s = self.settings
+        d = s.dim
+        x_vd = cmd.vel_m_s[:d]
+        st = self._state
+        if st is None:
+            x_p = x_v = np.full(d, np.nan)
+        else:
+            x_p, x_v = st.pos_m[:d], st.vel_m_s[:d]
+        stale = (now - self._state_rx > s.stale_s) or (now - self._cons_rx > s.stale_s)
+        dt = 0.0 if self._last_step is None else now - self._last_step
+        self._last_step = now
+        was = self._scale
+        if stale:
+            self._scale = max(0.0, self._scale - dt / s.ramp_s)
+            if was == 1.0:
+                which = "state" if now - self._state_rx > s.stale_s else "constraints"
+                self.fault(f"watchdog/{which}_stale", "force ramps to zero")
+        else:
+            self._scale = min(1.0, self._scale + dt / s.ramp_s) if self.seq else 1.0
+        used, rows = self._rows()
+        u_ref = (x_vd - x_v) / s.dt_ref
+        g = rows.group
+        r = self.solver.solve(x_v, u_ref, rows.h, rows.grad, rows.hess, k1=self._k1[g],
+                              k2=self._k2[g], k_f=s.k_f, f_max=s.f_max)
+        force = np.asarray(r.F, dtype=float)
+        status = int(r.status)
+        norm = float(np.linalg.norm(force))
+        if not (math.isfinite(norm) and norm <= s.f_max * (1 + 1e-9)):
+            self.fault("fault/force_out_of_range", f"|F| = {norm}")
+            force = np.zeros(d)
+            status |= STATUS_SOLVER_FAILED
+        if status & STATUS_BAD_INPUT:  # before the first state the inputs are NaN by design
+            self.counters.add("fault/bad_input" if st is not None else "watchdog/no_state")
+        if status & STATUS_SOLVER_FAILED:
+            self.counters.add("fault/solver_failed")
+        if self._scale < 1.0:
+            force = force * self._scale
+            status |= STATUS_WATCHDOG
+        gains = self._gains_msg
+        t = now - self.t0
+
+        def sample(seq: int) -> M.Sample:
+            return M.Sample(cmd.stamp_ns, t, x_p, x_v, x_vd, u_ref, used, gains, s.k_f,
+                            s.dt_ref, force, status, seq, s.frame_id)
+
+        return force, sample
+
+    # -------------------------------------------------------------- watchdog thread
+
+    def _periodic(self, now: float) -> None:
+        s = self.settings
+        with self._lock:
+            last = self._last_cmd_rx
+            silent = last is None or now - last > s.device_timeout_s
+            newly = silent and not self._device_lost
+            if newly:
+                self._device_lost = True
+                self.fault("watchdog/device_lost", "zero force and a stop command")
+            send = silent and (newly or now >= self._next_stop)
+            if send:
+                self._next_stop = now + s.stop_repeat_s
+                self.last_force = np.zeros(s.dim)
+        if send:
+            t_ns = time.time_ns()
+            try:
+                self._force_pub.put(M.encode(M.Force(np.zeros(3), stamp_ns=t_ns,
+                                                     frame_id=s.frame_id)))
+                self._stop_pub.put(M.encode(M.VelocityCommand(np.zeros(3), stamp_ns=t_ns,
+                                                              frame_id=s.frame_id)))
+                self.counters.add("watchdog/stop_commands")
+            except Exception:  # noqa: BLE001
+                self.fault("fault/publish_stop", exc_info=True)
+        if s.gains_file and now >= self._next_gains_poll:
+            self._next_gains_poll = now + 0.5
+            self._poll_gains_file()
+
+    def health(self) -> tuple[dict[str, float], int, str]:
+        """Rates, watchdog state and a one-line message."""
+        now = time.monotonic()
+        with self._lock:
+            rates = {k: r.rate(now) for k, r in self.rates.items()}
+            lost, scale = self._device_lost, self._scale
+            ages = {"state": now - self._state_rx, "constraints": now - self._cons_rx}
+            times, self._step_us = self._step_us, []
+        if times:
+            arr = np.asarray(times)
+            self.counters_timing = {"timing/step_us_p50": int(np.percentile(arr, 50)),
+                                    "timing/step_us_p99": int(np.percentile(arr, 99)),
+                                    "timing/step_us_max": int(arr.max())}
+        stale = [k for k, a in ages.items() if a > self.settings.stale_s]
+        if lost:
+            watchdog, message = M.WATCHDOG_TRIPPED, "no device input: zero force, stop sent"
+        elif stale and scale == 0.0:
+            watchdog, message = M.WATCHDOG_TRIPPED, f"stale {', '.join(stale)}: force is zero"
+        elif stale or scale < 1.0:
+            watchdog = M.WATCHDOG_WARN
+            message = f"stale {', '.join(stale)}: force ramping" if stale else "force ramping up"
+        else:
+            watchdog, message = M.WATCHDOG_OK, f"running, gains {self._gains_source}"
+        return rates, watchdog, message
+
+    def status(self) -> M.Status:
+        """Status with the step-time percentiles as counters (``timing/step_us_*``)."""
+        st = super().status()
+        timing = getattr(self, "counters_timing", {})
+        counters = {**st.counters, **timing, "steps": self.seq}
+        return M.Status(st.node, st.rates_hz, counters, st.watchdog, st.message, st.stamp_ns)

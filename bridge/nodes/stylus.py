@@ -1,0 +1,151 @@
+"""The scripted stylus as a device node (``lfh run stylus``).
+
+Wire format
+-----------
+Publishes ``cmd_vel`` at ``rate_hz`` (1 kHz), stamped with ``time.time_ns()``
+at the moment of sending; subscribes ``force`` (what the operator feels) and
+``state`` (where the drone is, as the operator sees it). Publishes
+``status/stylus``.
+
+The operator is :class:`lfh_casadi.operator.ScriptedOperator` (the one of
+the synthetic sessions): it flies the simulator's loop of waypoints with a
+slow wobble and yields to the force it feels (``x_vd += compliance * F``).
+It aims and draws its wobble at its own rate (``operator_dt``, 100 Hz, the
+rate the wobble filter is tuned for); the compliance term uses the latest
+force at every device tick.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.operator import ScriptedOperator
+from lfh_casadi.operator import StylusSettings as OperatorSettings
+
+from .. import messages as M
+from ..config import BusSettings
+from ..keys import Keys
+from .base import Node, RateMeter
+
+
+@dataclass(frozen=True)
+class StylusSettings:
+    """Settings of the scripted stylus (the ``[stylus]`` table of a rig file)."""
+
+    #: device rate [Hz]
+    rate_hz: float = 1000.0
+    #: world seed (the simulator's) and operator seed
+    seed: int = 0
+    #: stop after this many seconds (0: run until stopped)
+    duration_s: float = 0.0
+    #: period of the operator's aim and wobble [s]
+    operator_dt: float = 0.01
+    #: frame of the command
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.rate_hz, (int, float)) and 1 <= self.rate_hz <= 20_000):
+            raise ValidationError("rate_hz", f"expected a rate in [1, 20000] Hz, "
+                                             f"got {self.rate_hz!r}")
+        if not (isinstance(self.duration_s, (int, float)) and self.duration_s >= 0):
+            raise ValidationError("duration_s", f"expected >= 0 s, got {self.duration_s!r}")
+
+    @classmethod
+    def from_mapping(cls, table: dict[str, Any]) -> StylusSettings:
+        """Settings from a TOML table; unknown keys raise naming them."""
+        from .haptic import _from_mapping
+
+        return _from_mapping(cls, table, "stylus")
+
+
+class StylusNode(Node):
+    """The scripted-stylus device node (see the module docstring)."""
+
+    def __init__(self, keys: Keys, waypoints: np.ndarray,
+                 settings: StylusSettings = StylusSettings(), bus: BusSettings | None = None,
+                 operator: OperatorSettings = OperatorSettings(),
+                 status_period_s: float = 1.0) -> None:
+        super().__init__("stylus", keys, bus, period_s=1.0 / settings.rate_hz,
+                         status_period_s=status_period_s)
+        self.settings = settings
+        self.operator = ScriptedOperator(waypoints, operator, settings.seed)
+        self.d = int(self.operator.waypoints.shape[1])
+        self._intent = np.zeros(self.d)
+        self._lock = threading.Lock()
+        self._force = np.zeros(3)
+        self._x_p: np.ndarray | None = None
+        self._next_tick = 0.0
+        self._next_op = 0.0
+        self._t_end = math.inf
+        self.sent = 0
+        self.forces = 0
+        self.rates = {"cmd_vel": RateMeter(), "force": RateMeter()}
+        self.paused = threading.Event()
+
+    def _declare(self, session: Any) -> None:
+        k = self.keys
+        self._pub = session.declare_publisher(k.cmd_vel.key, express=True)
+        self.subscribe(k.force.key, self._on_force, "force")
+        self.subscribe(k.state.key, self._on_state, "state")
+        if self.settings.duration_s:
+            self._t_end = time.monotonic() + self.settings.duration_s
+
+    def _on_force(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is not None:
+            with self._lock:
+                self._force = msg.force_n
+                self.forces += 1
+                self.rates["force"].tick()
+
+    def _on_state(self, sample: Any) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is not None:
+            with self._lock:
+                self._x_p = msg.pos_m
+
+    def _next_delay(self, now: float) -> float:
+        return self._next_tick - now
+
+    def _periodic(self, now: float) -> None:
+        if now >= self._t_end:
+            self.request_stop()
+            return
+        if self._next_tick == 0.0:
+            self._next_tick = self._next_op = now
+        if now < self._next_tick:
+            return
+        self._next_tick += self.period_s
+        if self._next_tick < now - 0.1:
+            self._next_tick = now + self.period_s
+            self.counters.add("overrun")
+        if self.paused.is_set():  # a device that went silent (tests, watchdogs)
+            return
+        with self._lock:
+            x_p, force = self._x_p, self._force
+        dt_op = self.settings.operator_dt
+        if x_p is not None and now >= self._next_op:
+            self._next_op += dt_op
+            if self._next_op < now:
+                self._next_op = now + dt_op
+            self._intent = self.operator.command(x_p[:self.d], np.zeros(self.d))
+        vel = np.zeros(3)
+        vel[:self.d] = self._intent + self.operator.settings.compliance * force[:self.d]
+        self._pub.put(M.encode(M.VelocityCommand(vel, stamp_ns=time.time_ns(),
+                                                 frame_id=self.settings.frame_id)))
+        self.sent += 1
+        self.rates["cmd_vel"].tick()
+
+    def health(self) -> tuple[dict[str, float], int, str]:
+        """Command and force rates."""
+        rates = {k: r.rate() for k, r in self.rates.items()}
+        if self.paused.is_set():
+            return rates, M.WATCHDOG_WARN, "paused"
+        return rates, M.WATCHDOG_OK, f"waypoint {self.operator.target}"
