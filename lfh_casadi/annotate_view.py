@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.backend_bases import KeyEvent, MouseEvent
 from matplotlib.patches import Polygon
+from matplotlib.ticker import MaxNLocator
 from matplotlib.widgets import Button, Slider
 
 from .annotate_model import (LENGTH_SCALE_FACTOR, RHO_MAX, RHO_STEP, AnnotationModel, FrameSource,
@@ -38,10 +39,32 @@ HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause 
         "[ / ] r ÷/× 1.25 · s save · q quit · click timeline: seek, drag a ρ point: set it, "
         "right-click: remove nearest edit")
 
+#: column headers of the info line (aligned with the values, monospace)
+INFO_HEADER = f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}{'edits':>7}"
 C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
 #: playback frames per second of the play timer
 PLAY_FPS = 25
+
+
+class Arrow:
+    """A 2-D force arrow from the origin: one line with a rotated triangle at its tip.
+
+    (A ``Line2D`` draws several times faster than a quiver, which matters
+    when nine arrows are redrawn on every cursor step.)
+    """
+
+    def __init__(self, ax, color, alpha: float = 1.0) -> None:
+        (self.line,) = ax.plot([0, 0], [0, 0], color=color, alpha=alpha, lw=2.2,
+                               solid_capstyle="butt", markevery=[1], ms=9, animated=True)
+
+    def set(self, u: float, v: float) -> None:
+        """Point the arrow at ``(u, v)`` [N]."""
+        self.line.set_data([0.0, u], [0.0, v])
+        if u == 0.0 and v == 0.0:
+            self.line.set_marker("")
+        else:
+            self.line.set_marker((3, 0, float(np.degrees(np.arctan2(v, u))) - 90.0))
 
 
 class AnnotateView:
@@ -68,15 +91,23 @@ class AnnotateView:
         self._play_t0 = (0.0, 0.0)   # (wall clock, flight time) when play started
         self._drag: str | None = None  # "seek" or "rho" while a mouse button is held
         self._syncing = False
-        self._bg = None
+        # _bgs[k]: the canvas under layer k (0: static background of a full
+        # draw); _keys[k]: the state layer k was drawn for
+        self._bgs: list = [None, None, None]
+        self._keys: list = [None, None]
         self._frame_obj = None
-        self._lims = (0.0, 0.0, 0.0)  # force-plane half width, |F| top, rho top
+        self._lims = (0.0, 0.0)  # |F| the axes are scaled for, top of the rho axis
         if fig is None:
             with plt.rc_context({"toolbar": "None"}):
                 fig = plt.figure(figsize=(15, 9), dpi=100)
         self.fig = fig
         self.canvas = fig.canvas
-        self._build()
+        # widgets draw at construction; one full draw at the end is enough
+        self.canvas.draw_idle = lambda *_a, **_k: None
+        try:
+            self._build()
+        finally:
+            del self.canvas.draw_idle
         manager = getattr(self.canvas, "manager", None)
         if manager is not None:
             # the editor owns the keys (matplotlib's defaults use s, q, left, right, ...)
@@ -98,10 +129,16 @@ class AnnotateView:
 
     def _build(self) -> None:
         m, fig = self.model, self.fig
-        self._animated: list = []
+        # animated artists in three layers, bottom to top: the status layer
+        # (status line, play label) changes rarely, the edit layer with the
+        # edits (curves, band, points, rho and r sliders), the cursor layer
+        # with the cursor (arrows, cursor lines, frame, info line)
+        self._status_layer: list = []
+        self._edit_layer: list = []
+        self._cursor_layer: list = []
         t = m.t
         # FPV panel
-        self.ax_fpv = fig.add_axes([0.03, 0.555, 0.30, 0.37])
+        self.ax_fpv = fig.add_axes([0.03, 0.555, 0.30, 0.345])
         self.ax_fpv.set_xticks([])
         self.ax_fpv.set_yticks([])
         self.ax_fpv.set_title("FPV camera", fontsize=10)
@@ -115,10 +152,10 @@ class AnnotateView:
             self.fpv_image = self.ax_fpv.imshow(np.zeros((2, 2, 3)) if img is None else img,
                                                 animated=True)
             self._frame_obj = img
-            self._animated.append(self.fpv_image)
+            self._cursor_layer.append(self.fpv_image)
         # force planes: original (top row) and edited (bottom row), same scale
         self.ax_plane: list[list] = [[], []]
-        self.quiver: list[list] = [[], []]
+        self.arrows: list[list] = [[], []]   # [row][plane] Arrow or None (2-D session)
         self.ghost = []
         x0, y0, w, h, gap = 0.385, 0.555, 0.175, 0.17, 0.025
         for row, label in enumerate((r"original $F_0$", r"edited $\hat\rho\,F_0$")):
@@ -126,6 +163,8 @@ class AnnotateView:
                 ax = fig.add_axes([x0 + col * (w + gap), y0 + (1 - row) * (h + 0.03), w, h])
                 ax.set_aspect("equal", adjustable="box")
                 ax.tick_params(labelsize=7, pad=1)
+                ax.xaxis.set_major_locator(MaxNLocator(3))
+                ax.yaxis.set_major_locator(MaxNLocator(3))
                 ax.axhline(0, color="0.85", lw=0.8)
                 ax.axvline(0, color="0.85", lw=0.8)
                 if row == 0:
@@ -136,17 +175,15 @@ class AnnotateView:
                 if j >= m.force0_n.shape[1]:
                     ax.text(0.5, 0.5, "2-D session", ha="center", va="center", color="0.5",
                             transform=ax.transAxes)
-                    self.quiver[row].append(None)
+                    self.arrows[row].append(None)
                     continue
                 if row == 1:  # the original, faint, under the edited arrow
-                    g = ax.quiver([0], [0], [0], [0], angles="xy", scale_units="xy", scale=1,
-                                  color=C_NOM, alpha=0.3, width=0.02, animated=True)
+                    g = Arrow(ax, C_NOM, alpha=0.3)
                     self.ghost.append(g)
-                    self._animated.append(g)
-                q = ax.quiver([0], [0], [0], [0], angles="xy", scale_units="xy", scale=1,
-                              color=C_NOM if row == 0 else C_EDIT, width=0.02, animated=True)
-                self.quiver[row].append(q)
-                self._animated.append(q)
+                    self._cursor_layer.append(g.line)
+                q = Arrow(ax, C_NOM if row == 0 else C_EDIT)
+                self.arrows[row].append(q)
+                self._cursor_layer.append(q.line)
         # timelines
         self.ax_mag = fig.add_axes([0.055, 0.30, 0.925, 0.205])
         self.ax_rho = fig.add_axes([0.055, 0.175, 0.925, 0.11], sharex=self.ax_mag)
@@ -176,25 +213,29 @@ class AnnotateView:
         self.cur_rho = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
         ax.set_ylabel("ρ")
         ax.set_xlabel("t [s]")
-        self._animated += [self.band_mag, self.line_edit, self.pts_mag, self.cur_mag,
-                           self.band_rho, self.line_rho, self.pts_rho, self.cur_rho]
+        self._edit_layer += [self.band_mag, self.line_edit, self.pts_mag,
+                             self.band_rho, self.line_rho, self.pts_rho]
+        self._cursor_layer += [self.cur_mag, self.cur_rho]
         # widgets
         lo, hi = m.length_scale_range
         self.s_time = Slider(fig.add_axes([0.10, 0.105, 0.50, 0.022]), "time [s]", float(t[0]),
-                             float(max(t[-1], t[0] + 1e-9)), valinit=float(t[0]))
+                             float(max(t[-1], t[0] + 1e-9)), valinit=float(t[0]), valfmt="%.3f")
         self.s_rho = Slider(fig.add_axes([0.10, 0.075, 0.50, 0.022]), "ρ at cursor", 0.0, RHO_MAX,
-                            valinit=m.rho_pending)
+                            valinit=m.rho_pending, valfmt="%.2f")
         self.s_r = Slider(fig.add_axes([0.10, 0.045, 0.50, 0.022]), "r [s] (log)",
                           float(np.log10(lo)), float(np.log10(hi)),
-                          valinit=float(np.log10(m.length_scale)))
-        for s in (self.s_time, self.s_rho, self.s_r):
+                          valinit=float(np.log10(m.length_scale)), valfmt="%.3f")
+        # the time slider's value is in the info line (one text less per step)
+        self.s_time.valtext.set_visible(False)
+        for s, layer in ((self.s_time, self._cursor_layer), (self.s_rho, self._edit_layer),
+                         (self.s_r, self._edit_layer)):
             s.drawon = False
             s.label.set_fontsize(9)
             s.valtext.set_fontsize(9)
             for a in (s.poly, getattr(s, "_handle", None), s.valtext):
                 if a is not None:
                     a.set_animated(True)
-                    self._animated.append(a)
+                    layer.append(a)
         self.s_time.on_changed(self._on_time_slider)
         self.s_rho.on_changed(self._on_rho_slider)
         self.s_r.on_changed(self._on_r_slider)
@@ -208,47 +249,54 @@ class AnnotateView:
             b.label.set_fontsize(9)
             self.buttons[key] = b
         self.buttons["play"].label.set_animated(True)
-        self._animated.append(self.buttons["play"].label)
+        self._status_layer.append(self.buttons["play"].label)
         self.buttons["play"].on_clicked(lambda _e: self.toggle_play())
         self.buttons["add"].on_clicked(lambda _e: self.add_edit())
         self.buttons["delete"].on_clicked(lambda _e: self.delete_nearest())
         self.buttons["undo"].on_clicked(lambda _e: self.undo_delete())
         self.buttons["save"].on_clicked(lambda _e: self.save())
         # text
-        self.info = fig.text(0.03, 0.965, "", fontsize=10, family="monospace", animated=True)
-        self.status_text = fig.text(0.685, 0.035, "", fontsize=8, color="0.3", animated=True)
+        # static headers, dynamic values only (text is the costliest thing to blit)
+        fig.text(0.03, 0.975, INFO_HEADER, fontsize=9, family="monospace", color="0.45")
+        self.info = fig.text(0.03, 0.953, "", fontsize=9, family="monospace", animated=True)
+        where = ("autosaved on every change" if m.autosave else "saved when s is pressed")
+        fig.text(0.685, 0.037, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
+                 fontsize=8, color="0.3")
+        self.status_text = fig.text(0.685, 0.018, "", fontsize=8, color="0.15", animated=True)
         fig.text(0.03, 0.008, HELP, fontsize=7.5, color="0.35")
-        self._animated += [self.info, self.status_text]
+        self._cursor_layer.append(self.info)
+        self._status_layer.append(self.status_text)
 
     # ------------------------------------------------------------ drawing
 
     def _update_limits(self) -> bool:
-        """Grow (or shrink a lot) the axis limits; True if they changed."""
+        """Grow (or shrink a lot) the axis limits; True if they changed.
+
+        The force axes start with 25 % headroom and grow to 1.5 times the
+        largest edited force; the rho axis is [0, 3.2] until an edit goes
+        above 2.9, then [0, RHO_MAX]: a full redraw is rare while editing.
+        """
         m = self.model
-        edited = m.edited_norm_n
-        fmax = max(float(m.norm0_n.max(initial=0.0)), float(edited.max(initial=0.0)), 1e-9)
-        rho_top = max(3.2, max((r for _, r in m.edits), default=0.0) + 0.3)
-        old_f, old_top, old_rho = self._lims
-        need = (fmax > old_f / 1.1 or fmax < 0.5 * old_f / 1.1 or rho_top != old_rho)
-        if not need:
+        fmax = max(float(m.norm0_n.max(initial=0.0)), float(m.edited_norm_n.max(initial=0.0)), 1e-9)
+        rho_top = 3.2 if max((r for _, r in m.edits), default=0.0) <= 2.9 else RHO_MAX + 0.2
+        fscale, old_rho = self._lims
+        if fscale and 0.3 * fscale <= fmax <= fscale and rho_top == old_rho:
             return False
-        plane = 1.15 * fmax
-        self._lims = (plane, 1.1 * fmax, rho_top)
+        fscale = 1.25 * fmax if not fscale else 1.5 * fmax
+        self._lims = (fscale, rho_top)
         for row in self.ax_plane:
             for ax in row:
-                ax.set_xlim(-plane, plane)
-                ax.set_ylim(-plane, plane)
-        self.ax_mag.set_ylim(0.0, 1.1 * fmax)
+                ax.set_xlim(-fscale, fscale)
+                ax.set_ylim(-fscale, fscale)
+        self.ax_mag.set_ylim(0.0, fscale)
         self.ax_rho.set_ylim(0.0, rho_top)
         return True
 
-    def _update_artists(self) -> None:
+    def _update_edit_layer(self) -> None:
         m = self.model
-        i = m.index
         t = m.t
         rho_hat = m.rho_hat()
-        edited = rho_hat * m.norm0_n
-        self.line_edit.set_ydata(edited)
+        self.line_edit.set_ydata(rho_hat * m.norm0_n)
         self.line_rho.set_ydata(rho_hat)
         idx, var = m.band()
         two_sigma = 2.0 * np.sqrt(var)
@@ -258,89 +306,113 @@ class AnnotateView:
         nb = m.norm0_n[idx]
         self.band_mag.set_xy(np.column_stack([np.r_[tb, tb[::-1]],
                                               np.r_[np.maximum(lo_r, 0) * nb, (hi_r * nb)[::-1]]]))
-        edits = m.edits
-        et = np.array([e[0] for e in edits])
-        er = np.array([e[1] for e in edits])
-        if edits:
-            k = np.array([m.nearest_index(x) for x in et])
-            self.pts_mag.set_data(et, er * m.norm0_n[k])
-        else:
-            self.pts_mag.set_data([], [])
-        self.pts_rho.set_data(et, er)
+        edits = np.array(m.edits).reshape(-1, 2)
+        k = np.clip(np.searchsorted(t, edits[:, 0]), 0, m.n - 1)
+        self.pts_mag.set_data(edits[:, 0], edits[:, 1] * m.norm0_n[k])
+        self.pts_rho.set_data(edits[:, 0], edits[:, 1])
+        self.s_rho.set_val(m.rho_pending)
+        self.s_r.set_val(float(np.log10(m.length_scale)))
+        self.s_r.valtext.set_text(f"{m.length_scale:.3g}")
+
+    def _update_status_layer(self) -> None:
+        m = self.model
+        unsaved = "UNSAVED changes (s: save)  " if (m.dirty and not m.autosave) else ""
+        self.status_text.set_text(unsaved + self.status)
+        self.buttons["play"].label.set_text("❚❚ pause" if self.playing else "▶ play")
+
+    def _update_cursor_layer(self) -> None:
+        m = self.model
+        i = m.index
+        t = m.t
+        rho_i = m.rho_hat()[i]
         for line in (self.cur_mag, self.cur_rho):
             line.set_xdata([t[i], t[i]])
         f0 = m.force0_n[i]
-        fe = rho_hat[i] * f0
+        fe = rho_i * f0
         for row, f in ((0, f0), (1, fe)):
             for col, (_, a, b) in enumerate(PLANES):
-                q = self.quiver[row][col]
+                q = self.arrows[row][col]
                 if q is not None:
-                    q.set_UVC([f[a]], [f[b]])
+                    q.set(f[a], f[b])
         for g, (_, a, b) in zip(self.ghost, PLANES):
-            g.set_UVC([f0[a]], [f0[b]])
+            g.set(f0[a], f0[b])
         if self.fpv_image is not None:
             img = self.frames(m.t_now)
             if img is not None and img is not self._frame_obj:
                 self.fpv_image.set_data(img)
                 self._frame_obj = img
-        mark = f"edit here ρ={m.rho_at_cursor():.2f}" if m.edit_at_cursor() is not None else ""
-        self.info.set_text(
-            f"t = {m.t_now:8.3f} s  [{i + 1}/{m.n}]   |F0| = {m.norm0_n[i]:6.3f} N   "
-            f"GP ρ = {rho_hat[i]:5.2f} ± {2 * np.sqrt(m.sigma2_at(i)):4.2f} (2σ)   "
-            f"|F| = {edited[i]:6.3f} N   edits: {m.m:3d}   r = {m.length_scale:.3g} s   {mark}")
-        self._sync_widgets()
-        saved = f"autosave → {m.out}" if (m.autosave and m.out) else (
-            f"saved → {m.last_saved}" if m.last_saved else "not saved")
-        if m.dirty and not m.autosave:
-            saved = "UNSAVED (press s) " + (f"→ {m.out}" if m.out else "")
-        self.status_text.set_text(f"{saved}\n{self.status}")
-        self.buttons["play"].label.set_text("❚❚ pause" if self.playing else "▶ play")
+        mark = "edit" if m.edit_at_cursor() is not None else ""
+        self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}{rho_i * m.norm0_n[i]:9.3f}"
+                           f"{rho_i:8.2f}{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
+        self.s_time.set_val(m.t_now)
 
-    def _sync_widgets(self) -> None:
+    def _layer_keys(self) -> list:
         m = self.model
-        self._syncing = True
-        try:
-            for s, v in ((self.s_time, m.t_now), (self.s_rho, m.rho_pending),
-                         (self.s_r, float(np.log10(m.length_scale)))):
-                s.eventson = False
-                s.set_val(v)
-                s.eventson = True
-            self.s_r.valtext.set_text(f"{m.length_scale:.3g}")
-        finally:
-            self._syncing = False
+        return [(self.status, self.playing, m.dirty and not m.autosave),
+                (m.version, m.rho_pending)]
+
+    @property
+    def _layers(self) -> list:
+        return [self._status_layer, self._edit_layer, self._cursor_layer]
 
     def _on_draw(self, event) -> None:
-        # a full draw (first show, resize, limits): keep the static background
+        # a full draw (first show, resize, new limits): cache the static
+        # background and the canvas after each of the lower layers
         if event is not None and event.canvas is not self.canvas:
             return
-        self._bg = self.canvas.copy_from_bbox(self.fig.bbox)
-        self._draw_animated()
+        self._bgs[0] = self.canvas.copy_from_bbox(self.fig.bbox)
+        keys = self._layer_keys()
+        for k in (0, 1):
+            self._draw(self._layers[k])
+            self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
+            self._keys[k] = keys[k]
+        self._draw(self._cursor_layer)
 
-    def _draw_animated(self) -> None:
-        for a in self._animated:
+    def _draw(self, layer) -> None:
+        for a in layer:
             self.fig.draw_artist(a)
 
     def refresh(self) -> None:
-        """Redraw after a change: blit the animated artists, or a full draw if needed."""
-        grew = self._update_limits()
-        self._update_artists()
-        if grew or self._bg is None:
+        """Redraw after a change.
+
+        The lowest layer whose state changed is redrawn over the cached
+        canvas below it, with every layer above; the cursor layer is redrawn
+        always; then one blit.  New axis limits need a full draw.
+        """
+        keys = self._layer_keys()
+        full = self._bgs[0] is None
+        first = 0 if full else next((k for k in (0, 1) if keys[k] != self._keys[k]), 2)
+        self._syncing = True  # setting the widgets must not call back
+        try:
+            if first <= 0:
+                self._update_status_layer()
+            if first <= 1:
+                self._update_edit_layer()
+            self._update_cursor_layer()
+        finally:
+            self._syncing = False
+        if (first <= 1 and self._update_limits()) or full:
             self.canvas.draw()
             return
-        self.canvas.restore_region(self._bg)
-        self._draw_animated()
+        self.canvas.restore_region(self._bgs[first])
+        for k in range(first, 2):
+            self._draw(self._layers[k])
+            self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
+            self._keys[k] = keys[k]
+        self._draw(self._cursor_layer)
         self.canvas.blit(self.fig.bbox)
 
     def snapshot(self, path) -> None:
         """Save the window as an image (animated artists included)."""
-        for a in self._animated:
+        layers = [a for layer in self._layers for a in layer]
+        for a in layers:
             a.set_animated(False)
         try:
             self.fig.savefig(path, dpi=self.fig.dpi)
         finally:
-            for a in self._animated:
+            for a in layers:
                 a.set_animated(True)
-            self._bg = None
+            self._bgs[0] = None
             self.refresh()
 
     # --------------------------------------------------------- controller
