@@ -1,0 +1,269 @@
+"""The MuJoCo drone simulator: one world, one drone, an FPV camera and a safety source.
+
+:class:`MujocoDroneSim` implements :class:`drivers.sim.base.DroneSim`.  The
+drone is MuJoCo physics (see :meth:`drivers.sim.world.WorldSpec.to_mjcf`:
+velocity actuators plus joint damping give ``a = (x_vd - x_v) / tau_v -
+drag * x_v``), integrated with ``physics_substeps`` MuJoCo steps per control
+step of ``dt``.  Its nose follows the direction of flight (yaw rate
+proportional to the heading error of the horizontal velocity), so the FPV
+camera looks where the drone goes.
+
+Safety sources (``source``):
+
+* ``"fpv"``: every ``camera_every`` steps the camera renders depth and
+  instance labels in one pass and :class:`lfh_casadi.fpv.FpvConstraintSource`
+  turns them into one row per visible obstacle (``H = 0``, group = the
+  obstacle's group).  Between frames the rows are held with the first-order
+  motion correction the FPV model assumes (``n`` locally constant):
+  ``h = h_frame + n . (x_p - x_p_frame)``.
+* ``"sdf"``: :class:`lfh_casadi.sdf.SdfScene` grids built from the same
+  primitives give one row per obstacle within the activation distance, at
+  every step.
+
+Rendering cost (96x72, 2 shared CPU cores, Mesa swrast; ``scripts/bench_sim.py``
+measures it): a depth+label frame takes a few ms, so the FPV simulator at
+100 Hz control with a 25 Hz camera runs many times faster than real time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.fpv import CameraIntrinsics, FpvConstraintSource, FpvDetections, FpvSettings
+from lfh_casadi.operator import VelocityTracking
+from lfh_casadi.rigid import RigidPose
+from lfh_casadi.sdf import SdfSceneSettings
+
+from .base import SimState
+from .render import CameraRenderer, import_mujoco
+from .world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
+
+Source = Literal["fpv", "sdf"]
+
+#: optical camera frame (x right, y down, z forward) in MuJoCo's camera frame (x right, y up, -z forward)
+_R_MJCAM_OPTICAL = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    """How both safety sources produce rows (shared so the scenarios compare)."""
+
+    #: required clearance [m]: ``h = distance - d_safe``
+    d_safe: float = 0.4
+    #: SDF rows while ``sdf <= activation_distance``; FPV rows for pixels with
+    #: depth ``<= d_safe + activation_distance`` [m]
+    activation_distance: float = 2.5
+    #: FPV: percentile of a label's ranges taken as its distance
+    fpv_percentile: float = 5.0
+    #: FPV: (width, height) fractions of the central region of interest
+    fpv_roi: tuple[float, float] = (0.7, 0.7)
+    #: FPV: fewest valid ROI pixels for a row
+    fpv_min_pixels: int = 8
+    #: SDF: grid spacing [m] (coarsened for large obstacles)
+    sdf_spacing: float = 0.05
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Time steps, camera and dynamics of the simulator."""
+
+    #: control step [s]
+    dt: float = 0.01
+    #: MuJoCo steps per control step
+    physics_substeps: int = 5
+    #: the camera renders a frame every this many steps (25 Hz at dt = 0.01)
+    camera_every: int = 4
+    #: the FPV camera
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    #: the drone's velocity loop
+    dynamics: VelocityTracking = field(default_factory=VelocityTracking)
+    #: yaw rate per heading error [1/s]
+    yaw_gain: float = 4.0
+    #: largest yaw rate [rad/s]
+    max_yaw_rate: float = 2.5
+    #: below this horizontal speed the heading is held [m/s]
+    heading_min_speed: float = 0.3
+    #: standard deviation of the seeded start offset [m]
+    start_jitter: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0 or self.physics_substeps < 1 or self.camera_every < 1:
+            raise ValidationError("dt", "need dt > 0, physics_substeps >= 1, camera_every >= 1")
+
+    @property
+    def camera_rate_hz(self) -> float:
+        """Frames per simulated second."""
+        return 1.0 / (self.dt * self.camera_every)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class MujocoDroneSim:
+    """A :class:`~drivers.sim.base.DroneSim` in MuJoCo (see the module docstring).
+
+    Parameters
+    ----------
+    world
+        Obstacles, groups and the waypoint loop (the start is ``waypoints[0]``).
+    source
+        ``"fpv"`` or ``"sdf"``: which safety representation :meth:`constraints` reports.
+    settings, safety
+        Simulation and safety settings.
+    """
+
+    def __init__(self, world: WorldSpec, source: Source = "fpv",
+                 settings: SimSettings = SimSettings(),
+                 safety: SafetySettings = SafetySettings()) -> None:
+        if source not in ("fpv", "sdf"):
+            raise ValidationError("source", f"expected 'fpv' or 'sdf', got {source!r}")
+        self._mj = mj = import_mujoco()
+        self.world, self.source, self.settings, self.safety = world, source, settings, safety
+        self.dt = float(settings.dt)
+        xml = world.to_mjcf(settings.camera, settings.dynamics, settings.dt / settings.physics_substeps)
+        self.model = mj.MjModel.from_xml_string(xml)
+        self.data = mj.MjData(self.model)
+        cam = settings.camera
+        self._renderer: CameraRenderer | None = None
+        self.intrinsics = CameraIntrinsics.from_fov(cam.width, cam.height, cam.hfov_deg)
+        # geom id -> obstacle index (-1: ground, drone) and obstacle index -> group
+        self.geom_obstacle = np.full(self.model.ngeom, -1, dtype=np.int32)
+        for k, ob in enumerate(world.obstacles):
+            self.geom_obstacle[mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_GEOM, ob.name)] = k
+        self.obstacle_group = world.obstacle_groups.astype(np.int32)
+        self._fpv = FpvConstraintSource(self.intrinsics, FpvSettings(
+            label_groups={k: int(g) for k, g in enumerate(self.obstacle_group)},
+            d_safe=safety.d_safe, percentile=safety.fpv_percentile, roi_fraction=safety.fpv_roi,
+            min_pixels=safety.fpv_min_pixels, max_depth=safety.d_safe + safety.activation_distance,
+            depth_convention="planar"))
+        self._sdf = world.sdf_scene(SdfSceneSettings(safety.d_safe, safety.activation_distance),
+                                    safety.sdf_spacing) if source == "sdf" else None
+        self._cam_id = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_CAMERA, "fpv")
+        self._steps = 0
+        self._frame: dict[str, np.ndarray] | None = None
+        self._detections: FpvDetections | None = None
+        self._frame_x_p = np.zeros(3)
+        #: number of depth+label frames rendered since construction
+        self.frames_rendered = 0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def renderer(self) -> CameraRenderer:
+        """The FPV camera renderer (created on first use)."""
+        if self._renderer is None:
+            cam = self.settings.camera
+            self._renderer = CameraRenderer(self.model, "fpv", cam.width, cam.height,
+                                            hidden_geom_groups=(DRONE_GEOM_GROUP,))
+        return self._renderer
+
+    def state(self) -> SimState:
+        """The current state."""
+        q, v = self.data.qpos, self.data.qvel
+        yaw = float(q[3])
+        c, s = math.cos(yaw), math.sin(yaw)
+        r = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return SimState(self._steps * self.dt, q[:3].copy(), v[:3].copy(), r)
+
+    def camera_pose(self) -> RigidPose:
+        """Optical camera-to-world pose (``R_WC`` for :mod:`lfh_casadi.fpv`)."""
+        r = self.data.cam_xmat[self._cam_id].reshape(3, 3) @ _R_MJCAM_OPTICAL
+        return RigidPose(r, self.data.cam_xpos[self._cam_id].copy())
+
+    def reset(self, seed: int = 0) -> SimState:
+        """Drone at ``waypoints[0]`` (plus a seeded offset), at rest, facing ``waypoints[1]``."""
+        mj = self._mj
+        mj.mj_resetData(self.model, self.data)
+        rng = np.random.default_rng(seed)
+        wp = self.world.waypoints
+        p0 = wp[0] + rng.normal(scale=self.settings.start_jitter, size=3)
+        head = wp[1] - wp[0]
+        self.data.qpos[:3] = p0
+        self.data.qpos[3] = math.atan2(head[1], head[0])
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = 0.0
+        self._steps = 0
+        mj.mj_forward(self.model, self.data)
+        self._frame = None
+        self._detections = None
+        if self.source == "fpv":
+            self._capture()
+        return self.state()
+
+    def step(self, x_vd_m_s: np.ndarray) -> SimState:
+        """Execute the commanded velocity (3,) [m/s] for ``dt`` seconds."""
+        cmd = np.asarray(x_vd_m_s, dtype=float).reshape(-1)
+        if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
+            raise ValidationError("x_vd_m_s", f"expected 3 finite velocities [m/s], got {x_vd_m_s!r}")
+        s = self.settings
+        d = self.data
+        d.ctrl[:3] = cmd
+        v = d.qvel[:2]
+        if math.hypot(v[0], v[1]) > s.heading_min_speed:
+            err = _wrap(math.atan2(v[1], v[0]) - float(d.qpos[3]))
+            d.ctrl[3] = max(-s.max_yaw_rate, min(s.max_yaw_rate, s.yaw_gain * err))
+        else:
+            d.ctrl[3] = 0.0
+        for _ in range(s.physics_substeps):
+            self._mj.mj_step(self.model, d)
+        self._steps += 1
+        self._frame = None
+        if self.source == "fpv" and self._steps % s.camera_every == 0:
+            self._capture()
+        return self.state()
+
+    # -------------------------------------------------------------- sensing
+    def _capture(self) -> None:
+        depth, geoms = self.renderer.depth_and_geoms(self.data)
+        self.frames_rendered += 1
+        instances = np.where(geoms >= 0, self.geom_obstacle[np.maximum(geoms, 0)], -1)
+        self._detections = self._fpv.detect(depth, instances, self.camera_pose())
+        self._frame_x_p = self.data.qpos[:3].copy()
+        self._frame = {"depth": depth, "instances": instances}
+
+    @property
+    def detections(self) -> FpvDetections | None:
+        """The FPV detections of the latest frame (``"fpv"`` source), with their pixels."""
+        return self._detections
+
+    def constraints(self) -> ConstraintSet:
+        """Rows of the safety source at the current state (see the module docstring)."""
+        x_p = self.data.qpos[:3]
+        if self.source == "sdf":
+            assert self._sdf is not None
+            return self._sdf.constraints(x_p.copy())
+        det = self._detections
+        if det is None or det.constraints.m == 0:
+            return ConstraintSet.empty(3)
+        rows = det.constraints
+        h = rows.h + rows.grad @ (x_p - self._frame_x_p)
+        return ConstraintSet(h, rows.grad, rows.hess, rows.group)
+
+    def render(self) -> dict[str, np.ndarray]:
+        """Camera images now: ``rgb``, ``depth`` [m], ``labels`` (groups), ``instances`` (obstacles)."""
+        if self._frame is None:
+            depth, geoms = self.renderer.depth_and_geoms(self.data)
+            instances = np.where(geoms >= 0, self.geom_obstacle[np.maximum(geoms, 0)], -1)
+            self._frame = {"depth": depth, "instances": instances}
+        inst = self._frame["instances"]
+        labels = np.where(inst >= 0, self.obstacle_group[np.maximum(inst, 0)], -1).astype(np.int32)
+        return {"rgb": self.renderer.rgb(self.data), "depth": self._frame["depth"],
+                "labels": labels, "instances": inst.astype(np.int32)}
+
+    def close(self) -> None:
+        """Free the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> "MujocoDroneSim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,237 @@
+"""Headless MuJoCo rendering on the CPU: EGL set-up, checks, and a one-pass depth+label renderer.
+
+MuJoCo renders offscreen through EGL with Mesa's software rasteriser
+(``swrast``), so no GPU or display is needed.  ``MUJOCO_GL`` must say
+``egl`` before :mod:`mujoco` is first imported; :func:`import_mujoco` sets it
+when it is unset (and refuses another value or a MuJoCo imported earlier
+without it, which could not render).  The shared libraries it needs and the
+Debian packages that hold them are listed in :data:`EGL_LIBRARIES`;
+:func:`check_egl` reports the missing ones (``python -m drivers.sim.render``
+runs the check).
+
+:class:`CameraRenderer` renders a fixed camera of a model.  Depth and
+segmentation come from *one* pass (MuJoCo's segmentation mode writes object
+ids as colours and the depth buffer at the same time); RGB is a second pass.
+Depth is planar (distance to the image plane) in metres, recovered from
+MuJoCo's reversed-Z float depth buffer; background pixels read 0.
+Shadows, reflections and multisampling are off (the model's ``<quality>``).
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import glob
+import os
+import sys
+from types import ModuleType
+
+import numpy as np
+
+from lfh_casadi.errors import LfhError
+
+#: (shared library, Debian package) pairs MuJoCo's EGL rendering loads on Linux.
+EGL_LIBRARIES: tuple[tuple[str, str], ...] = (
+    ("EGL", "libegl1"),              # libEGL.so.1, the GLVND dispatcher
+    ("EGL_mesa", "libegl-mesa0"),    # Mesa's EGL vendor library
+    ("OpenGL", "libopengl0"),        # libOpenGL.so.0 (GL entry points)
+    ("gbm", "libgbm1"),              # buffer management for surfaceless contexts
+    ("glapi", "libglapi-mesa"),
+)
+#: The software rasteriser (Debian package libgl1-mesa-dri).
+DRI_DRIVER = ("swrast_dri.so", "libgl1-mesa-dri")
+
+_DRI_DIRS = ("/usr/lib/x86_64-linux-gnu/dri", "/usr/lib/aarch64-linux-gnu/dri", "/usr/lib/dri",
+             "/usr/lib64/dri", "/usr/local/lib/dri")
+
+
+class RenderingUnavailable(LfhError, RuntimeError):
+    """Offscreen rendering cannot work here (missing libraries, wrong MUJOCO_GL, no mujoco).
+
+    Attributes
+    ----------
+    missing
+        Debian packages to install (may be empty when the cause is not a library).
+    """
+
+    def __init__(self, message: str, missing: tuple[str, ...] = ()) -> None:
+        self.missing = missing
+        super().__init__(message)
+
+
+def missing_egl_packages() -> tuple[str, ...]:
+    """Debian packages whose EGL/Mesa libraries cannot be found (empty = all present)."""
+    if not sys.platform.startswith("linux"):
+        return ()
+    missing = [pkg for lib, pkg in EGL_LIBRARIES if ctypes.util.find_library(lib) is None]
+    dirs = [d for d in os.environ.get("LIBGL_DRIVERS_PATH", "").split(":") if d] + list(_DRI_DIRS)
+    if not any(glob.glob(os.path.join(d, DRI_DRIVER[0])) for d in dirs):
+        missing.append(DRI_DRIVER[1])
+    return tuple(missing)
+
+
+def check_egl() -> None:
+    """Raise :class:`RenderingUnavailable` naming the packages to install if EGL is incomplete."""
+    missing = missing_egl_packages()
+    if missing:
+        raise RenderingUnavailable(
+            "MuJoCo's offscreen (EGL) rendering needs shared libraries that are not installed: "
+            f"install the Debian packages {' '.join(missing)} "
+            f"(sudo apt-get install {' '.join(missing)})", missing)
+
+
+def import_mujoco(render: bool = True) -> ModuleType:
+    """Import :mod:`mujoco` for headless EGL rendering (set ``MUJOCO_GL=egl`` if unset)."""
+    if render:
+        gl = os.environ.get("MUJOCO_GL")
+        if gl is None:
+            if "mujoco" in sys.modules:
+                raise RenderingUnavailable(
+                    "mujoco was imported before MUJOCO_GL was set, so it cannot render offscreen; "
+                    "import drivers.sim before mujoco, or export MUJOCO_GL=egl")
+            os.environ["MUJOCO_GL"] = "egl"
+        elif gl.lower() != "egl":
+            raise RenderingUnavailable(
+                f"MUJOCO_GL={gl!r}; the simulator renders headless with EGL: unset it or "
+                "export MUJOCO_GL=egl")
+        check_egl()
+    try:
+        import mujoco
+    except ImportError as exc:
+        raise RenderingUnavailable(
+            f"mujoco is not installed ({exc}); pip install 'mujoco>=3.1'") from exc
+    return mujoco
+
+
+class CameraRenderer:
+    """Renders one fixed camera of a MuJoCo model: RGB, and depth + segmentation in one pass.
+
+    Parameters
+    ----------
+    model
+        The ``mujoco.MjModel`` (its offscreen buffer must be at least ``width x height``).
+    camera
+        Name of the camera.
+    width, height
+        Image size [pixel].
+    hidden_geom_groups
+        Geom groups not drawn (e.g. the drone's own body).
+    """
+
+    def __init__(self, model, camera: str, width: int, height: int,
+                 hidden_geom_groups: tuple[int, ...] = ()) -> None:
+        mj = import_mujoco()
+        self._mj = mj
+        self.model = model
+        self.width, self.height = int(width), int(height)
+        if self.width > model.vis.global_.offwidth or self.height > model.vis.global_.offheight:
+            raise RenderingUnavailable(
+                f"image {self.width}x{self.height} exceeds the model's offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}; raise "
+                "<visual><global offwidth/offheight> in the model")
+        cam_id = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, camera)
+        if cam_id < 0:
+            raise RenderingUnavailable(f"the model has no camera {camera!r}")
+        try:
+            self._gl = mj.GLContext(self.width, self.height)
+            self._gl.make_current()
+        except Exception as exc:   # the GL back-end raises assorted types
+            raise RenderingUnavailable(
+                f"could not create an EGL context ({type(exc).__name__}: {exc}); check that "
+                f"the Mesa EGL packages are installed: {' '.join(p for _, p in EGL_LIBRARIES)} "
+                f"{DRI_DRIVER[1]}") from exc
+        self._ctx = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mj.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mj.MjvScene(model, maxgeom=max(100, 2 * model.ngeom + 20))
+        self._opt = mj.MjvOption()
+        for g in hidden_geom_groups:
+            self._opt.geomgroup[g] = 0
+        self._cam = mj.MjvCamera()
+        self._cam.type = mj.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = cam_id
+        self._rect = mj.MjrRect(0, 0, self.width, self.height)
+        self._rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self._depth = np.empty((self.height, self.width), dtype=np.float32)
+        ext = model.stat.extent
+        near = np.float32(model.vis.map.znear * ext)
+        far = np.float32(model.vis.map.zfar * ext)
+        c = -(far + near) / (far - near)
+        dd = -(np.float32(2) * far * near) / (far - near)
+        self._c = float(np.float32(-0.5) * c - np.float32(0.5))     # reversed Z
+        self._dd = float(np.float32(-0.5) * dd)
+        self.near, self.far = float(near), float(far)
+
+    def _update(self, data, segment: bool) -> None:
+        mj = self._mj
+        self._gl.make_current()
+        mj.mjv_updateScene(self.model, data, self._opt, None, self._cam,
+                           mj.mjtCatBit.mjCAT_ALL, self._scene)
+        self._scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = segment
+        self._scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = segment
+        self._scene.flags[mj.mjtRndFlag.mjRND_SHADOW] = False
+        self._scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = False
+
+    def rgb(self, data) -> np.ndarray:
+        """(H, W, 3) uint8 colour image (row 0 at the top)."""
+        self._update(data, segment=False)
+        self._mj.mjr_render(self._rect, self._scene, self._ctx)
+        self._mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        return np.flipud(self._rgb).copy()
+
+    def depth_and_geoms(self, data) -> tuple[np.ndarray, np.ndarray]:
+        """Planar depth (H, W) float32 [m] (0 = nothing) and geom ids (H, W) int32 (-1 = none)."""
+        mj = self._mj
+        self._update(data, segment=True)
+        mj.mjr_render(self._rect, self._scene, self._ctx)
+        mj.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
+        seg = self._rgb.astype(np.int32)
+        segid = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)   # = scene segid + 1
+        n = self._scene.ngeom
+        table = np.full(n + 2, -1, dtype=np.int32)
+        geom_type = int(mj.mjtObj.mjOBJ_GEOM)
+        for g in self._scene.geoms[:n]:
+            if g.segid >= 0 and g.objtype == geom_type:
+                table[g.segid + 1] = g.objid
+        geoms = table[np.minimum(segid, n + 1)]
+        with np.errstate(divide="ignore"):
+            depth = (self._dd / (self._depth.astype(np.float64) + self._c)).astype(np.float32)
+        depth[segid == 0] = 0.0
+        return np.flipud(depth).copy(), np.flipud(geoms).copy()
+
+    def close(self) -> None:
+        """Free the GL resources (idempotent)."""
+        if getattr(self, "_ctx", None) is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._ctx = None
+            self._gl.free()
+
+    def __enter__(self) -> "CameraRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def main() -> int:
+    """Check the rendering prerequisites; exit status 0 when rendering will work."""
+    try:
+        check_egl()
+        mj = import_mujoco()
+        model = mj.MjModel.from_xml_string(
+            '<mujoco><worldbody><geom type="sphere" size="1" pos="0 0 -3"/>'
+            '<camera name="c" pos="0 0 0"/></worldbody></mujoco>')
+        with CameraRenderer(model, "c", 32, 24) as r:
+            data = mj.MjData(model)
+            mj.mj_forward(model, data)
+            depth, _ = r.depth_and_geoms(data)
+        print(f"MuJoCo {mj.__version__} renders with EGL; centre depth {depth[12, 16]:.3f} m "
+              "(expect 2.000)")
+        return 0
+    except RenderingUnavailable as exc:
+        print(f"rendering unavailable: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
