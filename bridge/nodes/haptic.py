@@ -198,7 +198,7 @@ class HapticLoop(Node):
         k = self.keys
         self._force_pub = session.declare_publisher(k.force.key, express=True,
                                                     priority=zenoh.Priority.REAL_TIME)
-        self._sample_pub = session.declare_publisher(k.sample.key, express=True)
+        self._sample_pub = session.declare_publisher(k.sample.key)  # batched: for the recorder
         # the stop command goes to the drone driver, never back to this node
         self._stop_pub = session.declare_publisher(
             k.cmd_vel.key, express=True, allowed_destination=zenoh.Locality.REMOTE)
