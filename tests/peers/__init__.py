@@ -1,0 +1,85 @@
+"""Protocol peers for the driver tests (real wire formats on 127.0.0.1) and helpers."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A port on 127.0.0.1 that was free a moment ago (UDP by default)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], Any], timeout_s: float, period_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passed; whether it became true."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+class Publisher:
+    """Publish a payload on a Zenoh key at a fixed rate from a thread until stopped."""
+
+    def __init__(self, session: Any, key: str, payload: Callable[[], bytes],
+                 rate_hz: float = 50.0) -> None:
+        self.pub = session.declare_publisher(key)
+        self.payload = payload
+        self.period_s = 1.0 / rate_hz
+        self.last_t = -1.0
+        self.count = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Publisher:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> float:
+        """Stop publishing; the ``time.monotonic`` of the last put."""
+        self._stop.set()
+        self._thread.join(2.0)
+        return self.last_t
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.pub.put(self.payload())
+            self.last_t = time.monotonic()
+            self.count += 1
+            self._stop.wait(self.period_s)
+
+
+class Collector:
+    """Keep every sample of a Zenoh key, decoded, with its receive time."""
+
+    def __init__(self, session: Any, key: str, decode: Callable[[bytes], Any]) -> None:
+        self.items: list[tuple[float, Any]] = []
+        self._lock = threading.Lock()
+        self.decode = decode
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: Any) -> None:
+        msg = self.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.items.append((time.monotonic(), msg))
+
+    def last(self) -> Any:
+        """Newest message, or ``None``."""
+        with self._lock:
+            return self.items[-1][1] if self.items else None
+
+    def since(self, t: float) -> list[Any]:
+        """Messages received after ``t``."""
+        with self._lock:
+            return [m for ti, m in self.items if ti > t]
