@@ -39,8 +39,9 @@ The rule for everything that is not a clean QP (see :class:`Status`):
   ``u_ref`` or ``k_f``, or a negative ``k_f``: zero force, zero multipliers,
   ``u_cbf = 0`` (when ``u_ref`` itself is unusable) or ``u_ref``;
   status bit ``BAD_INPUT``.
-* **degenerate row** -- a used row with ``||g|| <= G_EPS``, a non-finite or
-  absurd entry, or a negative gain: the row is ignored (its ``mu`` is 0);
+* **degenerate row** -- a used row with ``||g|| <= G_EPS``, a non-finite
+  entry, a sum of entry magnitudes above ``LIMIT``, or a negative gain: the
+  row is ignored (its ``mu`` is 0);
   status bit ``DEGENERATE``.  Duplicated or near-parallel rows are *not*
   degenerate: the solver handles them.
 * **infeasible** -- the used rows admit no ``u``: the answer of the relaxed
@@ -72,6 +73,8 @@ LIMIT = 1e8
 G_EPS = 1e-9
 #: Weight of the slack in the relaxed QP used when the rows are infeasible.
 RELAX_WEIGHT = 1e6
+#: Problems whose |u_ref| or |b| exceed this are solved scaled down to it.
+QP_SCALE = 1e4
 #: Relative tolerance of the feasibility check of the hard QP's answer.
 FEAS_TOL = 1e-7
 #: Multipliers above this (on unit rows, relative to 1 + |u_ref|) count as active.
@@ -103,6 +106,11 @@ SENS_OUTPUT_NAMES = ("u_cbf", "F", "mu", "status", "dF_dk1", "dF_dk2")
 def _finite(x: ca.MX) -> ca.MX:
     """1 where ``|x| < LIMIT`` (0 for NaN, inf and absurd values), elementwise."""
     return ca.fabs(x) < LIMIT
+
+
+def _isfinite(x: ca.MX) -> ca.MX:
+    """1 where ``x`` is finite (0 for NaN and inf), elementwise."""
+    return ca.fabs(x) < ca.inf
 
 
 def _all(x: ca.MX) -> ca.MX:
@@ -160,50 +168,58 @@ def _graph(d: int, m: int, with_sens: bool):
     )
     xv, ur, kf = _clean(x_v), _clean(u_ref), _clean(k_f)
 
-    hc, gc, Hc, k1c, k2c = (_clean(v) for v in (h, g, H, k1, k2))
-    row_fin = ca.logic_and(
-        ca.logic_and(_finite(h), _finite(k1)), ca.logic_and(_finite(k2), k1 >= 0)
-    )
-    row_fin = ca.logic_and(row_fin, k2 >= 0)
-    for c in range(d):
-        row_fin = ca.logic_and(row_fin, _finite(g[:, c]))
-    for c in range(d * d):
-        row_fin = ca.logic_and(row_fin, _finite(H[:, c]))
-    gnorm = ca.sqrt(ca.sum2(gc**2))
+    # One magnitude per row: NaN, inf or an absurd entry anywhere in the row
+    # makes it fail the comparison (cheaper than a test per entry).  Raw row
+    # data is only ever used through an if_else on `ok`, which selects
+    # without arithmetic, so a bad row's NaN cannot leak.
+    row_mag = (ca.fabs(h) + ca.fabs(k1) + ca.fabs(k2)
+               + ca.sum2(ca.fabs(g)) + ca.sum2(ca.fabs(H)))
+    row_fin = ca.logic_and(row_mag < LIMIT, ca.logic_and(k1 >= 0, k2 >= 0))
+    gnorm = ca.sqrt(ca.sum2(g * g))
     used = mask > 0.5
     ok = ca.logic_and(ca.logic_and(used, row_fin), gnorm > G_EPS)
     degenerate = ca.mmax(ca.logic_and(used, ca.logic_not(ok)))
 
     safe_norm = ca.if_else(ok, gnorm, 1)
-    n = gc / ca.repmat(safe_norm, 1, d)                      # unit rows
-    # B_i = x_v' H_i x_v + k2 g_i' x_v + k1 h_i
-    quad = ca.vertcat(*[
-        ca.mtimes([xv.T, ca.reshape(Hc[i, :], d, d).T, xv]) for i in range(m)
-    ])
-    B = quad + k2c * ca.mtimes(gc, xv) + k1c * hc
+    ok_d = ca.repmat(ok, 1, d)
+    n = ca.if_else(ok_d, g / ca.repmat(safe_norm, 1, d), 0)      # unit rows
+    g_xv = ca.mtimes(g, xv)
+    # B_i = x_v' H_i x_v + k2 g_i' x_v + k1 h_i; H_i row-major, so
+    # x_v' H_i x_v = H[i, :] . kron(x_v, x_v)
+    B = ca.mtimes(H, ca.kron(xv, xv)) + k2 * g_xv + k1 * h
     b = ca.if_else(ok, B / safe_norm, ca.inf)                  # row: -n u <= b
-    A = -n * ca.repmat(ok, 1, d)
+    A = -n
+
+    # The projection is positively homogeneous in (u_ref, b): a problem with
+    # magnitudes beyond QP_SCALE is solved scaled down to QP_SCALE and its
+    # answer scaled back (daqp fails on huge violations otherwise; its
+    # tolerances are absolute, so ordinary problems are left unscaled).
+    b_max = ca.mmax(ca.if_else(ok, ca.fabs(b), 0))
+    sigma = ca.fmax(1, ca.fmax(ca.mmax(ca.fabs(ur)), b_max) / QP_SCALE)
+    urs, bs = ur / sigma, b / sigma
 
     # hard QP
     hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
-    r1 = hard(h=ca.DM.eye(d), g=-ur, a=A, lba=-ca.inf, uba=b,
+    r1 = hard(h=ca.DM.eye(d), g=-urs, a=A, lba=-ca.inf, uba=bs,
               lbx=-ca.inf, ubx=ca.inf)
     u1, lam1 = r1["x"], r1["lam_a"]
-    viol = ca.mmax(ca.if_else(ok, ca.mtimes(A, u1) - b, -ca.inf))
-    feasible = viol <= FEAS_TOL * (1 + ca.mmax(ca.if_else(ok, ca.fabs(b), 0)))
+    viol = ca.mmax(ca.if_else(ok, ca.mtimes(A, u1) - bs, -ca.inf))
+    feasible = viol <= FEAS_TOL * (1 + b_max) / sigma
 
     # relaxed QP, evaluated only when the hard answer violates a row: a
     # Switch between two Functions of the *values* (u1, lam1, A, b, u_ref),
     # so the hard QP is not evaluated a second time inside the branch.
-    sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, b, ur)
-    u, lam = sol[:d], sol[d:]
+    sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, bs, urs)
+    du = sigma * (sol[:d] - urs)          # u_cbf - u_ref, exact 0 when inactive
+    u, lam = ur + du, sigma * sol[d:]
 
-    solved_ok = ca.logic_and(_all(_finite(u)), _all(_finite(lam)))
+    # finiteness only: relaxed multipliers are W * slack and may exceed LIMIT
+    solved_ok = ca.logic_and(_all(_isfinite(u)), _all(_isfinite(lam)))
     live = ca.logic_and(good_in, solved_ok)
     lam = ca.if_else(ok, lam, 0)
     ur_ok = _all(_finite(u_ref))
     u_out = ca.if_else(live, u, ca.if_else(ur_ok, ur, ca.DM.zeros(d)))
-    F = ca.if_else(live, kf * (u - ur), ca.DM.zeros(d))
+    F = ca.if_else(live, kf * du, ca.DM.zeros(d))
     mu = ca.if_else(live, lam / safe_norm, ca.DM.zeros(m))
     status = (
         ca.if_else(ca.logic_and(live, ca.logic_not(feasible)), 1, 0)
@@ -224,8 +240,8 @@ def _graph(d: int, m: int, with_sens: bool):
         [ca.DM.eye(d), A.T],
         [A * ca.repmat(act, 1, d), -ca.diag(ca.if_else(act, delta, 1.0))],
     ])
-    db_dk1 = ca.if_else(act, hc / safe_norm, 0)
-    db_dk2 = ca.if_else(act, ca.mtimes(gc, xv) / safe_norm, 0)
+    db_dk1 = ca.if_else(act, h / safe_norm, 0)
+    db_dk2 = ca.if_else(act, g_xv / safe_norm, 0)
     rhs = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk1))
     rhs2 = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk2))
     solved = ca.solve(K, ca.horzcat(rhs, rhs2), "qr", {})

@@ -499,3 +499,27 @@ def test_unsupported_dimensions_are_rejected():
         cbf_qp.force_function(4, 3)
     with pytest.raises(ValueError, match="m_max"):
         cbf_qp.sensitivity_function(3, 0)
+
+
+@pytest.mark.parametrize("h_scale, k1_scale", [(1e2, 1.0), (1e7, 1.0), (1e7, 1e3), (1e7, 1e7)])
+def test_hugely_violated_opposing_rows_are_relaxed_and_scale_homogeneously(h_scale, k1_scale):
+    # B = k1 h with x_v = 0: scaling u_ref and B by c scales the projection by c
+    magnitude = h_scale * k1_scale
+    fn = force_function(3, 4)
+    rng = np.random.default_rng(int(np.log10(magnitude)))
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    g = np.zeros((4, 3))
+    g[0], g[1], g[2] = n, -n, rng.normal(size=3)
+    base_h = np.array([-1.0, -2.0, 0.5, 0.0])
+    mask = np.array([1.0, 1.0, 1.0, 0.0])
+    u_ref = 1e-7 * rng.normal(size=3)     # stays below LIMIT once scaled
+    outs = []
+    for hs, ks in ((1.0, 1.0), (h_scale, k1_scale)):
+        r = fn(np.zeros(3), hs * ks * u_ref, hs * base_h, g, np.zeros((4, 9)), ks * np.ones(4),
+               np.zeros(4), mask, 1.0)
+        outs.append((np.array(r[1]).ravel(), int(float(r[3]))))
+    (f1, s1), (fc, sc) = outs
+    assert s1 == sc == Status.RELAXED
+    assert np.all(np.isfinite(fc))
+    np.testing.assert_allclose(fc, magnitude * f1, rtol=1e-6, atol=1e-9 * magnitude)

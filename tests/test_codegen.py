@@ -353,13 +353,9 @@ def test_infeasible_sets_are_relaxed_exactly_as_interpreted(solver, mapped):
     c["H"][:] = 0.0
     c["x_v"][:] = 0.0
     r = run(solver, c)
-    # Known limitation of the graph (not of the generated code): for exactly
-    # opposing rows that are both badly violated, daqp sometimes fails on the
-    # relaxed QP too (ill-conditioned, W = 1e6); the interpreted Function
-    # then reports SOLVER_FAILED with zero force, and so does the library.
-    kinds = set(np.unique(r.status & 15).tolist())
-    assert kinds <= {ForceStatus.RELAXED, ForceStatus.SOLVER_FAILED}, kinds
-    assert np.mean((r.status & ForceStatus.RELAXED) != 0) > 0.95
+    # exactly opposing rows, both violated: every case is relaxed (huge
+    # violations are solved scaled down, see cbf_qp.QP_SCALE)
+    assert np.all((r.status & 15) == ForceStatus.RELAXED), np.unique(r.status)
     check_against_reference(r, reference(mapped, c), c)
 
 
