@@ -163,7 +163,7 @@ class TelloNode(Node):
                 self.client.takeoff()
             super().start()
         except BaseException:
-            if self.client.flying:
+            if self.client.flying or self.settings.takeoff:   # a takeoff may be under way
                 self.client.safe_land()
             self.client.close()
             raise
