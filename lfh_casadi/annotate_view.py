@@ -216,6 +216,9 @@ class AnnotateView:
         self._edit_layer += [self.band_mag, self.line_edit, self.pts_mag,
                              self.band_rho, self.line_rho, self.pts_rho]
         self._cursor_layer += [self.cur_mag, self.cur_rho]
+        self.warn_text = ax.text(0.005, 0.96, "", transform=ax.transAxes, va="top", fontsize=8,
+                                 color="tab:red", animated=True)
+        self._edit_layer.append(self.warn_text)
         # widgets
         lo, hi = m.length_scale_range
         self.s_time = Slider(fig.add_axes([0.10, 0.105, 0.50, 0.022]), "time [s]", float(t[0]),
@@ -243,7 +246,7 @@ class AnnotateView:
         names = (("play", "▶ play"), ("add", "add edit"), ("delete", "delete"),
                  ("undo", "undo"), ("save", "save"))
         for k, (key, label) in enumerate(names):
-            b = Button(fig.add_axes([0.685 + k * 0.06, 0.07, 0.055, 0.045]), label,
+            b = Button(fig.add_axes([0.685 + k * 0.06, 0.085, 0.055, 0.045]), label,
                        color="0.88", hovercolor="0.88")  # no hover redraws
             b.drawon = False
             b.label.set_fontsize(9)
@@ -260,9 +263,9 @@ class AnnotateView:
         fig.text(0.03, 0.975, INFO_HEADER, fontsize=9, family="monospace", color="0.45")
         self.info = fig.text(0.03, 0.953, "", fontsize=9, family="monospace", animated=True)
         where = ("autosaved on every change" if m.autosave else "saved when s is pressed")
-        fig.text(0.685, 0.037, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
+        fig.text(0.685, 0.058, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
                  fontsize=8, color="0.3")
-        self.status_text = fig.text(0.685, 0.018, "", fontsize=8, color="0.15", animated=True)
+        self.status_text = fig.text(0.685, 0.036, "", fontsize=8, color="0.15", animated=True)
         fig.text(0.03, 0.008, HELP, fontsize=7.5, color="0.35")
         self._cursor_layer.append(self.info)
         self._status_layer.append(self.status_text)
@@ -298,6 +301,10 @@ class AnnotateView:
         rho_hat = m.rho_hat()
         self.line_edit.set_ydata(rho_hat * m.norm0_n)
         self.line_rho.set_ydata(rho_hat)
+        lo, hi = float(rho_hat.min()), float(rho_hat.max())
+        self.warn_text.set_text(
+            f"ρ̂ overshoots to [{lo:.2f}, {hi:.2f}]: edits close together disagree at this r; "
+            "reduce r ([) or delete one (d)" if lo < -0.05 or hi > RHO_MAX + 0.05 else "")
         idx, var = m.band()
         two_sigma = 2.0 * np.sqrt(var)
         tb = t[idx]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -11,16 +13,18 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.backend_bases import KeyEvent, MouseEvent  # noqa: E402
 
+import lfh_casadi  # noqa: E402
 from lfh_casadi import gp  # noqa: E402
 from lfh_casadi.annotate_model import (LENGTH_SCALE_FACTOR, AnnotationModel,  # noqa: E402
                                        frame_lookup)
 from lfh_casadi.annotate_view import AnnotateView  # noqa: E402
 from lfh_casadi.cli import main as lfh_main  # noqa: E402
-from lfh_casadi.cli_demo import EXAMPLE  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from lfh_casadi.files import load_annotations, save_annotations  # noqa: E402
 from lfh_casadi.session import Annotations  # noqa: E402
 from lfh_casadi.session_io import load_any  # noqa: E402
+
+EXAMPLE = Path(lfh_casadi.__file__).resolve().parent / "data" / "example.lfhs"
 
 
 def flight(n: int = 300, d: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
