@@ -1,35 +1,55 @@
-"""``lfh demo``: the method end to end on the bundled example session.
+"""``lfh demo``: the method end to end in the MuJoCo simulator, for both safety representations.
 
-The example session (``lfh_casadi/data/example.lfhs``) is a seeded synthetic
-flight past labelled analytic obstacles (people, cars, trees, buildings)
-with a scripted user's edits; the demo fits every variant and writes the
-same outputs as ``lfh fit``.
+For each scenario (``fpv``: semantic constraints from the rendered depth and
+labels; ``sdf``: signed distance grids of the same obstacles) a scripted
+operator flies the demo world with nominal gains, a scripted annotator edits
+the force at a few instants, every variant is fitted, and the best gains fly
+again (see :mod:`lfh_casadi.demo`).  Writes ``report.md``, ``metrics.json``
+and the figures into ``--out`` and prints the result tables.
+``--seconds`` shortens the flights (the tests use a few seconds).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
-EXAMPLE = Path(__file__).resolve().parent / "data" / "example.lfhs"
+from .pipeline import METHODS
 
 
 def register(sub) -> None:
     """Add the ``demo`` parser."""
-    p = sub.add_parser("demo", help="run the method end to end on the bundled example")
+    p = sub.add_parser("demo", help="run the method end to end in the simulator (FPV and SDF)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", choices=("fpv", "sdf", "both"), default="both",
+                   help="safety representation (default: both)")
     p.add_argument("--out", type=Path, default=Path("lfh-demo"), help="output folder")
-    p.add_argument("--method", choices=("bilevel", "diffqp"), default="bilevel")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--seconds", type=float, default=40.0,
+                   help="length of each flight [s] (default 40: one lap)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start and the wobble")
+    p.add_argument("--method", choices=METHODS, default="bilevel")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Fit the example session and print the table."""
-    from .cli_fit import run as run_fit
+    """Run the demo and print the tables."""
+    from .cli_fit import progress_printer
+    from .demo import SCENARIOS, DemoSettings, run_demo
+    from .report import table
 
-    ns = argparse.Namespace(session=EXAMPLE, annotations=None, variant=None, k=2, lam=1e-4,
-                            method=args.method, out=args.out, quiet=args.quiet)
-    code = run_fit(ns)
-    if not args.quiet:
-        print(f"\nOutputs in {args.out}/ (report.md, metrics.json, forces.png, gains-*.toml)")
-    return code
+    progress = progress_printer(args.quiet)
+    say = None if progress is None else (
+        lambda m: None if m.startswith(("bilevel", "diffqp")) else progress(m))
+    scenarios = SCENARIOS if args.scenario == "both" else (args.scenario,)
+    t0 = time.perf_counter()
+    settings = DemoSettings(seconds=args.seconds, seed=args.seed, method=args.method)
+    results = run_demo(scenarios, args.out, settings, say)
+    for name, res in results.items():
+        print(f"\n{name.upper()} ({res.nominal.n} samples, {res.nominal.annotations.m} edits; "
+              f"second flight with the {res.variant} gains)")
+        print(table(res.report))
+    print(f"\nOutputs in {args.out}/ (report.md, metrics.json, before-after-*.png, "
+          f"<scenario>/forces.png, <scenario>/gains-*.toml); {time.perf_counter() - t0:.0f} s")
+    return 0

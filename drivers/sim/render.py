@@ -1,10 +1,11 @@
 """Headless MuJoCo rendering on the CPU: EGL set-up, checks, and a one-pass depth+label renderer.
 
 MuJoCo renders offscreen through EGL with Mesa's software rasteriser
-(``swrast``), so no GPU or display is needed.  ``MUJOCO_GL`` must say
-``egl`` before :mod:`mujoco` is first imported; :func:`import_mujoco` sets it
-when it is unset (and refuses another value or a MuJoCo imported earlier
-without it, which could not render).  The shared libraries it needs and the
+(``swrast``), so no GPU or display is needed.  Importing this module sets
+``MUJOCO_GL=egl`` when it is unset (MuJoCo reads it when first imported;
+another value is refused by :func:`import_mujoco`), and the renderer creates
+its context with :mod:`mujoco.egl` directly, so it also works when MuJoCo was
+imported earlier without the variable.  The shared libraries it needs and the
 Debian packages that hold them are listed in :data:`EGL_LIBRARIES`;
 :func:`check_egl` reports the missing ones (``python -m drivers.sim.render``
 runs the check).
@@ -28,6 +29,9 @@ from types import ModuleType
 import numpy as np
 
 from lfh_casadi.errors import LfhError
+
+if "MUJOCO_GL" not in os.environ:
+    os.environ["MUJOCO_GL"] = "egl"
 
 #: (shared library, Debian package) pairs MuJoCo's EGL rendering loads on Linux.
 EGL_LIBRARIES: tuple[tuple[str, str], ...] = (
@@ -82,14 +86,8 @@ def check_egl() -> None:
 def import_mujoco(render: bool = True) -> ModuleType:
     """Import :mod:`mujoco` for headless EGL rendering (set ``MUJOCO_GL=egl`` if unset)."""
     if render:
-        gl = os.environ.get("MUJOCO_GL")
-        if gl is None:
-            if "mujoco" in sys.modules:
-                raise RenderingUnavailable(
-                    "mujoco was imported before MUJOCO_GL was set, so it cannot render offscreen; "
-                    "import drivers.sim before mujoco, or export MUJOCO_GL=egl")
-            os.environ["MUJOCO_GL"] = "egl"
-        elif gl.lower() != "egl":
+        gl = os.environ.setdefault("MUJOCO_GL", "egl")
+        if gl.lower() != "egl":
             raise RenderingUnavailable(
                 f"MUJOCO_GL={gl!r}; the simulator renders headless with EGL: unset it or "
                 "export MUJOCO_GL=egl")
@@ -132,7 +130,9 @@ class CameraRenderer:
         if cam_id < 0:
             raise RenderingUnavailable(f"the model has no camera {camera!r}")
         try:
-            self._gl = mj.GLContext(self.width, self.height)
+            from mujoco.egl import GLContext
+
+            self._gl = GLContext(self.width, self.height)
             self._gl.make_current()
         except Exception as exc:   # the GL back-end raises assorted types
             raise RenderingUnavailable(
