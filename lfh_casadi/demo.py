@@ -211,6 +211,11 @@ def run_scenario(source: str, settings: DemoSettings = DemoSettings(),
         gap = max(0.3, nominal.t[-1] / (3 * edits))
         ann = Annotator(theta_star, n_edits=edits, length_scale=settings.length_scale,
                         min_gap=gap).annotate(nominal)
+        if ann.m == 0:
+            raise ValidationError(
+                "seconds", f"the {source} nominal flight of {settings.seconds:g} s felt no force "
+                "(no obstacle came within reach), so the annotator had nothing to edit; fly "
+                "longer, e.g. --seconds 2 or more")
         nominal = nominal.with_annotations(ann)
         nominal = _with_source(nominal, f"demo:{source}:nominal")
         say(f"{source}: {ann.m} edits, rho in [{ann.rho.min(initial=1):.2f}, "
