@@ -196,6 +196,7 @@ def test_the_node_publishes_world_poses_that_move_an_sdf_obstacle_and_fails_safe
             t_pause = time.monotonic()
             assert _wait(lambda: node.status().watchdog == M.WATCHDOG_TRIPPED, 2.0, 0.002)
             trip_s = time.monotonic() - t_pause
+            print(f"natnet: status tripped {trip_s * 1e3:.0f} ms after the stream stopped")
             assert 0.25 < trip_s < 0.3 + 0.1, trip_s
             assert "no NatNet frames from 127.0.0.1" in node.status().message
             time.sleep(0.05)
