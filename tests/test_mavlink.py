@@ -221,6 +221,12 @@ def cmd(v, yaw_rate=0.0) -> bytes:
     return M.encode(M.VelocityCommand(np.asarray(v, float), [0, 0, yaw_rate], time.time_ns()))
 
 
+def last_vel(vehicle: MavlinkVehicle):
+    """Velocity of the vehicle's newest setpoint, or None."""
+    sps = vehicle.setpoints
+    return sps[-1].vel_ned_m_s if sps else None
+
+
 def node_for(address: str, bus_settings: BusSettings, **kw) -> MavlinkNode:
     return MavlinkNode(Keys("m1"), MavlinkSettings(address=address, **kw), bus_settings,
                        status_period_s=0.2)
@@ -267,12 +273,12 @@ def test_commands_stop_the_vehicle_gets_a_zero_velocity_hold_within_the_timeout(
                      cmd_timeout_s=0.25, setpoint_rate_hz=50):
         pub = Publisher(session, keys.cmd_vel.key, lambda: cmd([1.0, 0.0, 0.0]))
         with pub:
-            assert wait_until(lambda: vehicle.setpoints[-1].vel_ned_m_s[1] == 1.0, 3.0)
+            assert wait_until(lambda: last_vel(vehicle) == (0.0, 1.0, 0.0), 3.0)
         t_last = pub.last_t
-        assert wait_until(lambda: vehicle.setpoints[-1].vel_ned_m_s == (0.0, 0.0, 0.0), 1.0)
-        zero = next(s.t for s in vehicle.setpoints
-                    if s.t > t_last and s.vel_ned_m_s == (0.0, 0.0, 0.0))
-        delay = zero - t_last
+        assert wait_until(lambda: last_vel(vehicle) == (0.0, 0.0, 0.0), 1.0)
+        sps = list(vehicle.setpoints)
+        i_moving = max(i for i, s in enumerate(sps) if s.vel_ned_m_s != (0.0, 0.0, 0.0))
+        delay = sps[i_moving + 1].t - t_last    # the first hold after the last command
         assert 0.2 < delay < 0.25 + 0.1, delay
         assert wait_until(lambda: abs(vehicle.snapshot()[1][1]) < 0.01, 1.0)   # it stopped
         assert wait_until(lambda: any(s.watchdog == M.WATCHDOG_WARN and "holding" in s.message
@@ -289,7 +295,7 @@ def test_stopping_the_node_holds_then_lands_when_asked(bus) -> None:
                         hold_on_exit_s=0.3, cmd_timeout_s=5.0)
         node.start()
         with Publisher(session, keys.cmd_vel.key, lambda: cmd([0.5, 0.0, 0.0])):
-            assert wait_until(lambda: vehicle.setpoints[-1].vel_ned_m_s[1] == 0.5, 3.0)
+            assert wait_until(lambda: last_vel(vehicle) == (0.0, 0.5, 0.0), 3.0)
             t0 = time.monotonic()
             node.stop()
             stop_s = time.monotonic() - t0
@@ -359,3 +365,109 @@ def test_the_driver_process_holds_on_sigterm_and_exits_cleanly() -> None:
                 proc.wait(5)
     assert proc.returncode == 0, out
     assert vehicle.setpoints[-1].vel_ned_m_s == (0.0, 0.0, 0.0) and vehicle.commands == []
+
+
+# ------------------------------------------------------------------ end to end
+
+
+class ConstraintSource:
+    """The perception stand-in: rows of the seeded analytic world at the drone's bus state."""
+
+    def __init__(self, session, keys: Keys, world, rate_hz: float = 30.0) -> None:
+        from lfh_casadi.synthetic import FlightConfig
+
+        self.world, self.cfg, self.keys = world, FlightConfig(), keys
+        self.states = Collector(session, keys.state.key, M.decode_state)
+        self.pub = session.declare_publisher(keys.constraints.key)
+        self.period_s = 1.0 / rate_hz
+        self.sent = 0
+        self._stop = __import__("threading").Event()
+        self._thread = __import__("threading").Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            st = self.states.last()
+            if st is not None:
+                rows = self.world.constraints(st.pos_m, self.cfg.d_safe, self.cfg.activation)
+                self.pub.put(M.encode(M.ConstraintArray(rows, time.time_ns(), "world")))
+                self.sent += 1
+            self._stop.wait(self.period_s)
+
+
+@pytest.mark.timeout(120)
+def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_that_fits(
+        tmp_path) -> None:
+    """Scripted stylus -> haptic loop -> MAVLink driver -> vehicle peer -> recorder -> lfh fit."""
+    pytest.importorskip("rosbags")
+    from bridge import recording as R
+    from bridge.nodes.haptic import HapticLoop
+    from bridge.nodes.recorder import Recorder
+    from bridge.nodes.rig import load_rig, sim_rig_path
+    from bridge.nodes.stylus import StylusNode
+    from lfh_casadi.files import save_annotations
+    from lfh_casadi.forces import solve
+    from lfh_casadi.session import Annotations
+    from lfh_casadi.synthetic import make_world
+
+    rig = load_rig(sim_rig_path())
+    keys = Keys("e2e")
+    world = make_world(rig.sim.seed)
+    start_world = world.waypoints[0].astype(float)
+    port = free_port(kind=1)
+    hub = BusSettings(listen=port)
+    peer = BusSettings(connect=[f"tcp/127.0.0.1:{port}"])
+    out = tmp_path / "flight"
+    mav_port = free_port()
+    vehicle = MavlinkVehicle(f"udpout:127.0.0.1:{mav_port}", tau_s=0.1,
+                             pos_ned_m=tuple(world_to_ned(start_world)))
+    driver = MavlinkNode(keys, MavlinkSettings(address=f"udpin:127.0.0.1:{mav_port}",
+                                               set_mode="OFFBOARD", arm=True,
+                                               max_speed_m_s=5.0), peer)
+    haptic = HapticLoop(keys, rig.gains, rig.haptic, hub)
+    recorder = Recorder(keys, out, rig.record, peer)
+    stylus = StylusNode(keys, world.waypoints, rig.stylus, peer)
+    with vehicle, haptic, driver, recorder:
+        with open_session(peer) as session, ConstraintSource(session, keys, world) as cons:
+            with stylus:
+                time.sleep(8.0)
+            time.sleep(0.3)
+        n_setpoints = len(vehicle.setpoints)
+        traj = np.array(vehicle.trajectory)
+    assert cons.sent > 100 and n_setpoints > 8 * 40
+    # the vehicle flew the operator's loop: it left the first waypoint by metres
+    moved = np.linalg.norm(traj[-1, 1:] - traj[0, 1:])
+    assert moved > 2.0, moved
+
+    session = R.load_session(out)
+    assert len(session.t) > 1000
+    # the recorded drone state is the vehicle's integrated trajectory, in the world frame
+    traj_world = np.array([world_to_ned(p) for p in traj[:, 1:]])
+    d_min = np.min(np.linalg.norm(traj_world[None, :, :] - session.x_p[::200, None, :], axis=2),
+                   axis=1)
+    assert d_min.max() < 0.2, d_min.max()
+    f0 = np.linalg.norm(solve(session, session.theta0).force, axis=1)
+    assert f0.max() > 0.1, "the flight never came near an obstacle"
+    picked: list[int] = []
+    for j in np.argsort(-f0):
+        if all(abs(session.t[j] - session.t[k]) > 0.3 for k in picked):
+            picked.append(int(j))
+        if len(picked) == 3:
+            break
+    picked.sort()
+    ann = tmp_path / "edits.toml"
+    save_annotations(Annotations(session.t[picked], np.array([1.6, 0.5, 1.3])[:len(picked)],
+                                 0.3), ann)
+    fit = subprocess.run([sys.executable, "-m", "lfh_casadi.cli", "fit", str(out),
+                          "--annotations", str(ann), "--variant", "global", "--method",
+                          "diffqp", "--out", str(tmp_path / "fit"), "--quiet"],
+                         capture_output=True, text=True, timeout=100, cwd=ROOT)
+    assert fit.returncode == 0, fit.stderr
+    assert (tmp_path / "fit" / "gains-global.toml").exists()

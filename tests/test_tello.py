@@ -201,8 +201,9 @@ def test_commands_stop_the_drone_hovers_within_the_timeout(bus) -> None:
             assert wait_until(lambda: peer.rc == (0, 30, 0, 0), 3.0)
         t_last = pub.last_t
         assert wait_until(lambda: peer.rc == (0, 0, 0, 0), 1.0)
-        hover = [t for t, rc in peer.rc_log if t > t_last and rc == (0, 0, 0, 0)]
-        delay = hover[0] - t_last
+        log = list(peer.rc_log)
+        i_moving = max(i for i, (_, rc) in enumerate(log) if rc != (0, 0, 0, 0))
+        delay = log[i_moving + 1][0] - t_last     # the first hover after the last command
         assert 0.2 < delay < 0.25 + 0.1, delay
         assert wait_until(lambda: any(s.watchdog == M.WATCHDOG_WARN and "hover" in s.message
                                       for s in status.since(t_last)), 1.0)

@@ -59,12 +59,15 @@ class MavlinkVehicle:
         Also send ``ODOMETRY`` (velocity in the body FRD frame).
     signing_key
         Require MAVLink 2 signing with this key (unsigned messages are dropped).
+    pos_ned_m
+        Start position, local NED [m].
     """
 
     def __init__(self, address: str, autopilot: str = "px4", armed: bool = False,
                  mode: str | None = None, rate_hz: float = 50.0, tau_s: float = 0.05,
                  offboard_timeout_s: float = 0.5, odometry: bool = False,
-                 signing_key: bytes | None = None, system: int = 1, component: int = 1) -> None:
+                 signing_key: bytes | None = None, system: int = 1, component: int = 1,
+                 pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         self.conn = mavutil.mavlink_connection(address, source_system=system,
                                                source_component=component)
         self.conn.mav = mav2.MAVLink(self.conn, srcSystem=system, srcComponent=component)
@@ -80,7 +83,7 @@ class MavlinkVehicle:
         self.tau_s = tau_s
         self.offboard_timeout_s = offboard_timeout_s
         self.odometry = odometry
-        self.pos = [0.0, 0.0, 0.0]
+        self.pos = [float(c) for c in pos_ned_m]
         self.vel = [0.0, 0.0, 0.0]
         self.yaw = 0.0
         self.yaw_rate = 0.0
