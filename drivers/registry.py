@@ -7,7 +7,7 @@ driver is started, so a missing optional dependency only matters for the
 driver that needs it; :func:`load` then names the extra to install.
 
 >>> sorted(DRIVERS)
-['mavlink', 'tello']
+['airsim', 'keyboard', 'mavlink', 'natnet', 'tello', 'touch']
 """
 
 from __future__ import annotations
@@ -31,12 +31,20 @@ log = logging.getLogger(__name__)
 DRIVERS: dict[str, str] = {
     "tello": "drivers.tello_node:main",
     "mavlink": "drivers.mavlink_node:main",
+    "touch": "drivers.haptic_node:main",
+    "keyboard": "drivers.haptic_node:main_keyboard",
+    "natnet": "drivers.natnet_node:main",
+    "airsim": "drivers.airsim_node:main",
 }
 
 #: driver name -> setup.cfg extra it needs (``pip install -e '.[extra]'``), besides ``bus``
 EXTRAS: dict[str, str] = {
     "tello": "bus",
     "mavlink": "mavlink",
+    "touch": "bus",
+    "keyboard": "bus",
+    "natnet": "bus",
+    "airsim": "airsim",
 }
 
 
