@@ -294,3 +294,19 @@ def test_rows_beyond_m_max_keep_the_closest_and_unknown_groups_get_default_gains
         assert s.gains.as_dict()["group_5"] == SETTINGS.default_gains
         st = rig.wait_status(lambda s: "rows/truncated" in s.counters)
         assert st.counters["rows/unknown_group"] >= 1
+
+
+def test_the_loops_fast_encoder_gives_the_bytes_of_bridge_messages() -> None:
+    from bridge.nodes.haptic import _Encoder
+
+    enc = _Encoder()
+    rows = M.ConstraintArray(wall(k=3), 55, "world")
+    for d in (2, 3):
+        v = np.arange(1.0, 1.0 + d)
+        cons = rows if d == 3 else M.ConstraintArray(ConstraintSet(
+            [0.2], [[-1.0, 0.0]], np.zeros((1, 2, 2)), [1]), 9, "world")
+        args = (123_456_789, 0.25, v, -v, 2 * v, 0.5 * v, cons, GAINS, 2.0, 0.5, 0.1 * v,
+                64 | 16, 42, "world")
+        assert enc.sample(*args) == M.encode(M.Sample(*args))
+        assert enc.force(0.1 * v, 5, "odom") == M.encode(M.Force(0.1 * v, stamp_ns=5,
+                                                                 frame_id="odom"))

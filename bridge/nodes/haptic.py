@@ -132,6 +132,58 @@ def _from_mapping(cls: type, table: dict[str, Any], where: str) -> Any:
     return cls(**table)
 
 
+class _Encoder:
+    """CDR bytes of the loop's force and sample, without re-validating its own numbers.
+
+    Byte for byte what ``bridge.messages.encode`` gives for the same
+    :class:`~bridge.messages.Force` / :class:`~bridge.messages.Sample`
+    (``tests/test_bus_haptic.py`` checks it), at about half the cost: the
+    loop's outputs are finite and bounded by construction, and the nested
+    constraint rows and gains are converted once per message, not per step.
+    """
+
+    def __init__(self) -> None:
+        ts = M.typestore()
+        self._ser = ts.serialize_cdr
+        self._sample_t = ts.types[M.Sample.ros_type]
+        self._wrench_t = ts.types[M.Force.ros_type]
+        self._w_t = ts.types["geometry_msgs/msg/Wrench"]
+        self._v_t = ts.types["geometry_msgs/msg/Vector3"]
+        self._zero = self._v_t(x=0.0, y=0.0, z=0.0)
+        self._ros_cache: dict[int, tuple[Any, Any]] = {}
+
+    def nested(self, obj: Any) -> Any:
+        """The rosbags object of a ConstraintArray / Gains (cached while it is in use)."""
+        hit = self._ros_cache.get(id(obj))
+        if hit is None or hit[0] is not obj:
+            if len(self._ros_cache) > 8:
+                self._ros_cache.clear()
+            hit = (obj, obj._to_ros())
+            self._ros_cache[id(obj)] = hit
+        return hit[1]
+
+    def force(self, f: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
+        """CDR of ``Force(f, stamp_ns=stamp_ns, frame_id=frame_id)`` (f: d finite values)."""
+        z = float(f[2]) if f.shape[0] == 3 else 0.0
+        msg = self._wrench_t(header=M._header(stamp_ns, frame_id), wrench=self._w_t(
+            force=self._v_t(x=float(f[0]), y=float(f[1]), z=z), torque=self._zero))
+        return bytes(self._ser(msg, M.Force.ros_type))
+
+    def sample(self, stamp_ns: int, t: float, x_p: np.ndarray, x_v: np.ndarray,
+               x_vd: np.ndarray, u_ref: np.ndarray, cons: M.ConstraintArray, gains: M.Gains,
+               k_f: float, dt_ref: float, force: np.ndarray, status: int, seq: int,
+               frame_id: str) -> bytes:
+        """CDR of the corresponding :class:`~bridge.messages.Sample`."""
+        f64 = np.float64
+        msg = self._sample_t(
+            header=M._header(stamp_ns, frame_id), t=float(t), x_p=np.asarray(x_p, f64),
+            x_v=np.asarray(x_v, f64), x_vd=np.asarray(x_vd, f64), u_ref=np.asarray(u_ref, f64),
+            constraints=self.nested(cons), gains=self.nested(gains), k_f=float(k_f),
+            dt_ref=float(dt_ref), force_n=np.asarray(force, f64), status=int(status),
+            seq=int(seq))
+        return bytes(self._ser(msg, M.Sample.ros_type))
+
+
 class HapticLoop(Node):
     """The haptic-loop node (see the module docstring).
 
@@ -189,6 +241,7 @@ class HapticLoop(Node):
         self._gains_mtime: float | None = None
         self._next_gains_poll = 0.0
         self.last_force = np.zeros(d)
+        self._enc = _Encoder()
 
     # -------------------------------------------------------------- setup
 
@@ -316,13 +369,12 @@ class HapticLoop(Node):
             self.seq += 1
             self.rates["step"].tick()
         try:
-            self._force_pub.put(M.encode(M.Force(force, stamp_ns=msg.stamp_ns,
-                                                 frame_id=self.settings.frame_id)))
+            self._force_pub.put(self._enc.force(force, msg.stamp_ns, self.settings.frame_id))
         except Exception:  # noqa: BLE001
             self.fault("fault/publish_force", exc_info=True)
         if smp is not None:
             try:
-                self._sample_pub.put(M.encode(smp(seq)))
+                self._sample_pub.put(smp(seq))
             except Exception:  # noqa: BLE001
                 self.fault("fault/publish_sample", exc_info=True)
         self._step_us.append((time.perf_counter() - t_start) * 1e6)
@@ -390,9 +442,9 @@ class HapticLoop(Node):
         gains = self._gains_msg
         t = now - self.t0
 
-        def sample(seq: int) -> M.Sample:
-            return M.Sample(cmd.stamp_ns, t, x_p, x_v, x_vd, u_ref, used, gains, s.k_f,
-                            s.dt_ref, force, status, seq, s.frame_id)
+        def sample(seq: int) -> bytes:
+            return self._enc.sample(cmd.stamp_ns, t, x_p, x_v, x_vd, u_ref, used, gains, s.k_f,
+                                    s.dt_ref, force, status, seq, s.frame_id)
 
         return force, sample
 
