@@ -82,7 +82,7 @@ def ros_topic(key: str) -> str:
 
 
 def _flushing_writer_classes() -> tuple[type, Any]:
-    """rosbags' Writer with an MCAP storage that closes chunks by age (built once)."""
+    """Rosbags' Writer with an MCAP storage that closes chunks by age (built once)."""
     global _CLASSES
     if _CLASSES is not None:
         return _CLASSES
@@ -493,7 +493,8 @@ def session_from_samples(items: Iterable[M.Sample], source: str | None = None,
     t = np.zeros(n)
     for j, s in enumerate(kept):
         t[j] = s.t
-        arr["x_p"][j], arr["x_v"][j], arr["x_vd"][j], arr["u_ref"][j] = s.x_p, s.x_v, s.x_vd, s.u_ref
+        for name in ("x_p", "x_v", "x_vd", "u_ref"):
+            arr[name][j] = getattr(s, name)
         rows = s.constraints.constraints
         r = rows.m
         h[j, :r], grad[j, :r], hess[j, :r], group[j, :r] = rows.h, rows.grad, rows.hess, rows.group

@@ -11,7 +11,6 @@ recorder last, so it records the others' last words), waits up to
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import socket
 import subprocess

@@ -50,12 +50,12 @@ def free_port() -> int:
 
 def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
     """The command source: publish cmd_vel/state/constraints, time the forces."""
+    import zenoh
+
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
     from lfh_casadi.constraints import ConstraintSet
-
-    import zenoh
 
     sys.setswitchinterval(2e-4)
     keys = Keys(ROBOT)

@@ -27,7 +27,7 @@ GAINS = M.Gains(("person", "tree"), [1.0, 0.5], [2.0, 1.5], "nominal")
 
 
 def rows(k: int, d: int = 3) -> ConstraintSet:
-    """k rows in d dimensions, groups alternating 0/1."""
+    """K rows in d dimensions, groups alternating 0/1."""
     g = np.zeros((k, d))
     g[:, 0] = -1.0
     return ConstraintSet(0.5 + np.arange(k), g, np.zeros((k, d, d)), np.arange(k) % 2)

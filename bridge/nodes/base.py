@@ -21,9 +21,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from .. import messages as M
 from ..config import BusSettings
 from ..keys import Keys
-from .. import messages as M
 
 log = logging.getLogger(__name__)
 

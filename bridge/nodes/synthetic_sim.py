@@ -1,4 +1,4 @@
-"""The fast simulator: an analytic world (:mod:`lfh_casadi.synthetic`) behind the DroneSim interface.
+"""The fast simulator: an analytic world behind the DroneSim interface.
 
 :class:`SyntheticSim` satisfies :class:`drivers.sim.base.DroneSim` (``dt``,
 ``reset(seed)``, ``step(x_vd) -> SimState``, ``constraints()``,
