@@ -50,7 +50,7 @@ SCENARIOS = ("fpv", "sdf")
 PREFERENCE: dict[str, tuple[tuple[float, float], str]] = {
     "person": ((0.85, 2.4), "stronger"),
     "car": ((1.0, 2.0), "unchanged"),
-    "tree": ((1.0, 1.8), "weaker"),
+    "tree": ((1.1, 1.9), "weaker"),
     "building": ((20.0, 0.05), "none"),
 }
 

@@ -20,9 +20,11 @@ Safety sources (``source``):
   primitives give one row per obstacle within the activation distance, at
   every step.
 
-Rendering cost (96x72, 2 shared CPU cores, Mesa swrast; ``scripts/bench_sim.py``
-measures it): a depth+label frame takes a few ms, so the FPV simulator at
-100 Hz control with a 25 Hz camera runs many times faster than real time.
+Speed (96x72, 2 shared CPU cores under load, Mesa swrast; ``scripts/bench_sim.py``
+measures it): a depth+label frame takes about 10 ms (about 100 frames/s, 4x a
+25 Hz camera); the whole FPV haptic loop (operator, rows, QP, physics, a
+frame every other 50 Hz step) runs about 3x faster than real time, the SDF
+loop about 15x.
 """
 
 from __future__ import annotations

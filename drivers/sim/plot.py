@@ -78,7 +78,8 @@ def before_after(world: WorldSpec, nominal: Session, learned: Session, path: Pat
         The two recorded flights (each session's ``theta0`` is the gains it flew).
     group_bars
         ``{series label: {group: value}}`` for the right-hand bar chart (e.g. force
-        impulse per group of each flight); omitted when None.
+        impulse per group of each flight), drawn relative to the first series;
+        omitted when None.
     preference
         ``{group: what the edits asked}`` written under the bars.
     """
@@ -115,20 +116,30 @@ def before_after(world: WorldSpec, nominal: Session, learned: Session, path: Pat
         ax = axes[2]
         groups = list(world.group_names)
         series = list(group_bars)
+        base = group_bars[series[0]]
         w = 0.8 / len(series)
         colours = ["0.55", "tab:orange", "tab:blue", "tab:purple"]
+        top = 1.0
         for k, label in enumerate(series):
-            vals = [group_bars[label].get(g, 0.0) for g in groups]
-            ax.bar(np.arange(len(groups)) + (k - (len(series) - 1) / 2) * w, vals, w,
-                   label=label, color=colours[k % len(colours)])
+            vals = np.array([group_bars[label].get(g, 0.0) / base[g] if base.get(g, 0.0) > 0
+                             else np.nan for g in groups])
+            x = np.arange(len(groups)) + (k - (len(series) - 1) / 2) * w
+            ax.bar(x, vals, w, label=label, color=colours[k % len(colours)])
+            for xi, vi in zip(x, vals):
+                if np.isfinite(vi):
+                    ax.text(xi, vi + 0.03, f"{vi:.2f}", ha="center", va="bottom", fontsize=6.5,
+                            rotation=90)
+            top = max(top, float(np.nanmax(vals, initial=1.0)))
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set_ylim(0, top * 1.25)
         ticks = [f"{g}\n({preference[g]})" if preference and g in preference else g for g in groups]
         ax.set_xticks(np.arange(len(groups)), ticks)
         for t, g in zip(ax.get_xticklabels(), groups):
             t.set_color(np.array(GROUP_RGBA.get(g, (0, 0, 0, 1))[:3]) * 0.8)
             t.set_fontweight("bold")
-        ax.set_ylabel("force impulse attributed to the group [N s]")
-        ax.set_title("force per obstacle group", fontsize=11)
-        ax.legend(fontsize=8, loc="upper right")
+        ax.set_ylabel(f"force impulse per group / {series[0]}")
+        ax.set_title("force per obstacle group, relative to the nominal flight", fontsize=10)
+        ax.legend(fontsize=7.5, loc="upper right")
         ax.grid(axis="y", alpha=0.25)
     if title:
         fig.suptitle(title, fontsize=12)
