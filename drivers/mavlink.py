@@ -184,7 +184,7 @@ class Heartbeat:
 
 
 def load_signing_key(path: str | Path) -> bytes:
-    """The 32-byte MAVLink 2 secret key stored in a file.
+    """Read the 32-byte MAVLink 2 secret key stored in a file.
 
     The file holds 32 raw bytes, 64 hex digits, or a passphrase whose SHA-256
     is the key (the convention of MAVProxy's ``signing setup PASSPHRASE``).
@@ -563,11 +563,11 @@ class MavlinkClient:
                 log.info("mavlink: no fresh setpoint: holding (zero velocity)")
             self.holding = holding
             target = self._target()
-            try:
-                self._send(lambda m: m.set_position_target_local_ned_send(
-                    self._time_boot_ms(), target[0], target[1], mav2.MAV_FRAME_LOCAL_NED,
+            args = (self._time_boot_ms(), target[0], target[1], mav2.MAV_FRAME_LOCAL_NED,
                     VELOCITY_YAW_RATE_MASK, 0.0, 0.0, 0.0, float(v[0]), float(v[1]),
-                    float(v[2]), 0.0, 0.0, 0.0, 0.0, float(r)))
+                    float(v[2]), 0.0, 0.0, 0.0, 0.0, float(r))
+            try:
+                self._send(lambda m, a=args: m.set_position_target_local_ned_send(*a))
                 self.counts["setpoints"] += 1
             except Exception:  # noqa: BLE001 - keep streaming
                 log.debug("mavlink: setpoint send failed", exc_info=True)

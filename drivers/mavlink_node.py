@@ -60,8 +60,13 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
 
 from .errors import CommandRejected, DriverTimeout, MissingExtra
-from .mavlink import MavlinkClient, VehicleState, load_signing_key, ned_frd_to_world_flu
-from .mavlink import world_to_ned
+from .mavlink import (
+    MavlinkClient,
+    VehicleState,
+    load_signing_key,
+    ned_frd_to_world_flu,
+    world_to_ned,
+)
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +108,8 @@ class MavlinkSettings:
                     math.isfinite(v) and v > 0):
                 raise ValidationError(name, f"expected a positive finite number, got {v!r}")
         if not (isinstance(self.hold_on_exit_s, (int, float)) and 0 <= self.hold_on_exit_s < 10):
-            raise ValidationError("hold_on_exit_s", f"expected 0..10 s, got {self.hold_on_exit_s!r}")
+            raise ValidationError("hold_on_exit_s",
+                                  f"expected 0..10 s, got {self.hold_on_exit_s!r}")
 
 
 class MavlinkNode(Node):

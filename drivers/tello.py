@@ -1,4 +1,4 @@
-"""Tello SDK client over UDP: commands, ``rc`` velocity, state packets (no bus code).
+r"""Tello SDK client over UDP: commands, ``rc`` velocity, state packets (no bus code).
 
 Wire format (Tello SDK 1.3 / 2.0, plain ASCII over UDP)
 ------------------------------------------------------
@@ -13,7 +13,7 @@ Wire format (Tello SDK 1.3 / 2.0, plain ASCII over UDP)
   firmwares answer ``ok``; a stray reply is ignored). The drone keeps the last
   ``rc`` until a new one arrives; ``rc 0 0 0 0`` hovers.
 * **State** packets arrive at 10 Hz on UDP port ``8890`` of the commanding
-  host: ``key:value;`` pairs ending in ``\\r\\n``, e.g.
+  host: ``key:value;`` pairs ending in ``\r\n``, e.g.
   ``pitch:0;roll:0;yaw:12;vgx:3;vgy:0;vgz:0;templ:60;temph:62;tof:10;h:0;
   bat:87;baro:41.37;time:0;agx:0.00;agy:0.00;agz:-1000.00;`` (SDK 2.0 adds
   ``mid;x;y;z;mpry`` for mission pads). Units: angles [deg], ``vg*`` [dm/s]
@@ -118,12 +118,12 @@ class TelloState:
 
 
 def parse_state(packet: bytes | str) -> TelloState:
-    """Parse and validate one state packet.
+    r"""Parse and validate one state packet.
 
     Parameters
     ----------
     packet
-        The datagram, e.g. ``b"pitch:0;roll:0;yaw:12;...;\\r\\n"``.
+        The datagram, e.g. ``b"pitch:0;roll:0;yaw:12;...;\r\n"``.
 
     Raises
     ------

@@ -58,8 +58,15 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
 
 from .errors import CommandRejected, DriverTimeout
-from .tello import COMMAND_PORT, STATE_PORT, TELLO_IP, TelloClient, TelloState, tello_to_world
-from .tello import world_to_rc
+from .tello import (
+    COMMAND_PORT,
+    STATE_PORT,
+    TELLO_IP,
+    TelloClient,
+    TelloState,
+    tello_to_world,
+    world_to_rc,
+)
 
 log = logging.getLogger(__name__)
 

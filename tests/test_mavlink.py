@@ -8,27 +8,34 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from peers import Collector, Publisher, free_port, wait_until
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
-from drivers.mavlink import (VELOCITY_YAW_RATE_MASK, MavlinkClient, load_signing_key,
-                             ned_frd_to_world_flu, world_to_ned)
+from drivers.mavlink import (
+    VELOCITY_YAW_RATE_MASK,
+    MavlinkClient,
+    load_signing_key,
+    ned_frd_to_world_flu,
+    world_to_ned,
+)
 from lfh_casadi.errors import ValidationError
-from peers import Collector, Publisher, free_port, wait_until
 
 pytest.importorskip("pymavlink")
 zenoh = pytest.importorskip("zenoh")
+
+from peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from drivers.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
-from peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -381,8 +388,8 @@ class ConstraintSource:
         self.pub = session.declare_publisher(keys.constraints.key)
         self.period_s = 1.0 / rate_hz
         self.sent = 0
-        self._stop = __import__("threading").Event()
-        self._thread = __import__("threading").Thread(target=self._run, daemon=True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def __enter__(self):
         self._thread.start()

@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from peers import Collector, Publisher, free_port, wait_until
+from peers.tello_peer import TelloPeer
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout
 from drivers.tello import TelloClient, parse_state, tello_to_world, world_to_rc
 from lfh_casadi.errors import ValidationError
-from peers import Collector, Publisher, free_port, wait_until
-from peers.tello_peer import TelloPeer
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -261,8 +261,9 @@ def test_low_battery_is_a_fault_that_lands(bus) -> None:
 
 def test_registry_knows_the_drivers_and_names_them_on_a_typo() -> None:
     assert registry.load("tello").__module__ == "drivers.tello_node"
-    with pytest.raises(ValidationError, match="known: \\['mavlink', 'tello'\\]"):
+    with pytest.raises(ValidationError, match="unknown driver 'telo'") as err:
         registry.load("telo")
+    assert "'mavlink'" in str(err.value) and "'tello'" in str(err.value)
 
 
 def test_the_driver_process_lands_on_sigterm() -> None:
