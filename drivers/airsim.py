@@ -54,7 +54,6 @@ import logging
 import math
 import socket
 import threading
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any

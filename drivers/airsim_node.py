@@ -67,8 +67,14 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
 
-from .airsim import (DEFAULT_PORT, DEPTH_PERSPECTIVE, SEGMENTATION, AirSimClient, ImageRequest,
-                     segmentation_labels)
+from .airsim import (
+    DEFAULT_PORT,
+    DEPTH_PERSPECTIVE,
+    SEGMENTATION,
+    AirSimClient,
+    ImageRequest,
+    segmentation_labels,
+)
 from .errors import DriverError
 
 log = logging.getLogger(__name__)
@@ -358,7 +364,8 @@ class AirSimNode(Node):
         rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
         peer = self.ctl.peer
         if not self.ctl.connected:
-            return rates, M.WATCHDOG_TRIPPED, f"no connection to AirSim at {peer}: {self._ctl_error}"
+            return (rates, M.WATCHDOG_TRIPPED,
+                    f"no connection to AirSim at {peer}: {self._ctl_error}")
         age = now - self._last_state
         if age > self.settings.state_timeout_s:
             since = "ever" if math.isinf(age) else f"{age:.1f} s"

@@ -59,8 +59,13 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
 
 from .errors_devices import HapticDeviceError
-from .haptic import (HD_DEVICE_BUTTON_2, HapticDevice, StylusMapping, force_to_device,
-                     stylus_to_velocity)
+from .haptic import (
+    HD_DEVICE_BUTTON_2,
+    HapticDevice,
+    StylusMapping,
+    force_to_device,
+    stylus_to_velocity,
+)
 
 log = logging.getLogger(__name__)
 

@@ -149,7 +149,8 @@ class KeyboardDevice(HapticDevice):
             elif key in KEY_STEPS:
                 axis, sign = KEY_STEPS[key]
                 p = self._pos[axis] + sign * self.step_mm
-                lo, hi = self.neutral_mm[axis] - self.range_mm, self.neutral_mm[axis] + self.range_mm
+                centre = self.neutral_mm[axis]
+                lo, hi = centre - self.range_mm, centre + self.range_mm
                 self._pos[axis] = min(max(p, lo), hi)
         return True
 

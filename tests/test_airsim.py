@@ -1,7 +1,11 @@
-"""AirSim driver against a msgpack-rpc peer on 127.0.0.1 (tests/peers/airsim_rpc_peer.py):
-the RPC client and AirSim types, frame conversions, the node's state, images and
+"""AirSim driver tests.
+
+Against a msgpack-rpc peer on 127.0.0.1 (tests/peers/airsim_rpc_peer.py): the
+RPC client and AirSim types, frame conversions, the node's state, images and
 FPV constraints (h of a wall at a known distance) on a loopback Zenoh bus, and
-the failsafes (commands stop -> hold; simulator vanishes -> tripped status, no hang)."""
+the failsafes (commands stop -> hold; simulator vanishes -> tripped status, no
+hang).
+"""
 
 from __future__ import annotations
 
@@ -15,8 +19,13 @@ pytest.importorskip("msgpack")
 
 from peers.airsim_rpc_peer import AirSimRpcPeer  # noqa: E402
 
-from drivers.airsim import (DEPTH_PERSPECTIVE, SEGMENTATION, AirSimClient,  # noqa: E402
-                            ImageRequest, segmentation_labels)
+from drivers.airsim import (  # noqa: E402
+    DEPTH_PERSPECTIVE,
+    SEGMENTATION,
+    AirSimClient,
+    ImageRequest,
+    segmentation_labels,
+)
 from drivers.errors_devices import PeerLost, RpcError  # noqa: E402
 from lfh_casadi.fpv import FpvSettings  # noqa: E402
 
@@ -177,3 +186,21 @@ def test_the_node_publishes_fpv_constraints_of_the_wall_forwards_and_fails_safe(
             assert (len(got["constraints"]), len(got["state"])) == n
             t0 = time.monotonic()
         assert time.monotonic() - t0 < 3.0
+
+
+def test_without_msgpack_the_client_names_the_airsim_extra(monkeypatch) -> None:
+    import sys
+
+    from drivers.errors import MissingExtra
+
+    monkeypatch.setitem(sys.modules, "msgpack", None)       # import msgpack -> ImportError
+    with pytest.raises(MissingExtra, match=r"\.\[airsim\]"):
+        AirSimClient("127.0.0.1", free_port())
+
+
+def test_the_drivers_are_in_the_registry() -> None:
+    from drivers import registry
+
+    for name in ("touch", "keyboard", "natnet", "airsim"):
+        assert callable(registry.load(name))
+    assert registry.EXTRAS["airsim"] == "airsim"

@@ -1,7 +1,10 @@
-"""NatNet motion-capture driver against a NatNet 3.1 stream on 127.0.0.1
-(tests/peers/natnet_server.py): packet decoding and validation, the y-up ->
-z-up conversion, the node's poses on a loopback Zenoh bus feeding an SDF
-scene, and the failsafes (stream stops -> tripped status, no hang)."""
+"""NatNet motion-capture driver tests.
+
+Against a NatNet 3.1 stream on 127.0.0.1 (tests/peers/natnet_server.py):
+packet decoding and validation, the y-up -> z-up conversion, the node's poses
+on a loopback Zenoh bus feeding an SDF scene, and the failsafes (stream stops
+-> tripped status, no hang).
+"""
 
 from __future__ import annotations
 
@@ -15,8 +18,13 @@ import pytest
 from peers.natnet_server import Body, NatNetServer
 
 from drivers.errors_devices import PeerTimeout, ProtocolError
-from drivers.natnet import (NAT_FRAMEOFDATA, NatNetClient, parse_frame, parse_model_defs,
-                            split_packet)
+from drivers.natnet import (
+    NAT_FRAMEOFDATA,
+    NatNetClient,
+    parse_frame,
+    parse_model_defs,
+    split_packet,
+)
 from drivers.natnet_node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
 
 pytestmark = pytest.mark.timeout(30)

@@ -98,6 +98,7 @@ class NatNetServer:
         self.stop()
 
     def stop(self) -> None:
+        """Stop the server thread and close its socket."""
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(2.0)
@@ -110,6 +111,7 @@ class NatNetServer:
             self.client = None
 
     def set_body(self, rb_id: int, **kw: object) -> None:
+        """Change fields of a streamed body (pos_m, quat_xyzw, tracked, ...)."""
         with self._lock:
             for k, v in kw.items():
                 setattr(self.bodies[rb_id], k, v)
@@ -122,11 +124,13 @@ class NatNetServer:
     # -------------------------------------------------------------- packets
 
     def server_info(self) -> bytes:
+        """The ``NAT_SERVERINFO`` packet."""
         sender = b"Motive".ljust(256, b"\0") + bytes((2, 2, 0, 0)) + bytes(self.natnet_version)
         extra = struct.pack("<QHB4B", 10_000_000, self.data_port, 0, 239, 255, 42, 99)
         return _packet(1, sender + extra)
 
     def model_defs(self) -> bytes:
+        """The ``NAT_MODELDEF`` packet: a marker set and the rigid bodies."""
         items = [struct.pack("<i", 0) + _cstr("all") + struct.pack("<i", 2) + _cstr("m1")
                  + _cstr("m2")]
         with self._lock:
@@ -142,6 +146,7 @@ class NatNetServer:
         return _packet(5, struct.pack("<i", len(items)) + b"".join(items))
 
     def frame(self) -> bytes:
+        """The next ``NAT_FRAMEOFDATA`` packet."""
         self.frame_number += 1
         out = [struct.pack("<i", self.frame_number)]
         out.append(struct.pack("<i", 1) + _cstr("all") + struct.pack("<i", 2)
@@ -215,6 +220,7 @@ class NatNetServer:
 
 
 def main() -> None:
+    """Stream one body circling the origin until Ctrl-C."""
     p = argparse.ArgumentParser(description="NatNet 3.1 test server on 127.0.0.1")
     p.add_argument("--port", type=int, default=1510)
     p.add_argument("--data-port", type=int, default=1511)
