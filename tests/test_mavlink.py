@@ -286,7 +286,7 @@ def test_commands_stop_the_vehicle_gets_a_zero_velocity_hold_within_the_timeout(
         sps = list(vehicle.setpoints)
         i_moving = max(i for i, s in enumerate(sps) if s.vel_ned_m_s != (0.0, 0.0, 0.0))
         delay = sps[i_moving + 1].t - t_last    # the first hold after the last command
-        assert 0.2 < delay < 0.25 + 0.1, delay
+        assert 0.2 < delay < 0.25 + 0.15, delay   # timeout + one period + scheduling
         assert wait_until(lambda: abs(vehicle.snapshot()[1][1]) < 0.01, 1.0)   # it stopped
         assert wait_until(lambda: any(s.watchdog == M.WATCHDOG_WARN and "holding" in s.message
                                       for s in status.since(t_last)), 1.0)

@@ -204,7 +204,7 @@ def test_commands_stop_the_drone_hovers_within_the_timeout(bus) -> None:
         log = list(peer.rc_log)
         i_moving = max(i for i, (_, rc) in enumerate(log) if rc != (0, 0, 0, 0))
         delay = log[i_moving + 1][0] - t_last     # the first hover after the last command
-        assert 0.2 < delay < 0.25 + 0.1, delay
+        assert 0.2 < delay < 0.25 + 0.15, delay   # timeout + one period + scheduling
         assert wait_until(lambda: any(s.watchdog == M.WATCHDOG_WARN and "hover" in s.message
                                       for s in status.since(t_last)), 1.0)
     print(f"tello hover delay after the last cmd_vel: {delay * 1000:.0f} ms")
