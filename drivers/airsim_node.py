@@ -461,3 +461,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DriverError, ValidationError, OSError) as exc:
         print(f"lfh run airsim: {exc}", file=sys.stderr, flush=True)
         return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -332,3 +332,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def main_keyboard(argv: Sequence[str] | None = None) -> int:
     """Run the keyboard device node until Ctrl-C / SIGTERM."""
     return _run(argv, keyboard=True)
+
+
+if __name__ == "__main__":
+    import sys as _sys
+
+    _keyboard = len(_sys.argv) > 1 and _sys.argv[1] == "--keyboard"
+    raise SystemExit(main_keyboard(_sys.argv[2:]) if _keyboard else main())

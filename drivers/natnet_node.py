@@ -378,3 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (PeerTimeout, ProtocolError, ValidationError, ValueError, OSError) as exc:
         print(f"lfh run natnet: {exc}", file=sys.stderr, flush=True)
         return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
