@@ -152,7 +152,8 @@ def test_the_servo_callback_runs_at_the_scheduler_rate_and_reads_the_scripted_st
         rate = (dev.ticks - n0) / (time.monotonic() - t0)
         assert 300 < rate < 1100, rate   # ~1 kHz scheduler (ticks get lost on a loaded box)
         zs = []
-        for _ in range(100):
+        t_end = time.monotonic() + 0.7              # more than one period of the 2 Hz sine
+        while time.monotonic() < t_end:
             r = dev.read()
             assert r.pos_mm[0] == pytest.approx(10.0) and r.pos_mm[1] == pytest.approx(-5.0)
             zs.append(r.pos_mm[2])
