@@ -16,6 +16,9 @@ from . import session as session_mod
 from .errors import ValidationError
 from .session import Session
 
+#: the bundled example session (a seeded synthetic flight with edits)
+EXAMPLE = Path(__file__).resolve().parent / "data" / "example.lfhs"
+
 #: READERS key of the reader for folders (rosbag2 recordings)
 FOLDER = "<folder>"
 

@@ -24,7 +24,7 @@ from lfh_casadi.files import load_annotations, save_annotations  # noqa: E402
 from lfh_casadi.session import Annotations  # noqa: E402
 from lfh_casadi.session_io import load_any  # noqa: E402
 
-EXAMPLE = Path(lfh_casadi.__file__).resolve().parent / "data" / "example.lfhs"
+from lfh_casadi.session_io import EXAMPLE  # noqa: E402
 
 
 def flight(n: int = 300, d: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

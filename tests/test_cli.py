@@ -15,7 +15,7 @@ import pytest
 
 from lfh_casadi import cli, files, forces, objective
 from lfh_casadi import session as S
-from lfh_casadi.cli_demo import EXAMPLE
+from lfh_casadi.session_io import EXAMPLE
 
 VARIANT_KEYS = {"mean_error", "mse", "mse_reduction_pct", "fit_seconds", "method", "gains"}
 FAST = ["--variant", "nominal", "--variant", "global", "--quiet"]
