@@ -441,8 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the AirSim driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
     from bridge.config import settings_from_args
-
-    from .registry import serve_node
+    from bridge.nodes.serve import serve
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -457,7 +456,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                   publish_images=not args.no_images,
                                   cmd_timeout_s=args.cmd_timeout)
         node = AirSimNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve_node(node, args.seconds)
+        return serve(node, args.seconds)
     except (DriverError, ValidationError, OSError) as exc:
         print(f"lfh run airsim: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -295,8 +295,7 @@ def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
 
 def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
     from bridge.config import settings_from_args
-
-    from .registry import serve_node
+    from bridge.nodes.serve import serve
 
     prog = "lfh run keyboard" if keyboard else "lfh run touch"
     args = build_parser(prog, keyboard).parse_args(argv)
@@ -318,7 +317,7 @@ def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
                                       1.0 if keyboard else args.force_scale,
                                       recentre_on_start=args.recentre)
         node = DeviceNode(Keys(args.robot), device, settings, settings_from_args(args))
-        return serve_node(node, args.seconds)
+        return serve(node, args.seconds)
     except (HapticDeviceError, ValidationError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr, flush=True)
         return 2

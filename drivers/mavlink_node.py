@@ -276,8 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the MAVLink driver until Ctrl-C / SIGTERM; 0 on a clean stop, 2 on an error."""
     from bridge.config import settings_from_args
-
-    from .registry import serve_node
+    from bridge.nodes.serve import serve
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -291,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    land_on_exit=args.land_on_exit,
                                    max_speed_m_s=args.max_speed, signing_key=key)
         node = MavlinkNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve_node(node, args.seconds)
+        return serve(node, args.seconds)
     except (DriverTimeout, CommandRejected, ValidationError, MissingExtra, OSError) as exc:
         log.error("mavlink: %s", exc)
         return 2

@@ -362,8 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the mocap driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
     from bridge.config import settings_from_args
-
-    from .registry import serve_node
+    from bridge.nodes.serve import serve
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -374,7 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings = NatNetSettings(args.server, args.local_ip, args.data_port, dict(args.body),
                                   to_world, stale_s=args.stale)
         node = NatNetNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve_node(node, args.seconds)
+        return serve(node, args.seconds)
     except (PeerTimeout, ProtocolError, ValidationError, ValueError, OSError) as exc:
         print(f"lfh run natnet: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -14,12 +14,7 @@ from __future__ import annotations
 
 import importlib
 import logging
-import signal
-import sys
-import threading
-import time
 from collections.abc import Callable, Sequence
-from typing import Any
 
 from lfh_casadi.errors import ValidationError
 
@@ -74,47 +69,3 @@ def load(name: str) -> Callable[[Sequence[str] | None], int]:
 def run(name: str, argv: Sequence[str] | None = None) -> int:
     """Run driver ``name`` with ``argv``; its exit code."""
     return load(name)(argv)
-
-
-def serve_node(node: Any, seconds: float = 0.0) -> int:
-    """Run a bus node until Ctrl-C / SIGTERM, ``seconds`` or its own end; 0 when clean.
-
-    The node's ``stop`` (with its failsafe: land / hold) runs on every way out,
-    and further Ctrl-C / SIGTERM are ignored while it runs (it is bounded).
-    """
-    def on_signal(_sig: int, _frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    def while_stopping(_sig: int, _frame: Any) -> None:
-        print(f"lfh: {node.name} is stopping (bounded), please wait", file=sys.stderr,
-              flush=True)
-
-    in_main = threading.current_thread() is threading.main_thread()
-    old = {}
-    if in_main:
-        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-    t_end = time.monotonic() + seconds if seconds > 0 else float("inf")
-    try:
-        try:
-            node.start()
-        except KeyboardInterrupt:
-            print(f"lfh: {node.name} interrupted while starting", file=sys.stderr, flush=True)
-            return 0
-        print(f"lfh: {node.name} running on {node.keys.prefix}/ (Ctrl-C stops)",
-              file=sys.stderr, flush=True)
-        try:
-            while node.running and time.monotonic() < t_end:
-                node.wait(min(0.2, max(0.0, t_end - time.monotonic())))
-        except KeyboardInterrupt:
-            pass
-        finally:
-            if in_main:
-                for sig in old:
-                    signal.signal(sig, while_stopping)
-            st = node.status()
-            node.stop()
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-    print(f"lfh: {node.name} stopped; {st.message}", file=sys.stderr, flush=True)
-    return 0

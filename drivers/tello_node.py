@@ -336,8 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the Tello driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
     from bridge.config import settings_from_args
-
-    from .registry import serve_node
+    from bridge.nodes.serve import serve
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -348,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              land_on_exit=not args.no_land)
     try:
         node = TelloNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve_node(node, args.seconds)
+        return serve(node, args.seconds)
     except (DriverTimeout, CommandRejected, ValidationError, OSError) as exc:
         log.error("tello: %s", exc)
         return 2

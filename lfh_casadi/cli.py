@@ -51,6 +51,14 @@ def _missing(name: str, exc: ImportError) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``lfh`` console script."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    head = 1 if argv[:1] in (["-v"], ["--verbose"]) else 0
+    if argv[head:head + 1] == ["run"]:  # a driver parses its own arguments (lfh run tello -h)
+        from .cli_run import dispatch_driver
+
+        code = dispatch_driver(argv[head + 1:head + 2] + argv[:head] + argv[head + 2:])
+        if code is not None:
+            return code
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,

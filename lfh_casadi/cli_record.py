@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
 
     from bridge.config import settings_from_args
     from bridge.nodes.recorder import Recorder
+    from bridge.nodes.serve import serve
 
-    from .cli_run import load_rig_args, serve
+    from .cli_run import load_rig_args
 
     rig = load_rig_args(args)
     settings = rig.record

@@ -1,18 +1,20 @@
-"""``lfh run NODE``: run one bus node (haptic loop, simulator, scripted stylus).
+"""``lfh run NAME``: run one bus node (a rig node or a drone driver).
 
-Settings come from a rig file (``--rig``, default the bundled simulated rig
-``lfh_casadi/data/sim-rig.toml``); the bus flags (``--listen``,
-``--connect``, ...) say where the node listens and whom it connects to.
-Ctrl-C (SIGINT) or SIGTERM stops the node cleanly.
+Rig nodes (haptic loop, simulator, scripted stylus) take their settings from
+a rig file (``--rig``, default the bundled simulated rig
+``lfh_casadi/data/sim-rig.toml``). Drivers (``drivers.registry.DRIVERS``:
+tello, mavlink, touch, ...) take their own arguments after the name: ``lfh
+run tello --help``. The bus flags (``--listen``, ``--connect``, ...) say
+where the node listens and whom it connects to. Ctrl-C (SIGINT) or SIGTERM
+stops the node cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,21 +26,80 @@ NODES = ("haptic", "sim", "stylus")
 
 def register(sub) -> None:
     """Add the ``run`` parser."""
-    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus)",
+    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus) or a drone driver "
+                                   "(tello, mavlink, ...)",
                        description=__doc__.splitlines()[0])
     add_arguments(p)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The arguments of ``lfh run``."""
-    from bridge.config import add_bus_arguments
+def drivers_epilog() -> str:
+    """The drivers ``lfh run`` starts, for ``lfh run --help``."""
+    from drivers.registry import DRIVERS, EXTRAS
 
-    p.add_argument("node", choices=NODES, help="which node")
+    lines = ["drivers (their own arguments follow the name; lfh run NAME --help):"]
+    lines += [f"  {n:<10} extra [{EXTRAS.get(n, 'bus')}]" for n in DRIVERS]
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``lfh run`` (the rig nodes' ones; drivers parse their own)."""
+    from bridge.config import add_bus_arguments
+    from drivers.registry import DRIVERS
+
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = drivers_epilog()
+    p.add_argument("node", choices=NODES + tuple(DRIVERS), metavar="NAME",
+                   help=f"rig node ({', '.join(NODES)}) or driver ({', '.join(DRIVERS)})")
     add_node_arguments(p)
     p.add_argument("--gains", type=Path, metavar="FILE",
                    help="haptic: gains-*.toml to start from and hot-reload")
     add_bus_arguments(p)
     p.set_defaults(func=run)
+
+
+def dispatch_driver(argv: Sequence[str]) -> int | None:
+    """Run the driver ``argv[0]`` with the rest of ``argv``; ``None`` if it names no driver.
+
+    ``argv`` is what follows ``run``. ``None`` (a rig node, an option such as
+    ``--help``, nothing) leaves the parsing to ``lfh run``'s own parser.
+
+    Returns
+    -------
+    int or None
+        The driver's exit code; 2 for an unknown name (the message lists
+        every rig node and driver) or a missing optional dependency (the
+        message names the extra to install); 130 on Ctrl-C before the driver
+        took over the signals.
+    """
+    from drivers import registry
+    from drivers.errors import MissingExtra
+
+    from .errors import LfhError
+
+    if not argv or argv[0].startswith("-") or argv[0] in NODES:
+        return None
+    name, rest = argv[0], list(argv[1:])
+    if name not in registry.DRIVERS:
+        print(f"lfh run: error: unknown node or driver {name!r}; rig nodes: "
+              f"{', '.join(NODES)}; drivers: "
+              + ", ".join(f"{n} [{registry.EXTRAS.get(n, 'bus')}]" for n in registry.DRIVERS),
+              file=sys.stderr)
+        return 2
+    try:
+        return int(registry.run(name, rest) or 0)
+    except ModuleNotFoundError as exc:  # a lazily imported dependency, at start
+        missing = (exc.name or "").split(".")[0]
+        if missing in ("drivers", "bridge", "lfh_casadi"):
+            raise  # our own code, not an extra
+        extra = "bus" if missing in ("zenoh", "rosbags") else registry.EXTRAS.get(name, "bus")
+        print(f"lfh run {name}: error: {MissingExtra(missing or str(exc), extra)}",
+              file=sys.stderr)
+        return 2
+    except LfhError as exc:  # MissingExtra at import, or an error the driver does not catch
+        print(f"lfh run {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 def add_node_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,35 +149,16 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
     raise ValueError(name)
 
 
-def serve(node: Any, seconds: float = 0.0) -> int:
-    """Run a node until Ctrl-C / SIGTERM, ``seconds``, or its own end; print its last status."""
-    def on_term(_sig: int, _frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    t_end = time.monotonic() + seconds if seconds > 0 else float("inf")
-    try:
-        with node:
-            print(f"lfh: {node.name} running on {node.keys.prefix}/ (Ctrl-C stops)",
-                  file=sys.stderr, flush=True)
-            try:
-                while node.running and time.monotonic() < t_end:
-                    node.wait(min(0.2, max(0.0, t_end - time.monotonic())))
-            except KeyboardInterrupt:
-                pass
-            st = node.status()
-    finally:
-        signal.signal(signal.SIGTERM, old)
-    faults = {k: v for k, v in st.counters.items() if v and not k.startswith("timing/")}
-    print(f"lfh: {node.name} stopped; {st.message}; counters {faults}", file=sys.stderr,
-          flush=True)
-    return 0
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh run``."""
     from bridge.config import settings_from_args
+    from bridge.nodes.serve import serve
 
+    from .errors import ValidationError
+
+    if args.node not in NODES:  # a driver name after rig options: drivers parse their own
+        raise ValidationError("node", f"{args.node!r} is a driver: give its name first, "
+                                      f"then its own arguments (lfh run {args.node} --help)")
     if args.node == "haptic":
         sys.setswitchinterval(2e-4)  # the cmd_vel callback waits less for the GIL
     rig = load_rig_args(args)
@@ -144,8 +186,10 @@ def standalone(prog: str, add: Any, argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m lfh_casadi.cli_run NODE ...`` (what ``lfh up`` starts)."""
-    return standalone("lfh run", add_arguments, argv)
+    """``python -m lfh_casadi.cli_run NAME ...`` (what ``lfh up`` starts): a driver or a node."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    code = dispatch_driver(argv)
+    return code if code is not None else standalone("lfh run", add_arguments, argv)
 
 
 if __name__ == "__main__":

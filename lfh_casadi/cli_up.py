@@ -1,5 +1,10 @@
 """``lfh up RIG.toml``: start a whole rig, one process per node; Ctrl-C stops it cleanly.
 
+Rig nodes run as ``python -m lfh_casadi.cli_run NAME --rig RIG.toml`` (the
+recorder as ``lfh_casadi.cli_record``); a drone driver of the rig as
+``python -m lfh_casadi.cli_run NAME --robot ROBOT <bus flags> <its args>``
+(the ``[drivers.NAME] args`` of the rig file).
+
 The first node of the rig listens on the rig's ``endpoint`` (loopback by
 default); the others connect to it and find each other through Zenoh
 gossip (multicast scouting stays off). Children run in their own process
@@ -37,18 +42,29 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def node_command(name: str, rig_path: Path, listen: str | None, connect: str | None,
+def node_command(name: str, rig: Any, listen: str | None, connect: str | None,
                  out: Path | None = None) -> list[str]:
-    """The command line of one node process."""
+    """The command line of one node process of ``rig`` (a loaded :class:`~bridge.nodes.rig.Rig`).
+
+    A rig node reads the rig file (``--rig``); a driver gets ``--robot`` (the
+    rig's robot), the bus flags, then its ``[drivers.NAME] args``.
+    """
     cmd = [sys.executable, "-m"]
-    cmd += ["lfh_casadi.cli_record"] if name == "record" else ["lfh_casadi.cli_run", name]
-    if name == "record" and out is not None:
-        cmd.append(str(out))
-    cmd += ["--rig", str(rig_path)]
+    if name in rig.drivers:
+        cmd += ["lfh_casadi.cli_run", name, "--robot", rig.robot]
+    else:
+        if rig.path is None:
+            raise ValueError("the rig has no file path; load it with load_rig(path)")
+        cmd += ["lfh_casadi.cli_record"] if name == "record" else ["lfh_casadi.cli_run", name]
+        if name == "record" and out is not None:
+            cmd.append(str(out))
+        cmd += ["--rig", str(rig.path)]
     if listen:
         cmd += ["--listen", listen]
     if connect:
         cmd += ["--connect", connect]
+    if name in rig.drivers:
+        cmd += list(rig.drivers[name].args)
     return cmd
 
 
@@ -137,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
         for i, name in enumerate(names):
             listen = rig.endpoint if i == 0 else None
             connect = None if i == 0 else rig.endpoint
-            procs.start(name, node_command(name, rig_path, listen, connect, args.out))
+            procs.start(name, node_command(name, rig, listen, connect, args.out))
             if i == 0 and not wait_for_port(rig.endpoint, 30.0):
                 print(f"lfh up: {name} does not listen on {rig.endpoint}", file=sys.stderr)
                 failed = True
