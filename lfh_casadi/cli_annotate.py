@@ -1,7 +1,9 @@
 """``lfh annotate``: the replay-based preference editor (a matplotlib window).
 
 Opens a session (or any file :func:`lfh_casadi.session_io.load_any` reads),
-solves its nominal force at ``theta0`` and lets the user scale the force at a
+with the FPV frames of ``--frames`` or, for a recording, its own camera
+frames (:func:`bridge.recording.load_frames`, ``--camera``), solves its
+nominal force at ``theta0`` and lets the user scale the force at a
 few instants; the edits are written to ``--out`` (TOML, the file
 ``lfh fit --annotations`` reads) after every change.  Key bindings: see
 ``docs/annotate.md`` or :data:`lfh_casadi.annotate_view.HELP`.
@@ -12,10 +14,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import LfhError, ValidationError
+
+if TYPE_CHECKING:
+    from bridge.recording import RecordedFrames
 
 #: backends that cannot open a window
 _NON_INTERACTIVE = {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"}
@@ -35,7 +41,11 @@ def register(sub) -> None:
                    help="edits TOML to start from (default: --out if it exists, else the "
                         "session's own edits)")
     p.add_argument("--frames", type=Path, default=None,
-                   help="FPV frames: .npz with 't' (K,) [s] and 'images' (K, H, W[, 3])")
+                   help="FPV frames: .npz with 't' (K,) [s] and 'images' (K, H, W[, 3]) "
+                        "(default: a recording's own camera frames)")
+    p.add_argument("--camera", default=None, metavar="NAME",
+                   help="camera of a recording to show (default: the first RGB camera, else "
+                        "a depth camera in grey)")
     p.add_argument("--no-autosave", action="store_true",
                    help="write --out only when s is pressed (default: after every change)")
     p.add_argument("--at", type=float, default=None, help="start the cursor at this time [s]")
@@ -65,6 +75,24 @@ def load_frames(path: Path) -> list[tuple[float, np.ndarray]]:
     return [(float(tk), images[k]) for k, tk in enumerate(t)]
 
 
+def is_recording(path: Path) -> bool:
+    """Whether ``path`` is read as a recording (a ``.mcap`` file or a rosbag2 folder)."""
+    return path.is_dir() or path.suffix.lower() == ".mcap"
+
+
+def recorded_frames(path: Path, camera: str | None) -> RecordedFrames | None:
+    """The camera frames of a recording (``bridge.recording.load_frames``), or None."""
+    from bridge.recording import load_frames  # rosbags only when a recording is read
+
+    frames = load_frames(path, camera=camera)
+    if frames is not None:
+        cut = " (truncated recording: up to the cut)" if frames.truncated else ""
+        print(f"lfh annotate: camera {frames.camera} ({frames.encoding}, {len(frames)} frames, "
+              f"t = {frames.t[0]:.2f} .. {frames.t[-1]:.2f} s){cut}; cameras: "
+              f"{', '.join(frames.cameras)}", file=sys.stderr)
+    return frames
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh annotate``."""
     import matplotlib
@@ -92,8 +120,22 @@ def run(args: argparse.Namespace) -> int:
                                          autosave=not args.no_autosave)
     if args.at is not None:
         model.seek(args.at)
-    frames = load_frames(args.frames) if args.frames else None
-    view = AnnotateView(model, frames=frames, title=args.session.name)
+    title = args.session.name
+    if args.frames:
+        if args.camera is not None:
+            print("lfh annotate: --frames given: --camera is not used", file=sys.stderr)
+        frames = load_frames(args.frames)
+    elif is_recording(args.session):
+        frames = recorded_frames(args.session, args.camera)
+        if frames is not None:
+            title = f"{title} [{frames.camera}]"
+    elif args.camera is not None:
+        raise ValidationError("camera", "only a recording (.mcap file or rosbag2 folder) has "
+                                        "cameras; use --frames FRAMES.npz for a session file",
+                              str(args.session))
+    else:
+        frames = None
+    view = AnnotateView(model, frames=frames, title=title)
     if args.screenshot is not None:
         view.snapshot(args.screenshot)
         print(f"wrote {args.screenshot}")
