@@ -14,7 +14,8 @@ only non-convexity is the relaxed complementarity.  Ipopt solves a sequence
 of ``tau`` values, each warm-started from the last; the first start point is
 the exact QP solution at the start ``theta`` (a feasible point).  Several
 starts are screened on the exact loss (cheap batched QPs) and the best ones
-solved (above ``large_rows`` rows only the best one goes to Ipopt, the
+solved (on at most ``max_kkt_samples`` informative samples, evenly spaced in
+time; the polish and the reported loss use all of them) (above ``large_rows`` rows only the best one goes to Ipopt, the
 others are polished only); each result is re-evaluated with exact QPs and polished on the exact
 loss by bounded least squares with the exact sensitivities.  The reported
 loss is always the exact one.
@@ -76,8 +77,12 @@ class BilevelSettings:
     #: polish the result on the exact loss
     polish: bool = True
     #: above this many rows only the best screened start is solved with Ipopt;
-    #: the other starts are polished on the exact loss only (keeps N = 10^5 in budget)
+    #: the other starts are polished on the exact loss only
     large_rows: int = 20000
+    #: the KKT NLP (and the screening) use at most this many informative
+    #: samples, evenly spaced in time; the polish and the reported loss always
+    #: use all of them (keeps N = 10^5 in budget: cost linear in N)
+    max_kkt_samples: int = 4000
     seed: int = 0
 
 
@@ -245,11 +250,12 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         x = problem.x0()
         return FitResult(problem.theta_full(x), x, problem.loss(x), "bilevel",
                          time.perf_counter() - t0, {"note": "nothing to learn"})
+    coarse = problem.restricted(settings.max_kkt_samples)
     cands = _candidates(problem, settings.n_candidates, settings.seed)
-    losses = np.array([problem.loss(c) for c in cands])
+    losses = np.array([coarse.loss(c) for c in cands])
     order = np.argsort(losses)
     starts = [cands[i] for i in order[: settings.n_starts]]
-    nlp = _BilevelNLP(problem, settings)
+    nlp = _BilevelNLP(coarse, settings)
     best = (np.inf, None, None)
     runs = []
     for k, xs in enumerate(starts):
@@ -260,8 +266,7 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         else:
             xb, info = np.asarray(xs, dtype=float), {"ipopt": "skipped (large problem): polish only"}
         lb = problem.loss(xb)
-        run = {"start_loss": float(losses[order[k]]) if k < len(order) else None,
-               "bilevel_loss": lb, **info}
+        run = {"start_loss": float(losses[order[k]]), "bilevel_loss": lb, **info}
         if settings.polish:
             xp, lp = polish(problem, xb)
             run["polished_loss"] = lp
@@ -270,12 +275,14 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         runs.append(run)
         if lb < best[0]:
             best = (lb, xb, k)
-    if losses[order[0]] < best[0]:  # never return worse than the best screened start
-        best = (float(losses[order[0]]), cands[order[0]].copy(), None)
+    screened = problem.loss(cands[order[0]]) if coarse is not problem else float(losses[order[0]])
+    if screened < best[0]:  # never return worse than the best screened start
+        best = (screened, cands[order[0]].copy(), None)
     x = best[1]
     return FitResult(problem.theta_full(x), x, float(best[0]), "bilevel",
                      time.perf_counter() - t0,
-                     {"runs": runs, "best_start": best[2], "n_rows": nlp.R})
+                     {"runs": runs, "best_start": best[2], "n_rows": nlp.R,
+                      "kkt_samples": int(coarse.idx.size)})
 
 
 @dataclass(frozen=True)

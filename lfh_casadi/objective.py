@@ -28,6 +28,7 @@ Rules that are not in the paper:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,6 +139,18 @@ class Problem:
         J = (sw[:, :, None] * J).reshape(-1, 2 * self.n_pairs)
         J = np.concatenate([J, np.sqrt(self.lam) * np.eye(2 * self.n_pairs)])
         return r, J, res
+
+    def restricted(self, max_samples: int) -> "Problem":
+        """The problem on at most ``max_samples`` informative samples, evenly spaced in time.
+
+        Returns ``self`` when it is no larger; the weights are renormalized to mean 1.
+        """
+        n = self.idx.size
+        if n <= max_samples:
+            return self
+        keep = np.unique(np.linspace(0, n - 1, max_samples).round().astype(int))
+        w = self.weights[keep]
+        return dataclasses.replace(self, idx=self.idx[keep], weights=w / w.mean())
 
     def loss(self, x: np.ndarray) -> float:
         """Exact loss L(Θ) + R(Θ) at the learned vector ``x``."""
