@@ -39,8 +39,9 @@ The rule for everything that is not a clean QP (see :class:`Status`):
   ``u_ref`` or ``k_f``, or a negative ``k_f``: zero force, zero multipliers,
   ``u_cbf = 0`` (when ``u_ref`` itself is unusable) or ``u_ref``;
   status bit ``BAD_INPUT``.
-* **degenerate row** -- a used row with ``||g|| <= G_EPS``, a non-finite
-  entry, a sum of entry magnitudes above ``LIMIT``, or a negative gain: the
+* **degenerate row** -- a used row with ``||g|| <= G_EPS``, a negative gain,
+  a non-finite entry in ``h``, ``g``, ``k1``, ``k2`` or in its Hessian term
+  ``x_v' H_i x_v``, or a sum of the magnitudes of those above ``LIMIT``: the
   row is ignored (its ``mu`` is 0);
   status bit ``DEGENERATE``.  Duplicated or near-parallel rows are *not*
   degenerate: the solver handles them.
@@ -158,22 +159,44 @@ def _relax_switch(d: int, m: int) -> ca.Function:
     return ca.Function.if_else(f"lfh_relax_switch_d{d}_m{m}", relax, keep)
 
 
-def _graph(d: int, m: int, with_sens: bool):
-    """Build the expression graph; returns (inputs, outputs)."""
-    x_v, u_ref, h, g, H, k1, k2, mask, k_f = syms = _symbols(d, m)
+def _symbols_sx(d: int, m: int) -> list[ca.SX]:
+    return [ca.SX.sym(x.name(), x.sparsity()) for x in _symbols(d, m)]
 
-    good_in = ca.logic_and(
-        ca.logic_and(_all(_finite(x_v)), _all(_finite(u_ref))),
-        ca.logic_and(_finite(k_f), k_f >= 0),
-    )
-    xv, ur, kf = _clean(x_v), _clean(u_ref), _clean(k_f)
 
+@functools.lru_cache(maxsize=None)
+def _clean_inputs(d: int) -> ca.Function:
+    """(x_v, u_ref, k_f) -> (x_v, u_ref, k_f cleaned, good_in, ur_ok).
+
+    A Function of its own: inside one SX graph the selections would be pushed
+    into every product that uses them and repeated there.
+    """
+    x_v, u_ref, k_f = ca.SX.sym("x_v", d), ca.SX.sym("u_ref", d), ca.SX.sym("k_f")
+    ur_ok = _all(_finite(u_ref))
+    good_in = ca.logic_and(ca.logic_and(_all(_finite(x_v)), ur_ok),
+                           ca.logic_and(_finite(k_f), k_f >= 0))
+    return ca.Function(f"lfh_clean_d{d}", [x_v, u_ref, k_f],
+                       [_clean(x_v), _clean(u_ref), _clean(k_f), good_in, ur_ok])
+
+
+@functools.lru_cache(maxsize=None)
+def _pre(d: int, m: int) -> ca.Function:
+    """Scalar (SX) pre-processing: validated, unit-scaled rows and flags.
+
+    Built as SX so the generated C is straight-line scalar code (an MX graph
+    would be one loop and one temporary per elementwise operation).  Takes
+    the cleaned ``x_v``, ``u_ref`` (see :func:`_clean_inputs`).
+    """
+    _, _, h, g, H, k1, k2, mask, _ = _symbols_sx(d, m)
+    xv, ur = ca.SX.sym("xv", d), ca.SX.sym("ur", d)
     # One magnitude per row: NaN, inf or an absurd entry anywhere in the row
     # makes it fail the comparison (cheaper than a test per entry).  Raw row
     # data is only ever used through an if_else on `ok`, which selects
     # without arithmetic, so a bad row's NaN cannot leak.
-    row_mag = (ca.fabs(h) + ca.fabs(k1) + ca.fabs(k2)
-               + ca.sum2(ca.fabs(g)) + ca.sum2(ca.fabs(H)))
+    # The Hessian enters only through x_v' H_i x_v = H[i, :] . kron(x_v, x_v)
+    # (H_i row-major): a NaN or inf in H makes that term NaN, which the same
+    # magnitude test catches; an absurd H_i is harmless when its term is not.
+    quad = ca.mtimes(H, ca.kron(xv, xv))
+    row_mag = (ca.fabs(h) + ca.fabs(k1) + ca.fabs(k2) + ca.sum2(ca.fabs(g)) + ca.fabs(quad))
     row_fin = ca.logic_and(row_mag < LIMIT, ca.logic_and(k1 >= 0, k2 >= 0))
     gnorm = ca.sqrt(ca.sum2(g * g))
     used = mask > 0.5
@@ -182,13 +205,11 @@ def _graph(d: int, m: int, with_sens: bool):
 
     safe_norm = ca.if_else(ok, gnorm, 1)
     ok_d = ca.repmat(ok, 1, d)
-    n = ca.if_else(ok_d, g / ca.repmat(safe_norm, 1, d), 0)      # unit rows
-    g_xv = ca.mtimes(g, xv)
-    # B_i = x_v' H_i x_v + k2 g_i' x_v + k1 h_i; H_i row-major, so
-    # x_v' H_i x_v = H[i, :] . kron(x_v, x_v)
-    B = ca.mtimes(H, ca.kron(xv, xv)) + k2 * g_xv + k1 * h
-    b = ca.if_else(ok, B / safe_norm, ca.inf)                  # row: -n u <= b
-    A = -n
+    A = -ca.if_else(ok_d, g / ca.repmat(safe_norm, 1, d), 0)    # unit rows: A u <= b
+    g_xv = ca.if_else(ok, ca.mtimes(g, xv), 0)
+    h_ok = ca.if_else(ok, h, 0)
+    B = quad + k2 * g_xv + k1 * h                               # B_i of the CBF row
+    b = ca.if_else(ok, B / safe_norm, ca.inf)
 
     # The projection is positively homogeneous in (u_ref, b): a problem with
     # magnitudes beyond QP_SCALE is solved scaled down to QP_SCALE and its
@@ -196,28 +217,34 @@ def _graph(d: int, m: int, with_sens: bool):
     # tolerances are absolute, so ordinary problems are left unscaled).
     b_max = ca.mmax(ca.if_else(ok, ca.fabs(b), 0))
     sigma = ca.fmax(1, ca.fmax(ca.mmax(ca.fabs(ur)), b_max) / QP_SCALE)
-    urs, bs = ur / sigma, b / sigma
+    feas_tol = FEAS_TOL * (1 + b_max) / sigma
+    outs = [A, b / sigma, ur / sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok, g_xv]
+    return ca.Function(f"lfh_pre_d{d}_m{m}", [xv, ur, h, g, H, k1, k2, mask], outs)
 
-    # hard QP
-    hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
-    r1 = hard(h=ca.DM.eye(d), g=-urs, a=A, lba=-ca.inf, uba=bs,
-              lbx=-ca.inf, ubx=ca.inf)
-    u1, lam1 = r1["x"], r1["lam_a"]
+
+@functools.lru_cache(maxsize=None)
+def _check(d: int, m: int) -> ca.Function:
+    """(u1, A, bs, ok, tol) -> 1 if the hard QP's answer satisfies every used row."""
+    u1, A, bs = ca.SX.sym("u1", d), ca.SX.sym("A", m, d), ca.SX.sym("bs", m)
+    ok, tol = ca.SX.sym("ok", m), ca.SX.sym("tol")
     viol = ca.mmax(ca.if_else(ok, ca.mtimes(A, u1) - bs, -ca.inf))
-    feasible = viol <= FEAS_TOL * (1 + b_max) / sigma
+    return ca.Function(f"lfh_check_d{d}_m{m}", [u1, A, bs, ok, tol], [viol <= tol])
 
-    # relaxed QP, evaluated only when the hard answer violates a row: a
-    # Switch between two Functions of the *values* (u1, lam1, A, b, u_ref),
-    # so the hard QP is not evaluated a second time inside the branch.
-    sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, bs, urs)
+
+@functools.lru_cache(maxsize=None)
+def _post(d: int, m: int) -> ca.Function:
+    """Scalar (SX) post-processing: outputs and status from the QP answer."""
+    sol = ca.SX.sym("sol", d + m)
+    urs, sigma, ok = ca.SX.sym("urs", d), ca.SX.sym("sigma"), ca.SX.sym("ok", m)
+    safe_norm, good_in = ca.SX.sym("safe_norm", m), ca.SX.sym("good_in")
+    degenerate, ur, ur_ok = ca.SX.sym("degenerate"), ca.SX.sym("ur", d), ca.SX.sym("ur_ok")
+    kf, feasible = ca.SX.sym("kf"), ca.SX.sym("feasible")
     du = sigma * (sol[:d] - urs)          # u_cbf - u_ref, exact 0 when inactive
     u, lam = ur + du, sigma * sol[d:]
-
     # finiteness only: relaxed multipliers are W * slack and may exceed LIMIT
     solved_ok = ca.logic_and(_all(_isfinite(u)), _all(_isfinite(lam)))
     live = ca.logic_and(good_in, solved_ok)
     lam = ca.if_else(ok, lam, 0)
-    ur_ok = _all(_finite(u_ref))
     u_out = ca.if_else(live, u, ca.if_else(ur_ok, ur, ca.DM.zeros(d)))
     F = ca.if_else(live, kf * du, ca.DM.zeros(d))
     mu = ca.if_else(live, lam / safe_norm, ca.DM.zeros(m))
@@ -227,6 +254,29 @@ def _graph(d: int, m: int, with_sens: bool):
         + 4 * ca.logic_not(good_in)
         + 8 * ca.logic_and(good_in, ca.logic_not(solved_ok))
     )
+    ins = [sol, urs, sigma, ok, safe_norm, good_in, degenerate, ur, ur_ok, kf, feasible]
+    return ca.Function(f"lfh_post_d{d}_m{m}", ins, [u_out, F, mu, status, lam, live])
+
+
+def _graph(d: int, m: int, with_sens: bool):
+    """Build the expression graph; returns (inputs, outputs)."""
+    syms = x_v, u_ref, h, g, H, k1, k2, mask, k_f = _symbols(d, m)
+    xv, ur, kf, good_in, ur_ok = _clean_inputs(d)(x_v, u_ref, k_f)
+    A, bs, urs, sigma, ok, degenerate, safe_norm, feas_tol, h, g_xv = _pre(d, m)(
+        xv, ur, h, g, H, k1, k2, mask)
+
+    hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
+    r1 = hard(h=ca.DM.eye(d), g=-urs, a=A, lba=-ca.inf, uba=bs,
+              lbx=-ca.inf, ubx=ca.inf)
+    u1, lam1 = r1["x"], r1["lam_a"]
+    feasible = _check(d, m)(u1, A, bs, ok, feas_tol)
+
+    # relaxed QP, evaluated only when the hard answer violates a row: a
+    # Switch between two Functions of the *values* (u1, lam1, A, b, u_ref),
+    # so the hard QP is not evaluated a second time inside the branch.
+    sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, bs, urs)
+    u_out, F, mu, status, lam, live = _post(d, m)(
+        sol, urs, sigma, ok, safe_norm, good_in, degenerate, ur, ur_ok, kf, feasible)
     outs = [u_out, F, mu, status]
     if not with_sens:
         return syms, outs
