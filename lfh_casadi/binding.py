@@ -119,6 +119,23 @@ class _Base:
                 "(keep the nearest rows or generate a larger solver)")
         return n
 
+    def set_rows(self, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
+                 f_max: float = float("inf")) -> None:
+        """Keep constraint rows (and ``k_f``, ``f_max``) for the following :meth:`step` calls.
+
+        For a loop whose rows change at the perception rate while ``x_v``
+        and ``u_ref`` change every step.
+        """
+        self._n_rows(h)
+        self._resident = dict(h=h, g=g, H=H, k1=k1, k2=k2, mask=mask, k_f=k_f, f_max=f_max)
+
+    def step(self, x_v, u_ref) -> "ForceResult":
+        """Force of one step with the rows of the last :meth:`set_rows`."""
+        rows = getattr(self, "_resident", None)
+        if rows is None:
+            raise ValidationError("rows", "call set_rows(...) before step(...)")
+        return self.solve(x_v, u_ref, **rows)
+
     def _batch_args(self, x_v, u_ref, h, g, H, k1, k2, mask, k_f, f_max):
         x_v = np.asarray(x_v, dtype=_F64)
         if x_v.ndim != 2 or x_v.shape[1] != self.dim:
@@ -192,33 +209,64 @@ class CompiledForce(_Base):
         self._out_addr = self._out.ctypes.data
         self._sizes = [2 * d + 2 + n * (3 + d) for n in range(m + 1)]
         self._sizes_h = [2 * d + 2 + n * (3 + d + d * d) for n in range(m + 1)]
-        lib.lfh_force_eval_packed.restype = ctypes.c_int
-        lib.lfh_force_eval_packed.argtypes = [_PTR, ctypes.c_int, ctypes.c_int, _PTR, _PTR, _PTR]
-        self._packed = lib.lfh_force_eval_packed
+        # the hot path calls through a second handle without argtypes, with
+        # ready-made pointer objects: ctypes then converts nothing per call
+        raw = ctypes.CDLL(str(self.library)).lfh_force_eval_packed
+        raw.restype = ctypes.c_int
+        self._packed_raw = raw
+        self._work_p = ctypes.c_void_p(self._work)
+        self._in_p = ctypes.c_void_p(self._in_addr)
+        self._out_p = ctypes.c_void_p(self._out_addr)
+        self._mask_p = ctypes.c_void_p(self._mask_addr)
+        self._n, self._with_h, self._mask_arg = -1, False, None
 
     def solve(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
               f_max: float = float("inf")) -> ForceResult:
         """Force of one step; rows are row-major (``g``: (n, d), ``H``: (n, d, d))."""
+        self.set_rows(h, g, H, k1=k1, k2=k2, mask=mask, k_f=k_f, f_max=f_max)
+        return self.step(x_v, u_ref)
+
+    def set_rows(self, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
+                 f_max: float = float("inf")) -> None:
+        """Pack constraint rows, ``k_f`` and ``f_max`` once for the following :meth:`step` calls.
+
+        For a loop whose rows change at the perception rate while ``x_v``
+        and ``u_ref`` change every step: :meth:`step` then copies only those.
+        """
         n = len(h)
         d = self.dim
-        if n > self.m_max or len(x_v) != d or len(u_ref) != d or len(k1) != n or len(k2) != n:
+        if n > self.m_max or len(k1) != n or len(k2) != n:
             self._n_rows(h)
-            raise ValidationError("arguments", f"expected x_v, u_ref of length {d} and h, k1, "
-                                  f"k2 of one length n <= {self.m_max}")
+            raise ValidationError("arguments", f"expected h, k1, k2 of one length n <= {self.m_max}")
+        size = self._sizes[n] if H is None else self._sizes_h[n]
         try:
+            self._in[2 * d] = k_f
+            self._in[2 * d + 1] = f_max
             if H is None:
-                np.concatenate((x_v, u_ref, (k_f, f_max), h, k1, k2, np.ravel(g)),
-                               out=self._in[:self._sizes[n]])
+                np.concatenate((h, k1, k2, np.ravel(g)), out=self._in[2 * d + 2:size])
             else:
-                np.concatenate((x_v, u_ref, (k_f, f_max), h, k1, k2, np.ravel(g), np.ravel(H)),
-                               out=self._in[:self._sizes_h[n]])
+                np.concatenate((h, k1, k2, np.ravel(g), np.ravel(H)), out=self._in[2 * d + 2:size])
             if mask is not None:
                 self._mask[:n] = np.asarray(mask) != 0
-        except ValueError as exc:
+        except (ValueError, TypeError) as exc:
             raise ValidationError("arguments", f"array sizes do not match {n} rows of "
                                   f"dimension {d}: {exc}") from None
-        status = self._packed(self._work, n, H is not None, self._in_addr,
-                              None if mask is None else self._mask_addr, self._out_addr)
+        self._n, self._with_h = n, H is not None
+        self._mask_arg = None if mask is None else self._mask_p
+
+    def step(self, x_v, u_ref) -> ForceResult:
+        """Force of one step with the rows of the last :meth:`set_rows` (or :meth:`solve`)."""
+        d, n = self.dim, self._n
+        if n < 0:
+            raise ValidationError("rows", "call set_rows(...) before step(...)")
+        if len(x_v) != d or len(u_ref) != d:
+            raise ValidationError("arguments", f"expected x_v, u_ref of length {d}")
+        try:
+            np.concatenate((x_v, u_ref), out=self._in[:2 * d])
+        except (ValueError, TypeError) as exc:
+            raise ValidationError("arguments", f"expected x_v, u_ref of length {d}: {exc}") from None
+        status = self._packed_raw(self._work_p, n, self._with_h, self._in_p, self._mask_arg,
+                                  self._out_p)
         out = self._out[:2 * d + n].copy()
         return ForceResult(out[:d], out[d:2 * d], out[2 * d:], _STATUS[status])
 

@@ -6,6 +6,9 @@ Backends (the same random problems for each):
 * ``generated_c`` -- the generated library, each call timed inside a C loop
   (``lfh_force_eval_batch`` with ``clock_gettime`` around every call);
 * ``generated_c_python`` -- the same library, one ``solve()`` per Python call;
+* ``generated_c_py_step`` -- the same library, ``step(x_v, u_ref)`` with the
+  rows kept by ``set_rows`` (renewed every 33 steps: constraints at 30 Hz in
+  a 1 kHz loop);
 * ``casadi_interpreted`` -- the interpreted CasADi Function, one call each;
 * ``osqp`` -- OSQP's Python API, set up once per m and warm-started
   (``update`` + ``solve`` timed; eps 1e-8, no polishing);
@@ -78,6 +81,23 @@ def bench_binding(solver, p: dict, m: int, n: int) -> dict:
         h, g, H = h[:m], g[:m], H[:m]
         t0 = clock()
         solver.solve(x_v, u_ref, h, g, H, k1=k1, k2=k2, k_f=0.5, f_max=1e6)
+        ts[i] = clock() - t0
+    return stats(ts[n // 10:])
+
+
+def bench_binding_step(solver, p: dict, m: int, n: int, hold: int = 33) -> dict:
+    """``step(x_v, u_ref)`` with rows kept by ``set_rows`` (new rows every ``hold`` steps,
+    as for constraints at 30 Hz in a 1 kHz loop); only the steps are timed."""
+    ts = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        if i % hold == 0:
+            j = i
+            solver.set_rows(p["h"][j, :m], p["g"][j, :m], p["H"][j, :m], k1=p["k1"][j, :m],
+                            k2=p["k2"][j, :m], k_f=0.5, f_max=1e6)
+        x_v, u_ref = p["x_v"][i], p["u_ref"][i]
+        t0 = clock()
+        solver.step(x_v, u_ref)
         ts[i] = clock() - t0
     return stats(ts[n // 10:])
 
@@ -158,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
             put("generated_c", m, bench_c(solver, p, m))
         put("generated_c_python" if isinstance(solver, CompiledForce) else "casadi_fallback",
             m, bench_binding(solver, p, m, n_py))
+        if isinstance(solver, CompiledForce):
+            put("generated_c_py_step", m, bench_binding_step(solver, p, m, n_py))
         put("casadi_interpreted", m, bench_casadi(p, m, max(200, n_py // 10)))
         put("osqp", m, bench_osqp(p, m, max(200, n_py // 2)))
         put("daqp", m, bench_daqp(p, m, max(200, n_py // 2)))

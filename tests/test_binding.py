@@ -179,3 +179,35 @@ def test_cli_codegen_writes_a_buildable_folder(tmp_path, capsys):
         assert cli_main(["codegen", "--dim", "2", "--m-max", "3", "--out", str(out)]) == 0
         s = CompiledForce(out / codegen.LIB_NAME)
         assert (s.dim, s.m_max) == (2, 3)
+
+
+def test_step_with_resident_rows_equals_solve_and_rows_can_be_replaced():
+    from lfh_casadi.binding import load
+
+    solver = load(3, 16)
+    rng = np.random.default_rng(11)
+    for n in (0, 3, 16):
+        rows = dict(h=rng.uniform(0.1, 1.5, n), g=rng.normal(size=(n, 3)),
+                    H=0.05 * rng.normal(size=(n, 3, 3)), k1=rng.uniform(1, 5, n),
+                    k2=rng.uniform(1, 3, n), k_f=0.7, f_max=2.0)
+        solver.set_rows(rows["h"], rows["g"], rows["H"], k1=rows["k1"], k2=rows["k2"],
+                        k_f=rows["k_f"], f_max=rows["f_max"])
+        for _ in range(5):
+            x_v, u_ref = rng.normal(size=3), 3 * rng.normal(size=3)
+            fast = solver.step(x_v, u_ref)
+            ref = solver.solve(x_v, u_ref, rows["h"], rows["g"], rows["H"], k1=rows["k1"],
+                               k2=rows["k2"], k_f=rows["k_f"], f_max=rows["f_max"])
+            np.testing.assert_array_equal(fast.F, ref.F)
+            np.testing.assert_array_equal(fast.mu, ref.mu)
+            assert fast.status == ref.status
+            assert np.linalg.norm(fast.F) <= 2.0 + 1e-12
+
+
+def test_step_refuses_wrong_lengths():
+    from lfh_casadi.binding import load
+    from lfh_casadi.errors import ValidationError
+
+    solver = load(3, 16)
+    solver.set_rows(np.ones(2), np.ones((2, 3)), k1=np.ones(2), k2=np.ones(2))
+    with pytest.raises(ValidationError):
+        solver.step(np.zeros(2), np.zeros(4))
