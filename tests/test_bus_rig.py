@@ -73,28 +73,42 @@ def rig_run(tmp_path_factory):
         result["t_ready"] = time.monotonic()
         time.sleep(0.5)
         ep = rig.endpoint
+        # listens until every key of the table arrived, then 3 s more; 20 s at most
         indep = subprocess.Popen(
             [sys.executable, str(ROOT / "tests" / "bus_independent_subscriber.py"),
              str(ROOT / "README.md"), str(ROOT / "bridge" / "msg" / "lfh_msgs" / "msg"), ROBOT,
-             ep, "3.0"], stdout=subprocess.PIPE, text=True)
+             ep, "3.0", "20.0"], stdout=subprocess.PIPE, text=True)
         status = subprocess.Popen(lfh("status", "--rig", str(rig_file), "--json", "--seconds",
                                       "2.5"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True)
-        assert indep.stdout.readline().strip() == "subscribed"
+        ready = indep.stdout.readline().split()
+        assert ready[:1] == ["subscribed"] and len(ready) == 2, ready
+        indep_zid = ready[1]
         keys = Keys(ROBOT)
+        img = M.encode(M.Image.from_array(np.ones((4, 6), dtype=np.float32), "32FC1",
+                                          time.time_ns()))
+        # gains the loop knows (unchanged values), published like lfh fit would
+        gains = M.encode(M.Gains(rig.gains.group_names, rig.gains.k1, rig.gains.k2, "fit:test"))
         with open_session(BusSettings(connect=[ep])) as s:
-            time.sleep(0.3)
-            img = M.Image.from_array(np.ones((4, 6), dtype=np.float32), "32FC1",
-                                     time.time_ns())
-            for _ in range(10):
-                s.put(keys.image("fpv").key, M.encode(img))
+            # A Zenoh peer delivers a put only over a link to the subscriber's session (made
+            # by gossip discovery, seconds on a loaded machine): wait for it (bounded), then
+            # keep publishing the keys the simulated rig does not use until the subscriber
+            # is done, so none is sent into the void (gains, "on change": re-sent unchanged
+            # once a second, like a tool re-announcing them).
+            t0 = time.monotonic()
+            while (indep_zid not in {str(z) for z in s.info.peers_zid()}
+                   and indep.poll() is None and time.monotonic() < t0 + 20):
+                time.sleep(0.02)
+            result["linked_s"] = time.monotonic() - t0
+            next_gains = 0.0
+            while indep.poll() is None and time.monotonic() < t0 + 30:
+                s.put(keys.image("fpv").key, img)
                 s.put(keys.pose("tree_1").key, M.encode(M.Pose([1.0, 2.0, 0.0],
                                                                stamp_ns=time.time_ns())))
+                if time.monotonic() >= next_gains:
+                    s.put(keys.gains.key, gains)
+                    next_gains = time.monotonic() + 1.0
                 time.sleep(0.05)
-                # gains the loop knows (unchanged values), published like lfh fit would
-                s.put(keys.gains.key, M.encode(M.Gains(rig.gains.group_names, rig.gains.k1,
-                                                       rig.gains.k2, "fit:test")))
-            time.sleep(0.2)  # let the last puts leave before the session closes
         out_status, err_status = status.communicate(timeout=30)
         result["status"] = (status.returncode, out_status, err_status)
         out_indep, _ = indep.communicate(timeout=30)
