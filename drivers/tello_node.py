@@ -154,6 +154,7 @@ class TelloNode(Node):
         self._yaw_rad = 0.0
         self._send_faults = 0
         self._faulted = ""
+        self._taking_off = False
         self.hovering = True
         self.last_rc: tuple[int, int, int, int] = (0, 0, 0, 0)
         self.rates = {k: RateMeter() for k in ("cmd_vel", "rc", "state")}
@@ -167,7 +168,13 @@ class TelloNode(Node):
         try:
             self.client.connect()
             if self.settings.takeoff:
-                self.client.takeoff()
+                self._taking_off = True
+                try:
+                    self.client.takeoff()
+                finally:
+                    self._taking_off = False
+                if self._faulted:        # a fault during the takeoff: land now
+                    self.client.safe_land()
             super().start()
         except BaseException:
             if self.client.flying or self.settings.takeoff:   # a takeoff may be under way
@@ -256,6 +263,8 @@ class TelloNode(Node):
         self._faulted = why
         self.counters.add("fault/land")
         log.error("tello: fault (%s): landing", why)
+        if self._taking_off:     # a land sent now would race the takeoff's reply
+            return               # start() lands once the takeoff is answered
         threading.Thread(target=self.client.safe_land, name="tello-fault-land",
                          daemon=True).start()
 

@@ -147,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     old_term = signal.signal(signal.SIGTERM, on_signal)
+    # own SIGINT handler too: a process started with SIGINT ignored (a
+    # background job, some CI runners) would otherwise never see Ctrl-C
+    old_int = signal.signal(signal.SIGINT, on_signal)
     t_end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
     failed = False
     try:
@@ -173,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not abort the stop
         codes = procs.stop(args.grace)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
     print(f"lfh up: stopped {codes}", file=sys.stderr)
     bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
