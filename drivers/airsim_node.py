@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -76,6 +75,7 @@ from .airsim import (
     segmentation_labels,
 )
 from .errors import DriverError
+from .node_cli import driver_parser, finish_parser, run_driver, to_stderr
 
 log = logging.getLogger(__name__)
 
@@ -410,11 +410,8 @@ def _group(text: str) -> tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``lfh run airsim`` argument parser."""
-    from bridge.config import add_bus_arguments
-
     d = AirSimSettings()
-    p = argparse.ArgumentParser(prog="lfh run airsim", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", default="r1", help="robot id (default r1)")
+    p = driver_parser("lfh run airsim", __doc__, "r1")
     p.add_argument("--airsim", type=_host_port, default=(d.host, d.port), metavar="HOST:PORT",
                    help="simulator API server (default 127.0.0.1:41451)")
     p.add_argument("--vehicle", default="", help="vehicle name (default: the first)")
@@ -431,35 +428,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cmd-timeout", type=float, default=d.cmd_timeout_s, metavar="S",
                    help="hold after this long without cmd_vel (default 0.25)")
     p.add_argument("--no-images", action="store_true", help="publish constraints only")
-    p.add_argument("--seconds", type=float, default=0.0,
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_arguments(p)
-    return p
+    return finish_parser(p)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the AirSim driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
-    from bridge.config import settings_from_args
-    from bridge.nodes.serve import serve
-
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        groups = dict(args.group) or {1: 0}
-        fpv = FpvSettings(label_groups=groups, d_safe=args.d_safe,
-                          depth_convention="perspective")
-        settings = AirSimSettings(args.airsim[0], args.airsim[1], args.vehicle, args.camera,
-                                  args.fov, dict(args.color) or {(255, 255, 255): 1},
-                                  fpv=fpv, state_hz=args.state_hz, camera_hz=args.camera_hz,
-                                  publish_images=not args.no_images,
-                                  cmd_timeout_s=args.cmd_timeout)
-        node = AirSimNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve(node, args.seconds)
-    except (DriverError, ValidationError, OSError) as exc:
-        print(f"lfh run airsim: {exc}", file=sys.stderr, flush=True)
-        return 2
+    return run_driver(args, _build_node, (DriverError, ValidationError, OSError),
+                      to_stderr("lfh run airsim"))
+
+
+def _build_node(args: argparse.Namespace, bus: BusSettings) -> AirSimNode:
+    groups = dict(args.group) or {1: 0}
+    fpv = FpvSettings(label_groups=groups, d_safe=args.d_safe, depth_convention="perspective")
+    settings = AirSimSettings(args.airsim[0], args.airsim[1], args.vehicle, args.camera,
+                              args.fov, dict(args.color) or {(255, 255, 255): 1},
+                              fpv=fpv, state_hz=args.state_hz, camera_hz=args.camera_hz,
+                              publish_images=not args.no_images,
+                              cmd_timeout_s=args.cmd_timeout)
+    return AirSimNode(Keys(args.robot), settings, bus)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -66,6 +65,7 @@ from .haptic import (
     force_to_device,
     stylus_to_velocity,
 )
+from .node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
 
 log = logging.getLogger(__name__)
 
@@ -271,8 +271,7 @@ def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
     """The ``lfh run touch`` / ``lfh run keyboard`` argument parser."""
     from bridge.config import add_bus_arguments
 
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    p.add_argument("--robot", default="r1", help="robot id (default r1)")
+    p = driver_parser(prog, __doc__, "r1")
     if not keyboard:
         p.add_argument("--hd-lib", metavar="PATH",
                        help="OpenHaptics HD library (default $LFH_HD_LIB or libHD.so)")
@@ -285,23 +284,17 @@ def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
                        help="zero force after this long without a force message (default 0.05)")
     p.add_argument("--rate", type=float, default=1000.0 if not keyboard else 200.0,
                    metavar="HZ", help="cmd_vel rate (default 1000; keyboard 200)")
-    p.add_argument("--seconds", type=float, default=0.0,
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_run_arguments(p)  # the stylus mapping group comes before the bus flags
     _add_mapping_arguments(p)
     add_bus_arguments(p)
     return p
 
 
 def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
-    from bridge.config import settings_from_args
-    from bridge.nodes.serve import serve
-
     prog = "lfh run keyboard" if keyboard else "lfh run touch"
     args = build_parser(prog, keyboard).parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
+
+    def build_node(args: argparse.Namespace, bus: BusSettings) -> DeviceNode:
         mapping = _mapping_from_args(args)
         device: HapticDevice
         if keyboard:
@@ -316,11 +309,10 @@ def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
         settings = DeviceNodeSettings(args.rate, mapping,
                                       1.0 if keyboard else args.force_scale,
                                       recentre_on_start=args.recentre)
-        node = DeviceNode(Keys(args.robot), device, settings, settings_from_args(args))
-        return serve(node, args.seconds)
-    except (HapticDeviceError, ValidationError, OSError) as exc:
-        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
-        return 2
+        return DeviceNode(Keys(args.robot), device, settings, bus)
+
+    return run_driver(args, build_node, (HapticDeviceError, ValidationError, OSError),
+                      to_stderr(prog))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

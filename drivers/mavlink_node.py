@@ -67,6 +67,7 @@ from .mavlink import (
     ned_frd_to_world_flu,
     world_to_ned,
 )
+from .node_cli import driver_parser, finish_parser, run_driver
 
 log = logging.getLogger(__name__)
 
@@ -245,11 +246,8 @@ class MavlinkNode(Node):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``lfh run mavlink`` argument parser."""
-    from bridge.config import add_bus_arguments
-
     d = MavlinkSettings()
-    p = argparse.ArgumentParser(prog="lfh run mavlink", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", default="mav", help="robot id (default mav)")
+    p = driver_parser("lfh run mavlink", __doc__, "mav")
     p.add_argument("--address", default=d.address,
                    help="pymavlink connection string (default udpin:127.0.0.1:14540)")
     p.add_argument("--setpoint-rate", type=float, default=d.setpoint_rate_hz, metavar="HZ",
@@ -266,34 +264,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--land-on-exit", action="store_true", help="send MAV_CMD_NAV_LAND on exit")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 bytes, 64 hex digits or a passphrase)")
-    p.add_argument("--seconds", type=float, default=0.0,
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_arguments(p)
-    return p
+    return finish_parser(p)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the MAVLink driver until Ctrl-C / SIGTERM; 0 on a clean stop, 2 on an error."""
-    from bridge.config import settings_from_args
-    from bridge.nodes.serve import serve
-
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        key = load_signing_key(args.signing_key) if args.signing_key else None
-        settings = MavlinkSettings(address=args.address, setpoint_rate_hz=args.setpoint_rate,
-                                   cmd_timeout_s=args.cmd_timeout,
-                                   wait_heartbeat_s=args.wait_heartbeat,
-                                   set_mode=args.set_mode, arm=args.arm,
-                                   land_on_exit=args.land_on_exit,
-                                   max_speed_m_s=args.max_speed, signing_key=key)
-        node = MavlinkNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve(node, args.seconds)
-    except (DriverTimeout, CommandRejected, ValidationError, MissingExtra, OSError) as exc:
-        log.error("mavlink: %s", exc)
-        return 2
+    return run_driver(args, _build_node,
+                      (DriverTimeout, CommandRejected, ValidationError, MissingExtra, OSError),
+                      lambda exc: log.error("mavlink: %s", exc))
+
+
+def _build_node(args: argparse.Namespace, bus: BusSettings) -> MavlinkNode:
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    settings = MavlinkSettings(address=args.address, setpoint_rate_hz=args.setpoint_rate,
+                               cmd_timeout_s=args.cmd_timeout,
+                               wait_heartbeat_s=args.wait_heartbeat,
+                               set_mode=args.set_mode, arm=args.arm,
+                               land_on_exit=args.land_on_exit,
+                               max_speed_m_s=args.max_speed, signing_key=key)
+    return MavlinkNode(Keys(args.robot), settings, bus)
 
 
 if __name__ == "__main__":

@@ -58,7 +58,6 @@ import argparse
 import logging
 import math
 import re
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -75,6 +74,7 @@ from lfh_casadi.rigid import RigidPose, quaternion_to_matrix
 
 from .errors_devices import PeerTimeout, ProtocolError
 from .natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
+from .node_cli import driver_parser, finish_parser, run_driver, to_stderr
 
 log = logging.getLogger(__name__)
 
@@ -334,10 +334,7 @@ def _body(text: str) -> tuple[int, str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``lfh run natnet`` argument parser."""
-    from bridge.config import add_bus_arguments
-
-    p = argparse.ArgumentParser(prog="lfh run natnet", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", default="r1", help="robot id (default r1)")
+    p = driver_parser("lfh run natnet", __doc__, "r1")
     p.add_argument("--server", type=_host_port, default=("127.0.0.1", COMMAND_PORT),
                    metavar="HOST:PORT", help="Motive's command port (default 127.0.0.1:1510)")
     p.add_argument("--local-ip", default="127.0.0.1", help="our interface (default 127.0.0.1)")
@@ -352,31 +349,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mocap axes' rotation about world z [deg]")
     p.add_argument("--stale", type=float, default=0.5, metavar="S",
                    help="no frame for this long: status tripped (default 0.5)")
-    p.add_argument("--seconds", type=float, default=0.0,
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_arguments(p)
-    return p
+    return finish_parser(p)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the mocap driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
-    from bridge.config import settings_from_args
-    from bridge.nodes.serve import serve
-
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        offset = tuple(float(v) for v in args.offset.split(","))
-        to_world = MocapToWorld(args.up, offset, math.radians(args.yaw))  # type: ignore[arg-type]
-        settings = NatNetSettings(args.server, args.local_ip, args.data_port, dict(args.body),
-                                  to_world, stale_s=args.stale)
-        node = NatNetNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve(node, args.seconds)
-    except (PeerTimeout, ProtocolError, ValidationError, ValueError, OSError) as exc:
-        print(f"lfh run natnet: {exc}", file=sys.stderr, flush=True)
-        return 2
+    return run_driver(args, _build_node,
+                      (PeerTimeout, ProtocolError, ValidationError, ValueError, OSError),
+                      to_stderr("lfh run natnet"))
+
+
+def _build_node(args: argparse.Namespace, bus: BusSettings) -> NatNetNode:
+    offset = tuple(float(v) for v in args.offset.split(","))
+    to_world = MocapToWorld(args.up, offset, math.radians(args.yaw))  # type: ignore[arg-type]
+    settings = NatNetSettings(args.server, args.local_ip, args.data_port, dict(args.body),
+                              to_world, stale_s=args.stale)
+    return NatNetNode(Keys(args.robot), settings, bus)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
 
 from .errors import CommandRejected, DriverTimeout
+from .node_cli import driver_parser, finish_parser, run_driver
 from .tello import (
     COMMAND_PORT,
     STATE_PORT,
@@ -315,11 +316,8 @@ def host_port(text: str) -> tuple[str, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``lfh run tello`` argument parser."""
-    from bridge.config import add_bus_arguments
-
     d = TelloSettings()
-    p = argparse.ArgumentParser(prog="lfh run tello", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", default="tello", help="robot id (default tello)")
+    p = driver_parser("lfh run tello", __doc__, "tello")
     p.add_argument("--tello", type=host_port, default=d.remote, metavar="HOST:PORT",
                    help="the drone's command address (default 192.168.10.1:8889)")
     p.add_argument("--local", type=host_port, default=d.local, metavar="HOST:PORT",
@@ -335,31 +333,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takeoff", action="store_true", help="take off when started")
     p.add_argument("--no-land", action="store_true",
                    help="do not send land on exit unless this node took off")
-    p.add_argument("--seconds", type=float, default=0.0,
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_bus_arguments(p)
-    return p
+    return finish_parser(p)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the Tello driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
-    from bridge.config import settings_from_args
-    from bridge.nodes.serve import serve
-
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    # a bad setting raises here, outside run_driver's startup-error handling
     settings = TelloSettings(remote=args.tello, local=args.local, state=args.state,
                              full_scale_m_s=args.full_scale, rc_rate_hz=args.rc_rate,
                              cmd_timeout_s=args.cmd_timeout, takeoff=args.takeoff,
                              land_on_exit=not args.no_land)
-    try:
-        node = TelloNode(Keys(args.robot), settings, settings_from_args(args))
-        return serve(node, args.seconds)
-    except (DriverTimeout, CommandRejected, ValidationError, OSError) as exc:
-        log.error("tello: %s", exc)
-        return 2
+    return run_driver(args, lambda a, bus: TelloNode(Keys(a.robot), settings, bus),
+                      (DriverTimeout, CommandRejected, ValidationError, OSError),
+                      lambda exc: log.error("tello: %s", exc))
 
 
 if __name__ == "__main__":
