@@ -214,6 +214,7 @@ def test_a_silent_device_gets_zero_force_and_the_drone_a_stop_command() -> None:
         assert forces and np.allclose(forces[-1].force_n, 0.0)
         # the loop does not take its own stop command for device input
         assert rig.loop.status().counters.get("watchdog/device_recovered", 0) == 0
+        rig.clear()  # an OK status from before the trip must not count as the recovery
         rig.send["cmd"] = True
         st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_OK)
         assert st.counters["watchdog/device_recovered"] >= 1
