@@ -26,7 +26,6 @@ the gradient from the QP sensitivities, projected onto Ω, 120 epochs.
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass, field
 
@@ -35,9 +34,8 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
+from .forces import solve
 from .objective import Problem
-
-log = logging.getLogger(__name__)
 
 #: expand the NLP to SX (faster evaluation, slower construction)
 EXPAND = False
@@ -170,10 +168,9 @@ class _BilevelNLP:
                 "mu_init": 1e-4,
             }}
 
-        self.nlp_def, self.opts = nlp, options(settings.final_tol)
         # intermediate tau only need to move towards the right basin: loose tolerance
         self.solver_loose = ca.nlpsol("lfh_bilevel_loose", "ipopt", nlp, options(settings.stage_tol))
-        self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, self.opts)
+        self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, options(settings.final_tol))
         lo, hi = problem.bounds
         self.lbx = np.concatenate([np.full(2 * P, lo), np.zeros(2 * R)])
         self.ubx = np.concatenate([np.full(2 * P, hi), np.full(2 * R, np.inf)])
@@ -185,8 +182,6 @@ class _BilevelNLP:
     def start_point(self, xt: np.ndarray) -> np.ndarray:
         """Exact QP solution at ``xt`` as a feasible NLP point."""
         p, data = self.p, self.data
-        from .forces import solve
-
         res = solve(p.session, p.theta_full(xt), idx=p.idx)
         lam = res.mu[data["j_of"], data["i_of"]] * data["gn"]
         lam = np.maximum(lam, 0.0)

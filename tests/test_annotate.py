@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import matplotlib
 
@@ -13,7 +12,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.backend_bases import KeyEvent, MouseEvent  # noqa: E402
 
-import lfh_casadi  # noqa: E402
 from lfh_casadi import gp  # noqa: E402
 from lfh_casadi.annotate_model import (LENGTH_SCALE_FACTOR, AnnotationModel,  # noqa: E402
                                        frame_lookup)
