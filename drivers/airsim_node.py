@@ -229,12 +229,8 @@ class AirSimNode(Node):
     # -------------------------------------------------------------- commands and state
 
     def _on_cmd(self, sample: Any) -> None:
-        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
         if msg is None:
-            return
-        if msg.frame_id != self.settings.frame_id:
-            self.fault("dropped/cmd_vel/frame", f"frame {msg.frame_id!r}, expected "
-                                                f"{self.settings.frame_id!r}")
             return
         with self._lock:
             self._cmd, self._cmd_rx = msg, time.monotonic()

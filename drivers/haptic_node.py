@@ -196,12 +196,8 @@ class DeviceNode(Node):
     # -------------------------------------------------------------- force
 
     def _on_force(self, sample: Any) -> None:
-        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "force")
         if msg is None:
-            return
-        if msg.frame_id != self.settings.frame_id:
-            self.fault("dropped/force/frame", f"frame {msg.frame_id!r}, expected "
-                                              f"{self.settings.frame_id!r}")
             return
         f_dev = force_to_device(msg.force_n, self.mapping, self.settings.force_scale)
         rendered = self.device.command_force(f_dev)

@@ -180,12 +180,8 @@ class MavlinkNode(Node):
     # -------------------------------------------------------------- data
 
     def _on_cmd(self, sample: Any) -> None:
-        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
         if msg is None:
-            return
-        if msg.frame_id != self.settings.frame_id:
-            self.fault("dropped/cmd_vel/frame", f"frame {msg.frame_id!r}, expected "
-                                                f"{self.settings.frame_id!r}")
             return
         v = msg.vel_m_s
         speed = float(np.linalg.norm(v))

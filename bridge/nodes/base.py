@@ -190,6 +190,20 @@ class Node:
                     self.fault(f"fault/callback/{name}", exc_info=True)
         return guarded
 
+    def decode_in_frame(self, sample: Any, frame_id: str, what: str) -> Any:
+        """Decode a received sample; ``None`` (counted) if malformed or not in ``frame_id``.
+
+        A message in another frame is dropped and counted as
+        ``dropped/<what>/frame``: nodes never convert frames silently.
+        """
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is None:
+            return None
+        if msg.frame_id != frame_id:
+            self.fault(f"dropped/{what}/frame", f"frame {msg.frame_id!r}, expected {frame_id!r}")
+            return None
+        return msg
+
     def fault(self, counter: str, message: str = "", exc_info: bool = False) -> None:
         """Count a fault; log the first of each kind at warning level.
 
