@@ -306,6 +306,40 @@ def _take(buf: BinaryIO, n: int) -> bytes:
     return data
 
 
+class _TopRecords:
+    """The top-level records of one open MCAP file: ``(op, start, length)``.
+
+    Checks the magic, stops at DataEnd/Footer (``ended`` is then True), and
+    raises :class:`_Truncated` at a cut.  After each record is handed out the
+    file is positioned past it, whether or not the caller read its body (a
+    caller may also read on past it, as the chunk indexer does).
+    """
+
+    def __init__(self, fh: BinaryIO, file: Path) -> None:
+        if fh.read(8) != MCAP_MAGIC:
+            raise ValidationError("path", "not an MCAP file (bad magic)", str(file))
+        self.fh, self.size, self.ended = fh, file.stat().st_size, False
+
+    def __iter__(self) -> Iterator[tuple[int, int, int]]:
+        fh = self.fh
+        while True:
+            head = fh.read(9)
+            if not head:
+                return
+            if len(head) != 9:
+                raise _Truncated
+            op, length = head[0], _U64.unpack_from(head, 1)[0]
+            if op in (_OP_DATA_END, _OP_FOOTER):
+                self.ended = True
+                return
+            start = fh.tell()
+            if start + length > self.size:
+                raise _Truncated
+            yield op, start, length
+            if fh.tell() < start + length:     # the caller skipped (part of) the body
+                fh.seek(start + length)
+
+
 def _str_at(data: bytes, pos: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(data, pos)
     end = pos + 4 + n
@@ -384,30 +418,18 @@ def read_messages(path: str | Path, report: ReadReport | None = None,
     for file in mcap_files(path):
         report.files.append(file)
         with open(file, "rb") as fh:
-            if fh.read(8) != MCAP_MAGIC:
-                raise ValidationError("path", "not an MCAP file (bad magic)", str(file))
+            records = _TopRecords(fh, file)
             walk = _Records(report)
-            ended = False
             try:
-                while True:
-                    head = fh.read(9)
-                    if not head:
-                        break
-                    if len(head) != 9:
-                        raise _Truncated
-                    op, length = head[0], _U64.unpack_from(head, 1)[0]
-                    if op in (_OP_DATA_END, _OP_FOOTER):
-                        ended = True
-                        break
-                    body = _take(fh, length)
-                    for msg in walk.handle(op, body):
+                for op, _start, length in records:
+                    for msg in walk.handle(op, _take(fh, length)):
                         if wanted is None or msg.topic in wanted:
                             yield msg
             except _Truncated:
                 pass
             except (ValueError, struct.error, IndexError) as exc:
                 log.warning("%s: stopped at a corrupt record: %s", file, exc)
-            if not ended:
+            if not records.ended:
                 report.truncated = True
 
 
@@ -633,25 +655,10 @@ class _FrameIndex:
         self.report.files.append(file)
         self._fi = fi
         self._walk = _Records(self.report)
-        size = file.stat().st_size
-        ended = False
         with open(file, "rb") as fh:
-            if fh.read(8) != MCAP_MAGIC:
-                raise ValidationError("path", "not an MCAP file (bad magic)", str(file))
+            records = _TopRecords(fh, file)
             try:
-                while True:
-                    head = fh.read(9)
-                    if not head:
-                        break
-                    if len(head) != 9:
-                        raise _Truncated
-                    op, length = head[0], _U64.unpack_from(head, 1)[0]
-                    if op in (_OP_DATA_END, _OP_FOOTER):
-                        ended = True
-                        break
-                    start = fh.tell()
-                    if start + length > size:
-                        raise _Truncated
+                for op, start, length in records:
                     if op == _OP_CHUNK:
                         self._chunk(fh, start, length)
                     elif op == _OP_MESSAGE:
@@ -661,13 +668,11 @@ class _FrameIndex:
                     elif op in (_OP_SCHEMA, _OP_CHANNEL):
                         for _ in self._walk.handle(op, _take(fh, length)):
                             pass
-                    else:
-                        fh.seek(start + length)
             except _Truncated:
                 pass
             except (ValueError, struct.error, IndexError) as exc:
                 log.warning("%s: stopped at a corrupt record: %s", file, exc)
-        if not ended:
+        if not records.ended:
             self.report.truncated = True
 
     def _chunk(self, fh: BinaryIO, start: int, length: int) -> None:
