@@ -199,7 +199,7 @@ class HapticLoop(Node):
         Session settings.
     solver
         A force solver with the interface of :func:`lfh_casadi.binding.load`
-        (default: loaded for ``(dim, m_max)``).
+        (``set_rows`` / ``step``; default: loaded for ``(dim, m_max)``).
     """
 
     def __init__(self, keys: Keys, gains: M.Gains, settings: HapticSettings = HapticSettings(),
@@ -229,6 +229,8 @@ class HapticLoop(Node):
         self._cons: M.ConstraintArray | None = None
         self._cons_rx = -math.inf
         self._cons_used: tuple[Any, M.ConstraintArray, ConstraintSet] | None = None
+        #: (rows, gains message) last packed into the solver with set_rows
+        self._packed: tuple[ConstraintSet, M.Gains] | None = None
         self._last_cmd_rx: float | None = None
         self._device_lost = True
         self._next_stop = 0.0
@@ -422,9 +424,15 @@ class HapticLoop(Node):
             self._scale = min(1.0, self._scale + dt / s.ramp_s) if self.seq else 1.0
         used, rows = self._rows()
         u_ref = (x_vd - x_v) / s.dt_ref
-        g = rows.group
-        r = self.solver.solve(x_v, u_ref, rows.h, rows.grad, rows.hess, k1=self._k1[g],
-                              k2=self._k2[g], k_f=s.k_f, f_max=s.f_max)
+        # rows change at the constraint rate, x_v and u_ref every step: pack the
+        # rows into the solver only when they or the gains changed
+        key = (rows, self._gains_msg)
+        if self._packed is None or self._packed[0] is not rows or self._packed[1] is not key[1]:
+            g = rows.group
+            self.solver.set_rows(rows.h, rows.grad, rows.hess, k1=self._k1[g], k2=self._k2[g],
+                                 k_f=s.k_f, f_max=s.f_max)
+            self._packed = key
+        r = self.solver.step(x_v, u_ref)
         force = np.asarray(r.F, dtype=float)
         status = int(r.status)
         norm = float(np.linalg.norm(force))
