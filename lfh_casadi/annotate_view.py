@@ -10,8 +10,11 @@ edits).
 
 Every changing artist is *animated*: a change restores the cached static
 background and redraws only those artists (blitting), so an edit on a
-10^4-sample flight costs a few milliseconds; a full draw happens only when
-axis limits must grow or the window is resized.  See ``docs/annotate.md``
+10^4-sample flight costs about 20 ms; the axis limits are fixed when the
+window is built (what goes beyond is clipped and marked), so a full draw
+(~0.3 s) happens only on the first show and on resize.  Changing text is
+drawn by :class:`MonoText` from a glyph atlas (matplotlib's ``Text`` costs
+~0.2 ms a character).  See ``docs/annotate.md``
 for the key bindings (also in :data:`HELP` and the window title).
 """
 
@@ -23,9 +26,15 @@ from typing import Callable
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.artist import Artist
 from matplotlib.backend_bases import KeyEvent, MouseEvent
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgba
+from matplotlib.figure import Figure
+from matplotlib.font_manager import FontProperties, findfont, get_font
 from matplotlib.patches import Polygon
 from matplotlib.ticker import MaxNLocator
+from matplotlib.transforms import Bbox, IdentityTransform
 from matplotlib.widgets import Button, Slider
 
 from .annotate_model import (LENGTH_SCALE_FACTOR, RHO_MAX, RHO_STEP, AnnotationModel, FrameSource,
@@ -43,8 +52,150 @@ HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause 
 INFO_HEADER = f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}{'edits':>7}"
 C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
+#: the force planes span ± this times the largest nominal force
+PLANE_HEADROOM = 1.5
+#: the |F| timeline spans [0, this times the largest nominal force]
+MAG_HEADROOM = 2.0
 #: playback frames per second of the play timer
 PLAY_FPS = 25
+
+
+class _GlyphAtlas:
+    """Alpha bitmaps of monospace characters, one cell per character, for one size and dpi.
+
+    Rendered with matplotlib's own text code on an offscreen Agg figure, once
+    per character; a string is then one numpy gather of its cells.
+    """
+
+    def __init__(self, size_pt: float, dpi: float) -> None:
+        self.prop = FontProperties(family="monospace", size=size_pt)
+        self.dpi = dpi
+        font = get_font(findfont(self.prop))
+        font.set_size(size_pt, dpi)
+        px = size_pt * dpi / 72.0
+        #: cell width: the hinted advance [px]
+        self.width = max(1, int(round(font.load_char(ord("M")).horiAdvance / 64.0)))
+        #: rows below the baseline, and the cell height [px]
+        self.descent = int(np.ceil(-font.descender / font.units_per_EM * px)) + 1
+        self.height = int(np.ceil(font.ascender / font.units_per_EM * px)) + 1 + self.descent
+        self.index: dict[str, int] = {}
+        self.cells = np.zeros((0, self.height, self.width), dtype=np.uint8)
+        self._add(" " + "".join(chr(c) for c in range(33, 127)) + "ρσ±→×÷…")
+
+    def _add(self, chars: str) -> None:
+        chars = "".join(dict.fromkeys(c for c in chars if c not in self.index))
+        if not chars:
+            return
+        w, h = self.width, self.height
+        fig = Figure(figsize=(len(chars) * w / self.dpi, h / self.dpi), dpi=self.dpi)
+        canvas = FigureCanvasAgg(fig)
+        fig.patch.set_alpha(0.0)
+        for k, c in enumerate(chars):
+            fig.text(k * w, self.descent, c, fontproperties=self.prop, color="k",
+                     va="baseline", ha="left", transform=IdentityTransform())
+        canvas.draw()
+        alpha = np.asarray(canvas.buffer_rgba())[:h, : len(chars) * w, 3]
+        cells = alpha.reshape(h, len(chars), w).transpose(1, 0, 2)
+        base = len(self.index)
+        self.index.update((c, base + k) for k, c in enumerate(chars))
+        self.cells = np.concatenate([self.cells, cells])
+
+    def render(self, text: str) -> np.ndarray:
+        """(height, width * len(text)) alpha of ``text``, top row first."""
+        missing = [c for c in text if c not in self.index]
+        if missing:
+            self._add("".join(missing))
+        idx = np.fromiter((self.index[c] for c in text), dtype=np.intp, count=len(text))
+        return self.cells[idx].transpose(1, 0, 2).reshape(self.height, -1)
+
+
+_ATLASES: dict[tuple[float, float], _GlyphAtlas] = {}
+
+
+def _atlas(size_pt: float, dpi: float) -> _GlyphAtlas:
+    key = (float(size_pt), float(dpi))
+    if key not in _ATLASES:
+        _ATLASES[key] = _GlyphAtlas(*key)
+    return _ATLASES[key]
+
+
+class MonoText(Artist):
+    """One line of monospace text drawn as one image from a glyph atlas.
+
+    Matplotlib's ``Text`` renders glyph by glyph in Python (~0.2 ms a
+    character with the Agg renderer); a 70-character info line cost 14 ms
+    per redraw. This artist gathers cached glyph cells with numpy and draws
+    them with a single ``draw_image`` (well under 1 ms), at the price of no
+    kerning and whole-pixel advances (irrelevant for a monospace font).
+
+    Parameters
+    ----------
+    x, y
+        Anchor in ``transform`` coordinates.
+    size_pt
+        Font size [pt].
+    color
+        Text colour.
+    va
+        Vertical alignment of the anchor: ``"baseline"``, ``"center"``, ``"top"``.
+    transform
+        Default: the figure's ``transFigure``.
+    """
+
+    def __init__(self, fig, x: float, y: float, text: str = "", size_pt: float = 9.0,
+                 color="k", va: str = "baseline", transform=None) -> None:
+        super().__init__()
+        if va not in ("baseline", "center", "top"):
+            raise ValueError(f"va must be 'baseline', 'center' or 'top', got {va!r}")
+        self.set_figure(fig)
+        self.set_transform(fig.transFigure if transform is None else transform)
+        self._xy = (float(x), float(y))
+        self._text = str(text)
+        self._size = float(size_pt)
+        self._rgba = to_rgba(color)
+        self._va = va
+
+    def get_text(self) -> str:
+        """Return the text."""
+        return self._text
+
+    def set_text(self, text: str) -> None:
+        """Replace the text."""
+        self._text = str(text)
+        self.stale = True
+
+    def _place(self, dpi: float) -> tuple[_GlyphAtlas, int, int]:
+        atlas = _atlas(self._size, dpi)
+        x, y = self.get_transform().transform(self._xy)
+        if self._va == "baseline":
+            y -= atlas.descent
+        elif self._va == "center":
+            y -= 0.5 * atlas.height
+        else:
+            y -= atlas.height
+        return atlas, int(round(x)), int(round(y))
+
+    def get_window_extent(self, renderer=None) -> Bbox:
+        """Bounding box in display pixels."""
+        atlas, x, y = self._place(self.get_figure(root=True).dpi)
+        return Bbox.from_bounds(x, y, atlas.width * len(self._text), atlas.height)
+
+    def draw(self, renderer) -> None:
+        """Draw the text as one image."""
+        if not self.get_visible() or not self._text:
+            return
+        atlas, x, y = self._place(renderer.dpi)
+        alpha = atlas.render(self._text)[::-1]   # draw_image's first row is the bottom one
+        img = np.empty(alpha.shape + (4,), dtype=np.uint8)
+        r, g, b, a = self._rgba
+        img[..., 0], img[..., 1], img[..., 2] = (int(round(255 * c)) for c in (r, g, b))
+        img[..., 3] = alpha if a >= 1.0 else (alpha * a).astype(np.uint8)
+        gc = renderer.new_gc()
+        try:
+            renderer.draw_image(gc, x, y, img)
+        finally:
+            gc.restore()
+        self.stale = False
 
 
 class Arrow:
@@ -57,9 +208,16 @@ class Arrow:
     def __init__(self, ax, color, alpha: float = 1.0) -> None:
         (self.line,) = ax.plot([0, 0], [0, 0], color=color, alpha=alpha, lw=2.2,
                                solid_capstyle="butt", markevery=[1], ms=9, animated=True)
+        #: the arrow was shortened to fit in ``limit`` (drawn dashed)
+        self.clipped = False
 
-    def set(self, u: float, v: float) -> None:
-        """Point the arrow at ``(u, v)`` [N]."""
+    def set(self, u: float, v: float, limit: float = np.inf) -> None:
+        """Point the arrow at ``(u, v)`` [N]; beyond ``limit`` in x or y, shorten it and dash it."""
+        reach = max(abs(u), abs(v))
+        self.clipped = reach > limit
+        if self.clipped:
+            u, v = (0.97 * limit / reach) * u, (0.97 * limit / reach) * v
+        self.line.set_linestyle((0, (2.5, 1.2)) if self.clipped else "-")
         self.line.set_data([0.0, u], [0.0, v])
         if u == 0.0 and v == 0.0:
             self.line.set_marker("")
@@ -96,7 +254,6 @@ class AnnotateView:
         self._bgs: list = [None, None, None]
         self._keys: list = [None, None]
         self._frame_obj = None
-        self._lims = (0.0, 0.0)  # |F| the axes are scaled for, top of the rho axis
         if fig is None:
             with plt.rc_context({"toolbar": "None"}):
                 fig = plt.figure(figsize=(15, 9), dpi=100)
@@ -196,6 +353,9 @@ class AnnotateView:
                                     label=r"edited $\hat\rho\,|F_0|$")
         (self.pts_mag,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
                                   animated=True, label="edits")
+        # edit points above the axis: a triangle on its top edge
+        (self.pts_over,) = ax.plot([], [], "^", color=C_EDITPT, mec="k", mew=0.6, ms=7,
+                                   animated=True, clip_on=False)
         self.cur_mag = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
         ax.set_ylabel("|F| [N]")
         ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncol=4, frameon=False,
@@ -213,11 +373,13 @@ class AnnotateView:
         self.cur_rho = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
         ax.set_ylabel("ρ")
         ax.set_xlabel("t [s]")
-        self._edit_layer += [self.band_mag, self.line_edit, self.pts_mag,
+        self._edit_layer += [self.band_mag, self.line_edit, self.pts_mag, self.pts_over,
                              self.band_rho, self.line_rho, self.pts_rho]
         self._cursor_layer += [self.cur_mag, self.cur_rho]
-        self.warn_text = ax.text(0.005, 0.96, "", transform=ax.transAxes, va="top", fontsize=8,
-                                 color="tab:red", animated=True)
+        self.warn_text = MonoText(fig, 0.005, 0.96, "", 8, "tab:red", va="top",
+                                  transform=ax.transAxes)
+        self.warn_text.set_animated(True)
+        ax.add_artist(self.warn_text)
         self._edit_layer.append(self.warn_text)
         # widgets
         lo, hi = m.length_scale_range
@@ -228,17 +390,24 @@ class AnnotateView:
         self.s_r = Slider(fig.add_axes([0.10, 0.045, 0.50, 0.022]), "r [s] (log)",
                           float(np.log10(lo)), float(np.log10(hi)),
                           valinit=float(np.log10(m.length_scale)), valfmt="%.3f")
-        # the time slider's value is in the info line (one text less per step)
-        self.s_time.valtext.set_visible(False)
+        # the time slider's value is in the info line (one text less per step);
+        # the others' values are MonoText (a Text costs ~0.2 ms a character)
+        self.val_text = {}
         for s, layer in ((self.s_time, self._cursor_layer), (self.s_rho, self._edit_layer),
                          (self.s_r, self._edit_layer)):
             s.drawon = False
             s.label.set_fontsize(9)
-            s.valtext.set_fontsize(9)
-            for a in (s.poly, getattr(s, "_handle", None), s.valtext):
+            s.valtext.set_visible(False)
+            for a in (s.poly, getattr(s, "_handle", None)):
                 if a is not None:
                     a.set_animated(True)
                     layer.append(a)
+            if s is not self.s_time:
+                v = MonoText(fig, 1.02, 0.5, "", 9, va="center", transform=s.ax.transAxes)
+                v.set_animated(True)
+                fig.add_artist(v)
+                self.val_text[s] = v
+                layer.append(v)
         self.s_time.on_changed(self._on_time_slider)
         self.s_rho.on_changed(self._on_rho_slider)
         self.s_r.on_changed(self._on_r_slider)
@@ -260,40 +429,43 @@ class AnnotateView:
         self.buttons["save"].on_clicked(lambda _e: self.save())
         # text
         # static headers, dynamic values only (text is the costliest thing to blit)
-        fig.text(0.03, 0.975, INFO_HEADER, fontsize=9, family="monospace", color="0.45")
-        self.info = fig.text(0.03, 0.953, "", fontsize=9, family="monospace", animated=True)
+        fig.add_artist(MonoText(fig, 0.03, 0.975, INFO_HEADER, 9, "0.45"))
+        self.info = MonoText(fig, 0.03, 0.953, "", 9)
+        self.info.set_animated(True)
+        fig.add_artist(self.info)
         where = ("autosaved on every change" if m.autosave else "saved when s is pressed")
         fig.text(0.685, 0.058, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
                  fontsize=8, color="0.3")
-        self.status_text = fig.text(0.685, 0.036, "", fontsize=8, color="0.15", animated=True)
+        self._set_limits()
+        self.status_text = MonoText(fig, 0.685, 0.036, "", 8, "0.15")
+        self.status_text.set_animated(True)
+        fig.add_artist(self.status_text)
         fig.text(0.03, 0.008, HELP, fontsize=7.5, color="0.35")
         self._cursor_layer.append(self.info)
         self._status_layer.append(self.status_text)
 
     # ------------------------------------------------------------ drawing
 
-    def _update_limits(self) -> bool:
-        """Grow (or shrink a lot) the axis limits; True if they changed.
+    def _set_limits(self) -> None:
+        """Fix every axis's limits once, from the nominal force and the ρ range.
 
-        The force axes start with 25 % headroom and grow to 1.5 times the
-        largest edited force; the rho axis is [0, 3.2] until an edit goes
-        above 2.9, then [0, RHO_MAX]: a full redraw is rare while editing.
+        They never change while editing, so no edit needs a full redraw
+        (a full draw costs ~0.3 s on a 15x9 in window). The force planes span
+        ±:data:`PLANE_HEADROOM` times the largest nominal force, the |F|
+        timeline up to :data:`MAG_HEADROOM` times it, the ρ timeline the ρ
+        slider's range [0, RHO_MAX]. What goes beyond is clipped at the edge
+        and marked: an edited arrow dashed, an edit point as ▲ at the top.
         """
         m = self.model
-        fmax = max(float(m.norm0_n.max(initial=0.0)), float(m.edited_norm_n.max(initial=0.0)), 1e-9)
-        rho_top = 3.2 if max((r for _, r in m.edits), default=0.0) <= 2.9 else RHO_MAX + 0.2
-        fscale, old_rho = self._lims
-        if fscale and 0.3 * fscale <= fmax <= fscale and rho_top == old_rho:
-            return False
-        fscale = 1.25 * fmax if not fscale else 1.5 * fmax
-        self._lims = (fscale, rho_top)
+        fnom = max(float(m.norm0_n.max(initial=0.0)), 1e-9)
+        self.plane_lim = PLANE_HEADROOM * fnom
         for row in self.ax_plane:
             for ax in row:
-                ax.set_xlim(-fscale, fscale)
-                ax.set_ylim(-fscale, fscale)
-        self.ax_mag.set_ylim(0.0, fscale)
-        self.ax_rho.set_ylim(0.0, rho_top)
-        return True
+                ax.set_xlim(-self.plane_lim, self.plane_lim)
+                ax.set_ylim(-self.plane_lim, self.plane_lim)
+        self.mag_top = MAG_HEADROOM * fnom
+        self.ax_mag.set_ylim(0.0, self.mag_top)
+        self.ax_rho.set_ylim(-0.04 * RHO_MAX, 1.04 * RHO_MAX)
 
     def _update_edit_layer(self) -> None:
         m = self.model
@@ -303,7 +475,7 @@ class AnnotateView:
         self.line_rho.set_ydata(rho_hat)
         lo, hi = float(rho_hat.min()), float(rho_hat.max())
         self.warn_text.set_text(
-            f"ρ̂ overshoots to [{lo:.2f}, {hi:.2f}]: edits close together disagree at this r; "
+            f"GP ρ overshoots to [{lo:.2f}, {hi:.2f}]: edits close together disagree at this r; "
             "reduce r ([) or delete one (d)" if lo < -0.05 or hi > RHO_MAX + 0.05 else "")
         idx, var = m.band()
         two_sigma = 2.0 * np.sqrt(var)
@@ -315,11 +487,15 @@ class AnnotateView:
                                               np.r_[np.maximum(lo_r, 0) * nb, (hi_r * nb)[::-1]]]))
         edits = np.array(m.edits).reshape(-1, 2)
         k = np.clip(np.searchsorted(t, edits[:, 0]), 0, m.n - 1)
-        self.pts_mag.set_data(edits[:, 0], edits[:, 1] * m.norm0_n[k])
+        mag = edits[:, 1] * m.norm0_n[k]
+        over = mag > self.mag_top
+        self.pts_mag.set_data(edits[~over, 0], mag[~over])
+        self.pts_over.set_data(edits[over, 0], np.full(int(over.sum()), self.mag_top))
         self.pts_rho.set_data(edits[:, 0], edits[:, 1])
         self.s_rho.set_val(m.rho_pending)
         self.s_r.set_val(float(np.log10(m.length_scale)))
-        self.s_r.valtext.set_text(f"{m.length_scale:.3g}")
+        self.val_text[self.s_rho].set_text(f"{m.rho_pending:.2f}")
+        self.val_text[self.s_r].set_text(f"{m.length_scale:.3g}")
 
     def _update_status_layer(self) -> None:
         m = self.model
@@ -340,7 +516,7 @@ class AnnotateView:
             for col, (_, a, b) in enumerate(PLANES):
                 q = self.arrows[row][col]
                 if q is not None:
-                    q.set(f[a], f[b])
+                    q.set(f[a], f[b], self.plane_lim)
         for g, (_, a, b) in zip(self.ghost, PLANES):
             g.set(f0[a], f0[b])
         if self.fpv_image is not None:
@@ -367,6 +543,8 @@ class AnnotateView:
         # background and the canvas after each of the lower layers
         if event is not None and event.canvas is not self.canvas:
             return
+        for a in self._mono:  # glyphs for the renderer's dpi now, not at the first edit
+            _atlas(a._size, self.fig.dpi)
         self._bgs[0] = self.canvas.copy_from_bbox(self.fig.bbox)
         keys = self._layer_keys()
         for k in (0, 1):
@@ -374,6 +552,10 @@ class AnnotateView:
             self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
             self._keys[k] = keys[k]
         self._draw(self._cursor_layer)
+
+    @property
+    def _mono(self) -> list[MonoText]:
+        return [a for layer in self._layers for a in layer if isinstance(a, MonoText)]
 
     def _draw(self, layer) -> None:
         for a in layer:
@@ -398,7 +580,7 @@ class AnnotateView:
             self._update_cursor_layer()
         finally:
             self._syncing = False
-        if (first <= 1 and self._update_limits()) or full:
+        if full:
             self.canvas.draw()
             return
         self.canvas.restore_region(self._bgs[first])

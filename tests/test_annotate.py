@@ -254,3 +254,56 @@ def test_lfh_annotate_renders_the_example_and_resumes_from_out(tmp_path):
     assert load_annotations(out).t.tolist() == [1.0]  # opening does not rewrite
     n = load_any(EXAMPLE).n
     assert n == 600
+
+
+def test_no_edit_needs_a_full_redraw_even_when_the_force_grows_past_the_axes(view):
+    m = view.model
+    full = []
+    view.canvas.mpl_connect("draw_event", lambda _e: full.append(1))
+    lims = [ax.get_ylim() for ax in (view.ax_mag, view.ax_rho, view.ax_plane[1][0])]
+    m.set_index(int(np.argmax(m.norm0_n)))   # the largest nominal force
+    view.s_rho.set_val(5.0)                  # 5x: past every force axis
+    for k in ["down", "up", "]", "[", "d", "u"]:
+        key(view, k)
+    assert m.edits[0][1] == pytest.approx(5.0) and not full
+    assert [ax.get_ylim() for ax in (view.ax_mag, view.ax_rho, view.ax_plane[1][0])] == lims
+    # beyond the axes: the edit point sits on the |F| axis's top edge as a triangle,
+    # the edited arrow is shortened to the box and dashed, the original is not
+    assert view.pts_mag.get_xdata().size == 0
+    np.testing.assert_allclose(view.pts_over.get_ydata(), [view.ax_mag.get_ylim()[1]])
+    q = view.arrows[1][0]
+    assert q.clipped and q.line.get_linestyle() != "-"
+    assert np.abs(q.line.get_xydata()).max() <= view.plane_lim
+    assert not view.arrows[0][0].clipped and view.arrows[0][0].line.get_linestyle() == "-"
+    # the rho axis shows the rho slider's whole range
+    lo, hi = view.ax_rho.get_ylim()
+    assert lo < 0.0 and hi > view.s_rho.valmax
+
+
+def test_the_info_line_is_drawn_as_its_glyphs(view):
+    """MonoText draws the same ink as matplotlib's Text of the same monospace string."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from lfh_casadi.annotate_view import MonoText
+
+    def ink(text: str, mono: bool) -> np.ndarray:
+        fig = Figure(figsize=(3, 0.5), dpi=100)
+        canvas = FigureCanvasAgg(fig)
+        if mono:
+            fig.add_artist(MonoText(fig, 0.05, 0.3, text, 9))
+        else:
+            fig.text(0.05, 0.3, text, fontsize=9, family="monospace")
+        canvas.draw()
+        return 255 - np.asarray(canvas.buffer_rgba())[..., 0].astype(int)
+
+    a, b = ink("t = 12.345 ρ ±2σ", True), ink("t = 12.345 ρ ±2σ", False)
+    assert a.sum() == pytest.approx(b.sum(), rel=0.1)
+    cols = np.flatnonzero(a.sum(axis=0))
+    ref = np.flatnonzero(b.sum(axis=0))
+    assert abs(cols[0] - ref[0]) <= 2 and abs(cols[-1] - ref[-1]) <= 0.1 * (ref[-1] - ref[0])
+    assert not np.array_equal(a, ink("t = 12.346 ρ ±2σ", True))
+    # after an edit the drawn info line says so
+    view.model.set_index(20)
+    key(view, "up")
+    assert view.info.get_text().rstrip().endswith("edit") and "1.10" in view.info.get_text()
