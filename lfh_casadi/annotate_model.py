@@ -50,6 +50,9 @@ RHO_MAX = 5.0
 RHO_STEP = 0.1
 #: factor of the [ and ] keys on the length scale
 LENGTH_SCALE_FACTOR = 1.25
+#: an edit closer to the cursor than this fraction of the length scale is "at the cursor"
+#: (at 1 kHz a few arrow steps from an edit change it instead of adding a conflicting one)
+SNAP_FRACTION = 0.1
 #: kernel rows are evaluated within this many length scales of their edit
 KERNEL_CUTOFF = 9.0
 #: most samples the variance band is evaluated at
@@ -135,7 +138,7 @@ class AnnotationModel:
         self.norm0_n = np.linalg.norm(f0, axis=1)
         self.duration = float(t[-1] - t[0])
         dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
-        #: edits closer than this to the cursor are "at the cursor" [s]
+        #: half a sample period [s]: the least distance of "at the cursor" (see :attr:`snap`)
         self.tolerance = 0.5 * dt
         #: admissible length scales [s]
         self.length_scale_range = (max(dt, 1e-6), max(10.0 * dt, self.duration, 1e-3))
@@ -230,9 +233,25 @@ class AnnotationModel:
         """The edits ``(t, rho)`` sorted by time."""
         return sorted(zip(self._et, self._erho))
 
+    @property
+    def snap(self) -> float:
+        """Edits within this of the cursor are at the cursor [s].
+
+        ``max(half a sample, SNAP_FRACTION * r)``: two edits closer than a
+        tenth of the length scale are one point to the GP (kernel 0.995), and
+        if they disagree its mean overshoots wildly; so ↑/↓ near an edit
+        change that edit (at its own time) instead of adding another.
+        """
+        return max(self.tolerance, SNAP_FRACTION * self.length_scale)
+
     def edit_at_cursor(self) -> int | None:
-        """Internal slot of the edit at the cursor (within half a sample), if any."""
-        return self._slot_near(self.t_now, self.tolerance)
+        """Return the internal slot of the edit at the cursor (within :attr:`snap`), if any."""
+        return self._slot_near(self.t_now, self.snap)
+
+    def edit_time_at_cursor(self) -> float | None:
+        """Return the time [s] of the edit at the cursor, if any."""
+        at = self.edit_at_cursor()
+        return None if at is None else self._et[at]
 
     def _slot_near(self, t: float, within: float = np.inf) -> int | None:
         if not self._et:

@@ -54,6 +54,8 @@ C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
 #: the force planes span ± this times the largest nominal force
 PLANE_HEADROOM = 1.5
+#: an arrow longer than this fraction of its plane's half-width is shortened to it
+ARROW_FIT = 0.92
 #: the |F| timeline spans [0, this times the largest nominal force]
 MAG_HEADROOM = 2.0
 #: playback frames per second of the play timer
@@ -212,11 +214,15 @@ class Arrow:
         self.clipped = False
 
     def set(self, u: float, v: float, limit: float = np.inf) -> None:
-        """Point the arrow at ``(u, v)`` [N]; beyond ``limit`` in x or y, shorten it and dash it."""
+        """Point the arrow at ``(u, v)`` [N]; past ``limit`` in x or y, shorten it and dash it.
+
+        "Past" is beyond :data:`ARROW_FIT` of the limit, so the head is never cut off.
+        """
         reach = max(abs(u), abs(v))
-        self.clipped = reach > limit
+        fit = ARROW_FIT * limit   # the head stays inside the axes
+        self.clipped = reach > fit
         if self.clipped:
-            u, v = (0.97 * limit / reach) * u, (0.97 * limit / reach) * v
+            u, v = (fit / reach) * u, (fit / reach) * v
         self.line.set_linestyle((0, (2.5, 1.2)) if self.clipped else "-")
         self.line.set_data([0.0, u], [0.0, v])
         if u == 0.0 and v == 0.0:
@@ -524,7 +530,9 @@ class AnnotateView:
             if img is not None and img is not self._frame_obj:
                 self.fpv_image.set_data(img)
                 self._frame_obj = img
-        mark = "edit" if m.edit_at_cursor() is not None else ""
+        te = m.edit_time_at_cursor()
+        mark = ("" if te is None else "edit" if abs(te - m.t_now) <= m.tolerance
+                else f"edit at {te:.3f} s")
         self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}{rho_i * m.norm0_n[i]:9.3f}"
                            f"{rho_i:8.2f}{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
         self.s_time.set_val(m.t_now)

@@ -51,7 +51,7 @@ def test_set_rho_creates_then_updates_the_edit_at_the_cursor():
     m.set_rho(2.0)
     m.set_rho(2.5)
     assert m.edits == [(pytest.approx(0.5), 2.5)]
-    m.step(1)
+    m.step(10)   # 0.1 s = r / 5 away: beyond the snap distance
     assert m.edit_at_cursor() is None
     base = m.rho_hat()[m.index]  # next to an edit of 2.5: close to it
     m.nudge_rho(0.1)
@@ -77,6 +77,21 @@ def test_posterior_stays_equal_to_gp_posterior_through_adds_deletes_undos_and_r_
     m.set_length_scale(0.05)
     m.set_rho(0.0)
     assert_matches_gp(m)
+
+
+def test_keys_a_few_samples_from_an_edit_change_it_instead_of_adding_a_conflicting_one():
+    t = np.arange(3000) * 1e-3   # 1 kHz: an arrow step is 1 ms
+    m = AnnotationModel(t, np.ones((t.size, 3)), length_scale=0.5)
+    m.seek(1.0)
+    m.set_rho(1.6)
+    m.step(3)
+    assert m.edit_time_at_cursor() == pytest.approx(1.0)
+    m.nudge_rho(0.3)
+    assert m.edits == [(pytest.approx(1.0), pytest.approx(1.9))]
+    assert m.rho_hat().min() > 0.99 and m.rho_hat().max() < 1.91   # no overshoot
+    m.step(int(0.1 * 0.5 / 1e-3))   # past r/10: a new edit
+    m.set_rho(1.0)
+    assert m.m == 2
 
 
 def test_delete_removes_the_nearest_edit_and_undo_restores_it():
