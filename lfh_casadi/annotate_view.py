@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -40,13 +40,16 @@ from matplotlib.widgets import Button, Slider
 from .annotate_model import (LENGTH_SCALE_FACTOR, RHO_MAX, RHO_STEP, AnnotationModel, FrameSource,
                              frame_lookup)
 
+if TYPE_CHECKING:   # the bus extra (zenoh, rosbags) only for --replay
+    from .annotate_replay import ForceReplay
+
 log = logging.getLogger(__name__)
 
 #: one-line key help (window title, bottom of the window, docs/annotate.md)
 HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause · ↑/↓ ρ±0.1 at cursor · "
         "a add edit (ρ slider) · d/delete remove nearest edit · u undo delete · "
-        "[ / ] r ÷/× 1.25 · s save · q quit · click timeline: seek, drag a ρ point: set it, "
-        "right-click: remove nearest edit")
+        "[ / ] r ÷/× 1.25 · b replay the force on the bus · s save · q quit · "
+        "click timeline: seek, drag a ρ point: set it, right-click: remove nearest edit")
 
 #: column headers of the info line (aligned with the values, monospace)
 INFO_HEADER = f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}{'edits':>7}"
@@ -244,11 +247,17 @@ class AnnotateView:
         Name shown in the window title (e.g. the session file).
     fig
         A figure to draw into (default: a new pyplot figure without toolbar).
+    replay
+        An open :class:`~lfh_casadi.annotate_replay.ForceReplay`: ``b``
+        publishes the edited force from the cursor on to the haptic device.
     """
 
     def __init__(self, model: AnnotationModel, frames: FrameSource | None = None,
-                 title: str = "", fig=None) -> None:
+                 title: str = "", fig=None, replay: ForceReplay | None = None) -> None:
         self.model = model
+        self.replay = replay
+        #: playback speed (the replay's, so the cursor follows the force on the device)
+        self.speed = 1.0 if replay is None else float(replay.speed)
         self.frames: Callable[[float], np.ndarray | None] | None = frame_lookup(frames, model.t_now)
         self.playing = False
         self.status = ""
@@ -446,7 +455,9 @@ class AnnotateView:
         self.status_text = MonoText(fig, 0.685, 0.036, "", 8, "0.15")
         self.status_text.set_animated(True)
         fig.add_artist(self.status_text)
-        fig.text(0.03, 0.008, HELP, fontsize=7.5, color="0.35")
+        cut = HELP.index(" · click")   # two lines in the window
+        fig.text(0.03, 0.006, HELP[:cut] + "\n" + HELP[cut + 3:], fontsize=7.5, color="0.35",
+                 linespacing=1.3)
         self._cursor_layer.append(self.info)
         self._status_layer.append(self.status_text)
 
@@ -653,14 +664,43 @@ class AnnotateView:
             self.timer.start()
         else:
             self.timer.stop()
+            self._stop_replay()
         self.refresh()
 
+    def toggle_replay(self) -> None:
+        """Replay the edited force on the bus from the cursor (with playback), or stop it."""
+        r = self.replay
+        if r is None:
+            self.status = "no --replay ENDPOINT: b does nothing"
+        elif r.running:
+            self._stop_replay()
+            self.status = "replay stopped (zero force sent)"
+            if self.playing:
+                self.toggle_play()
+                return
+        else:
+            m = self.model
+            if m.index >= m.n - 1:
+                m.set_index(0)
+            i = m.index
+            r.start(m.t[i:], m.rho_hat()[i:, None] * m.force0_n[i:])
+            self.status = (f"replaying the edited force on {r.key} from t={m.t_now:.3f} s "
+                           "(b or space: stop)")
+            if not self.playing:
+                self.toggle_play()
+                return
+        self.refresh()
+
+    def _stop_replay(self) -> None:
+        if self.replay is not None and self.replay.running:
+            self.replay.stop()
+
     def tick(self, elapsed: float | None = None) -> None:
-        """Advance playback (timer callback); ``elapsed`` [s] overrides the wall clock."""
+        """Advance playback (timer callback); ``elapsed`` [s] of flight time overrides the clock."""
         if not self.playing:
             return
         wall0, t0 = self._play_t0
-        dt = time.perf_counter() - wall0 if elapsed is None else elapsed
+        dt = (time.perf_counter() - wall0) * self.speed if elapsed is None else elapsed
         self.model.seek(t0 + dt)
         if self.model.index >= self.model.n - 1:
             self.playing = False
@@ -693,6 +733,8 @@ class AnnotateView:
             self.undo_delete()
         elif key == " ":
             self.toggle_play()
+        elif key == "b":
+            self.toggle_replay()
         elif key in ("s", "ctrl+s"):
             self.save()
         elif key in ("q", "escape"):
@@ -701,6 +743,7 @@ class AnnotateView:
     def close(self) -> None:
         """Close the window (edits were autosaved if enabled)."""
         self.timer.stop()
+        self._stop_replay()
         if self.model.dirty and not self.model.autosave:
             log.warning("quitting with %d unsaved change(s)", self.model.version)
         plt.close(self.fig)

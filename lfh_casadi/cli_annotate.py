@@ -12,6 +12,7 @@ few instants; the edits are written to ``--out`` (TOML, the file
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -22,6 +23,8 @@ from .errors import LfhError, ValidationError
 
 if TYPE_CHECKING:
     from bridge.recording import RecordedFrames
+
+    from .annotate_replay import ForceReplay
 
 #: backends that cannot open a window
 _NON_INTERACTIVE = {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"}
@@ -51,6 +54,17 @@ def register(sub) -> None:
     p.add_argument("--at", type=float, default=None, help="start the cursor at this time [s]")
     p.add_argument("--screenshot", type=Path, default=None,
                    help="render the editor to this image and exit (no window)")
+    r = p.add_argument_group("replay through the haptic device (bus extra)")
+    r.add_argument("--replay", metavar="ENDPOINT", action="append", default=None,
+                   help="connect to the bus here (e.g. tcp/127.0.0.1:7448, repeatable); b then "
+                        "publishes the edited force on lfh/<robot>/force from the cursor at the "
+                        "recorded timing (no haptic loop may run on that robot meanwhile)")
+    r.add_argument("--robot", default=None,
+                   help="robot whose force key to publish on (default: a recording's robot)")
+    r.add_argument("--frame-id", default="world",
+                   help="frame of the replayed forces (the device driver's frame; world)")
+    r.add_argument("--speed", type=float, default=1.0,
+                   help="replay and playback speed (1: recorded timing)")
     p.set_defaults(func=run)
 
 
@@ -91,6 +105,25 @@ def recorded_frames(path: Path, camera: str | None) -> RecordedFrames | None:
               f"t = {frames.t[0]:.2f} .. {frames.t[-1]:.2f} s){cut}; cameras: "
               f"{', '.join(frames.cameras)}", file=sys.stderr)
     return frames
+
+
+def open_replay(args: argparse.Namespace, frames) -> ForceReplay:
+    """Open the force replay of ``--replay`` and ``--robot`` (default: a recording's robot)."""
+    from bridge.config import BusSettings
+    from bridge.keys import Keys
+
+    from .annotate_replay import ForceReplay
+
+    robot = args.robot if args.robot is not None else getattr(frames, "robot", None)
+    if robot is None:
+        raise ValidationError("robot", "--replay needs the robot whose force key to publish on: "
+                                       "pass --robot NAME (a recording with camera frames "
+                                       "names it)", str(args.session))
+    if not (args.speed > 0 and np.isfinite(args.speed)):
+        raise ValidationError("speed", f"expected a number > 0, got {args.speed}")
+    replay = ForceReplay(Keys(robot), BusSettings(connect=args.replay), frame_id=args.frame_id,
+                         speed=args.speed)
+    return replay.open()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -135,17 +168,24 @@ def run(args: argparse.Namespace) -> int:
                               str(args.session))
     else:
         frames = None
-    view = AnnotateView(model, frames=frames, title=title)
-    if args.screenshot is not None:
-        view.snapshot(args.screenshot)
-        print(f"wrote {args.screenshot}")
-        return 0
-    where = "from " + str(start) if start is not None else (
-        "the session's own edits" if session.annotations is not None else "no edits")
-    print(f"lfh annotate: {session.n} samples, {model.m} edits ({where}); "
-          f"edits are {'saved to' if model.autosave else 'saved on s to'} {out}\n{HELP}",
-          file=sys.stderr)
-    plt.show()
+    with contextlib.ExitStack() as stack:
+        replay = None
+        if args.replay and args.screenshot is None:
+            replay = stack.enter_context(open_replay(args, frames))
+        view = AnnotateView(model, frames=frames, title=title, replay=replay)
+        if args.screenshot is not None:
+            view.snapshot(args.screenshot)
+            print(f"wrote {args.screenshot}")
+            return 0
+        where = "from " + str(start) if start is not None else (
+            "the session's own edits" if session.annotations is not None else "no edits")
+        print(f"lfh annotate: {session.n} samples, {model.m} edits ({where}); "
+              f"edits are {'saved to' if model.autosave else 'saved on s to'} {out}\n{HELP}",
+              file=sys.stderr)
+        if replay is not None:
+            print(f"lfh annotate: b replays the edited force on {replay.key} "
+                  f"(bus: {', '.join(args.replay)})", file=sys.stderr)
+        plt.show()
     if model.dirty:
         print("lfh annotate: changes since the last s were not saved (--no-autosave)", file=sys.stderr)
     elif model.last_saved is not None:
