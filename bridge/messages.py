@@ -55,6 +55,7 @@ from rosbags.typesys.store import Typestore
 from lfh_casadi.constraints import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
+from . import cdr
 from .keys import NAME_RE, Keys
 
 log = logging.getLogger(__name__)
@@ -828,8 +829,32 @@ MESSAGE_TYPES: dict[str, type] = {
 }
 
 
+#: The 1 kHz types with a header and two 3-vectors: their fields, for :mod:`bridge.cdr`.
+_PAIR_FIELDS: dict[type, tuple[str, str]] = {VelocityCommand: ("vel_m_s", "ang_vel_rad_s"),
+                                             Force: ("force_n", "torque_nm")}
+_PAIR_TYPES = {cls.ros_type: cls for cls in _PAIR_FIELDS}
+
+
+def _pair_from(cls: type, stamp_ns: int, frame_id: str, v: tuple[float, ...]) -> Any:
+    """A VelocityCommand / Force from already checked values (bypasses re-validation)."""
+    msg = object.__new__(cls)
+    for name, part in zip(_PAIR_FIELDS[cls], (v[:3], v[3:])):
+        arr = np.array(part, dtype=np.float64)
+        arr.flags.writeable = False
+        object.__setattr__(msg, name, arr)
+    object.__setattr__(msg, "stamp_ns", stamp_ns)
+    object.__setattr__(msg, "frame_id", frame_id)
+    return msg
+
+
 def encode(msg: Message) -> bytes:
     """CDR bytes (little endian, with encapsulation header) of a bus message."""
+    pair = _PAIR_FIELDS.get(type(msg))
+    if pair is not None:  # the 1 kHz types: struct-packed, the same bytes as rosbags
+        a, b = getattr(msg, pair[0]), getattr(msg, pair[1])
+        return cdr.pack_stamped_pair(msg.stamp_ns, msg.frame_id,
+                                     (float(a[0]), float(a[1]), float(a[2])),
+                                     (float(b[0]), float(b[1]), float(b[2])))
     if type(msg) not in MESSAGE_TYPES.values():
         names = [c.__name__ for c in MESSAGE_TYPES.values()]
         raise ValidationError("msg", f"expected one of {names}, got {type(msg).__name__}")
@@ -845,6 +870,11 @@ def decode(ros_type: str, payload: bytes | bytearray | memoryview) -> Message:
         ``field="payload"`` if the bytes are not a CDR ``ros_type``, or the
         field whose value is invalid.
     """
+    cls = _PAIR_TYPES.get(ros_type)
+    if cls is not None:  # canonical bytes of a 1 kHz type: read at fixed offsets
+        fast = cdr.unpack_stamped_pair(payload)
+        if fast is not None:
+            return _pair_from(cls, *fast)
     cls = MESSAGE_TYPES.get(ros_type)
     if cls is None:
         raise ValidationError("ros_type", f"expected one of {sorted(MESSAGE_TYPES)}, "
@@ -969,6 +999,8 @@ class Decoder:
             _int(f"max_bytes[{k}]", v, 0, 2**63)
         self.max_tracked_keys = _int("max_tracked_keys", max_tracked_keys, 1, 2**31)
         self._counts: dict[str, KeyCounts] = {}
+        #: (ROS type, payload limit) of the keys seen, at most max_tracked_keys of them
+        self._specs: dict[str, tuple[str, int | None]] = {}
         self._warned: set[str] = set()
         self._lock = threading.Lock()
 
@@ -978,6 +1010,21 @@ class Decoder:
         if spec is None:
             return None
         return self.max_bytes.get(str(key_expr), self.max_bytes.get(spec.name, spec.max_bytes))
+
+    def route(self, key: str) -> tuple[str, int | None] | None:
+        """``(ROS type, payload limit)`` of a received key, ``None`` if it is not one of ours.
+
+        Remembered for up to ``max_tracked_keys`` keys (it runs for every 1 kHz payload).
+        """
+        hit = self._specs.get(key)
+        if hit is None:
+            spec = self.keys.spec_for(key)
+            if spec is None:
+                return None
+            hit = (spec.ros_type, self.limit(key))
+            if len(self._specs) < self.max_tracked_keys:
+                self._specs[key] = hit
+        return hit
 
     def decode(self, key_expr: Any, payload: Any) -> Message | None:
         """The message on ``key_expr``, or ``None`` (counted) if it is dropped.
@@ -990,11 +1037,11 @@ class Decoder:
             ``bytes``, ``memoryview`` or ``zenoh.ZBytes``.
         """
         key = str(key_expr)
-        spec = self.keys.spec_for(key)
-        if spec is None:
+        hit = self.route(key)
+        if hit is None:
             self._count(key, "unknown", "unknown")
             return None
-        msg, reason = _try_decode(spec.ros_type, payload, self.limit(key))
+        msg, reason = _try_decode(hit[0], payload, hit[1])
         self._count(key, reason or "decoded", reason)
         return msg
 

@@ -308,6 +308,7 @@ def test_the_loops_fast_encoder_gives_the_bytes_of_bridge_messages() -> None:
             [0.2], [[-1.0, 0.0]], np.zeros((1, 2, 2)), [1]), 9, "world")
         args = (123_456_789, 0.25, v, -v, 2 * v, 0.5 * v, cons, GAINS, 2.0, 0.5, 0.1 * v,
                 64 | 16, 42, "world")
-        assert enc.sample(*args) == M.encode(M.Sample(*args))
-        assert enc.force(0.1 * v, 5, "odom") == M.encode(M.Force(0.1 * v, stamp_ns=5,
-                                                                 frame_id="odom"))
+        generic = M.typestore().serialize_cdr  # rosbags, not the fast path under test
+        assert enc.sample(*args) == bytes(generic(M.Sample(*args)._to_ros(), M.Sample.ros_type))
+        force = M.Force(0.1 * v, stamp_ns=5, frame_id="odom")
+        assert enc.force(0.1 * v, 5, "odom") == bytes(generic(force._to_ros(), M.Force.ros_type))

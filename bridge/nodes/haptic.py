@@ -53,6 +53,7 @@ import numpy as np
 from lfh_casadi.constraints import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
+from .. import cdr
 from .. import messages as M
 from ..config import BusSettings
 from ..keys import Keys
@@ -137,51 +138,55 @@ class _Encoder:
 
     Byte for byte what ``bridge.messages.encode`` gives for the same
     :class:`~bridge.messages.Force` / :class:`~bridge.messages.Sample`
-    (``tests/test_bus_haptic.py`` checks it), at about half the cost: the
-    loop's outputs are finite and bounded by construction, and the nested
-    constraint rows and gains are converted once per message, not per step.
+    (``tests/test_bus_haptic.py`` checks it), written with :mod:`bridge.cdr`
+    at a fraction of the cost: the loop's outputs are finite and bounded by
+    construction, and the nested constraint rows and gains, which change at
+    the constraint rate, are encoded once per message pair, not per step.
     """
 
     def __init__(self) -> None:
-        ts = M.typestore()
-        self._ser = ts.serialize_cdr
-        self._sample_t = ts.types[M.Sample.ros_type]
-        self._wrench_t = ts.types[M.Force.ros_type]
-        self._w_t = ts.types["geometry_msgs/msg/Wrench"]
-        self._v_t = ts.types["geometry_msgs/msg/Vector3"]
-        self._zero = self._v_t(x=0.0, y=0.0, z=0.0)
-        self._ros_cache: dict[int, tuple[Any, Any]] = {}
+        #: (constraints, gains, start offset mod 8) -> bytes of the nested pair
+        self._nested: tuple[Any, Any, int, bytes] | None = None
 
-    def nested(self, obj: Any) -> Any:
-        """The rosbags object of a ConstraintArray / Gains (cached while it is in use)."""
-        hit = self._ros_cache.get(id(obj))
-        if hit is None or hit[0] is not obj:
-            if len(self._ros_cache) > 8:
-                self._ros_cache.clear()
-            hit = (obj, obj._to_ros())
-            self._ros_cache[id(obj)] = hit
-        return hit[1]
+    def nested(self, cons: M.ConstraintArray, gains: M.Gains, start: int) -> bytes:
+        """Bytes of the constraints and gains fields for a sample body offset ``start``."""
+        hit = self._nested
+        k = start % 8
+        if hit is not None and hit[0] is cons and hit[1] is gains and hit[2] == k:
+            return hit[3]
+        w = cdr.Writer()
+        w.raw(bytes(k))  # same alignment as in the sample
+        c = cons.constraints
+        cdr.write_rows(w, cons.stamp_ns, cons.frame_id, c.h, c.grad, c.hess, c.group)
+        cdr.write_gains(w, gains.stamp_ns, gains.group_names, gains.k1, gains.k2, gains.source)
+        data = w.getvalue()[4 + k:]
+        self._nested = (cons, gains, k, data)
+        return data
 
-    def force(self, f: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
+    @staticmethod
+    def force(f: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
         """CDR of ``Force(f, stamp_ns=stamp_ns, frame_id=frame_id)`` (f: d finite values)."""
         z = float(f[2]) if f.shape[0] == 3 else 0.0
-        msg = self._wrench_t(header=M._header(stamp_ns, frame_id), wrench=self._w_t(
-            force=self._v_t(x=float(f[0]), y=float(f[1]), z=z), torque=self._zero))
-        return bytes(self._ser(msg, M.Force.ros_type))
+        return cdr.pack_stamped_pair(stamp_ns, frame_id, (float(f[0]), float(f[1]), z),
+                                     (0.0, 0.0, 0.0))
 
     def sample(self, stamp_ns: int, t: float, x_p: np.ndarray, x_v: np.ndarray,
                x_vd: np.ndarray, u_ref: np.ndarray, cons: M.ConstraintArray, gains: M.Gains,
                k_f: float, dt_ref: float, force: np.ndarray, status: int, seq: int,
                frame_id: str) -> bytes:
         """CDR of the corresponding :class:`~bridge.messages.Sample`."""
-        f64 = np.float64
-        msg = self._sample_t(
-            header=M._header(stamp_ns, frame_id), t=float(t), x_p=np.asarray(x_p, f64),
-            x_v=np.asarray(x_v, f64), x_vd=np.asarray(x_vd, f64), u_ref=np.asarray(u_ref, f64),
-            constraints=self.nested(cons), gains=self.nested(gains), k_f=float(k_f),
-            dt_ref=float(dt_ref), force_n=np.asarray(force, f64), status=int(status),
-            seq=int(seq))
-        return bytes(self._ser(msg, M.Sample.ros_type))
+        d = force.shape[0]
+        w = cdr.Writer()
+        w.header(stamp_ns, frame_id)
+        w.f64(t)
+        for v in (x_p, x_v, x_vd, u_ref):
+            w.seq(cdr.f64_bytes(v), d, 8)
+        w.raw(self.nested(cons, gains, w.offset))
+        w.f64s(k_f, dt_ref)
+        w.seq(cdr.f64_bytes(force), d, 8)
+        w.u32(status)
+        w.u64(seq)
+        return w.getvalue()
 
 
 class HapticLoop(Node):

@@ -9,16 +9,22 @@ log time of a message is its receive time (``time.time_ns()``). Publishes
 ``status/recorder``.
 
 Payloads wait in a Zenoh FIFO channel (no Python on the network thread, so
-a busy writer never stalls the link); one writer thread takes them, writes
-them and closes the open MCAP chunk once it is ``flush_s`` old, so a killed
-recorder loses at most about ``flush_s`` (0.1 s) of data. Payloads on keys
-that are not the robot's and payloads above a key's size limit are dropped
-and counted.
+a busy writer never stalls the link); one writer thread blocks on it, writes
+each payload and closes the open MCAP chunk once it is ``flush_s`` old, so a
+killed recorder loses at most about ``flush_s`` (0.1 s) of data. The node's
+thread wakes the writer every ``period_s`` with a session-local marker put
+(an attachment holding a per-process token, never sent to the bus, never
+written) so the chunk is closed on time when the bus is quiet; another
+marker ends the writer after everything queued before it. A blocking
+receive, rather than polling the channel, keeps the recorder from adding
+latency to the 1 kHz loop it records. Payloads on keys that are not the
+robot's and payloads above a key's size limit are dropped and counted.
 """
 
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -85,13 +91,14 @@ class Recorder(Node):
     def __init__(self, keys: Keys, path: str | Path,
                  settings: RecorderSettings = RecorderSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
-        super().__init__("recorder", keys, bus, period_s=0.05, status_period_s=status_period_s)
+        super().__init__("recorder", keys, bus, period_s=0.025, status_period_s=status_period_s)
         self.settings = settings
         self.writer = RecordingWriter(path, settings.flush_s)
         self.path = self.writer.path
         self._sub: Any = None
         self._writer_thread: threading.Thread | None = None
-        self._writer_stop = threading.Event()
+        #: marks this process's own flush / stop puts (a peer cannot forge them)
+        self._token = b"lfh-recorder:" + secrets.token_hex(16).encode()
         self.rate = RateMeter()
         self.written = 0
         self.per_key: dict[str, int] = {}
@@ -112,23 +119,32 @@ class Recorder(Node):
                                                daemon=True)
         self._writer_thread.start()
 
+    def _marker(self, what: bytes) -> None:
+        """Put a flush (``b"flush"``) or stop (``b"stop"``) marker to this session only."""
+        import zenoh
+
+        self.session.put(self.keys.status(self.name).key, b"", attachment=self._token + what,
+                         allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def _periodic(self, now: float) -> None:
+        if self.settings.flush_s:
+            self._marker(b"flush")
+
     def _write_loop(self) -> None:
-        w, sub = self.writer, self._sub
-        idle = 0.0005
+        w, sub, token = self.writer, self._sub, self._token
         while True:
             try:
-                sample = sub.try_recv()
-            except Exception:  # noqa: BLE001 - the subscriber is gone: drain done
-                sample = None
-                self._writer_stop.set()
-            if sample is None:
+                sample = sub.recv()
+            except Exception:  # noqa: BLE001 - the subscriber is gone
+                return
+            att = sample.attachment
+            if att is not None and (mark := att.to_bytes()).startswith(token):
+                if mark == token + b"stop":
+                    return
                 try:
                     w.flush_due()
                 except Exception:  # noqa: BLE001
                     self.fault("fault/flush", exc_info=True)
-                if self._writer_stop.is_set():
-                    return
-                time.sleep(idle)
                 continue
             self.rate.tick()
             try:
@@ -141,23 +157,26 @@ class Recorder(Node):
     def _write(self, sample: Any) -> None:
         t_ns = time.time_ns()
         key = str(sample.key_expr)
-        spec = self.keys.spec_for(key)
-        if spec is None:
+        route = self.decoder.route(key)
+        if route is None:
             self.fault("dropped/unknown_key", key)
             return
         data = sample.payload.to_bytes()
-        limit = self.decoder.limit(key) or spec.max_bytes
-        if len(data) > limit:
+        limit = route[1]
+        if limit is not None and len(data) > limit:
             self.fault(f"dropped/{key}/oversized", f"{len(data)} bytes > {limit}")
             return
-        self.writer.write(key, spec.ros_type, t_ns, data)
+        self.writer.write(key, route[0], t_ns, data)
         self.written += 1
         self.per_key[key] = self.per_key.get(key, 0) + 1
 
     def _finish(self) -> None:
         if self._sub is not None:
-            self._writer_stop.set()  # drain what is queued, then end
             if self._writer_thread is not None:
+                try:
+                    self._marker(b"stop")  # the writer drains what is queued, then ends
+                except Exception:  # noqa: BLE001
+                    log.warning("%s: could not stop the writer cleanly", self.name)
                 self._writer_thread.join(30.0)
             try:
                 self._sub.undeclare()

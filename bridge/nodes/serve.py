@@ -8,6 +8,7 @@ children start fast.
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import threading
@@ -60,6 +61,9 @@ def serve(node: Any, seconds: float = 0.0) -> int:
         except KeyboardInterrupt:
             print(f"lfh: {node.name} interrupted while starting", file=sys.stderr, flush=True)
             return 0
+        # what starting allocated (modules, solver, session) leaves the collector's
+        # view: its full collections then stay short inside the 1 kHz callbacks
+        gc.freeze()
         try:
             print(f"lfh: {node.name} running on {node.keys.prefix}/ (Ctrl-C stops)",
                   file=sys.stderr, flush=True)

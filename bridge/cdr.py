@@ -1,0 +1,205 @@
+"""Fast CDR for the 1 kHz messages: ``TwistStamped``, ``WrenchStamped`` and the sample.
+
+The generic codec (``rosbags``) builds a Python object per nested message and
+costs 15-60 µs per 1 kHz message, most of the haptic loop's step. These
+functions write and read the same bytes with :mod:`struct`, at fixed
+offsets, for the messages the loop handles every step:
+
+* :func:`pack_stamped_pair` / :func:`unpack_stamped_pair`: a header and two
+  3-vectors, the layout of ``geometry_msgs/TwistStamped`` and
+  ``geometry_msgs/WrenchStamped``;
+* :class:`Writer`: an appending CDR writer (alignment, sequences, strings)
+  for the sample.
+
+Layout (OMG CDR, little endian, as ROS 2 and ``rosbags`` write it): a 4-byte
+encapsulation header ``00 01 00 00``, then each field aligned to its own size
+counted from the end of the encapsulation header; a string is a ``uint32``
+length including the terminating NUL, the UTF-8 bytes and the NUL; a
+sequence is a ``uint32`` count followed by the elements.
+
+The readers accept only the canonical encoding (the one these writers and
+``rosbags`` produce) and return ``None`` for anything else, so a caller can
+hand unusual bytes to the generic codec, which decides and explains.
+``tests/test_bridge_cdr.py`` checks every function byte for byte against
+``rosbags``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+import numpy as np
+
+#: Encapsulation header of little-endian plain CDR.
+CDR_LE = b"\x00\x01\x00\x00"
+
+_NS = 1_000_000_000
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<iI")
+_SIX = struct.Struct("<6d")
+_NAN_FREE = math.isfinite
+
+
+def _pad(offset: int, align: int) -> int:
+    """Bytes of padding before a field of ``align`` bytes at body offset ``offset``."""
+    return -offset % align
+
+
+def _header_bytes(stamp_ns: int, frame_id: str) -> bytes:
+    """``std_msgs/Header`` body bytes (stamp, frame_id), starting at offset 0."""
+    sec, nanosec = divmod(stamp_ns, _NS)
+    raw = frame_id.encode("utf-8")
+    return _TIME.pack(sec, nanosec) + _U32.pack(len(raw) + 1) + raw + b"\x00"
+
+
+def pack_stamped_pair(stamp_ns: int, frame_id: str, a: tuple[float, float, float],
+                      b: tuple[float, float, float]) -> bytes:
+    """CDR bytes of a header followed by two ``Vector3`` (TwistStamped / WrenchStamped).
+
+    Parameters
+    ----------
+    stamp_ns
+        Header stamp [ns], ``0 <= stamp_ns < 2**31 * 1e9``.
+    frame_id
+        Header frame.
+    a, b
+        The two vectors (linear/angular or force/torque), floats.
+    """
+    head = _header_bytes(stamp_ns, frame_id)
+    return CDR_LE + head + bytes(_pad(len(head), 8)) + _SIX.pack(*a, *b)
+
+
+def unpack_stamped_pair(payload: bytes | bytearray | memoryview
+                        ) -> tuple[int, str, tuple[float, ...]] | None:
+    """``(stamp_ns, frame_id, six floats)`` of canonical TwistStamped / WrenchStamped bytes.
+
+    ``None`` when the bytes are not exactly the canonical encoding with a
+    valid stamp (``sec >= 0``, ``nanosec < 1e9``), a UTF-8 frame id and
+    finite numbers; the generic decoder then judges them.
+    """
+    n = len(payload)
+    if n < 64 or bytes(payload[:4]) != CDR_LE:
+        return None
+    sec, nanosec = _TIME.unpack_from(payload, 4)
+    (slen,) = _U32.unpack_from(payload, 12)
+    end = 16 + slen  # absolute end of the string (NUL included)
+    if slen < 1 or n != end + _pad(end - 4, 8) + 48 or payload[end - 1] != 0:
+        return None
+    if sec < 0 or nanosec >= _NS:
+        return None
+    try:
+        frame_id = bytes(payload[16:end - 1]).decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    if "\x00" in frame_id:
+        return None
+    values = _SIX.unpack_from(payload, n - 48)
+    if not all(map(_NAN_FREE, values)):
+        return None
+    return sec * _NS + nanosec, frame_id, values
+
+
+class Writer:
+    """An appending little-endian CDR writer (body offsets count from after the header).
+
+    >>> w = Writer(); w.u32(7); w.f64(1.0); len(w.getvalue())
+    20
+    """
+
+    __slots__ = ("_buf",)
+
+    def __init__(self) -> None:
+        self._buf = bytearray(CDR_LE)
+
+    @property
+    def offset(self) -> int:
+        """Body offset of the next byte."""
+        return len(self._buf) - 4
+
+    def align(self, n: int) -> None:
+        """Pad to a multiple of ``n`` bytes."""
+        self._buf += bytes(-(len(self._buf) - 4) % n)
+
+    def raw(self, data: bytes) -> None:
+        """Append bytes as they are (the caller has aligned)."""
+        self._buf += data
+
+    def u8(self, x: int) -> None:
+        """A ``uint8``."""
+        self._buf.append(x)
+
+    def u32(self, x: int) -> None:
+        """A ``uint32``."""
+        self.align(4)
+        self._buf += _U32.pack(x)
+
+    def u64(self, x: int) -> None:
+        """A ``uint64``."""
+        self.align(8)
+        self._buf += struct.pack("<Q", x)
+
+    def f64(self, x: float) -> None:
+        """A ``float64``."""
+        self.align(8)
+        self._buf += struct.pack("<d", x)
+
+    def f64s(self, *xs: float) -> None:
+        """Consecutive ``float64`` fields."""
+        self.align(8)
+        self._buf += struct.pack(f"<{len(xs)}d", *xs)
+
+    def string(self, s: str) -> None:
+        """A ``string``."""
+        raw = s.encode("utf-8")
+        self.u32(len(raw) + 1)
+        self._buf += raw + b"\x00"
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        """A ``std_msgs/Header``."""
+        self.align(4)
+        self._buf += _header_bytes(stamp_ns, frame_id)
+
+    def seq(self, data: bytes, count: int, item: int) -> None:
+        """A sequence of ``count`` primitives of ``item`` bytes, given as their bytes."""
+        self.u32(count)
+        if count:
+            self.align(item)
+            self._buf += data
+
+    def strings(self, items: list[str] | tuple[str, ...]) -> None:
+        """A ``string[]``."""
+        self.u32(len(items))
+        for s in items:
+            self.string(s)
+
+    def getvalue(self) -> bytes:
+        """The message bytes, encapsulation header included."""
+        return bytes(self._buf)
+
+
+def f64_bytes(a: Any) -> bytes:
+    """Little-endian float64 bytes of an array (any shape, row-major)."""
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def write_rows(w: Writer, stamp_ns: int, frame_id: str, h: Any, grad: Any, hess: Any,
+               group: Any) -> None:
+    """An ``lfh_msgs/ConstraintArray`` (m rows in d dimensions; see its ``.msg``)."""
+    m, d = np.shape(grad)
+    w.header(stamp_ns, frame_id)
+    w.u8(d)
+    w.seq(f64_bytes(h), m, 8)
+    w.seq(f64_bytes(grad), m * d, 8)
+    w.seq(f64_bytes(hess), m * d * d, 8)
+    w.seq(np.ascontiguousarray(group, dtype="<i4").tobytes(), m, 4)
+
+
+def write_gains(w: Writer, stamp_ns: int, names: Any, k1: Any, k2: Any, source: str) -> None:
+    """An ``lfh_msgs/Gains`` (header frame empty)."""
+    w.header(stamp_ns, "")
+    w.strings(list(names))
+    w.seq(f64_bytes(k1), len(k1), 8)
+    w.seq(f64_bytes(k2), len(k2), 8)
+    w.string(source)
