@@ -264,6 +264,7 @@ class AnnotateView:
         self._play_t0 = (0.0, 0.0)   # (wall clock, flight time) when play started
         self._drag: str | None = None  # "seek" or "rho" while a mouse button is held
         self._syncing = False
+        self._saving = False
         # _bgs[k]: the canvas under layer k (0: static background of a full
         # draw); _keys[k]: the state layer k was drawn for
         self._bgs: list = [None, None, None]
@@ -560,7 +561,7 @@ class AnnotateView:
     def _on_draw(self, event) -> None:
         # a full draw (first show, resize, new limits): cache the static
         # background and the canvas after each of the lower layers
-        if event is not None and event.canvas is not self.canvas:
+        if (event is not None and event.canvas is not self.canvas) or self._saving:
             return
         for a in self._mono:  # glyphs for the renderer's dpi now, not at the first edit
             _atlas(a._size, self.fig.dpi)
@@ -615,9 +616,11 @@ class AnnotateView:
         layers = [a for layer in self._layers for a in layer]
         for a in layers:
             a.set_animated(False)
+        self._saving = True   # savefig's draw_event must not draw the layers a second time
         try:
             self.fig.savefig(path, dpi=self.fig.dpi)
         finally:
+            self._saving = False
             for a in layers:
                 a.set_animated(True)
             self._bgs[0] = None

@@ -322,3 +322,18 @@ def test_the_info_line_is_drawn_as_its_glyphs(view):
     view.model.set_index(20)
     key(view, "up")
     assert view.info.get_text().rstrip().endswith("edit") and "1.10" in view.info.get_text()
+
+
+def test_a_snapshot_shows_what_the_window_shows(view, tmp_path):
+    """The translucent ±2σ band is drawn once in a snapshot, as on screen (not twice)."""
+    view.refresh()
+    screen = np.asarray(view.canvas.buffer_rgba())[..., :3].astype(int).copy()
+    png = tmp_path / "snap.png"
+    view.snapshot(png)
+    snap = (plt.imread(png)[..., :3] * 255).round().astype(int)
+    assert snap.shape == screen.shape
+    t_mid = 0.5 * (view.model.t[0] + view.model.t[-1])
+    x, y = view.ax_rho.transData.transform((t_mid, 2.5))   # inside the band, off the curves
+    row, col = int(round(screen.shape[0] - y)), int(round(x))
+    assert (screen[row, col] < 250).any()                  # the band is there
+    np.testing.assert_allclose(snap[row, col], screen[row, col], atol=3)
