@@ -221,3 +221,92 @@ def test_missing_egl_libraries_are_named_with_their_debian_packages(monkeypatch)
 def test_an_unknown_safety_source_is_refused():
     with pytest.raises(ValidationError, match="source"):
         MujocoDroneSim(facing_x(WALL), "lidar")  # type: ignore[arg-type]
+
+
+def current_egl_context():
+    from mujoco.egl import EGL
+
+    return EGL.eglGetCurrentContext()
+
+
+def test_a_simulator_reset_in_one_thread_renders_in_another():
+    """The rig's sim node: built and reset (a frame) in the main thread, stepped in its own."""
+    import threading
+
+    with MujocoDroneSim(facing_x(WALL), "fpv", EXACT) as sim:
+        sim.reset(0)
+        assert not current_egl_context()               # no context left current here
+        here = sim.render()
+        there: dict = {}
+
+        def fly() -> None:
+            try:
+                for _ in range(2 * sim.settings.camera_every):
+                    sim.step(np.zeros(3))
+                there["img"] = sim.render()
+                there["rows"] = sim.constraints()
+                there["left_current"] = bool(current_egl_context())
+            except Exception as exc:  # noqa: BLE001 - reported below
+                there["error"] = exc
+
+        worker = threading.Thread(target=fly)
+        worker.start()
+        worker.join(30)
+        assert "error" not in there, there.get("error")
+        assert sim.camera_failures == 0 and sim.frames_rendered == 3
+        assert not there["left_current"]
+        for name in ("rgb", "depth", "labels"):     # at rest: the same images
+            np.testing.assert_array_equal(there["img"][name], here[name], err_msg=name)
+        assert there["rows"].m == 1
+        np.testing.assert_array_equal(sim.render()["rgb"], here["rgb"])   # and here again
+
+
+def test_a_renderer_restores_the_threads_previous_context():
+    with MujocoDroneSim(facing_x(WALL), "fpv", EXACT) as a, \
+            MujocoDroneSim(facing_x(WALL), "fpv", EXACT) as b:
+        a.reset(0)
+        b.reset(0)
+        with a.renderer.current():
+            mine = current_egl_context()
+            assert mine
+            b.render()                                  # binds its own, gives ours back
+            assert current_egl_context().address == mine.address
+            with a.renderer.current():                  # reentrant
+                a.render()
+            assert current_egl_context().address == mine.address
+        assert not current_egl_context()
+
+
+def test_a_failing_camera_does_not_stop_the_drone_and_its_rows_are_refused(monkeypatch):
+    settings = SimSettings(start_jitter=0.0, camera_every=2)
+    with MujocoDroneSim(facing_x(WALL), "fpv", settings) as sim:
+        sim.reset(0)
+        assert sim.constraints().m == 1
+        ok = sim.renderer.depth_and_geoms
+
+        def broken(data):
+            raise render_mod.RenderError("camera unplugged", "test")
+
+        monkeypatch.setattr(sim.renderer, "depth_and_geoms", broken)
+        for _ in range(4):
+            s = sim.step(np.array([1.0, 0.0, 0.0]))        # physics goes on
+        assert s.x_p[0] > 0.0 and sim.camera_failures == 2 and sim.frames_rendered == 1
+        with pytest.raises(render_mod.RenderError, match="camera unplugged"):
+            sim.constraints()                          # rows of an old frame would look current
+        with pytest.raises(render_mod.RenderError):
+            sim.render()
+        monkeypatch.setattr(sim.renderer, "depth_and_geoms", ok)
+        sim.step(np.zeros(3))
+        sim.step(np.zeros(3))
+        assert sim.camera_error is None and sim.frames_rendered == 2
+        assert sim.constraints().m == 1
+
+
+def test_a_closed_renderer_refuses_to_render():
+    sim = MujocoDroneSim(facing_x(WALL), "fpv", EXACT)
+    sim.reset(0)
+    renderer = sim.renderer
+    sim.close()
+    renderer.close()                                   # idempotent
+    with pytest.raises(render_mod.RenderError, match="closed"):
+        renderer.rgb(sim.data)

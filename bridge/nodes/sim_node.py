@@ -9,6 +9,15 @@ simulator renders, ``image/<name>`` for each image of ``render()``
 (``depth`` as ``32FC1`` [m], ``labels`` as ``mono8``/``16UC1``, ``rgb`` as
 ``rgb8``) at ``camera_hz``. Publishes ``status/sim``.
 
+A failing camera does not make the drone's state stale: the state is
+published every step whatever happens to the rows and the images; a failure
+of ``constraints()`` is counted as ``fault/constraints`` (those rows are not
+published, so the haptic loop's stale-constraints watchdog sees it) and a
+failure of ``render()`` as ``fault/camera``. Only a failing ``step()`` counts
+as ``fault/periodic``. The simulator is built and reset in the thread that
+starts the node and stepped and rendered in the node's thread, so a rendering
+simulator must render from any thread (:class:`drivers.sim.render.CameraRenderer` does).
+
 Like a drone driver, the node executes the last command; with no command for
 ``cmd_timeout_s`` it commands zero velocity (hover) and says so on its
 status. Any simulator with the ``drivers/sim/base.py`` interface (``dt``,
@@ -209,18 +218,33 @@ class SimNode(Node):
                                              stamp_ns=t_ns, frame_id=s.frame_id)))
         if s.constraints_hz > 0 and now >= self._next_cons:
             self._next_cons = max(self._next_cons + 1.0 / s.constraints_hz, now - 0.1)
-            rows = self.sim.constraints()
-            self._cons_pub.put(M.encode(M.ConstraintArray(rows, t_ns, s.frame_id)))
-            self.rates["constraints"].tick()
+            self._publish_constraints(t_ns)
         if s.camera_hz > 0 and now >= self._next_cam:
             self._next_cam = max(self._next_cam + 1.0 / s.camera_hz, now - 0.1)
-            for name, pixels in (self.sim.render() or {}).items():
-                pub = self._image_pubs.get(name)
-                if pub is None:
-                    pub = self.session.declare_publisher(self.keys.image(name).key)
-                    self._image_pubs[name] = pub
-                pub.put(M.encode(image_message(name, pixels, t_ns)))
-                self.rates["images"].tick()
+            self._publish_images(t_ns)
+
+    def _publish_constraints(self, t_ns: int) -> None:
+        try:
+            rows = self.sim.constraints()
+        except Exception:  # noqa: BLE001 - the state keeps flowing; the rows go stale, visibly
+            self.fault("fault/constraints", "no rows published", exc_info=True)
+            return
+        self._cons_pub.put(M.encode(M.ConstraintArray(rows, t_ns, self.settings.frame_id)))
+        self.rates["constraints"].tick()
+
+    def _publish_images(self, t_ns: int) -> None:
+        try:
+            images = self.sim.render() or {}
+        except Exception:  # noqa: BLE001 - a failing camera must not stop state and rows
+            self.fault("fault/camera", "no images published", exc_info=True)
+            return
+        for name, pixels in images.items():
+            pub = self._image_pubs.get(name)
+            if pub is None:
+                pub = self.session.declare_publisher(self.keys.image(name).key)
+                self._image_pubs[name] = pub
+            pub.put(M.encode(image_message(name, pixels, t_ns)))
+            self.rates["images"].tick()
 
     def health(self) -> tuple[dict[str, float], int, str]:
         """Rates and whether the drone hovers for lack of commands."""

@@ -20,6 +20,14 @@ Safety sources (``source``):
   primitives give one row per obstacle within the activation distance, at
   every step.
 
+A failing camera does not stop the drone: :meth:`MujocoDroneSim.step` always
+advances the physics; a frame it cannot render is counted
+(``camera_failures``) and, until a frame renders again, :meth:`constraints`
+of the ``"fpv"`` source raises the :class:`~drivers.sim.render.RenderError`
+(rows of an older frame would pass for current ones).  The renderer works
+from any thread (see :mod:`drivers.sim.render`), so the simulator may be
+built and reset in one thread and stepped in another (one at a time).
+
 Speed (96x72, 2 shared CPU cores under load, Mesa swrast; ``scripts/bench_sim.py``
 measures it): a depth+label frame takes about 10 ms (about 100 frames/s, 4x a
 25 Hz camera); the whole FPV haptic loop (operator, rows, QP, physics, a
@@ -43,7 +51,7 @@ from lfh_casadi.rigid import RigidPose
 from lfh_casadi.sdf import SdfSceneSettings
 
 from .base import SimState
-from .render import CameraRenderer, import_mujoco
+from .render import CameraRenderer, RenderError, import_mujoco
 from .world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
 
 Source = Literal["fpv", "sdf"]
@@ -154,6 +162,10 @@ class MujocoDroneSim:
         self._frame_x_p = np.zeros(3)
         #: number of depth+label frames rendered since construction
         self.frames_rendered = 0
+        #: number of frames that failed to render (``step``/``reset``) since construction
+        self.camera_failures = 0
+        #: why the latest frame failed to render (``None`` once one renders again)
+        self.camera_error: RenderError | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -194,6 +206,7 @@ class MujocoDroneSim:
         mj.mj_forward(self.model, self.data)
         self._frame = None
         self._detections = None
+        self.camera_error = None
         if self.source == "fpv":
             self._capture()
         return self.state()
@@ -222,7 +235,14 @@ class MujocoDroneSim:
 
     # -------------------------------------------------------------- sensing
     def _capture(self) -> None:
-        depth, geoms = self.renderer.depth_and_geoms(self.data)
+        """Render a depth+label frame and detect its rows; a failure is counted, not raised."""
+        try:
+            depth, geoms = self.renderer.depth_and_geoms(self.data)
+        except RenderError as exc:
+            self.camera_failures += 1
+            self.camera_error = exc
+            return
+        self.camera_error = None
         self.frames_rendered += 1
         instances = np.where(geoms >= 0, self.geom_obstacle[np.maximum(geoms, 0)], -1)
         self._detections = self._fpv.detect(depth, instances, self.camera_pose())
@@ -235,11 +255,21 @@ class MujocoDroneSim:
         return self._detections
 
     def constraints(self) -> ConstraintSet:
-        """Rows of the safety source at the current state (see the module docstring)."""
+        """Rows of the safety source at the current state (see the module docstring).
+
+        Raises
+        ------
+        RenderError
+            ``"fpv"`` source: the latest frame failed to render.
+        """
         x_p = self.data.qpos[:3]
         if self.source == "sdf":
             assert self._sdf is not None
             return self._sdf.constraints(x_p.copy())
+        if self.camera_error is not None:
+            raise RenderError(f"no FPV rows: the latest frame failed to render "
+                              f"({self.camera_error})", self.camera_error.thread) \
+                from self.camera_error
         det = self._detections
         if det is None or det.constraints.m == 0:
             return ConstraintSet.empty(3)
@@ -248,14 +278,25 @@ class MujocoDroneSim:
         return ConstraintSet(h, rows.grad, rows.hess, rows.group)
 
     def render(self) -> dict[str, np.ndarray]:
-        """Camera images now: ``rgb``, ``depth`` [m], ``labels`` (groups), ``instances`` (obstacles)."""
-        if self._frame is None:
-            depth, geoms = self.renderer.depth_and_geoms(self.data)
-            instances = np.where(geoms >= 0, self.geom_obstacle[np.maximum(geoms, 0)], -1)
-            self._frame = {"depth": depth, "instances": instances}
+        """Camera images now: ``rgb``, ``depth`` [m], ``labels`` (groups), ``instances``.
+
+        ``instances`` are obstacle indices (``-1``: none).
+
+        Raises
+        ------
+        RenderError
+            If the camera cannot render (the state and the physics are unaffected).
+        """
+        renderer = self.renderer
+        with renderer.current():              # one bind for both passes
+            if self._frame is None:
+                depth, geoms = renderer.depth_and_geoms(self.data)
+                instances = np.where(geoms >= 0, self.geom_obstacle[np.maximum(geoms, 0)], -1)
+                self._frame = {"depth": depth, "instances": instances}
+            rgb = renderer.rgb(self.data)
         inst = self._frame["instances"]
         labels = np.where(inst >= 0, self.obstacle_group[np.maximum(inst, 0)], -1).astype(np.int32)
-        return {"rgb": self.renderer.rgb(self.data), "depth": self._frame["depth"],
+        return {"rgb": rgb, "depth": self._frame["depth"],
                 "labels": labels, "instances": inst.astype(np.int32)}
 
     def close(self) -> None:

@@ -16,14 +16,26 @@ ids as colours and the depth buffer at the same time); RGB is a second pass.
 Depth is planar (distance to the image plane) in metres, recovered from
 MuJoCo's reversed-Z float depth buffer; background pixels read 0.
 Shadows, reflections and multisampling are off (the model's ``<quality>``).
+
+Threads: an EGL context can be current in one thread at a time, and a
+context left current in one thread makes ``eglMakeCurrent`` fail in every
+other with ``EGL_BAD_ACCESS``.  A :class:`CameraRenderer` therefore never
+leaves its context current: every render (and :meth:`CameraRenderer.close`)
+binds it in the calling thread under the renderer's lock and, when done,
+restores whatever context that thread had before (usually none).  A renderer
+built in one thread renders from any other, one thread at a time.  A failed
+render raises :class:`RenderError`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import glob
 import os
 import sys
+import threading
+from collections.abc import Iterator
 from types import ModuleType
 
 import numpy as np
@@ -59,6 +71,20 @@ class RenderingUnavailable(LfhError, RuntimeError):
 
     def __init__(self, message: str, missing: tuple[str, ...] = ()) -> None:
         self.missing = missing
+        super().__init__(message)
+
+
+class RenderError(LfhError, RuntimeError):
+    """A frame could not be rendered (the context could not be bound here, or GL failed).
+
+    Attributes
+    ----------
+    thread
+        Name of the thread that tried to render.
+    """
+
+    def __init__(self, message: str, thread: str) -> None:
+        self.thread = thread
         super().__init__(message)
 
 
@@ -129,19 +155,28 @@ class CameraRenderer:
         cam_id = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, camera)
         if cam_id < 0:
             raise RenderingUnavailable(f"the model has no camera {camera!r}")
+        self._lock = threading.RLock()
+        self._nesting = 0              # current() depth in the thread holding the lock
+        self._prev: tuple = ()         # that thread's binding before current()
+        self._ctx = None
         try:
-            from mujoco.egl import GLContext
+            import mujoco.egl as megl
 
-            self._gl = GLContext(self.width, self.height)
+            self._egl = megl
+            prev = self._binding()     # GLContext() releases this thread's context
+            self._gl = megl.GLContext(self.width, self.height)
             self._gl.make_current()
         except Exception as exc:   # the GL back-end raises assorted types
             raise RenderingUnavailable(
                 f"could not create an EGL context ({type(exc).__name__}: {exc}); check that "
                 f"the Mesa EGL packages are installed: {' '.join(p for _, p in EGL_LIBRARIES)} "
                 f"{DRI_DRIVER[1]}") from exc
-        self._ctx = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
-        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
-        self._ctx.readDepthMap = mj.mjtDepthMap.mjDEPTH_ZEROFAR
+        try:
+            self._ctx = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
+            mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+            self._ctx.readDepthMap = mj.mjtDepthMap.mjDEPTH_ZEROFAR
+        finally:
+            self._restore(prev)        # never leave the context current (module docstring)
         self._scene = mj.MjvScene(model, maxgeom=max(100, 2 * model.ngeom + 20))
         self._opt = mj.MjvOption()
         for g in hidden_geom_groups:
@@ -161,9 +196,75 @@ class CameraRenderer:
         self._dd = float(np.float32(-0.5) * dd)
         self.near, self.far = float(near), float(far)
 
+    # ------------------------------------------------------------ context
+    def _binding(self) -> tuple:
+        """Return the calling thread's (display, draw, read, context), to restore later."""
+        egl = self._egl.EGL
+        return (egl.eglGetCurrentDisplay(), egl.eglGetCurrentSurface(egl.EGL_DRAW),
+                egl.eglGetCurrentSurface(egl.EGL_READ), egl.eglGetCurrentContext())
+
+    def _restore(self, prev: tuple) -> None:
+        """Give this thread back the binding ``prev`` (none: release ours)."""
+        egl = self._egl.EGL
+        if self._egl.EGL_DISPLAY is None:   # terminated at exit: nothing is current
+            return
+        if prev and prev[3]:
+            egl.eglMakeCurrent(*prev)
+        else:
+            egl.eglMakeCurrent(self._egl.EGL_DISPLAY, egl.EGL_NO_SURFACE, egl.EGL_NO_SURFACE,
+                               egl.EGL_NO_CONTEXT)
+
+    @contextlib.contextmanager
+    def current(self) -> Iterator[None]:
+        """Bind the context in this thread (under the lock) for several renders; reentrant.
+
+        The render methods bind it themselves; this only saves the switches
+        between passes.  On exit the thread gets its previous context back.
+
+        Raises
+        ------
+        RenderError
+            If the context cannot be bound here, or the renderer is closed.
+        """
+        with self._lock:
+            if self._nesting == 0:
+                thread = threading.current_thread().name
+                if self._ctx is None:
+                    raise RenderError("the renderer is closed", thread)
+                prev = self._binding()
+                try:
+                    self._gl.make_current()
+                except Exception as exc:   # EGLError and friends
+                    raise RenderError(
+                        f"could not make the EGL context current in thread {thread!r} "
+                        f"({type(exc).__name__}: {getattr(exc, 'err', exc)}); EGL_BAD_ACCESS "
+                        "means it is current in another thread, which must release it (this "
+                        "renderer never leaves it current)", thread) from exc
+                self._prev = prev
+            self._nesting += 1
+            try:
+                yield
+            finally:
+                self._nesting -= 1
+                if self._nesting == 0:
+                    prev, self._prev = self._prev, ()
+                    self._restore(prev)
+
+    @contextlib.contextmanager
+    def _rendering(self, what: str) -> Iterator[None]:
+        """:meth:`current`, with GL failures raised as :class:`RenderError`."""
+        with self.current():
+            try:
+                yield
+            except RenderError:
+                raise
+            except Exception as exc:   # GL and MuJoCo raise assorted types
+                raise RenderError(f"rendering {what} failed ({type(exc).__name__}: {exc})",
+                                  threading.current_thread().name) from exc
+
+    # ------------------------------------------------------------- render
     def _update(self, data, segment: bool) -> None:
         mj = self._mj
-        self._gl.make_current()
         mj.mjv_updateScene(self.model, data, self._opt, None, self._cam,
                            mj.mjtCatBit.mjCAT_ALL, self._scene)
         self._scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = segment
@@ -172,37 +273,45 @@ class CameraRenderer:
         self._scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = False
 
     def rgb(self, data) -> np.ndarray:
-        """(H, W, 3) uint8 colour image (row 0 at the top)."""
-        self._update(data, segment=False)
-        self._mj.mjr_render(self._rect, self._scene, self._ctx)
-        self._mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
-        return np.flipud(self._rgb).copy()
+        """(H, W, 3) uint8 colour image (row 0 at the top); from any thread (module docstring)."""
+        with self._rendering("rgb"):
+            self._update(data, segment=False)
+            self._mj.mjr_render(self._rect, self._scene, self._ctx)
+            self._mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+            return np.flipud(self._rgb).copy()
 
     def depth_and_geoms(self, data) -> tuple[np.ndarray, np.ndarray]:
-        """Planar depth (H, W) float32 [m] (0 = nothing) and geom ids (H, W) int32 (-1 = none)."""
+        """Planar depth (H, W) float32 [m] (0 = nothing) and geom ids (H, W) int32 (-1 = none).
+
+        Any thread (see the module docstring).
+        """
         mj = self._mj
-        self._update(data, segment=True)
-        mj.mjr_render(self._rect, self._scene, self._ctx)
-        mj.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
-        seg = self._rgb.astype(np.int32)
+        with self._rendering("depth and labels"):
+            self._update(data, segment=True)
+            mj.mjr_render(self._rect, self._scene, self._ctx)
+            mj.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
+            seg = self._rgb.astype(np.int32)
+            n = self._scene.ngeom
+            table = np.full(n + 2, -1, dtype=np.int32)
+            geom_type = int(mj.mjtObj.mjOBJ_GEOM)
+            for g in self._scene.geoms[:n]:
+                if g.segid >= 0 and g.objtype == geom_type:
+                    table[g.segid + 1] = g.objid
+            raw = self._depth.astype(np.float64)
         segid = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)   # = scene segid + 1
-        n = self._scene.ngeom
-        table = np.full(n + 2, -1, dtype=np.int32)
-        geom_type = int(mj.mjtObj.mjOBJ_GEOM)
-        for g in self._scene.geoms[:n]:
-            if g.segid >= 0 and g.objtype == geom_type:
-                table[g.segid + 1] = g.objid
         geoms = table[np.minimum(segid, n + 1)]
         with np.errstate(divide="ignore"):
-            depth = (self._dd / (self._depth.astype(np.float64) + self._c)).astype(np.float32)
+            depth = (self._dd / (raw + self._c)).astype(np.float32)
         depth[segid == 0] = 0.0
         return np.flipud(depth).copy(), np.flipud(geoms).copy()
 
     def close(self) -> None:
-        """Free the GL resources (idempotent)."""
-        if getattr(self, "_ctx", None) is not None:
-            self._gl.make_current()
-            self._ctx.free()
+        """Free the GL resources (idempotent; any thread)."""
+        with self._lock:
+            if getattr(self, "_ctx", None) is None:
+                return
+            with self.current():
+                self._ctx.free()
             self._ctx = None
             self._gl.free()
 
