@@ -203,3 +203,115 @@ def write_gains(w: Writer, stamp_ns: int, names: Any, k1: Any, k2: Any, source: 
     w.seq(f64_bytes(k1), len(k1), 8)
     w.seq(f64_bytes(k2), len(k2), 8)
     w.string(source)
+
+
+class Reader:
+    """A bounds-checked little-endian CDR reader over canonical bytes.
+
+    Every method raises :class:`ValueError` past the end or on a malformed
+    string; :meth:`done` says whether the bytes ended exactly there.
+    """
+
+    __slots__ = ("_b", "_pos")
+
+    def __init__(self, payload: bytes | bytearray | memoryview) -> None:
+        if bytes(payload[:4]) != CDR_LE:
+            raise ValueError("not little-endian plain CDR")
+        self._b = bytes(payload)
+        self._pos = 4
+
+    def _take(self, n: int, align: int) -> int:
+        pos = self._pos + (-(self._pos - 4) % align)
+        if pos + n > len(self._b):
+            raise ValueError("truncated")
+        self._pos = pos + n
+        return pos
+
+    def u8(self) -> int:
+        """A ``uint8``."""
+        return self._b[self._take(1, 1)]
+
+    def u32(self) -> int:
+        """A ``uint32``."""
+        return _U32.unpack_from(self._b, self._take(4, 4))[0]
+
+    def f64s(self, n: int) -> tuple[float, ...]:
+        """``n`` consecutive ``float64`` fields."""
+        return struct.unpack_from(f"<{n}d", self._b, self._take(8 * n, 8))
+
+    def skip_f64s(self, n: int) -> None:
+        """Step over ``n`` consecutive ``float64`` fields."""
+        self._take(8 * n, 8)
+
+    def string(self) -> str:
+        """A ``string`` (UTF-8, NUL-terminated, no NUL inside)."""
+        n = self.u32()
+        pos = self._take(n, 1)
+        if n < 1 or self._b[pos + n - 1] != 0:
+            raise ValueError("string not NUL-terminated")
+        s = self._b[pos:pos + n - 1].decode("utf-8")
+        if "\x00" in s:
+            raise ValueError("NUL inside a string")
+        return s
+
+    def stamp(self) -> int:
+        """A ``builtin_interfaces/Time`` as ns (``sec >= 0``, ``nanosec < 1e9``)."""
+        sec, nanosec = _TIME.unpack_from(self._b, self._take(8, 4))
+        if sec < 0 or nanosec >= _NS:
+            raise ValueError("stamp out of range")
+        return sec * _NS + nanosec
+
+    def seq(self, dtype: str, item: int) -> np.ndarray:
+        """A sequence of primitives as a read-only array (``dtype`` e.g. ``"<f8"``)."""
+        n = self.u32()
+        if n == 0:
+            return np.zeros(0, dtype=dtype)
+        pos = self._take(n * item, item)
+        return np.frombuffer(self._b, dtype=dtype, count=n, offset=pos)
+
+    def done(self) -> bool:
+        """Whether every byte was read."""
+        return self._pos == len(self._b)
+
+
+def read_odometry(payload: bytes | bytearray | memoryview) -> tuple | None:
+    """``(stamp_ns, frame_id, child_frame_id, pose7, twist6)`` of a canonical ``Odometry``.
+
+    ``pose7`` is position and quaternion (x, y, z, w), ``twist6`` the body
+    linear and angular velocity; the covariances are skipped. ``None``
+    when the bytes are not canonical or a used number is not finite.
+    """
+    try:
+        r = Reader(payload)
+        stamp, frame = r.stamp(), r.string()
+        child = r.string()
+        pose = r.f64s(7)
+        r.skip_f64s(36)
+        twist = r.f64s(6)
+        r.skip_f64s(36)
+        if not r.done():
+            return None
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not all(map(_NAN_FREE, pose + twist)):
+        return None
+    return stamp, frame, child, pose, twist
+
+
+def read_rows(payload: bytes | bytearray | memoryview) -> tuple | None:
+    """``(stamp_ns, frame_id, dim, h, grad, hess, group)`` of a canonical ``ConstraintArray``.
+
+    Arrays are flat read-only views; sizes are not checked against ``dim``
+    here (the message class does that). ``None`` when not canonical.
+    """
+    try:
+        r = Reader(payload)
+        stamp, frame = r.stamp(), r.string()
+        dim = r.u8()
+        h, grad, hess = r.seq("<f8", 8), r.seq("<f8", 8), r.seq("<f8", 8)
+        group = r.seq("<i4", 4)
+        if not r.done():
+            return None
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return stamp, frame, dim, h, grad, hess, group

@@ -126,7 +126,8 @@ def _vec(name: str, value: Any, n: int | Sequence[int] | None = None,
         if arr.shape[0] not in allowed:
             raise ValidationError(name, f"expected length {' or '.join(map(str, allowed))}, "
                                         f"got {arr.shape[0]}")
-    if finite and not np.isfinite(arr).all():
+    if finite and not (all(map(math.isfinite, arr.tolist())) if arr.shape[0] <= 8
+                       else np.isfinite(arr).all()):  # short vectors: no ufunc call
         raise ValidationError(name, f"expected finite values, got {arr}")
     arr.flags.writeable = False
     return arr
@@ -205,10 +206,14 @@ def _vector3(name: str, a: np.ndarray) -> Any:
 
 def _rotate(q_xyzw: np.ndarray, v: np.ndarray, inverse: bool = False) -> np.ndarray:
     """Rotate ``v`` by the unit quaternion ``q`` (or by its inverse)."""
-    u = -q_xyzw[:3] if inverse else q_xyzw[:3]
-    w = q_xyzw[3]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    # scalar arithmetic: numpy's cross of two 3-vectors costs about 50 us
+    x, y, z, w = (float(c) for c in q_xyzw)
+    if inverse:
+        x, y, z = -x, -y, -z
+    a, b, c = (float(e) for e in v)
+    tx, ty, tz = 2.0 * (y * c - z * b), 2.0 * (z * a - x * c), 2.0 * (x * b - y * a)
+    return np.array([a + w * tx + (y * tz - z * ty), b + w * ty + (z * tx - x * tz),
+                     c + w * tz + (x * ty - y * tx)])
 
 
 # ---------------------------------------------------------------- standard types
@@ -318,11 +323,21 @@ class State:
     @classmethod
     def _from_ros(cls, m: Any) -> State:
         stamp_ns, frame_id = _from_header(m.header)
-        o = m.pose.pose.orientation
-        q = _quat("quat_xyzw", [o.x, o.y, o.z, o.w])
-        vel_body = _vec("vel_m_s", _xyz(m.twist.twist.linear))
-        return cls(_xyz(m.pose.pose.position), _rotate(q, vel_body), q,
-                   _xyz(m.twist.twist.angular), stamp_ns, frame_id, m.child_frame_id)
+        p, o = m.pose.pose.position, m.pose.pose.orientation
+        lin, ang = m.twist.twist.linear, m.twist.twist.angular
+        return cls._from_wire(stamp_ns, frame_id, m.child_frame_id,
+                              (p.x, p.y, p.z, o.x, o.y, o.z, o.w),
+                              (lin.x, lin.y, lin.z, ang.x, ang.y, ang.z))
+
+    @classmethod
+    def _from_wire(cls, stamp_ns: int, frame_id: str, child_frame_id: str,
+                   pose7: Sequence[float], twist6: Sequence[float]) -> State:
+        """From the wire's numbers: position, quaternion, body linear and angular velocity."""
+        q = _quat("quat_xyzw", pose7[3:7])
+        vel_body = _vec("vel_m_s", twist6[:3])
+        return cls(np.array(pose7[:3], dtype=np.float64), _rotate(q, vel_body), q,
+                   np.array(twist6[3:6], dtype=np.float64), stamp_ns, frame_id,
+                   child_frame_id)
 
 
 @dataclass(frozen=True, eq=False)
@@ -572,15 +587,22 @@ class ConstraintArray:
     @classmethod
     def _from_ros(cls, m: Any) -> ConstraintArray:
         stamp_ns, frame_id = _from_header(m.header)
-        d, n = int(m.dim), len(m.h)
+        return cls._from_wire(stamp_ns, frame_id, int(m.dim), m.h, m.grad, m.hess, m.group)
+
+    @classmethod
+    def _from_wire(cls, stamp_ns: int, frame_id: str, d: int, h: np.ndarray,
+                   grad: np.ndarray, hess: np.ndarray, group: np.ndarray) -> ConstraintArray:
+        """From the wire's flat arrays (sizes checked against ``dim`` here)."""
+        n = len(h)
         if d not in (2, 3):
             raise ValidationError("dim", f"expected 2 or 3, got {d}")
-        for name, size in (("grad", n * d), ("hess", n * d * d), ("group", n)):
-            if len(getattr(m, name)) != size:
+        for name, arr, size in (("grad", grad, n * d), ("hess", hess, n * d * d),
+                                ("group", group, n)):
+            if len(arr) != size:
                 raise ValidationError(name, f"expected {size} entries for {n} rows in {d} "
-                                            f"dimensions, got {len(getattr(m, name))}")
-        rows = ConstraintSet(m.h, m.grad.reshape(n, d), m.hess.reshape(n, d, d),
-                             m.group.astype(np.int64))
+                                            f"dimensions, got {len(arr)}")
+        rows = ConstraintSet(h, grad.reshape(n, d), hess.reshape(n, d, d),
+                             group.astype(np.int64))
         return cls(rows, stamp_ns, frame_id)
 
 
@@ -847,6 +869,13 @@ def _pair_from(cls: type, stamp_ns: int, frame_id: str, v: tuple[float, ...]) ->
     return msg
 
 
+#: Canonical-bytes readers of :mod:`bridge.cdr` and the constructor they feed, by type.
+_FAST_READERS: dict[str, tuple[Callable[[Any], Any], Callable[..., Any]]] = {
+    State.ros_type: (cdr.read_odometry, State._from_wire),
+    ConstraintArray.ros_type: (cdr.read_rows, ConstraintArray._from_wire),
+}
+
+
 def encode(msg: Message) -> bytes:
     """CDR bytes (little endian, with encapsulation header) of a bus message."""
     pair = _PAIR_FIELDS.get(type(msg))
@@ -875,6 +904,11 @@ def decode(ros_type: str, payload: bytes | bytearray | memoryview) -> Message:
         fast = cdr.unpack_stamped_pair(payload)
         if fast is not None:
             return _pair_from(cls, *fast)
+    reader = _FAST_READERS.get(ros_type)
+    if reader is not None:  # state and constraints share the loop's receive thread
+        parts = reader[0](payload)
+        if parts is not None:
+            return reader[1](*parts)
     cls = MESSAGE_TYPES.get(ros_type)
     if cls is None:
         raise ValidationError("ros_type", f"expected one of {sorted(MESSAGE_TYPES)}, "
@@ -911,6 +945,30 @@ encode_gains, decode_gains = _pair(Gains)
 encode_image, decode_image = _pair(Image)
 encode_pose, decode_pose = _pair(Pose)
 encode_status, decode_status = _pair(Status)
+
+
+def examples() -> list[Message]:
+    """One small valid message of every bus type (for warm-ups and smoke tests)."""
+    rows = ConstraintArray(ConstraintSet([0.5], [[-1.0, 0.0, 0.0]], np.zeros((1, 3, 3)), [0]))
+    gains = Gains(("walls",), [1.0], [2.0], "nominal")
+    v = np.zeros(3)
+    return [VelocityCommand(v), State(v, v), rows, Force(v),
+            Sample(0, 0.0, v, v, v, v, rows, gains, 1.0, 0.5, v), gains,
+            Image(1, 1, "mono8", np.zeros(1, dtype=np.uint8)), Pose(v), Status("warmup")]
+
+
+def warm_up() -> None:
+    """Build the codec of every bus type now, through the generic path too.
+
+    ``rosbags`` generates each type's (de)serializer on first use, which
+    takes milliseconds; a node calls this while it starts so that its first
+    1 kHz messages do not pay for it.
+    """
+    store = typestore()
+    for msg in examples():
+        wire = bytes(store.serialize_cdr(msg._to_ros(), msg.ros_type))
+        decode(msg.ros_type, encode(msg))
+        type(msg)._from_ros(store.deserialize_cdr(wire, msg.ros_type))
 
 
 # ---------------------------------------------------------------- safe decoding

@@ -58,6 +58,7 @@ def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
     from lfh_casadi.constraints import ConstraintSet
 
     sys.setswitchinterval(2e-4)
+    M.warm_up()
     keys = Keys(ROBOT)
     rx: list[tuple[int, int]] = []
     lock = threading.Lock()

@@ -124,3 +124,60 @@ def test_the_nested_rows_are_re_encoded_when_their_alignment_changes() -> None:
     for frame in ("a", "abcde", "abcdefghi", "a"):  # the sample's header moves the rows
         args = (9, 0.5, v, v, v, v, cons, gains, 1.0, 0.5, v, 0, 1, frame)
         assert enc.sample(*args) == rosbags_bytes(M.Sample(*args))
+
+
+def same_state(a: M.State, b: M.State) -> None:
+    assert (a.stamp_ns, a.frame_id, a.child_frame_id) == (b.stamp_ns, b.frame_id, b.child_frame_id)
+    for name in ("pos_m", "vel_m_s", "quat_xyzw", "ang_vel_rad_s"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def same_rows(a: M.ConstraintArray, b: M.ConstraintArray) -> None:
+    assert (a.stamp_ns, a.frame_id, a.dim) == (b.stamp_ns, b.frame_id, b.dim)
+    for name in ("h", "grad", "hess", "group"):
+        np.testing.assert_array_equal(getattr(a.constraints, name), getattr(b.constraints, name))
+
+
+def state_and_rows(seed: int, frame: str) -> list[tuple[type, object, object]]:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    state = M.State(rng.normal(size=3), rng.normal(size=3), q / np.linalg.norm(q),
+                    rng.normal(size=3), int(rng.integers(0, 10**15)), frame, frame[::-1])
+    m, d = int(rng.integers(0, 5)), int(rng.choice([2, 3]))
+    rows = M.ConstraintArray(ConstraintSet(rng.uniform(0, 2, m), rng.normal(size=(m, d)),
+                                           rng.normal(size=(m, d, d)), rng.integers(0, 9, m)),
+                             int(rng.integers(0, 10**15)), frame)
+    return [(M.State, state, same_state), (M.ConstraintArray, rows, same_rows)]
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), frame=frames)
+def test_state_and_rows_read_at_fixed_offsets_equal_the_generic_decoding(seed, frame) -> None:
+    for cls, msg, same in state_and_rows(seed, frame):
+        wire = rosbags_bytes(msg)
+        assert M.encode(msg) == wire
+        reader = cdr.read_odometry if cls is M.State else cdr.read_rows
+        assert reader(wire) is not None  # the fast path took it
+        same(M.decode(cls.ros_type, wire), rosbags_decode(cls, wire))
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), data=st.data())
+def test_altered_state_and_rows_decode_as_the_generic_decoder_decides(seed, data) -> None:
+    for cls, msg, same in state_and_rows(seed, data.draw(frames)):
+        wire = bytearray(rosbags_bytes(msg))
+        how = data.draw(st.sampled_from(["flip", "cut", "extend"]))
+        if how == "flip":
+            for _ in range(data.draw(st.integers(1, 3))):
+                wire[data.draw(st.integers(0, len(wire) - 1))] = data.draw(st.integers(0, 255))
+        elif how == "cut":
+            wire = wire[:data.draw(st.integers(0, len(wire) - 1))]
+        else:
+            wire += bytes(data.draw(st.integers(1, 16)))
+        try:
+            want = rosbags_decode(cls, bytes(wire))
+        except Exception:  # noqa: BLE001 - rejected by the generic decoder: so by decode
+            with pytest.raises(ValidationError):
+                M.decode(cls.ros_type, bytes(wire))
+            continue
+        same(M.decode(cls.ros_type, bytes(wire)), want)

@@ -119,6 +119,7 @@ class Node:
         """Open the session, declare keys, start the thread."""
         import zenoh
 
+        M.warm_up()  # the codecs' first-use cost is paid here, not by the first messages
         self.session = zenoh.open(self.bus.to_zenoh())
         try:
             self._status_pub = self.session.declare_publisher(self.keys.status(self.name).key)

@@ -210,7 +210,7 @@ class HapticLoop(Node):
     def __init__(self, keys: Keys, gains: M.Gains, settings: HapticSettings = HapticSettings(),
                  bus: BusSettings | None = None, solver: Any = None,
                  status_period_s: float = 1.0) -> None:
-        super().__init__("haptic", keys, bus, period_s=0.002, status_period_s=status_period_s)
+        super().__init__("haptic", keys, bus, period_s=0.005, status_period_s=status_period_s)
         self.settings = settings
         if solver is None:
             from lfh_casadi import binding
