@@ -339,6 +339,29 @@ class State:
                    np.array(twist6[3:6], dtype=np.float64), stamp_ns, frame_id,
                    child_frame_id)
 
+    @classmethod
+    def _from_checked(cls, stamp_ns: int, frame_id: str, child_frame_id: str,
+                      pose7: Sequence[float], twist6: Sequence[float]) -> State:
+        """:meth:`_from_wire` for finite numbers (the fast reader's), without re-validation.
+
+        The same arithmetic in the same order, so the result is bit for bit
+        the one of :meth:`_from_wire`; only checks that cannot fail are left out.
+        """
+        q = _quat("quat_xyzw", pose7[3:7])
+        vel = _rotate(q, np.array(twist6[:3], dtype=np.float64))
+        msg = object.__new__(cls)
+        for name, value in (("pos_m", np.array(pose7[:3], dtype=np.float64)), ("vel_m_s", vel),
+                            ("ang_vel_rad_s", np.array(twist6[3:6], dtype=np.float64))):
+            if not all(map(math.isfinite, value.tolist())):  # a rotation can overflow
+                return cls._from_wire(stamp_ns, frame_id, child_frame_id, pose7, twist6)
+            value.flags.writeable = False
+            object.__setattr__(msg, name, value)
+        object.__setattr__(msg, "quat_xyzw", _quat("quat_xyzw", q))  # as __post_init__ does
+        object.__setattr__(msg, "stamp_ns", stamp_ns)
+        object.__setattr__(msg, "frame_id", frame_id)
+        object.__setattr__(msg, "child_frame_id", child_frame_id)
+        return msg
+
 
 @dataclass(frozen=True, eq=False)
 class Force:
@@ -604,6 +627,29 @@ class ConstraintArray:
         rows = ConstraintSet(h, grad.reshape(n, d), hess.reshape(n, d, d),
                              group.astype(np.int64))
         return cls(rows, stamp_ns, frame_id)
+
+    @classmethod
+    def _from_checked(cls, stamp_ns: int, frame_id: str, d: int, h: np.ndarray,
+                      grad: np.ndarray, hess: np.ndarray, group: np.ndarray) -> ConstraintArray:
+        """:meth:`_from_wire` for the fast reader's float64 / int32 arrays, checked once.
+
+        Builds the same values; anything :meth:`_from_wire` would refuse goes to it.
+        """
+        n = len(h)
+        if (d not in (2, 3) or len(grad) != n * d or len(hess) != n * d * d
+                or len(group) != n or not (np.isfinite(h).all() and np.isfinite(grad).all()
+                                           and np.isfinite(hess).all())
+                or (n and group.min() < 0)):
+            return cls._from_wire(stamp_ns, frame_id, d, h, grad, hess, group)
+        rows = object.__new__(ConstraintSet)
+        for name, value in (("h", h), ("grad", grad.reshape(n, d)),
+                            ("hess", hess.reshape(n, d, d)), ("group", group.astype(np.int64))):
+            object.__setattr__(rows, name, value)
+        msg = object.__new__(cls)
+        object.__setattr__(msg, "constraints", rows)
+        object.__setattr__(msg, "stamp_ns", stamp_ns)
+        object.__setattr__(msg, "frame_id", frame_id)
+        return msg
 
 
 @dataclass(frozen=True, eq=False)
@@ -871,8 +917,8 @@ def _pair_from(cls: type, stamp_ns: int, frame_id: str, v: tuple[float, ...]) ->
 
 #: Canonical-bytes readers of :mod:`bridge.cdr` and the constructor they feed, by type.
 _FAST_READERS: dict[str, tuple[Callable[[Any], Any], Callable[..., Any]]] = {
-    State.ros_type: (cdr.read_odometry, State._from_wire),
-    ConstraintArray.ros_type: (cdr.read_rows, ConstraintArray._from_wire),
+    State.ros_type: (cdr.read_odometry, State._from_checked),
+    ConstraintArray.ros_type: (cdr.read_rows, ConstraintArray._from_checked),
 }
 
 

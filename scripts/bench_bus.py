@@ -104,7 +104,12 @@ def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
     with lock:
         got = dict(rx)
     lat = np.array([(got[t] - t) * 1e-3 for t in sent if t in got])
+    per_s = int(round(rate_hz))
+    by_second = [np.array([(got[t] - t) * 1e-3 for t in sent[i:i + per_s] if t in got])
+                 for i in range(0, len(sent), per_s)]
     out.write_text(json.dumps({
+        "p99_us_per_second": [round(float(np.percentile(x, 99))) if x.size else None
+                              for x in by_second],
         "sent": len(sent), "elapsed_s": elapsed, "received": len(lat),
         "latency_us": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                        "p99": float(np.percentile(lat, 99)) if lat.size else None,
@@ -196,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "rate_hz": res["sent"] / res["elapsed_s"],
         "latency_us": res["latency_us"],
+        "latency_p99_us_per_second": res["p99_us_per_second"],
         "force_lost": res["sent"] - res["received"],
         "recorder_lost": steps - recorded,
         "seconds": res["elapsed_s"],

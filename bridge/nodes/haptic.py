@@ -499,10 +499,13 @@ class HapticLoop(Node):
             ages = {"state": now - self._state_rx, "constraints": now - self._cons_rx}
             times, self._step_us = self._step_us, []
         if times:
-            arr = np.asarray(times)
-            self.counters_timing = {"timing/step_us_p50": int(np.percentile(arr, 50)),
-                                    "timing/step_us_p99": int(np.percentile(arr, 99)),
-                                    "timing/step_us_max": int(arr.max())}
+            # nearest-rank percentiles of a sorted list: np.percentile's first call
+            # imports for about 14 ms, which would stall the 1 kHz callback
+            times.sort()
+            n = len(times)
+            self.counters_timing = {"timing/step_us_p50": int(times[(n - 1) // 2]),
+                                    "timing/step_us_p99": int(times[min(n - 1, (99 * n) // 100)]),
+                                    "timing/step_us_max": int(times[-1])}
         stale = [k for k, a in ages.items() if a > self.settings.stale_s]
         if lost:
             watchdog, message = M.WATCHDOG_TRIPPED, "no device input: zero force, stop sent"
