@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from dataclasses import dataclass, fields
@@ -147,6 +148,8 @@ class _Encoder:
     def __init__(self) -> None:
         #: (constraints, gains, start offset mod 8) -> bytes of the nested pair
         self._nested: tuple[Any, Any, int, bytes] | None = None
+        #: ((frame_id, d, nested length mod 8), head Struct, tail Struct)
+        self._structs: tuple[Any, Any, Any] | None = None
 
     def nested(self, cons: M.ConstraintArray, gains: M.Gains, start: int) -> bytes:
         """Bytes of the constraints and gains fields for a sample body offset ``start``."""
@@ -170,23 +173,37 @@ class _Encoder:
         return cdr.pack_stamped_pair(stamp_ns, frame_id, (float(f[0]), float(f[1]), z),
                                      (0.0, 0.0, 0.0))
 
+    def _layout(self, frame_id: str, d: int, nested_len: int) -> tuple[Any, Any]:
+        """Structs of the sample's fields before and after the nested rows and gains.
+
+        With the frame and ``d`` fixed every field sits at a fixed offset: the
+        header, ``t`` and the four d-vectors (each a count, 4 pad bytes, d
+        doubles) before; ``k_f``, ``dt_ref``, the force, status and seq after.
+        """
+        key = (frame_id, d, nested_len % 8)
+        if self._structs is None or self._structs[0] != key:
+            n1 = len(frame_id.encode("utf-8")) + 1
+            p1 = -(12 + n1) % 8
+            vec = f"I4x{d}d"
+            head = struct.Struct(f"<4siII{n1}s{p1}xd" + vec * 4)
+            end = head.size - 4 + nested_len  # body offset after the nested fields
+            tail = struct.Struct(f"<{-end % 8}x2d{vec}I4xQ")
+            self._structs = (key, head, tail)
+        return self._structs[1], self._structs[2]
+
     def sample(self, stamp_ns: int, t: float, x_p: np.ndarray, x_v: np.ndarray,
                x_vd: np.ndarray, u_ref: np.ndarray, cons: M.ConstraintArray, gains: M.Gains,
                k_f: float, dt_ref: float, force: np.ndarray, status: int, seq: int,
                frame_id: str) -> bytes:
         """CDR of the corresponding :class:`~bridge.messages.Sample`."""
         d = force.shape[0]
-        w = cdr.Writer()
-        w.header(stamp_ns, frame_id)
-        w.f64(t)
-        for v in (x_p, x_v, x_vd, u_ref):
-            w.seq(cdr.f64_bytes(v), d, 8)
-        w.raw(self.nested(cons, gains, w.offset))
-        w.f64s(k_f, dt_ref)
-        w.seq(cdr.f64_bytes(force), d, 8)
-        w.u32(status)
-        w.u64(seq)
-        return w.getvalue()
+        nested = self.nested(cons, gains, 0)  # the nested fields start 8-aligned
+        head, tail = self._layout(frame_id, d, len(nested))
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        raw = frame_id.encode("utf-8") + b"\x00"
+        return (head.pack(cdr.CDR_LE, sec, nanosec, len(raw), raw, t, d, *x_p.tolist(), d,
+                          *x_v.tolist(), d, *x_vd.tolist(), d, *u_ref.tolist())
+                + nested + tail.pack(k_f, dt_ref, d, *force.tolist(), status, seq))
 
 
 class HapticLoop(Node):
@@ -440,7 +457,7 @@ class HapticLoop(Node):
         r = self.solver.step(x_v, u_ref)
         force = np.asarray(r.F, dtype=float)
         status = int(r.status)
-        norm = float(np.linalg.norm(force))
+        norm = math.hypot(*force.tolist())
         if not (math.isfinite(norm) and norm <= s.f_max * (1 + 1e-9)):
             self.fault("fault/force_out_of_range", f"|F| = {norm}")
             force = np.zeros(d)
