@@ -115,8 +115,30 @@ def _isfinite(x: ca.MX) -> ca.MX:
 
 
 def _all(x: ca.MX) -> ca.MX:
-    """1 if every element of the 0/1 expression ``x`` is 1."""
-    return ca.mmin(ca.vec(x)) > 0.5 if x.numel() > 0 else ca.MX(1)
+    """1 if every element of the 0/1 expression ``x`` is 1.
+
+    A sum, not ``mmin``: in generated C ``mmin`` is a chain of calls to
+    libm's ``fmin``, a sum is inline adds (``x`` is 0/1, never NaN).
+    """
+    return ca.sum1(ca.vec(x)) > x.numel() - 0.5 if x.numel() > 0 else ca.MX(1)
+
+
+def _any(x: ca.SX) -> ca.SX:
+    """1 if some element of the 0/1 expression ``x`` is 1 (a sum, as in :func:`_all`)."""
+    return ca.sum1(ca.vec(x)) > 0.5
+
+
+def _max_of(x: ca.SX) -> ca.SX:
+    """Largest element of ``x``, which must hold no NaN: a tree of selections.
+
+    Inline compare-and-select instead of ``mmax``'s chain of ``fmax`` calls;
+    ``fmax``'s only difference, ignoring NaN, cannot matter without NaN.
+    """
+    items = [x[i] for i in range(x.numel())]
+    while len(items) > 1:
+        pairs = [ca.if_else(a > b, a, b) for a, b in zip(items[::2], items[1::2])]
+        items = pairs + ([items[-1]] if len(items) % 2 else [])
+    return items[0]
 
 
 def _clean(x: ca.MX) -> ca.MX:
@@ -201,22 +223,24 @@ def _pre(d: int, m: int) -> ca.Function:
     gnorm = ca.sqrt(ca.sum2(g * g))
     used = mask > 0.5
     ok = ca.logic_and(ca.logic_and(used, row_fin), gnorm > G_EPS)
-    degenerate = ca.mmax(ca.logic_and(used, ca.logic_not(ok)))
+    degenerate = _any(ca.logic_and(used, ca.logic_not(ok)))
 
     safe_norm = ca.if_else(ok, gnorm, 1)
+    inv_norm = 1 / safe_norm                                    # one division per row
     ok_d = ca.repmat(ok, 1, d)
-    A = -ca.if_else(ok_d, g / ca.repmat(safe_norm, 1, d), 0)    # unit rows: A u <= b
+    A = -ca.if_else(ok_d, g * ca.repmat(inv_norm, 1, d), 0)     # unit rows: A u <= b
     g_xv = ca.if_else(ok, ca.mtimes(g, xv), 0)
     h_ok = ca.if_else(ok, h, 0)
     B = quad + k2 * g_xv + k1 * h                               # B_i of the CBF row
-    b = ca.if_else(ok, B / safe_norm, ca.inf)
+    b = ca.if_else(ok, B * inv_norm, ca.inf)
 
     # The projection is positively homogeneous in (u_ref, b): a problem with
     # magnitudes beyond QP_SCALE is solved scaled down to QP_SCALE and its
     # answer scaled back (daqp fails on huge violations otherwise; its
     # tolerances are absolute, so ordinary problems are left unscaled).
-    b_max = ca.mmax(ca.if_else(ok, ca.fabs(b), 0))
-    sigma = ca.fmax(1, ca.fmax(ca.mmax(ca.fabs(ur)), b_max) / QP_SCALE)
+    b_max = _max_of(ca.if_else(ok, ca.fabs(b), 0))             # finite: ok rows only
+    scale = _max_of(ca.vertcat(ca.fabs(ur), b_max)) / QP_SCALE  # ur is cleaned
+    sigma = ca.if_else(scale > 1, scale, 1)
     feas_tol = FEAS_TOL * (1 + b_max) / sigma
     outs = [A, b / sigma, ur / sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok, g_xv]
     return ca.Function(f"lfh_pre_d{d}_m{m}", [xv, ur, h, g, H, k1, k2, mask], outs)
