@@ -203,6 +203,7 @@ class CompiledForce(_Base):
         d, m = self.dim, self.m_max
         self._in = np.zeros(2 * d + 2 + m * (3 + d + d * d), dtype=_F64)
         self._mask = np.zeros(m, dtype=np.uint8)
+        self._kf = np.zeros(2, dtype=_F64)  # (k_f, f_max), one piece of solve()'s concatenate
         self._out = np.zeros(2 * d + m, dtype=_F64)
         self._in_addr = self._in.ctypes.data
         self._mask_addr = self._mask.ctypes.data
@@ -222,9 +223,36 @@ class CompiledForce(_Base):
 
     def solve(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
               f_max: float = float("inf")) -> ForceResult:
-        """Force of one step; rows are row-major (``g``: (n, d), ``H``: (n, d, d))."""
-        self.set_rows(h, g, H, k1=k1, k2=k2, mask=mask, k_f=k_f, f_max=f_max)
-        return self.step(x_v, u_ref)
+        """Force of one step; rows are row-major (``g``: (n, d), ``H``: (n, d, d)).
+
+        Packs every input with one ``np.concatenate`` (about 3 us less than
+        :meth:`set_rows` then :meth:`step`) and leaves the rows packed for
+        later :meth:`step` calls.
+        """
+        d, n = self.dim, len(h)
+        if n > self.m_max or len(k1) != n or len(k2) != n or len(x_v) != d or len(u_ref) != d:
+            self.set_rows(h, g, H, k1=k1, k2=k2, mask=mask, k_f=k_f, f_max=f_max)
+            return self.step(x_v, u_ref)  # raises naming what does not fit
+        kf = self._kf
+        kf[0], kf[1] = k_f, f_max
+        try:
+            if H is None:
+                np.concatenate((x_v, u_ref, kf, h, k1, k2, np.ravel(g)),
+                               out=self._in[:self._sizes[n]])
+            else:
+                np.concatenate((x_v, u_ref, kf, h, k1, k2, np.ravel(g), np.ravel(H)),
+                               out=self._in[:self._sizes_h[n]])
+            if mask is not None:
+                self._mask[:n] = np.asarray(mask) != 0
+        except (ValueError, TypeError) as exc:
+            raise ValidationError("arguments", f"array sizes do not match {n} rows of "
+                                  f"dimension {d}: {exc}") from None
+        self._n, self._with_h = n, H is not None
+        self._mask_arg = None if mask is None else self._mask_p
+        status = self._packed_raw(self._work_p, n, self._with_h, self._in_p, self._mask_arg,
+                                  self._out_p)
+        out = self._out[:2 * d + n].copy()
+        return ForceResult(out[:d], out[d:2 * d], out[2 * d:], _STATUS[status])
 
     def set_rows(self, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
                  f_max: float = float("inf")) -> None:
