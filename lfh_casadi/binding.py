@@ -29,7 +29,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Union
+from typing import Any, NamedTuple, Union
 
 import casadi as ca
 import numpy as np
@@ -235,20 +235,28 @@ class CompiledForce(_Base):
             return self.step(x_v, u_ref)  # raises naming what does not fit
         kf = self._kf
         kf[0], kf[1] = k_f, f_max
+        if H is None:
+            self._pack((x_v, u_ref, kf, h, k1, k2, np.ravel(g)), 0, self._sizes[n], n, H, mask)
+        else:
+            self._pack((x_v, u_ref, kf, h, k1, k2, np.ravel(g), np.ravel(H)), 0,
+                       self._sizes_h[n], n, H, mask)
+        return self._run()
+
+    def _pack(self, pieces: tuple, start: int, stop: int, n: int, H: Any, mask: Any) -> None:
+        """Concatenate ``pieces`` into the input buffer ``[start:stop]``; remember the rows."""
         try:
-            if H is None:
-                np.concatenate((x_v, u_ref, kf, h, k1, k2, np.ravel(g)),
-                               out=self._in[:self._sizes[n]])
-            else:
-                np.concatenate((x_v, u_ref, kf, h, k1, k2, np.ravel(g), np.ravel(H)),
-                               out=self._in[:self._sizes_h[n]])
+            np.concatenate(pieces, out=self._in[start:stop])
             if mask is not None:
                 self._mask[:n] = np.asarray(mask) != 0
         except (ValueError, TypeError) as exc:
             raise ValidationError("arguments", f"array sizes do not match {n} rows of "
-                                  f"dimension {d}: {exc}") from None
+                                  f"dimension {self.dim}: {exc}") from None
         self._n, self._with_h = n, H is not None
         self._mask_arg = None if mask is None else self._mask_p
+
+    def _run(self) -> ForceResult:
+        """Call the library on the packed buffer."""
+        d, n = self.dim, self._n
         status = self._packed_raw(self._work_p, n, self._with_h, self._in_p, self._mask_arg,
                                   self._out_p)
         out = self._out[:2 * d + n].copy()
@@ -266,21 +274,13 @@ class CompiledForce(_Base):
         if n > self.m_max or len(k1) != n or len(k2) != n:
             self._n_rows(h)
             raise ValidationError("arguments", f"expected h, k1, k2 of one length n <= {self.m_max}")
-        size = self._sizes[n] if H is None else self._sizes_h[n]
-        try:
-            self._in[2 * d] = k_f
-            self._in[2 * d + 1] = f_max
-            if H is None:
-                np.concatenate((h, k1, k2, np.ravel(g)), out=self._in[2 * d + 2:size])
-            else:
-                np.concatenate((h, k1, k2, np.ravel(g), np.ravel(H)), out=self._in[2 * d + 2:size])
-            if mask is not None:
-                self._mask[:n] = np.asarray(mask) != 0
-        except (ValueError, TypeError) as exc:
-            raise ValidationError("arguments", f"array sizes do not match {n} rows of "
-                                  f"dimension {d}: {exc}") from None
-        self._n, self._with_h = n, H is not None
-        self._mask_arg = None if mask is None else self._mask_p
+        kf = self._kf
+        kf[0], kf[1] = k_f, f_max
+        if H is None:
+            self._pack((kf, h, k1, k2, np.ravel(g)), 2 * d, self._sizes[n], n, H, mask)
+        else:
+            self._pack((kf, h, k1, k2, np.ravel(g), np.ravel(H)), 2 * d, self._sizes_h[n], n, H,
+                       mask)
 
     def step(self, x_v, u_ref) -> ForceResult:
         """Force of one step with the rows of the last :meth:`set_rows` (or :meth:`solve`)."""
@@ -293,10 +293,7 @@ class CompiledForce(_Base):
             np.concatenate((x_v, u_ref), out=self._in[:2 * d])
         except (ValueError, TypeError) as exc:
             raise ValidationError("arguments", f"expected x_v, u_ref of length {d}: {exc}") from None
-        status = self._packed_raw(self._work_p, n, self._with_h, self._in_p, self._mask_arg,
-                                  self._out_p)
-        out = self._out[:2 * d + n].copy()
-        return ForceResult(out[:d], out[d:2 * d], out[2 * d:], _STATUS[status])
+        return self._run()
 
     def solve_batch(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f=1.0,
                     f_max=float("inf"), timed: bool = False) -> BatchResult:
