@@ -8,8 +8,11 @@ offsets, for the messages the loop handles every step:
 * :func:`pack_stamped_pair` / :func:`unpack_stamped_pair`: a header and two
   3-vectors, the layout of ``geometry_msgs/TwistStamped`` and
   ``geometry_msgs/WrenchStamped``;
-* :class:`Writer`: an appending CDR writer (alignment, sequences, strings)
-  for the sample.
+* :class:`Writer` with :func:`write_rows` / :func:`write_gains`: an appending
+  CDR writer (alignment, sequences, strings) for the rows and gains nested
+  in the sample, whose other fields the haptic loop packs at fixed offsets;
+* :func:`read_odometry` / :func:`read_rows`: bounds-checked readers of the
+  state and the constraint rows (:class:`Reader`).
 
 Layout (OMG CDR, little endian, as ROS 2 and ``rosbags`` write it): a 4-byte
 encapsulation header ``00 01 00 00``, then each field aligned to its own size
@@ -104,7 +107,7 @@ def unpack_stamped_pair(payload: bytes | bytearray | memoryview
 class Writer:
     """An appending little-endian CDR writer (body offsets count from after the header).
 
-    >>> w = Writer(); w.u32(7); w.f64(1.0); len(w.getvalue())
+    >>> w = Writer(); w.u8(2); w.seq(bytes(8), 1, 8); len(w.getvalue())
     20
     """
 
@@ -122,10 +125,6 @@ class Writer:
         """Pad to a multiple of ``n`` bytes."""
         self._buf += bytes(-(len(self._buf) - 4) % n)
 
-    def raw(self, data: bytes) -> None:
-        """Append bytes as they are (the caller has aligned)."""
-        self._buf += data
-
     def u8(self, x: int) -> None:
         """A ``uint8``."""
         self._buf.append(x)
@@ -134,21 +133,6 @@ class Writer:
         """A ``uint32``."""
         self.align(4)
         self._buf += _U32.pack(x)
-
-    def u64(self, x: int) -> None:
-        """A ``uint64``."""
-        self.align(8)
-        self._buf += struct.pack("<Q", x)
-
-    def f64(self, x: float) -> None:
-        """A ``float64``."""
-        self.align(8)
-        self._buf += struct.pack("<d", x)
-
-    def f64s(self, *xs: float) -> None:
-        """Consecutive ``float64`` fields."""
-        self.align(8)
-        self._buf += struct.pack(f"<{len(xs)}d", *xs)
 
     def string(self, s: str) -> None:
         """A ``string``."""

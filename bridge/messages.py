@@ -2,7 +2,8 @@
 
 Every payload on the bus is a CDR-encoded ROS 2 message (little endian, with
 the 4-byte encapsulation header), serialized by the ``rosbags`` library
-without a ROS install. Standard types are used where one fits; the project's
+without a ROS install; the 1 kHz types take a faster road to the same bytes
+(:mod:`bridge.cdr`, canonical bytes only, anything else goes to rosbags). Standard types are used where one fits; the project's
 own types live in the ROS 2 package ``lfh_msgs`` whose ``.msg`` files ship in
 ``bridge/msg/lfh_msgs/msg`` (build it with ``colcon build`` to read our topics
 from ROS 2). The key each message travels on is in :mod:`bridge.keys`.

@@ -115,13 +115,13 @@ def test_the_loops_sample_encoder_writes_the_bytes_rosbags_writes(
     assert enc.sample(*args) == want  # again, from the nested-field cache
 
 
-def test_the_nested_rows_are_re_encoded_when_their_alignment_changes() -> None:
+def test_the_cached_rows_and_gains_fit_samples_of_any_frame() -> None:
     rows = ConstraintSet([0.5, 1.0], [[-1.0, 0, 0], [0, -1.0, 0]], np.zeros((2, 3, 3)), [0, 0])
     cons = M.ConstraintArray(rows, 3, "w")
     gains = M.Gains(("walls",), [1.0], [2.0], "nominal", 4)
     enc = _Encoder()
     v = np.array([0.1, 0.2, 0.3])
-    for frame in ("a", "abcde", "abcdefghi", "a"):  # the sample's header moves the rows
+    for frame in ("a", "abcde", "abcdefghi", "a"):  # the header's length varies
         args = (9, 0.5, v, v, v, v, cons, gains, 1.0, 0.5, v, 0, 1, frame)
         assert enc.sample(*args) == rosbags_bytes(M.Sample(*args))
 

@@ -146,24 +146,22 @@ class _Encoder:
     """
 
     def __init__(self) -> None:
-        #: (constraints, gains, start offset mod 8) -> bytes of the nested pair
-        self._nested: tuple[Any, Any, int, bytes] | None = None
+        #: (constraints, gains, bytes of the two nested fields)
+        self._nested: tuple[Any, Any, bytes] | None = None
         #: ((frame_id, d, nested length mod 8), head Struct, tail Struct)
         self._structs: tuple[Any, Any, Any] | None = None
 
-    def nested(self, cons: M.ConstraintArray, gains: M.Gains, start: int) -> bytes:
-        """Bytes of the constraints and gains fields for a sample body offset ``start``."""
+    def nested(self, cons: M.ConstraintArray, gains: M.Gains) -> bytes:
+        """Bytes of the sample's constraints and gains fields (they start 8-aligned)."""
         hit = self._nested
-        k = start % 8
-        if hit is not None and hit[0] is cons and hit[1] is gains and hit[2] == k:
-            return hit[3]
+        if hit is not None and hit[0] is cons and hit[1] is gains:
+            return hit[2]
         w = cdr.Writer()
-        w.raw(bytes(k))  # same alignment as in the sample
         c = cons.constraints
         cdr.write_rows(w, cons.stamp_ns, cons.frame_id, c.h, c.grad, c.hess, c.group)
         cdr.write_gains(w, gains.stamp_ns, gains.group_names, gains.k1, gains.k2, gains.source)
-        data = w.getvalue()[4 + k:]
-        self._nested = (cons, gains, k, data)
+        data = w.getvalue()[4:]
+        self._nested = (cons, gains, data)
         return data
 
     @staticmethod
@@ -197,7 +195,7 @@ class _Encoder:
                frame_id: str) -> bytes:
         """CDR of the corresponding :class:`~bridge.messages.Sample`."""
         d = force.shape[0]
-        nested = self.nested(cons, gains, 0)  # the nested fields start 8-aligned
+        nested = self.nested(cons, gains)  # after the head's doubles: 8-aligned
         head, tail = self._layout(frame_id, d, len(nested))
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         raw = frame_id.encode("utf-8") + b"\x00"
