@@ -5,8 +5,10 @@ Modules
 keys
     Key expressions ``lfh/<robot>/...``, their ROS 2 types and rates.
 messages
-    Typed messages, CDR encoding (rosbags) and the dropping/counting
-    :class:`~bridge.messages.Decoder`.
+    Typed messages and their CDR encoding (rosbags; :mod:`bridge.cdr` for
+    the 1 kHz types).
+decoding
+    The dropping/counting :class:`~bridge.decoding.Decoder` for the bus edge.
 config
     Session configuration (peer on loopback, multicast scouting off) and
     :func:`~bridge.config.open_session`.

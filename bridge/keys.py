@@ -85,7 +85,7 @@ class KeySpec:
     rate_hz
         Nominal publication rate [Hz]; ``0.0`` means "on change".
     max_bytes
-        Largest payload a :class:`bridge.messages.Decoder` accepts by default.
+        Largest payload a :class:`bridge.decoding.Decoder` accepts by default.
     publisher
         The node(s) that publish it.
     subscribers

@@ -60,6 +60,7 @@ import numpy as np
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.session import DEFAULT_THETA_BOUNDS, Session
 
+from . import decoding as D
 from . import messages as M
 
 log = logging.getLogger(__name__)
@@ -459,7 +460,7 @@ def samples(path: str | Path, robot: str | None = None,
     raw = by_robot.get(robot or "", [])
     out, bad = [], 0
     for data in raw:
-        smp = M.safe_decode(M.Sample.ros_type, data)
+        smp = D.safe_decode(M.Sample.ros_type, data)
         if smp is None:
             bad += 1
         else:
@@ -890,7 +891,7 @@ class RecordedFrames:
             return img
         self.decoded += 1
         data = self._payloads.read(self._locs[k])
-        msg = M.safe_decode(M.Image.ros_type, data) if data is not None else None
+        msg = D.safe_decode(M.Image.ros_type, data) if data is not None else None
         img = None
         if msg is not None:
             try:
@@ -996,7 +997,7 @@ def load_frames(path: str | Path, camera: str | None = None,
     firsts: dict[str, M.Image | None] = {}
     for name, items in cams.items():
         data = idx.payloads.read(items[0][1])
-        firsts[name] = M.safe_decode(M.Image.ros_type, data) if data is not None else None
+        firsts[name] = D.safe_decode(M.Image.ros_type, data) if data is not None else None
     found = {name: (img.encoding if img is not None else "?") for name, img in firsts.items()}
     listing = ", ".join(f"{n} ({e})" for n, e in found.items()) or "none"
     if camera is None:

@@ -51,12 +51,13 @@ def format_status(st: Any, age_s: float) -> str:
 
 def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None) -> dict[str, Any]:
     """Latest status per node heard within ``seconds``: ``{node: (Status, rx time)}``."""
+    from bridge import decoding as D
     from bridge import messages as M
     from bridge.config import open_session
 
     latest: dict[str, Any] = {}
     lock = threading.Lock()
-    decoder = M.Decoder(keys)
+    decoder = D.Decoder(keys)
 
     def on_sample(sample: Any) -> None:
         msg = decoder.decode(sample.key_expr, sample.payload)

@@ -25,6 +25,7 @@ pytest.importorskip("rosbags")
 
 from matplotlib.backend_bases import KeyEvent  # noqa: E402
 
+from bridge import decoding as D  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
@@ -53,7 +54,7 @@ class Listener:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.forces: list[tuple[float, M.Force]] = []
         self.lock = threading.Lock()
-        self.decoder = M.Decoder(KEYS)
+        self.decoder = D.Decoder(KEYS)
 
     def __enter__(self) -> Listener:
         self._ctx = open_session(BusSettings(listen=[self.endpoint]))

@@ -179,6 +179,7 @@ def wait_for(pred, timeout_s: float, step) -> bool:
 
 @pytest.mark.timeout(30)
 def test_two_sessions_exchange_cdr_messages_over_loopback() -> None:
+    from bridge import decoding as D
     from bridge import messages as M
 
     keys = K.Keys("r1")
@@ -187,7 +188,7 @@ def test_two_sessions_exchange_cdr_messages_over_loopback() -> None:
             C.open_session(C.bus_config(connect=[f"tcp/127.0.0.1:{port}"])) as sub_session:
         if Path("/proc/net/tcp").exists():
             assert loopback_listeners(port) == ["0100007F"]  # 127.0.0.1 only
-        decoder = M.Decoder(keys)
+        decoder = D.Decoder(keys)
         got: dict[str, object] = {}
         lock = threading.Lock()
 

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from bridge import keys as K
+from bridge import decoding as D
 from bridge import messages as M
 from lfh_casadi.constraints import ConstraintSet
 from lfh_casadi.errors import ValidationError
@@ -276,7 +277,7 @@ def test_inconsistent_wire_messages_fail_decoding_naming_the_field(payload, fiel
 
 def test_decoder_counts_truncated_payloads_instead_of_raising() -> None:
     keys = K.Keys("r1")
-    dec = M.Decoder(keys)
+    dec = D.Decoder(keys)
     data = M.encode(sample())
     cuts = list(range(0, len(data) - 3, 7))  # the last 3 bytes may be CDR padding
     for n in cuts:
@@ -291,7 +292,7 @@ def test_decoder_counts_truncated_payloads_instead_of_raising() -> None:
 def test_decoder_drops_oversized_payloads_by_key_limit() -> None:
     keys = K.Keys("r1")
     img = M.encode(M.Image.from_array(np.zeros((64, 64), np.float32), "32FC1"))
-    dec = M.Decoder(keys, max_bytes={"image": 1024, keys.image("big").key: 10**6})
+    dec = D.Decoder(keys, max_bytes={"image": 1024, keys.image("big").key: 10**6})
     assert dec.limit(keys.image("front").key) == 1024
     assert dec.decode(keys.image("front").key, img) is None
     assert isinstance(dec.decode(keys.image("big").key, img), M.Image)
@@ -303,21 +304,21 @@ def test_decoder_drops_oversized_payloads_by_key_limit() -> None:
 
 
 def test_decoder_counts_unknown_keys_and_caps_how_many_it_tracks() -> None:
-    dec = M.Decoder(K.Keys("r1"), max_tracked_keys=3)
+    dec = D.Decoder(K.Keys("r1"), max_tracked_keys=3)
     for i in range(10):
         assert dec.decode(f"lfh/r1/nope{i}", b"x") is None
     assert dec.decode("lfh/other/cmd_vel", M.encode(examples()[0])) is None
     counts = dec.counts()
-    assert len(counts) == 3 + 1 and counts[M.Decoder.OTHER].unknown == 8
+    assert len(counts) == 3 + 1 and counts[D.Decoder.OTHER].unknown == 8
     assert dec.dropped() == 11
 
 
 def test_safe_decode_returns_none_instead_of_raising() -> None:
-    assert M.safe_decode("lfh_msgs/msg/Sample", b"\x00\x01\x00\x00garbage") is None
-    assert M.safe_decode("lfh_msgs/msg/NoSuchType", M.encode(sample())) is None
-    assert M.safe_decode("lfh_msgs/msg/Sample", M.encode(sample()), max_bytes=10) is None
-    assert M.safe_decode("lfh_msgs/msg/Sample", object()) is None
-    assert isinstance(M.safe_decode("lfh_msgs/msg/Sample", memoryview(M.encode(sample()))),
+    assert D.safe_decode("lfh_msgs/msg/Sample", b"\x00\x01\x00\x00garbage") is None
+    assert D.safe_decode("lfh_msgs/msg/NoSuchType", M.encode(sample())) is None
+    assert D.safe_decode("lfh_msgs/msg/Sample", M.encode(sample()), max_bytes=10) is None
+    assert D.safe_decode("lfh_msgs/msg/Sample", object()) is None
+    assert isinstance(D.safe_decode("lfh_msgs/msg/Sample", memoryview(M.encode(sample()))),
                       M.Sample)
 
 
@@ -331,7 +332,7 @@ SPECS = K.Keys("r1").specs()
 def test_random_bytes_on_any_key_are_dropped_and_counted_never_raised(spec, payload) -> None:
     keys = K.Keys("r1")
     key = spec.key.replace("<camera>", "c").replace("<body>", "b").replace("<node>", "n")
-    dec = M.Decoder(keys)
+    dec = D.Decoder(keys)
     msg = dec.decode(key, payload)
     c = dec.counts()[key]
     if msg is None:
@@ -348,7 +349,7 @@ def test_bit_flipped_samples_never_raise(data) -> None:
     for _ in range(data.draw(st.integers(1, 4))):
         i = data.draw(st.integers(4, len(payload) - 1))
         payload[i] ^= 1 << data.draw(st.integers(0, 7))
-    dec = M.Decoder(K.Keys("r1"))
+    dec = D.Decoder(K.Keys("r1"))
     dec.decode("lfh/r1/sample", bytes(payload))
     c = dec.counts()["lfh/r1/sample"]
     assert c.decoded + c.malformed == 1

@@ -29,6 +29,7 @@ if render_mod.missing_egl_packages():
     pytest.skip(f"EGL rendering needs {render_mod.missing_egl_packages()}",
                 allow_module_level=True)
 
+from bridge import decoding as D  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
@@ -69,7 +70,7 @@ class Listener:
         self.images: dict[str, list[M.Image]] = {}
         self.status: list[M.Status] = []
         self.errors: list[str] = []
-        self.decoder = M.Decoder(keys)
+        self.decoder = D.Decoder(keys)
 
     def __enter__(self) -> Listener:
         self._cm = open_session(BusSettings(connect=[self.endpoint]))

@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from .. import decoding as D
 from .. import messages as M
 from ..config import BusSettings
 from ..keys import Keys
@@ -97,7 +98,7 @@ class Node:
         self.period_s = float(period_s)
         self.status_period_s = float(status_period_s)
         self.counters = Counters()
-        self.decoder = M.Decoder(keys)
+        self.decoder = D.Decoder(keys)
         self.session: Any = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
