@@ -6,7 +6,8 @@ keys
     Key expressions ``lfh/<robot>/...``, their ROS 2 types and rates.
 messages
     Typed messages and their CDR encoding (rosbags; :mod:`bridge.cdr` for
-    the 1 kHz types).
+    the 1 kHz types); the types are defined in ``msg_standard`` and
+    ``msg_lfh``, their shared checks in ``msg_base``.
 decoding
     The dropping/counting :class:`~bridge.decoding.Decoder` for the bus edge.
 config

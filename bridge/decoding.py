@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from .keys import Keys
-from .messages import Message, _int, decode
+from .messages import Message, decode
+from .msg_base import _int
 
 log = logging.getLogger(__name__)
 
