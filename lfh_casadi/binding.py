@@ -81,6 +81,9 @@ class ForceResult(NamedTuple):
     status: ForceStatus
 
 
+_tuple_new = tuple.__new__  # ForceResult without its Python-level __new__ (about 1 us less)
+
+
 @dataclass(frozen=True)
 class BatchResult:
     """Answers of many independent steps (leading axis: the step)."""
@@ -199,101 +202,113 @@ class CompiledForce(_Base):
         self._work = lib.lfh_force_work_init(base + offset, size)
         if not self._work:
             raise ValidationError("library", f"{library}: work memory initialisation failed")
-        # owned input/output buffers for solve(): fixed addresses, no per-call ctypes objects
+        # solve()/step() write one step into a buffer bound to the work block
+        # (lfh_force_bind) and call lfh_force_eval_bound(work): one ready-made
+        # pointer argument, so ctypes converts nothing per call
         d, m = self.dim, self.m_max
-        self._in = np.zeros(2 * d + 2 + m * (3 + d + d * d), dtype=_F64)
-        self._mask = np.zeros(m, dtype=np.uint8)
-        self._kf = np.zeros(2, dtype=_F64)  # (k_f, f_max), one piece of solve()'s concatenate
+        lib.lfh_force_bound_size.restype = ctypes.c_int
+        self._in = np.zeros(int(lib.lfh_force_bound_size()), dtype=_F64)
         self._out = np.zeros(2 * d + m, dtype=_F64)
-        self._in_addr = self._in.ctypes.data
-        self._mask_addr = self._mask.ctypes.data
-        self._out_addr = self._out.ctypes.data
-        self._sizes = [2 * d + 2 + n * (3 + d) for n in range(m + 1)]
-        self._sizes_h = [2 * d + 2 + n * (3 + d + d * d) for n in range(m + 1)]
-        # the hot path calls through a second handle without argtypes, with
-        # ready-made pointer objects: ctypes then converts nothing per call
-        raw = ctypes.CDLL(str(self.library)).lfh_force_eval_packed
+        if lib.lfh_force_bind(ctypes.c_void_p(self._work), ctypes.c_void_p(self._in.ctypes.data),
+                              ctypes.c_void_p(self._out.ctypes.data)) != 0:
+            raise ValidationError("library", f"{library}: binding the step buffers failed")
+        if self._in.size != 5 + 2 * d + m * (4 + d + d * d):
+            raise ValidationError("library", f"{library}: unexpected step buffer layout; rebuild it")
+        buf = self._in
+        self._head = memoryview(buf[:5])  # n_rows, with_H, with_mask, k_f, f_max
+        self._xv, self._ur = buf[5:5 + d], buf[5 + d:5 + 2 * d]
+        o = 5 + 2 * d
+        h_, k1_, k2_, mask_ = (buf[o + i * m:o + (i + 1) * m] for i in range(4))
+        g_ = buf[o + 4 * m:o + (4 + d) * m].reshape(m, d)
+        H_ = buf[o + (4 + d) * m:].reshape(m, d, d)
+        #: per row count n: the views rows 0..n-1 of h, k1, k2, mask, g, H
+        self._views = [(h_[:n], k1_[:n], k2_[:n], mask_[:n], g_[:n], H_[:n])
+                       for n in range(m + 1)]
+        #: per row count n: the outputs F, u_cbf, mu[:n] in the output buffer
+        self._outs = [self._out[:2 * d + n] for n in range(m + 1)]
+        self._out_n: np.ndarray | None = None  # set by set_rows()
+        raw = ctypes.CDLL(str(self.library)).lfh_force_eval_bound
         raw.restype = ctypes.c_int
-        self._packed_raw = raw
-        self._work_p = ctypes.c_void_p(self._work)
-        self._in_p = ctypes.c_void_p(self._in_addr)
-        self._out_p = ctypes.c_void_p(self._out_addr)
-        self._mask_p = ctypes.c_void_p(self._mask_addr)
-        self._n, self._with_h, self._mask_arg = -1, False, None
+        self._eval = functools.partial(raw, ctypes.c_void_p(self._work))
 
     def solve(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
               f_max: float = float("inf")) -> ForceResult:
         """Force of one step; rows are row-major (``g``: (n, d), ``H``: (n, d, d)).
 
-        Packs every input with one ``np.concatenate`` (about 3 us less than
-        :meth:`set_rows` then :meth:`step`) and leaves the rows packed for
-        later :meth:`step` calls.
+        Scalars broadcast to their rows.  Also keeps the rows (and ``k_f``,
+        ``f_max``) for later :meth:`step` calls.
         """
-        d, n = self.dim, len(h)
-        if n > self.m_max or len(k1) != n or len(k2) != n or len(x_v) != d or len(u_ref) != d:
-            self.set_rows(h, g, H, k1=k1, k2=k2, mask=mask, k_f=k_f, f_max=f_max)
-            return self.step(x_v, u_ref)  # raises naming what does not fit
-        kf = self._kf
-        kf[0], kf[1] = k_f, f_max
-        if H is None:
-            self._pack((x_v, u_ref, kf, h, k1, k2, np.ravel(g)), 0, self._sizes[n], n, H, mask)
-        else:
-            self._pack((x_v, u_ref, kf, h, k1, k2, np.ravel(g), np.ravel(H)), 0,
-                       self._sizes_h[n], n, H, mask)
-        return self._run()
-
-    def _pack(self, pieces: tuple, start: int, stop: int, n: int, H: Any, mask: Any) -> None:
-        """Concatenate ``pieces`` into the input buffer ``[start:stop]``; remember the rows."""
-        try:
-            np.concatenate(pieces, out=self._in[start:stop])
-            if mask is not None:
-                self._mask[:n] = np.asarray(mask) != 0
-        except (ValueError, TypeError) as exc:
-            raise ValidationError("arguments", f"array sizes do not match {n} rows of "
-                                  f"dimension {self.dim}: {exc}") from None
-        self._n, self._with_h = n, H is not None
-        self._mask_arg = None if mask is None else self._mask_p
-
-    def _run(self) -> ForceResult:
-        """Call the library on the packed buffer."""
-        d, n = self.dim, self._n
-        status = self._packed_raw(self._work_p, n, self._with_h, self._in_p, self._mask_arg,
-                                  self._out_p)
-        out = self._out[:2 * d + n].copy()
-        return ForceResult(out[:d], out[d:2 * d], out[2 * d:], _STATUS[status])
+        self._write_rows(h, g, H, k1, k2, mask, k_f, f_max)
+        return self.step(x_v, u_ref)
 
     def set_rows(self, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
                  f_max: float = float("inf")) -> None:
-        """Pack constraint rows, ``k_f`` and ``f_max`` once for the following :meth:`step` calls.
+        """Write constraint rows, ``k_f`` and ``f_max`` once for the following :meth:`step` calls.
 
         For a loop whose rows change at the perception rate while ``x_v``
         and ``u_ref`` change every step: :meth:`step` then copies only those.
+
+        Raises
+        ------
+        ValidationError
+            Naming the argument whose length or shape does not fit.
         """
-        n = len(h)
+        self._write_rows(h, g, H, k1, k2, mask, k_f, f_max)
+
+    def _write_rows(self, h, g, H, k1, k2, mask, k_f, f_max) -> None:
+        try:
+            n = len(h)
+            vh, vk1, vk2, vmask, vg, vH = self._views[n]
+            vh[...] = h
+            vk1[...] = k1
+            vk2[...] = k2
+            vg[...] = g
+            if H is not None:
+                vH[...] = H
+            if mask is not None:
+                vmask[...] = mask
+            head = self._head  # a memoryview: its item writes are the cheapest
+            head[0] = n
+            head[1] = H is not None
+            head[2] = mask is not None
+            head[3] = k_f
+            head[4] = f_max
+        except (ValueError, TypeError, IndexError) as exc:
+            self._out_n = None  # the buffer may be half written: no step() until fixed
+            self._refuse_rows(h, g, H, k1, k2, mask, k_f, f_max, exc)
+        self._out_n = self._outs[n]
+
+    def _refuse_rows(self, h, g, H, k1, k2, mask, k_f, f_max, exc: Exception):
+        """Raise the ValidationError that names what :meth:`set_rows` could not take."""
         d = self.dim
-        if n > self.m_max or len(k1) != n or len(k2) != n:
-            self._n_rows(h)
-            raise ValidationError("arguments", f"expected h, k1, k2 of one length n <= {self.m_max}")
-        kf = self._kf
-        kf[0], kf[1] = k_f, f_max
-        if H is None:
-            self._pack((kf, h, k1, k2, np.ravel(g)), 2 * d, self._sizes[n], n, H, mask)
-        else:
-            self._pack((kf, h, k1, k2, np.ravel(g), np.ravel(H)), 2 * d, self._sizes_h[n], n, H,
-                       mask)
+        n = self._n_rows(h)
+        for name, value, shape in (("k1", k1, (n,)), ("k2", k2, (n,)), ("g", g, (n, d)),
+                                   ("H", H, (n, d, d)), ("mask", mask, (n,))):
+            if value is not None:
+                _rows(name, value, shape)
+        for name, value in (("k_f", k_f), ("f_max", f_max)):
+            try:
+                float(value)
+            except (TypeError, ValueError):
+                raise ValidationError(name, f"expected a number, got {value!r}") from None
+        raise ValidationError("arguments", f"cannot use these rows ({n} rows of dimension {d}): "
+                              f"{exc}") from None
 
     def step(self, x_v, u_ref) -> ForceResult:
         """Force of one step with the rows of the last :meth:`set_rows` (or :meth:`solve`)."""
-        d, n = self.dim, self._n
-        if n < 0:
+        out_n = self._out_n
+        if out_n is None:
             raise ValidationError("rows", "call set_rows(...) before step(...)")
-        if len(x_v) != d or len(u_ref) != d:
-            raise ValidationError("arguments", f"expected x_v, u_ref of length {d}")
         try:
-            np.concatenate((x_v, u_ref), out=self._in[:2 * d])
+            self._xv[...] = x_v
+            self._ur[...] = u_ref
         except (ValueError, TypeError) as exc:
-            raise ValidationError("arguments", f"expected x_v, u_ref of length {d}: {exc}") from None
-        return self._run()
+            raise ValidationError("arguments", f"expected x_v, u_ref of length {self.dim}: "
+                                  f"{exc}") from None
+        status = self._eval()
+        o = out_n.copy()
+        d = self.dim
+        return _tuple_new(ForceResult, (o[:d], o[d:2 * d], o[2 * d:], _STATUS[status]))
 
     def solve_batch(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f=1.0,
                     f_max=float("inf"), timed: bool = False) -> BatchResult:

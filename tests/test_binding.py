@@ -113,6 +113,29 @@ def test_wrong_shapes_raise_validation_errors(solver):
 
 
 @needs_cc
+def test_scalars_broadcast_to_their_rows_and_errors_name_the_argument(solver):
+    rng = np.random.default_rng(5)
+    s = step(rng, 3)
+    full = solver.solve(s["x_v"], s["u_ref"], s["h"], s["g"], s["H"], k1=np.full(3, 2.0),
+                        k2=np.full(3, 1.5), k_f=0.5, f_max=4.0)
+    short = solver.solve(s["x_v"], s["u_ref"], s["h"], s["g"], s["H"], k1=2.0, k2=1.5,
+                         k_f=0.5, f_max=4.0)
+    np.testing.assert_array_equal(full.F, short.F)
+    np.testing.assert_array_equal(full.mu, short.mu)
+    for bad, name in ((dict(k1=np.ones(2)), "k1"), (dict(g=np.ones((3, 2))), "g"),
+                      (dict(H=np.ones((3, 2, 2))), "H"), (dict(mask=np.ones(4)), "mask"),
+                      (dict(k_f="strong"), "k_f"), (dict(f_max=None), "f_max")):
+        args = dict(s, k1=np.ones(3), k2=np.ones(3), k_f=1.0, f_max=1.0, mask=None)
+        args.update(bad)
+        with pytest.raises(ValidationError) as err:
+            solver.solve(args.pop("x_v"), args.pop("u_ref"), args.pop("h"), args.pop("g"),
+                         args.pop("H"), **args)
+        assert err.value.field == name, (name, err.value)
+    with pytest.raises(ValidationError, match="set_rows"):  # a refused call keeps no rows
+        solver.step(s["x_v"], s["u_ref"])
+
+
+@needs_cc
 def test_instances_run_concurrently_on_threads(solver):
     rng = np.random.default_rng(6)
     N = 4000

@@ -11,6 +11,7 @@ The library is checked against three independent references:
 
 from __future__ import annotations
 
+import ctypes
 import shutil
 import subprocess
 
@@ -356,6 +357,44 @@ def test_infeasible_sets_are_relaxed_exactly_as_interpreted(solver, mapped):
     # violations are solved scaled down, see cbf_qp.QP_SCALE)
     assert np.all((r.status & 15) == ForceStatus.RELAXED), np.unique(r.status)
     check_against_reference(r, reference(mapped, c), c)
+
+
+@settings(settings.get_profile("lfh_codegen"), max_examples=80)
+@given(problem(), st.integers(0, M), st.booleans(), st.sampled_from(SPECIAL))
+def test_rows_left_by_an_earlier_call_do_not_reach_the_answer(package, p, n, no_hessian, junk):
+    """The wrapper only writes the used slots: a call after one that filled every
+    slot (and the Hessian) with junk gives bit for bit the answer of a fresh work block."""
+    dirty, fresh = CompiledForce(package.library), CompiledForce(package.library)
+    full = np.full(M, junk)
+    dirty.solve(p["x_v"], p["u_ref"], full, np.full((M, D), junk), np.full((M, D, D), junk),
+                k1=full, k2=full, mask=np.ones(M), k_f=1.0, f_max=1.0)
+    args = dict(k1=p["k1"][:n], k2=p["k2"][:n], mask=p["mask"][:n], k_f=p["k_f"],
+                f_max=p["f_max"])
+    rows = (p["x_v"], p["u_ref"], p["h"][:n], p["g"][:n], None if no_hessian else p["H"][:n])
+    got, want = dirty.solve(*rows, **args), fresh.solve(*rows, **args)
+    for a, b in zip(got[:3], want[:3]):
+        np.testing.assert_array_equal(a, b)
+    assert got.status == want.status
+
+
+def test_bound_buffers_refuse_a_bad_row_count(solver):
+    lib = solver._lib
+    solver.set_rows(np.ones(2), np.ones((2, D)), k1=np.ones(2), k2=np.ones(2))
+    for bad in (np.nan, -1.0, 2.5, M + 1.0, np.inf):
+        solver._out[:] = 7.0
+        solver._in[0] = bad
+        assert solver._eval() == ForceStatus.BAD_ARGUMENT
+        assert np.all(solver._out[:D] == 0)
+    lib.lfh_force_work_create.restype = ctypes.c_void_p
+    lib.lfh_force_work_destroy.argtypes = [ctypes.c_void_p]
+    unbound = lib.lfh_force_work_create()
+    try:
+        assert lib.lfh_force_eval_bound(ctypes.c_void_p(unbound)) == ForceStatus.BAD_ARGUMENT
+    finally:
+        lib.lfh_force_work_destroy(unbound)
+    assert lib.lfh_force_eval_bound(None) == ForceStatus.BAD_ARGUMENT
+    solver.set_rows(np.ones(2), np.ones((2, D)), k1=np.ones(2), k2=np.ones(2))
+    assert solver.step(np.zeros(D), np.zeros(D)).status == ForceStatus.OK
 
 
 def test_calls_do_not_allocate_from_the_system_heap(solver, bulk):

@@ -48,6 +48,11 @@ struct lfh_force_work {
   /* column-major inputs and outputs of the generated function */
   casadi_real in[2 * LFH_D + LFH_M * (5 + LFH_D + LFH_D * LFH_D) + 1];
   casadi_real out[2 * LFH_D + LFH_M + 1];
+  /* leading slots of the Hessian input known to be zero */
+  int hess_zero_rows;
+  /* buffers of lfh_force_bind() (NULL until bound) */
+  const double *bound_in;
+  double *bound_out;
 };
 
 /* Offsets of the inputs inside work->in. */
@@ -183,11 +188,14 @@ static void zero(double *v, int n) {
     for (j = 0; j < n; ++j) v[j] = 0.0;
 }
 
-int lfh_force_eval(lfh_force_work *work, const double *x_v,
-                   const double *u_ref, int n_rows, const double *h,
-                   const double *g, const double *H, const double *k1,
-                   const double *k2, const unsigned char *mask, double k_f,
-                   double f_max, double *F, double *u_cbf, double *mu) {
+/* lfh_force_eval() with the mask given as bytes (mask8) or as doubles
+ * (maskd, from lfh_force_eval_bound()); at most one of them is not NULL. */
+static int eval_core(lfh_force_work *work, const double *x_v,
+                     const double *u_ref, int n_rows, const double *h,
+                     const double *g, const double *H, const double *k1,
+                     const double *k2, const unsigned char *mask8,
+                     const double *maskd, double k_f, double f_max, double *F,
+                     double *u_cbf, double *mu) {
   casadi_real *in, *out;
   int i, j, k, status, flag;
   double nf;
@@ -200,10 +208,13 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
   in = work->in;
   out = work->out;
 
-  /* Copy the inputs to CasADi's column-major layout; slots >= n_rows are
-   * unused (mask 0, zeros elsewhere).  Values are not inspected here: the
-   * generated function classifies every entry itself. */
-  memset(in, 0, sizeof work->in);
+  /* Copy the inputs to CasADi's column-major layout.  Slots >= n_rows get
+   * mask 0 and keep whatever an earlier call left: the generated function
+   * reads an unused slot's data only under a selection on its mask, so
+   * those values cannot reach any output (tests/test_codegen.py checks it
+   * with NaN left behind).  A used slot's Hessian is zero when H is NULL.
+   * Values are not inspected here: the generated function classifies every
+   * entry itself. */
   for (j = 0; j < LFH_D; ++j) {
     in[OFF_XV + j] = x_v ? x_v[j] : NAN;
     in[OFF_UREF + j] = u_ref ? u_ref[j] : NAN;
@@ -212,11 +223,19 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
     in[OFF_H + i] = h[i];
     in[OFF_K1 + i] = k1[i];
     in[OFF_K2 + i] = k2[i];
-    in[OFF_MASK + i] = (mask == NULL || mask[i] != 0) ? 1.0 : 0.0;
+    in[OFF_MASK + i] = mask8 ? (mask8[i] != 0 ? 1.0 : 0.0)
+                             : maskd ? (maskd[i] != 0.0 ? 1.0 : 0.0) : 1.0;
     for (j = 0; j < LFH_D; ++j) in[OFF_G + j * LFH_M + i] = g[i * LFH_D + j];
-    if (H)
+  }
+  for (i = n_rows; i < LFH_M; ++i) in[OFF_MASK + i] = 0.0;
+  if (H) {
+    for (i = 0; i < n_rows; ++i)
       for (k = 0; k < LFH_D * LFH_D; ++k)
         in[OFF_HESS + k * LFH_M + i] = H[i * LFH_D * LFH_D + k];
+    if (n_rows > 0) work->hess_zero_rows = 0;
+  } else if (work->hess_zero_rows < n_rows) {
+    memset(in + OFF_HESS, 0, sizeof(casadi_real) * LFH_M * LFH_D * LFH_D);
+    work->hess_zero_rows = LFH_M;
   }
   in[OFF_KF] = k_f;
 
@@ -282,6 +301,15 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
   return status;
 }
 
+int lfh_force_eval(lfh_force_work *work, const double *x_v,
+                   const double *u_ref, int n_rows, const double *h,
+                   const double *g, const double *H, const double *k1,
+                   const double *k2, const unsigned char *mask, double k_f,
+                   double f_max, double *F, double *u_cbf, double *mu) {
+  return eval_core(work, x_v, u_ref, n_rows, h, g, H, k1, k2, mask, NULL,
+                   k_f, f_max, F, u_cbf, mu);
+}
+
 int lfh_force_eval_packed(lfh_force_work *work, int n_rows, int with_H,
                           const double *in, const unsigned char *mask,
                           double *out) {
@@ -298,6 +326,45 @@ int lfh_force_eval_packed(lfh_force_work *work, int n_rows, int with_H,
                         with_H ? g + n_rows * LFH_D : NULL, k1, k2, mask,
                         in[2 * LFH_D], in[2 * LFH_D + 1], out, out + LFH_D,
                         out + 2 * LFH_D);
+}
+
+/* Offsets inside the array of lfh_force_bind() (see lfh_force.h). */
+#define BD_XV 5
+#define BD_UREF (BD_XV + LFH_D)
+#define BD_H (BD_UREF + LFH_D)
+#define BD_K1 (BD_H + LFH_M)
+#define BD_K2 (BD_K1 + LFH_M)
+#define BD_MASK (BD_K2 + LFH_M)
+#define BD_G (BD_MASK + LFH_M)
+#define BD_HESS (BD_G + LFH_M * LFH_D)
+#define BD_SIZE (BD_HESS + LFH_M * LFH_D * LFH_D)
+
+int lfh_force_bound_size(void) { return BD_SIZE; }
+
+int lfh_force_bind(lfh_force_work *work, const double *in, double *out) {
+  if (!work || work->magic != LFH_MAGIC || !in || !out) return LFH_BAD_ARGUMENT;
+  work->bound_in = in;
+  work->bound_out = out;
+  return 0;
+}
+
+int lfh_force_eval_bound(lfh_force_work *work) {
+  const double *in;
+  double *out, nd;
+  int n;
+  if (!work || work->magic != LFH_MAGIC || !work->bound_in) return LFH_BAD_ARGUMENT;
+  in = work->bound_in;
+  out = work->bound_out;
+  nd = in[0];
+  if (!(nd >= 0.0 && nd <= (double)LFH_M) || nd != (double)(int)nd) {
+    zero(out, LFH_D);
+    return LFH_BAD_ARGUMENT;
+  }
+  n = (int)nd;
+  return eval_core(work, in + BD_XV, in + BD_UREF, n, in + BD_H, in + BD_G,
+                   in[1] != 0.0 ? in + BD_HESS : NULL, in + BD_K1, in + BD_K2,
+                   NULL, in[2] != 0.0 ? in + BD_MASK : NULL, in[3], in[4],
+                   out, out + LFH_D, out + 2 * LFH_D);
 }
 
 static double now_ns(void) {

@@ -146,6 +146,24 @@ LFH_API int lfh_force_eval_packed(lfh_force_work *work, int n_rows,
                                   const unsigned char *mask, double *out);
 
 /**
+ * Bound buffers, for language bindings whose per-argument cost dominates
+ * (one pointer argument per call).  lfh_force_bind() keeps in[] and out[]
+ * in the work block; each lfh_force_eval_bound() then reads one step from
+ * in[] (lfh_force_bound_size() doubles, fixed slots, m = m_max):
+ *     n_rows, with_H, with_mask, k_f, f_max, x_v[d], u_ref[d],
+ *     h[m], k1[m], k2[m], mask[m], g[m*d], H[m*d*d]
+ * (rows 0..n_rows-1 of each slot array are used; with_H / with_mask = 0
+ * mean H = 0 / every row used; mask[i] != 0 marks a used row) and writes
+ * F[d], u_cbf[d], mu[n_rows] to out[].  n_rows must be an integer in
+ * [0, m_max], else LFH_BAD_ARGUMENT and F = 0.  The buffers must outlive
+ * the binding; lfh_force_bind() again replaces them.
+ */
+LFH_API int lfh_force_bound_size(void);
+LFH_API int lfh_force_bind(lfh_force_work *work, const double *in,
+                           double *out);
+LFH_API int lfh_force_eval_bound(lfh_force_work *work);
+
+/**
  * Evaluate n_problems independent steps, each with n_rows rows, laid out
  * back to back (problem p's x_v starts at x_v + p*d, its g at
  * g + p*n_rows*d, and so on; k_f[p], f_max[p]; H and mask may be NULL).
