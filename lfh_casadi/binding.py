@@ -188,6 +188,7 @@ class CompiledForce(_Base):
             _PTR, ctypes.c_long, ctypes.c_int, *([_PTR] * 15)]
         lib.lfh_force_arena_stats.restype = ctypes.c_long
         lib.lfh_force_arena_stats.argtypes = [_PTR, _PTR, _PTR]
+        lib.lfh_force_persistent_bytes.restype = ctypes.c_size_t
         if lib.lfh_force_api_version() != 1:
             raise ValidationError("library", f"{library}: C API version "
                                   f"{lib.lfh_force_api_version()} is not 1; rebuild it")
@@ -331,6 +332,10 @@ class CompiledForce(_Base):
         if rc != 0:
             raise ValidationError("arguments", f"lfh_force_eval_batch refused them (status {rc})")
         return BatchResult(F, u, mu, st.astype(np.int64), el)
+
+    def persistent_bytes(self) -> int:
+        """Bytes of the work block's persistent region in use (the QP solver's workspaces)."""
+        return int(self._lib.lfh_force_persistent_bytes(ctypes.c_void_p(self._work)))
 
     def arena_stats(self) -> tuple[int, int, int]:
         """(heap fallbacks, peak arena bytes of one call, arena capacity) since creation."""

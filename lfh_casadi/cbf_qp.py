@@ -129,14 +129,17 @@ def _any(x: ca.SX) -> ca.SX:
 
 
 def _max_of(x: ca.SX) -> ca.SX:
-    """Largest element of ``x``, which must hold no NaN: a tree of selections.
+    """Largest element of ``x`` to within rounding; ``x`` must be finite and at most 1e300.
 
-    Inline compare-and-select instead of ``mmax``'s chain of ``fmax`` calls;
-    ``fmax``'s only difference, ignoring NaN, cannot matter without NaN.
+    A tree of ``max(a, b) = (a + b + |a - b|) / 2``: arithmetic only, so the
+    generated C has no data-dependent branch (a selection tree mispredicts
+    about half its branches on random data; ``mmax`` is a chain of libm
+    ``fmax`` calls).  Used where a rounding-level error is harmless (the
+    problem scale and the feasibility tolerance).
     """
     items = [x[i] for i in range(x.numel())]
     while len(items) > 1:
-        pairs = [ca.if_else(a > b, a, b) for a, b in zip(items[::2], items[1::2])]
+        pairs = [0.5 * ((a + b) + ca.fabs(a - b)) for a, b in zip(items[::2], items[1::2])]
         items = pairs + ([items[-1]] if len(items) % 2 else [])
     return items[0]
 
@@ -241,18 +244,24 @@ def _pre(d: int, m: int) -> ca.Function:
     b_max = _max_of(ca.if_else(ok, ca.fabs(b), 0))             # finite: ok rows only
     scale = _max_of(ca.vertcat(ca.fabs(ur), b_max)) / QP_SCALE  # ur is cleaned
     sigma = ca.if_else(scale > 1, scale, 1)
-    feas_tol = FEAS_TOL * (1 + b_max) / sigma
-    outs = [A, b / sigma, ur / sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok, g_xv]
+    inv_sigma = 1 / sigma                      # one division (exactly 1 when unscaled)
+    feas_tol = FEAS_TOL * (1 + b_max) * inv_sigma
+    outs = [A, b * inv_sigma, ur * inv_sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok,
+            g_xv]
     return ca.Function(f"lfh_pre_d{d}_m{m}", [xv, ur, h, g, H, k1, k2, mask], outs)
 
 
 @functools.lru_cache(maxsize=None)
 def _check(d: int, m: int) -> ca.Function:
-    """(u1, A, bs, ok, tol) -> 1 if the hard QP's answer satisfies every used row."""
+    """(u1, A, bs, ok, tol) -> 1 if the hard QP's answer satisfies every used row.
+
+    A row test each, summed (no ``mmax``: see :func:`_all`); a NaN answer
+    fails its test, so the relaxed QP is tried.
+    """
     u1, A, bs = ca.SX.sym("u1", d), ca.SX.sym("A", m, d), ca.SX.sym("bs", m)
     ok, tol = ca.SX.sym("ok", m), ca.SX.sym("tol")
-    viol = ca.mmax(ca.if_else(ok, ca.mtimes(A, u1) - bs, -ca.inf))
-    return ca.Function(f"lfh_check_d{d}_m{m}", [u1, A, bs, ok, tol], [viol <= tol])
+    row_ok = ca.if_else(ok, ca.mtimes(A, u1) - bs <= tol, 1)
+    return ca.Function(f"lfh_check_d{d}_m{m}", [u1, A, bs, ok, tol], [_all(row_ok)])
 
 
 @functools.lru_cache(maxsize=None)

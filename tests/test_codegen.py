@@ -188,6 +188,32 @@ def test_copied_folder_builds_with_make_and_runs_the_1khz_example(package, tmp_p
     assert "heap fallbacks 0" in run_.stdout and run_.stdout.rstrip().endswith("OK")
 
 
+def test_a_work_block_too_small_for_the_qp_workspaces_gives_the_same_answers(
+        package, solver, tmp_path):
+    """With an arena far too small, the QP workspaces cannot persist: every call
+    sets daqp up afresh from the system heap (counted), with bit-equal answers."""
+    if not shutil.which("make"):
+        pytest.skip("make is not installed")
+    dest = tmp_path / "tiny"
+    shutil.copytree(package.path, dest, ignore=shutil.ignore_patterns("*.so"))
+    cfg = dest / "lfh_force_config.h"
+    text = cfg.read_text()
+    assert "#define LFH_ARENA_BYTES " in text
+    cfg.write_text("\n".join("#define LFH_ARENA_BYTES 256" if ln.startswith(
+        "#define LFH_ARENA_BYTES ") else ln for ln in text.splitlines()) + "\n")
+    build = subprocess.run(["make", codegen.LIB_NAME], cwd=dest, capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    tiny = CompiledForce(dest / codegen.LIB_NAME)
+    c = random_cases(np.random.default_rng(99), 400)
+    got, want = run(tiny, c), run(solver, c)
+    assert np.any(got.status & ForceStatus.RELAXED)
+    for a, b in ((got.F, want.F), (got.u_cbf, want.u_cbf), (got.mu, want.mu),
+                 (got.status, want.status)):
+        np.testing.assert_array_equal(a, b)
+    fallbacks, _, _ = tiny.arena_stats()
+    assert fallbacks > 400  # every call went to the system heap
+
+
 # ------------------------------------------------------------------- 10^5
 
 BULK = 95_000
@@ -400,7 +426,11 @@ def test_bound_buffers_refuse_a_bad_row_count(solver):
 def test_calls_do_not_allocate_from_the_system_heap(solver, bulk):
     fallbacks, peak, cap = solver.arena_stats()
     assert fallbacks == 0
-    assert 0 < peak <= cap // 2  # generous headroom over the worst case seen
+    # the QP workspaces were set up once in the persistent region (both QPs:
+    # the bulk cases include infeasible sets), so no call needed the arena
+    assert np.any(bulk[1].status & ForceStatus.RELAXED)
+    assert 0 < solver.persistent_bytes() <= cap // 2  # generous headroom
+    assert peak == 0
 
 
 def test_bad_arguments_are_refused_without_writing_outside(solver):

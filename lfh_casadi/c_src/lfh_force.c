@@ -10,9 +10,24 @@
  * a thread is inside lfh_force_eval() its requests are bump-allocated from
  * that call's work block (free is then a no-op); outside a call they go to
  * the system allocator unchanged.
+ *
+ * daqp's workspace persists in the work block.  CasADi's generated QP glue
+ * sets up daqp's workspace (allocation, LDP transform) and frees it on every
+ * call; lfh codegen patches the glue to call lfh_daqp_setup() and
+ * lfh_daqp_release() below instead.  The first call of each QP sets it up
+ * with setup_daqp(), its memory bump-allocated from the work block's
+ * persistent region; later calls only redo the data-dependent part of
+ * setup_daqp() (update_ldp() of M, v, d and the constraint states, then
+ * activate_constraints()), which gives bit for bit the same answers in
+ * about 0.4 us less.  The Hessian is a constant of the graph; it is still
+ * compared, and a different one is set up afresh.
  */
 #include "lfh_force.h"
 #include "lfh_force_config.h" /* generated: LFH_DIM, LFH_M_MAX, LFH_FN, ... */
+
+#include <daqp/api.h>
+#include <daqp/auxiliary.h>
+#include <daqp/utils.h>
 
 #include <math.h>
 #include <stdint.h>
@@ -34,12 +49,25 @@
 enum { IN_XV, IN_UREF, IN_H, IN_G, IN_HESS, IN_K1, IN_K2, IN_MASK, IN_KF, N_IN };
 enum { OUT_U, OUT_F, OUT_MU, OUT_STATUS, N_OUT };
 
+/* One persistent daqp workspace (the hard and the relaxed QP have one each). */
+struct lfh_daqp_slot {
+  int ready, n, m; /* ready: 0 free, 1 set up, -1 did not fit (per-call path) */
+  const double *H; /* the Hessian it was set up with (n*n, in perm) */
+  DAQPWorkspace ws;
+};
+
 struct lfh_force_work {
   uint32_t magic;
   /* arena */
   char *arena;
   size_t arena_cap, arena_used, arena_peak;
   long heap_fallbacks;
+  /* persistent region: daqp workspaces kept between calls */
+  char *perm;
+  size_t perm_cap, perm_used;
+  int perm_mode; /* 1 while lfh_daqp_setup() allocates in perm */
+  struct lfh_daqp_slot daqp[2];
+  struct lfh_daqp_slot *daqp_live; /* the slot whose copy the glue is using */
   /* CasADi work vectors */
   const casadi_real **arg;
   casadi_real **res;
@@ -77,6 +105,14 @@ void __wrap_free(void *ptr);
 
 void *__wrap_malloc(size_t size) {
   struct lfh_force_work *w = lfh_active;
+  if (w && w->perm_mode) {
+    size_t start = (w->perm_used + 15u) & ~(size_t)15u;
+    if (size <= w->perm_cap && start <= w->perm_cap - size) {
+      w->perm_used = start + size;
+      return w->perm + start;
+    }
+    w->perm_mode = 2; /* does not fit: lfh_daqp_setup() gives up persistence */
+  }
   if (w) {
     size_t start = (w->arena_used + 15u) & ~(size_t)15u;
     if (size <= w->arena_cap && start <= w->arena_cap - size) {
@@ -94,7 +130,103 @@ void __wrap_free(void *ptr) {
   if (ptr == NULL) return;
   if (w && (char *)ptr >= w->arena && (char *)ptr < w->arena + w->arena_cap)
     return; /* arena memory is reclaimed when the call ends */
+  if (w && (char *)ptr >= w->perm && (char *)ptr < w->perm + w->perm_cap)
+    return; /* persistent memory lives as long as the work block */
   __real_free(ptr);
+}
+
+/* daqp times its setup and solve with clock_gettime (for its statistics,
+ * which nothing here reads).  The library is linked with
+ * -Wl,--wrap=clock_gettime: inside a call the clock reads as zero, so a
+ * call makes no system call at all; outside a call it is the real clock. */
+int __real_clock_gettime(clockid_t clk, struct timespec *ts);
+int __wrap_clock_gettime(clockid_t clk, struct timespec *ts);
+
+int __wrap_clock_gettime(clockid_t clk, struct timespec *ts) {
+  if (lfh_active) {
+    ts->tv_sec = 0;
+    ts->tv_nsec = 0;
+    return 0;
+  }
+  return __real_clock_gettime(clk, ts);
+}
+
+/* ------------------------------------------------ persistent daqp setup */
+
+int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time);
+void lfh_daqp_release(DAQPWorkspace *work);
+
+static struct lfh_daqp_slot *daqp_slot(struct lfh_force_work *w, int n, int m) {
+  int k;
+  for (k = 0; k < 2; ++k)
+    if (w->daqp[k].ready && w->daqp[k].n == n && w->daqp[k].m == m)
+      return &w->daqp[k];
+  return NULL;
+}
+
+/* setup_daqp() for CasADi's glue: into the persistent workspace of this QP
+ * (set up on first use), copied to *work for the solve. */
+int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time) {
+  struct lfh_force_work *w = lfh_active;
+  struct lfh_daqp_slot *s;
+  DAQPSettings *settings;
+  double *h_copy;
+  size_t hbytes, mark;
+  int k, flag, fits;
+  if (!w) return setup_daqp(qp, work, setup_time);
+  w->daqp_live = NULL;
+  hbytes = (size_t)qp->n * (size_t)qp->n * sizeof(double);
+  s = daqp_slot(w, qp->n, qp->m);
+  if (s && qp->H && memcmp(s->H, qp->H, hbytes) == 0) {
+    s->ws.qp = qp;
+    s->ws.settings = work->settings;
+    flag = update_ldp(UPDATE_M + UPDATE_v + UPDATE_d + UPDATE_sense, &s->ws);
+    if (flag < 0) return flag;
+    flag = activate_constraints(&s->ws);
+    if (flag < 0) return flag;
+    *setup_time = 0;
+    *work = s->ws;
+    w->daqp_live = s;
+    return 1;
+  }
+  /* first use (or another Hessian): a free slot, else the per-call path */
+  for (k = 0, s = NULL; k < 2 && !s; ++k)
+    if (w->daqp[k].ready == 0) s = &w->daqp[k];
+  if (!s || !qp->H) return setup_daqp(qp, work, setup_time);
+  settings = work->settings;
+  memset(work, 0, sizeof *work); /* as before the very first setup */
+  work->settings = settings;
+  mark = w->perm_used;
+  w->perm_mode = 1;
+  h_copy = (double *)__wrap_malloc(hbytes);
+  flag = setup_daqp(qp, work, setup_time);
+  fits = w->perm_mode == 1;
+  w->perm_mode = 0;
+  if (!fits) s->ready = -1; /* perm too small: this QP takes the per-call path */
+  if (flag < 0) w->perm_used = mark;
+  if (flag < 0 || !fits) return flag; /* either way *work serves this call */
+  memcpy(h_copy, qp->H, hbytes);
+  s->H = h_copy;
+  s->n = qp->n;
+  s->m = qp->m;
+  s->ws = *work;
+  s->ready = 1;
+  w->daqp_live = s;
+  return flag;
+}
+
+/* free_daqp_workspace() + free_daqp_ldp() for CasADi's glue: a persistent
+ * workspace keeps its memory, and its state (daqp swaps some of its array
+ * pointers while it iterates) goes back to its slot. */
+void lfh_daqp_release(DAQPWorkspace *work) {
+  struct lfh_force_work *w = lfh_active;
+  if (w && w->daqp_live) {
+    w->daqp_live->ws = *work;
+    w->daqp_live = NULL;
+    return;
+  }
+  free_daqp_workspace(work);
+  free_daqp_ldp(work);
 }
 
 /* ----------------------------------------------------------- work memory */
@@ -120,7 +252,7 @@ size_t lfh_force_work_size(void) {
          LFH_ALIGN_UP((size_t)r * sizeof(casadi_real *)) +
          LFH_ALIGN_UP((size_t)i * sizeof(casadi_int)) +
          LFH_ALIGN_UP((size_t)w * sizeof(casadi_real)) +
-         LFH_ALIGN_UP((size_t)LFH_ARENA_BYTES);
+         2 * LFH_ALIGN_UP((size_t)LFH_ARENA_BYTES); /* arena + perm */
 }
 
 lfh_force_work *lfh_force_work_init(void *buf, size_t size) {
@@ -143,6 +275,10 @@ lfh_force_work *lfh_force_work_init(void *buf, size_t size) {
   p += LFH_ALIGN_UP((size_t)w * sizeof(casadi_real));
   wk->arena = p;
   wk->arena_cap = LFH_ALIGN_UP((size_t)LFH_ARENA_BYTES);
+  p += wk->arena_cap;
+  /* the persistent region holds what one call's arena holds (both QPs) */
+  wk->perm = p;
+  wk->perm_cap = wk->arena_cap;
   wk->magic = LFH_MAGIC;
   return wk;
 }
@@ -170,13 +306,17 @@ long lfh_force_arena_stats(const lfh_force_work *work, size_t *peak,
   return work->heap_fallbacks;
 }
 
+size_t lfh_force_persistent_bytes(const lfh_force_work *work) {
+  return (work && work->magic == LFH_MAGIC) ? work->perm_used : 0;
+}
+
 /* ------------------------------------------------------------ evaluation */
 
 /* Euclidean norm without overflow or underflow for any finite v. */
 static double norm_d(const double *v) {
   double s = 0.0, t = 0.0;
   int j;
-  for (j = 0; j < LFH_D; ++j) s = fmax(s, fabs(v[j]));
+  for (j = 0; j < LFH_D; ++j) s = fabs(v[j]) > s ? fabs(v[j]) : s; /* v is finite */
   if (!(s > 0.0) || !isfinite(s)) return s;
   for (j = 0; j < LFH_D; ++j) t += (v[j] / s) * (v[j] / s);
   return s * sqrt(t);

@@ -62,7 +62,7 @@
  * One work block per thread: calls with distinct work blocks may run
  * concurrently on different threads; a work block must not be used by two
  * calls at the same time.  The solver's internal state is thread-local.
- * The call takes no lock and makes no system call except clock_gettime.
+ * The call takes no lock and makes no system call.
  */
 #ifndef LFH_FORCE_H
 #define LFH_FORCE_H
@@ -191,6 +191,14 @@ LFH_API int lfh_force_eval_batch(lfh_force_work *work, long n_problems,
  */
 LFH_API long lfh_force_arena_stats(const lfh_force_work *work, size_t *peak,
                                    size_t *cap);
+
+/**
+ * Bytes of the work block's persistent region in use: the QP solver's
+ * workspaces, set up by the first call that needs each (the hard QP, and
+ * the relaxed QP when a constraint set is infeasible) and reused by every
+ * later call, which then allocates nothing (0 for an invalid work block).
+ */
+LFH_API size_t lfh_force_persistent_bytes(const lfh_force_work *work);
 
 #ifdef __cplusplus
 }
