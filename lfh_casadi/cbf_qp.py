@@ -156,11 +156,13 @@ def _check_dims(d: int, m_max: int) -> None:
         raise ValueError(f"m_max={m_max!r} must be a positive integer (constraint slots)")
 
 
-def _symbols(d: int, m: int) -> list[ca.MX]:
+def _symbols(d: int, m: int, row_major: bool = False) -> list[ca.MX]:
     shapes = {
         "x_v": (d, 1), "u_ref": (d, 1), "h": (m, 1), "g": (m, d), "H": (m, d * d),
         "k1": (m, 1), "k2": (m, 1), "mask": (m, 1), "k_f": (1, 1),
     }
+    if row_major:  # CasADi is column-major: a (d, m) matrix is stored like C's g[m][d]
+        shapes.update(g=(d, m), H=(d * d, m))
     return [ca.MX.sym(n, *shapes[n]) for n in INPUT_NAMES]
 
 
@@ -184,8 +186,8 @@ def _relax_switch(d: int, m: int) -> ca.Function:
     return ca.Function.if_else(f"lfh_relax_switch_d{d}_m{m}", relax, keep)
 
 
-def _symbols_sx(d: int, m: int) -> list[ca.SX]:
-    return [ca.SX.sym(x.name(), x.sparsity()) for x in _symbols(d, m)]
+def _symbols_sx(d: int, m: int, row_major: bool = False) -> list[ca.SX]:
+    return [ca.SX.sym(x.name(), x.sparsity()) for x in _symbols(d, m, row_major)]
 
 
 @functools.lru_cache(maxsize=None)
@@ -204,14 +206,15 @@ def _clean_inputs(d: int) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=None)
-def _pre(d: int, m: int) -> ca.Function:
+def _pre(d: int, m: int, row_major: bool = False) -> ca.Function:
     """Scalar (SX) pre-processing: validated, unit-scaled rows and flags.
 
     Built as SX so the generated C is straight-line scalar code (an MX graph
     would be one loop and one temporary per elementwise operation).  Takes
     the cleaned ``x_v``, ``u_ref`` (see :func:`_clean_inputs`).
     """
-    _, _, h, g, H, k1, k2, mask, _ = _symbols_sx(d, m)
+    _, _, h, g_in, H_in, k1, k2, mask, _ = _symbols_sx(d, m, row_major)
+    g, H = (g_in.T, H_in.T) if row_major else (g_in, H_in)   # SX transposes cost nothing
     xv, ur = ca.SX.sym("xv", d), ca.SX.sym("ur", d)
     # One magnitude per row: NaN, inf or an absurd entry anywhere in the row
     # makes it fail the comparison (cheaper than a test per entry).  Raw row
@@ -248,7 +251,8 @@ def _pre(d: int, m: int) -> ca.Function:
     feas_tol = FEAS_TOL * (1 + b_max) * inv_sigma
     outs = [A, b * inv_sigma, ur * inv_sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok,
             g_xv]
-    return ca.Function(f"lfh_pre_d{d}_m{m}", [xv, ur, h, g, H, k1, k2, mask], outs)
+    name = f"lfh_pre_rm_d{d}_m{m}" if row_major else f"lfh_pre_d{d}_m{m}"
+    return ca.Function(name, [xv, ur, h, g_in, H_in, k1, k2, mask], outs)
 
 
 @functools.lru_cache(maxsize=None)
@@ -291,11 +295,11 @@ def _post(d: int, m: int) -> ca.Function:
     return ca.Function(f"lfh_post_d{d}_m{m}", ins, [u_out, F, mu, status, lam, live])
 
 
-def _graph(d: int, m: int, with_sens: bool):
+def _graph(d: int, m: int, with_sens: bool, row_major: bool = False):
     """Build the expression graph; returns (inputs, outputs)."""
-    syms = x_v, u_ref, h, g, H, k1, k2, mask, k_f = _symbols(d, m)
+    syms = x_v, u_ref, h, g, H, k1, k2, mask, k_f = _symbols(d, m, row_major)
     xv, ur, kf, good_in, ur_ok = _clean_inputs(d)(x_v, u_ref, k_f)
-    A, bs, urs, sigma, ok, degenerate, safe_norm, feas_tol, h, g_xv = _pre(d, m)(
+    A, bs, urs, sigma, ok, degenerate, safe_norm, feas_tol, h, g_xv = _pre(d, m, row_major)(
         xv, ur, h, g, H, k1, k2, mask)
 
     hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
@@ -354,6 +358,21 @@ def force_function(d: int = 3, m_max: int = 16) -> ca.Function:
     _check_dims(d, m_max)
     syms, outs = _graph(d, int(m_max), with_sens=False)
     return ca.Function(f"lfh_force_d{d}_m{m_max}", syms, outs,
+                       list(INPUT_NAMES), list(OUTPUT_NAMES))
+
+
+@functools.lru_cache(maxsize=None)
+def force_function_row_major(d: int = 3, m_max: int = 16) -> ca.Function:
+    """:func:`force_function` with ``g`` and ``H`` in C's row-major layout.
+
+    Named ``lfh_force_rm_d{d}_m{m_max}``; the same graph, except that ``g``
+    is a (d, m) and ``H`` a (d*d, m) input, which CasADi stores exactly as C
+    stores ``g[m][d]`` and ``H[m][d][d]``.  ``lfh codegen`` generates C from
+    it, so the C wrapper passes the caller's arrays without transposing.
+    """
+    _check_dims(d, m_max)
+    syms, outs = _graph(d, int(m_max), with_sens=False, row_major=True)
+    return ca.Function(f"lfh_force_rm_d{d}_m{m_max}", syms, outs,
                        list(INPUT_NAMES), list(OUTPUT_NAMES))
 
 

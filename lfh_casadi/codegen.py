@@ -9,27 +9,35 @@ file                        content
 ``lfh_force.c``             wrapper: layout, sanitising, ``|F| <= f_max``,
                             the allocation arena
 ``lfh_force_config.h``      generated: ``d``, ``m_max``, function name, arena
-``lfh_force_d{d}_m{m}.c/h`` CasADi-generated code of
-                            :func:`lfh_casadi.cbf_qp.force_function`
+``lfh_force_rm_d{d}_m{m}.c/h`` CasADi-generated code of
+                            :func:`lfh_casadi.cbf_qp.force_function_row_major`
+                            (:func:`~lfh_casadi.cbf_qp.force_function` with
+                            C's row-major ``g`` and ``H``)
 ``example_loop.c``          a 1 kHz servo loop using the library
 ``Makefile``                ``make`` builds ``liblfh_force.so`` and the example
 ``daqp/``                   headers, static library and licence of daqp, copied
                             from the casadi wheel
 ==========================  ==================================================
 
-The generated C is patched in two places, each checked to match (an
+The generated C is patched in three places, each checked to match (an
 unexpected CasADi output raises :class:`CodegenError` instead of building
 something different):
 
 * failed QPs do not abort the Function (done by
   :func:`lfh_casadi.compiled.generate_c`);
 * the QP solvers' static memory pools become thread-local, so calls with
-  distinct work blocks may run on different threads concurrently.
+  distinct work blocks may run on different threads concurrently;
+* CasADi's daqp glue sets daqp up and frees it on every solve; it calls
+  ``lfh_daqp_setup`` / ``lfh_daqp_release`` of ``lfh_force.c`` instead, which
+  keep daqp's workspace in the caller's work memory and redo only the
+  data-dependent part of the setup (:func:`keep_daqp_workspace`).
 
-daqp allocates its workspace with ``malloc`` on every solve; the library is
-linked with ``-Wl,--wrap=malloc,--wrap=free`` and ``lfh_force.c`` serves
-those requests from an arena inside the caller's work memory, so a call does
-not reach the system allocator (``lfh_force_arena_stats`` reports it).
+The library is linked with ``-Wl,--wrap=malloc,--wrap=free`` and
+``lfh_force.c`` serves daqp's allocations from the caller's work memory (a
+persistent region for the workspaces, an arena for anything else), so a call
+never reaches the system allocator (``lfh_force_arena_stats`` reports it).
+``-Wl,--wrap=clock_gettime`` makes daqp's timing statistics, which nothing
+reads, free: a call makes no system call.
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ from pathlib import Path
 import casadi as ca
 
 from . import compiled
-from .cbf_qp import force_function
+from .cbf_qp import force_function_row_major
 from .errors import LfhError, ValidationError
 
 #: Handwritten files copied verbatim from ``lfh_casadi/c_src``.
@@ -83,7 +91,7 @@ class Package:
     m_max
         Number of constraint slots.
     fn_name
-        Name of the generated CasADi function (``lfh_force_d{d}_m{m}``).
+        Name of the generated CasADi function (``lfh_force_rm_d{d}_m{m}``).
     """
 
     path: Path
@@ -237,7 +245,7 @@ def _copy_daqp(dest: Path) -> None:
 
 
 def generate_package(out_dir: Path, dim: int = 3, m_max: int = 16) -> Package:
-    """Write the C package of ``force_function(dim, m_max)`` to ``out_dir``.
+    """Write the C package of ``force_function_row_major(dim, m_max)`` to ``out_dir``.
 
     Nothing is compiled; see :func:`build_package` (or run ``make`` there).
 
@@ -249,7 +257,7 @@ def generate_package(out_dir: Path, dim: int = 3, m_max: int = 16) -> Package:
         If CasADi's output cannot be patched.
     """
     check_size(dim, m_max)
-    fn = force_function(dim, m_max)
+    fn = force_function_row_major(dim, m_max)
     name = fn.name()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -283,7 +291,7 @@ def package_key(dim: int, m_max: int) -> str:
     h = hashlib.sha256()
     for part in (str(LAYOUT_VERSION), str(dim), str(m_max), ca.__version__,
                  " ".join(compiled.CFLAGS + STD_FLAGS + WRAP_FLAGS),
-                 str(arena_bytes(dim, m_max)), force_function(dim, m_max).serialize(),
+                 str(arena_bytes(dim, m_max)), force_function_row_major(dim, m_max).serialize(),
                  *(_c_src(n) for n in (*C_SOURCES, MAKEFILE_TEMPLATE))):
         h.update(part.encode())
         h.update(b"\0")

@@ -195,7 +195,7 @@ def test_cli_codegen_writes_a_buildable_folder(tmp_path, capsys):
     assert cli_main(["codegen", "--dim", "2", "--m-max", "3", "--out", str(out),
                      "--no-build"]) == 0
     assert (out / "lfh_force.h").exists() and (out / "Makefile").exists()
-    assert (out / "lfh_force_d2_m3.c").exists()
+    assert (out / "lfh_force_rm_d2_m3.c").exists()
     assert "make -C" in capsys.readouterr().out
     assert cli_main(["codegen", "--dim", "3", "--m-max", "0", "--no-build"]) == 2
     if HAVE_CC:

@@ -523,3 +523,23 @@ def test_hugely_violated_opposing_rows_are_relaxed_and_scale_homogeneously(h_sca
     assert s1 == sc == Status.RELAXED
     assert np.all(np.isfinite(fc))
     np.testing.assert_allclose(fc, magnitude * f1, rtol=1e-6, atol=1e-9 * magnitude)
+
+
+def test_the_row_major_function_equals_the_column_major_one():
+    """lfh codegen's function differs only in the layout of g and H."""
+    d, m = 3, 5
+    rng = np.random.default_rng(77)
+    col, row = force_function(d, m), cbf_qp.force_function_row_major(d, m)
+    assert row.name() == "lfh_force_rm_d3_m5"
+    for _ in range(40):
+        g = rng.normal(size=(m, d))
+        H = rng.normal(size=(m, d, d)) * 0.2
+        rest = dict(x_v=rng.normal(size=d), u_ref=3 * rng.normal(size=d),
+                    h=rng.uniform(-0.5, 1.5, m), k1=rng.uniform(0.5, 5, m),
+                    k2=rng.uniform(0.5, 5, m), mask=(rng.random(m) < 0.8).astype(float),
+                    k_f=0.7)
+        a = col(g=g, H=H.reshape(m, d * d), **rest)
+        # CasADi is column-major: the C array g[m][d] is the (d, m) matrix g.T
+        b = row(g=g.T, H=H.reshape(m, d * d).T, **rest)
+        for k in ("u_cbf", "F", "mu", "status"):
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))

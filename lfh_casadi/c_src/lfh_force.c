@@ -1,8 +1,9 @@
 /*
  * lfh_force.c -- handwritten wrapper around the CasADi-generated force
- * function: converts the row-major C arrays of lfh_force.h to CasADi's
- * column-major inputs, sanitises, saturates |F| <= f_max, and serves the
- * QP solver's malloc/free from an arena inside the caller's work memory.
+ * function: passes the row-major C arrays of lfh_force.h to the generated
+ * function (which takes that layout; short arrays are copied into its
+ * slots), saturates |F| <= f_max, and serves the QP solver's malloc/free
+ * from the caller's work memory.
  *
  * The arena works by link-time wrapping: the library is linked with
  * -Wl,--wrap=malloc -Wl,--wrap=free, so the calls of the generated code and
@@ -73,11 +74,9 @@ struct lfh_force_work {
   casadi_real **res;
   casadi_int *iw;
   casadi_real *w;
-  /* column-major inputs and outputs of the generated function */
+  /* slots for short or missing inputs, and the outputs, of the generated function */
   casadi_real in[2 * LFH_D + LFH_M * (5 + LFH_D + LFH_D * LFH_D) + 1];
   casadi_real out[2 * LFH_D + LFH_M + 1];
-  /* leading slots of the Hessian input known to be zero */
-  int hess_zero_rows;
   /* buffers of lfh_force_bind() (NULL until bound) */
   const double *bound_in;
   double *bound_out;
@@ -328,14 +327,18 @@ static void zero(double *v, int n) {
     for (j = 0; j < n; ++j) v[j] = 0.0;
 }
 
+/* Hessians of the rows when the caller passes H = NULL. */
+static const casadi_real lfh_zero_hessians[LFH_M * LFH_D * LFH_D];
+
 /* lfh_force_eval() with the mask given as bytes (mask8) or as doubles
- * (maskd, from lfh_force_eval_bound()); at most one of them is not NULL. */
+ * (maskd, from lfh_force_eval_bound()); at most one of them is not NULL.
+ * full != 0: h, g, H, k1, k2 (and maskd) have LFH_M slots. */
 static int eval_core(lfh_force_work *work, const double *x_v,
                      const double *u_ref, int n_rows, const double *h,
                      const double *g, const double *H, const double *k1,
                      const double *k2, const unsigned char *mask8,
-                     const double *maskd, double k_f, double f_max, double *F,
-                     double *u_cbf, double *mu) {
+                     const double *maskd, int full, double k_f, double f_max,
+                     double *F, double *u_cbf, double *mu) {
   casadi_real *in, *out;
   int i, j, k, status, flag;
   double nf;
@@ -348,44 +351,53 @@ static int eval_core(lfh_force_work *work, const double *x_v,
   in = work->in;
   out = work->out;
 
-  /* Copy the inputs to CasADi's column-major layout.  Slots >= n_rows get
-   * mask 0 and keep whatever an earlier call left: the generated function
-   * reads an unused slot's data only under a selection on its mask, so
-   * those values cannot reach any output (tests/test_codegen.py checks it
-   * with NaN left behind).  A used slot's Hessian is zero when H is NULL.
-   * Values are not inspected here: the generated function classifies every
-   * entry itself. */
-  for (j = 0; j < LFH_D; ++j) {
-    in[OFF_XV + j] = x_v ? x_v[j] : NAN;
-    in[OFF_UREF + j] = u_ref ? u_ref[j] : NAN;
+  /* The generated function takes C's row-major g and H (see
+   * cbf_qp.force_function_row_major) and LFH_M slots per row array.  Arrays
+   * with LFH_M rows (or `full` ones, which have LFH_M slots) are passed as
+   * they are; shorter ones are copied into slots, and slots >= n_rows keep
+   * whatever an earlier call left: the generated function reads an unused
+   * slot's data only under a selection on its mask, so those values cannot
+   * reach any output (tests/test_codegen.py checks it with junk left
+   * behind).  Values are not inspected here: the generated function
+   * classifies every entry itself. */
+  if (!x_v) {
+    for (j = 0; j < LFH_D; ++j) in[OFF_XV + j] = NAN;
+    x_v = in + OFF_XV;
   }
-  for (i = 0; i < n_rows; ++i) {
-    in[OFF_H + i] = h[i];
-    in[OFF_K1 + i] = k1[i];
-    in[OFF_K2 + i] = k2[i];
+  if (!u_ref) {
+    for (j = 0; j < LFH_D; ++j) in[OFF_UREF + j] = NAN;
+    u_ref = in + OFF_UREF;
+  }
+  if (!full && n_rows < LFH_M) {
+    if (n_rows > 0) {
+      memcpy(in + OFF_H, h, sizeof(double) * (size_t)n_rows);
+      memcpy(in + OFF_K1, k1, sizeof(double) * (size_t)n_rows);
+      memcpy(in + OFF_K2, k2, sizeof(double) * (size_t)n_rows);
+      memcpy(in + OFF_G, g, sizeof(double) * (size_t)n_rows * LFH_D);
+      if (H)
+        memcpy(in + OFF_HESS, H,
+               sizeof(double) * (size_t)n_rows * LFH_D * LFH_D);
+    }
+    h = in + OFF_H;
+    k1 = in + OFF_K1;
+    k2 = in + OFF_K2;
+    g = in + OFF_G;
+    if (H) H = in + OFF_HESS;
+  }
+  if (!H) H = lfh_zero_hessians;
+  for (i = 0; i < n_rows; ++i)
     in[OFF_MASK + i] = mask8 ? (mask8[i] != 0 ? 1.0 : 0.0)
                              : maskd ? (maskd[i] != 0.0 ? 1.0 : 0.0) : 1.0;
-    for (j = 0; j < LFH_D; ++j) in[OFF_G + j * LFH_M + i] = g[i * LFH_D + j];
-  }
   for (i = n_rows; i < LFH_M; ++i) in[OFF_MASK + i] = 0.0;
-  if (H) {
-    for (i = 0; i < n_rows; ++i)
-      for (k = 0; k < LFH_D * LFH_D; ++k)
-        in[OFF_HESS + k * LFH_M + i] = H[i * LFH_D * LFH_D + k];
-    if (n_rows > 0) work->hess_zero_rows = 0;
-  } else if (work->hess_zero_rows < n_rows) {
-    memset(in + OFF_HESS, 0, sizeof(casadi_real) * LFH_M * LFH_D * LFH_D);
-    work->hess_zero_rows = LFH_M;
-  }
   in[OFF_KF] = k_f;
 
-  work->arg[IN_XV] = in + OFF_XV;
-  work->arg[IN_UREF] = in + OFF_UREF;
-  work->arg[IN_H] = in + OFF_H;
-  work->arg[IN_G] = in + OFF_G;
-  work->arg[IN_HESS] = in + OFF_HESS;
-  work->arg[IN_K1] = in + OFF_K1;
-  work->arg[IN_K2] = in + OFF_K2;
+  work->arg[IN_XV] = x_v;
+  work->arg[IN_UREF] = u_ref;
+  work->arg[IN_H] = h;
+  work->arg[IN_G] = g;
+  work->arg[IN_HESS] = H;
+  work->arg[IN_K1] = k1;
+  work->arg[IN_K2] = k2;
   work->arg[IN_MASK] = in + OFF_MASK;
   work->arg[IN_KF] = in + OFF_KF;
   work->res[OUT_U] = out;
@@ -400,7 +412,7 @@ static int eval_core(lfh_force_work *work, const double *x_v,
 
   if (flag != 0) {
     status = LFH_SOLVER_FAILED;
-    for (j = 0; j < LFH_D; ++j) out[j] = in[OFF_UREF + j];
+    for (j = 0; j < LFH_D; ++j) out[j] = u_ref[j];
     zero(out + LFH_D, LFH_D + LFH_M);
   } else {
     double s = out[2 * LFH_D + LFH_M];
@@ -410,7 +422,7 @@ static int eval_core(lfh_force_work *work, const double *x_v,
   /* f_max: NaN or negative is bad input; +inf means no saturation. */
   if (!(f_max >= 0.0)) {
     if (!(status & LFH_BAD_INPUT)) /* u_ref is usable: u_cbf = u_ref */
-      for (j = 0; j < LFH_D; ++j) out[j] = in[OFF_UREF + j];
+      for (j = 0; j < LFH_D; ++j) out[j] = u_ref[j];
     status |= LFH_BAD_INPUT;
     zero(out + LFH_D, LFH_D + LFH_M);
   }
@@ -446,7 +458,7 @@ int lfh_force_eval(lfh_force_work *work, const double *x_v,
                    const double *g, const double *H, const double *k1,
                    const double *k2, const unsigned char *mask, double k_f,
                    double f_max, double *F, double *u_cbf, double *mu) {
-  return eval_core(work, x_v, u_ref, n_rows, h, g, H, k1, k2, mask, NULL,
+  return eval_core(work, x_v, u_ref, n_rows, h, g, H, k1, k2, mask, NULL, 0,
                    k_f, f_max, F, u_cbf, mu);
 }
 
@@ -468,7 +480,8 @@ int lfh_force_eval_packed(lfh_force_work *work, int n_rows, int with_H,
                         out + 2 * LFH_D);
 }
 
-/* Offsets inside the array of lfh_force_bind() (see lfh_force.h). */
+/* Offsets inside the array of lfh_force_bind() (see lfh_force.h); its row
+ * arrays have LFH_M slots, in the layout of the generated function. */
 #define BD_XV 5
 #define BD_UREF (BD_XV + LFH_D)
 #define BD_H (BD_UREF + LFH_D)
@@ -503,7 +516,7 @@ int lfh_force_eval_bound(lfh_force_work *work) {
   n = (int)nd;
   return eval_core(work, in + BD_XV, in + BD_UREF, n, in + BD_H, in + BD_G,
                    in[1] != 0.0 ? in + BD_HESS : NULL, in + BD_K1, in + BD_K2,
-                   NULL, in[2] != 0.0 ? in + BD_MASK : NULL, in[3], in[4],
+                   NULL, in[2] != 0.0 ? in + BD_MASK : NULL, 1, in[3], in[4],
                    out, out + LFH_D, out + 2 * LFH_D);
 }
 
