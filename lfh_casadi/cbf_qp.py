@@ -206,12 +206,14 @@ def _clean_inputs(d: int) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=None)
-def _pre(d: int, m: int, row_major: bool = False) -> ca.Function:
+def _pre(d: int, m: int, row_major: bool = False, extras: bool = True) -> ca.Function:
     """Scalar (SX) pre-processing: validated, unit-scaled rows and flags.
 
     Built as SX so the generated C is straight-line scalar code (an MX graph
     would be one loop and one temporary per elementwise operation).  Takes
-    the cleaned ``x_v``, ``u_ref`` (see :func:`_clean_inputs`).
+    the cleaned ``x_v``, ``u_ref`` (see :func:`_clean_inputs`).  ``extras``
+    adds the two outputs only the sensitivities use (``h`` and ``g_i' x_v``
+    of the rows in use, 0 elsewhere).
     """
     _, _, h, g_in, H_in, k1, k2, mask, _ = _symbols_sx(d, m, row_major)
     g, H = (g_in.T, H_in.T) if row_major else (g_in, H_in)   # SX transposes cost nothing
@@ -232,11 +234,13 @@ def _pre(d: int, m: int, row_major: bool = False) -> ca.Function:
     degenerate = _any(ca.logic_and(used, ca.logic_not(ok)))
 
     safe_norm = ca.if_else(ok, gnorm, 1)
-    inv_norm = 1 / safe_norm                                    # one division per row
+    # CasADi folds x * (1 / y) into x / y, so the products below are divisions
+    # by safe_norm; sqrt(1 / g_sq) would keep them products, but measured
+    # slower (one division and one root in a chain on every row).
+    inv_norm = 1 / safe_norm
     ok_d = ca.repmat(ok, 1, d)
-    A = -ca.if_else(ok_d, g * ca.repmat(inv_norm, 1, d), 0)     # unit rows: A u <= b
-    g_xv = ca.if_else(ok, ca.mtimes(g, xv), 0)
-    h_ok = ca.if_else(ok, h, 0)
+    A = ca.if_else(ok_d, g * ca.repmat(-inv_norm, 1, d), 0)     # unit rows: A u <= b
+    g_xv = ca.mtimes(g, xv)
     B = quad + k2 * g_xv + k1 * h                               # B_i of the CBF row
     b = ca.if_else(ok, B * inv_norm, ca.inf)
 
@@ -249,9 +253,10 @@ def _pre(d: int, m: int, row_major: bool = False) -> ca.Function:
     sigma = ca.if_else(scale > 1, scale, 1)
     inv_sigma = 1 / sigma                      # one division (exactly 1 when unscaled)
     feas_tol = FEAS_TOL * (1 + b_max) * inv_sigma
-    outs = [A, b * inv_sigma, ur * inv_sigma, sigma, ok, degenerate, safe_norm, feas_tol, h_ok,
-            g_xv]
-    name = f"lfh_pre_rm_d{d}_m{m}" if row_major else f"lfh_pre_d{d}_m{m}"
+    outs = [A, b * inv_sigma, ur * inv_sigma, sigma, ok, degenerate, safe_norm, feas_tol]
+    if extras:
+        outs += [ca.if_else(ok, h, 0), ca.if_else(ok, g_xv, 0)]
+    name = f"lfh_pre{'_rm' if row_major else ''}{'' if extras else '_core'}_d{d}_m{m}"
     return ca.Function(name, [xv, ur, h, g_in, H_in, k1, k2, mask], outs)
 
 
@@ -299,8 +304,8 @@ def _graph(d: int, m: int, with_sens: bool, row_major: bool = False):
     """Build the expression graph; returns (inputs, outputs)."""
     syms = x_v, u_ref, h, g, H, k1, k2, mask, k_f = _symbols(d, m, row_major)
     xv, ur, kf, good_in, ur_ok = _clean_inputs(d)(x_v, u_ref, k_f)
-    A, bs, urs, sigma, ok, degenerate, safe_norm, feas_tol, h, g_xv = _pre(d, m, row_major)(
-        xv, ur, h, g, H, k1, k2, mask)
+    pre = _pre(d, m, row_major, extras=with_sens)(xv, ur, h, g, H, k1, k2, mask)
+    A, bs, urs, sigma, ok, degenerate, safe_norm, feas_tol = pre[:8]
 
     hard = _conic(f"lfh_qp_d{d}_m{m}", d, m)
     r1 = hard(h=ca.DM.eye(d), g=-urs, a=A, lba=-ca.inf, uba=bs,
@@ -327,7 +332,8 @@ def _graph(d: int, m: int, with_sens: bool, row_major: bool = False):
         [ca.DM.eye(d), A.T],
         [A * ca.repmat(act, 1, d), -ca.diag(ca.if_else(act, delta, 1.0))],
     ])
-    db_dk1 = ca.if_else(act, h / safe_norm, 0)
+    h_ok, g_xv = pre[8:]
+    db_dk1 = ca.if_else(act, h_ok / safe_norm, 0)
     db_dk2 = ca.if_else(act, g_xv / safe_norm, 0)
     rhs = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk1))
     rhs2 = ca.vertcat(ca.DM.zeros(d, m), ca.diag(db_dk2))

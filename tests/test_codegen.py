@@ -149,11 +149,43 @@ def test_generated_c_is_patched_for_failures_and_threads(package):
     assert "static LFH_TLS struct casadi_daqp_data" in src
     assert "if (!d_qp.success)" not in src
     assert "malloc" not in src  # every allocation is inside daqp, routed to the arena
+    assert src.count("lfh_daqp_setup(&d->daqp") == 1 and "setup_daqp(" not in src
+    assert "lfh_daqp_release(&d->work);" in src and "free_daqp_workspace" not in src
+    assert "]? arg[" not in src  # no NULL test left on the SX functions' reads
 
 
 def test_unknown_casadi_output_is_refused():
     with pytest.raises(codegen.CodegenError, match="thread-local patch"):
         codegen.make_pools_thread_local("int main(void) { return 0; }\n")
+    with pytest.raises(codegen.CodegenError, match="daqp glue"):
+        codegen.keep_daqp_workspace("int main(void) { return 0; }\n")
+    with pytest.raises(codegen.CodegenError, match="no SX input reads"):
+        codegen.drop_null_input_tests("int main(void) { return 0; }\n")
+
+
+SX_CALLEE = """static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  a0=arg[0]? arg[0][0] : 0;
+  a1=arg[1]? arg[1][0] : 0;
+  return 0;
+}
+"""
+
+
+@pytest.mark.parametrize("call, safe", [
+    ("  arg1[0]=w0;\n  arg1[1]=w1;\n  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n", True),
+    ("  arg1[0]=w0;\n  arg1[1]=0;\n  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n", False),
+    ("  if (casadi_f1(arg+1, res, iw, w, 0)) return 1;\n", False),
+])
+def test_null_input_tests_are_dropped_only_where_no_call_can_pass_null(call, safe):
+    caller = ("static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
+              "casadi_real* w, int mem) {\n" + call + "  return 0;\n}\n")
+    src = SX_CALLEE + caller
+    if safe:
+        out = codegen.drop_null_input_tests(src)
+        assert "a0=arg[0][0];" in out and "a1=arg[1][0];" in out
+    else:
+        with pytest.raises(codegen.CodegenError, match="NULL input to casadi_f1"):
+            codegen.drop_null_input_tests(src)
 
 
 def test_size_is_validated():
