@@ -274,8 +274,12 @@ def _check(d: int, m: int) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=None)
-def _post(d: int, m: int) -> ca.Function:
-    """Scalar (SX) post-processing: outputs and status from the QP answer."""
+def _post(d: int, m: int, extras: bool = True) -> ca.Function:
+    """Scalar (SX) post-processing: outputs and status from the QP answer.
+
+    ``extras`` adds the outputs only the sensitivities use (the multipliers
+    of the unit rows, and whether the answer is live).
+    """
     sol = ca.SX.sym("sol", d + m)
     urs, sigma, ok = ca.SX.sym("urs", d), ca.SX.sym("sigma"), ca.SX.sym("ok", m)
     safe_norm, good_in = ca.SX.sym("safe_norm", m), ca.SX.sym("good_in")
@@ -297,7 +301,8 @@ def _post(d: int, m: int) -> ca.Function:
         + 8 * ca.logic_and(good_in, ca.logic_not(solved_ok))
     )
     ins = [sol, urs, sigma, ok, safe_norm, good_in, degenerate, ur, ur_ok, kf, feasible]
-    return ca.Function(f"lfh_post_d{d}_m{m}", ins, [u_out, F, mu, status, lam, live])
+    outs = [u_out, F, mu, status] + ([lam, live] if extras else [])
+    return ca.Function(f"lfh_post{'' if extras else '_core'}_d{d}_m{m}", ins, outs)
 
 
 def _graph(d: int, m: int, with_sens: bool, row_major: bool = False):
@@ -317,11 +322,12 @@ def _graph(d: int, m: int, with_sens: bool, row_major: bool = False):
     # Switch between two Functions of the *values* (u1, lam1, A, b, u_ref),
     # so the hard QP is not evaluated a second time inside the branch.
     sol = _relax_switch(d, m)(ca.logic_not(feasible), u1, lam1, A, bs, urs)
-    u_out, F, mu, status, lam, live = _post(d, m)(
+    post = _post(d, m, extras=with_sens)(
         sol, urs, sigma, ok, safe_norm, good_in, degenerate, ur, ur_ok, kf, feasible)
-    outs = [u_out, F, mu, status]
+    outs = list(post[:4])
     if not with_sens:
         return syms, outs
+    lam, live = post[4:]
 
     # Sensitivities from the KKT differential on the active set S:
     #   du + A_S' dlam_S = 0,   A_S du - delta dlam_S = db_S

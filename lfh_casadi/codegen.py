@@ -31,8 +31,9 @@ something different):
   ``lfh_daqp_setup`` / ``lfh_daqp_release`` of ``lfh_force.c`` instead, which
   keep daqp's workspace in the caller's work memory and redo only the
   data-dependent part of the setup (:func:`keep_daqp_workspace`);
-* the SX functions' reads drop CasADi's test of the input pointer for NULL,
-  after checking that no call can pass one (:func:`drop_null_input_tests`).
+* the SX functions' reads and writes drop CasADi's test of the pointer for
+  NULL, after checking that no call can pass one
+  (:func:`drop_null_pointer_tests`).
 
 The library is linked with ``-Wl,--wrap=malloc,--wrap=free`` and
 ``lfh_force.c`` serves daqp's allocations from the caller's work memory (a
@@ -201,46 +202,54 @@ def keep_daqp_workspace(src: str) -> str:
     return out.replace(_DAQP_INCLUDE, _DAQP_INCLUDE + _DAQP_PROTOTYPES)
 
 
-#: An SX function's read of an input entry, with CasADi's NULL test (a NULL
-#: input means "all zeros"): ``a012=arg[4]? arg[4][9] : 0;``
+#: An SX function's read of an input entry and write of an output entry,
+#: each with CasADi's NULL test (a NULL input means "all zeros", a NULL
+#: output "not wanted"): ``a012=arg[4]? arg[4][9] : 0;`` and
+#: ``if (res[0]!=0) res[0][3]=a026;``
 _SX_READ = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
+_SX_WRITE = re.compile(r"if \(res\[(\d+)\]!=0\) (res\[\1\]\[\d+\]=)")
 _FUNC = re.compile(r"^(?:static )?int (casadi_f\d+)\(const casadi_real\*\* arg", re.M)
-_CALL = re.compile(r"\b(casadi_f\d+)\(([^,()]+),")
+_CALL = re.compile(r"\b(casadi_f\d+)\(([^,()]+),([^,()]+),")
 _NULL_ARG = re.compile(r"\barg1\[\d+\]=0;")
+_NULL_RES = re.compile(r"\bres1\[\d+\]=0;")
 
 
-def drop_null_input_tests(src: str) -> str:
-    """Return ``src`` without the NULL tests on the inputs of its SX functions.
+def drop_null_pointer_tests(src: str) -> str:
+    """Return ``src`` without the NULL tests of its SX functions' reads and writes.
 
-    CasADi tests the input pointer on every read of an SX function (416
-    tests per call in the force function, about 3% of its time).  Inside
-    the generated force function every call of an SX function passes all
-    inputs; that is checked here: each call of a function with such reads
-    must pass the caller's ``arg1`` array with no entry set to NULL since
-    the caller's previous call.
+    CasADi tests the input or output pointer on every read and write of an
+    SX function (about 570 tests per call in the force function, about 4%
+    of its time).  Inside the generated force function every call of an SX
+    function passes all its inputs and outputs; that is checked here: each
+    call of a function with such tests must pass the caller's ``arg1`` and
+    ``res1`` arrays with no entry set to NULL since the caller's previous
+    call.
 
     Raises
     ------
     CodegenError
-        If some call could pass a NULL input to a function with such reads.
+        If some call could pass a NULL pointer to a function with such tests.
     """
     starts = [(m.start(), m.group(1)) for m in _FUNC.finditer(src)]
     bodies = {name: src[a:b] for (a, name), (b, _) in zip(starts, starts[1:] + [(len(src), "")])}
-    patched = {name for name, body in bodies.items() if _SX_READ.search(body)}
+    reads = {name for name, body in bodies.items() if _SX_READ.search(body)}
+    writes = {name for name, body in bodies.items() if _SX_WRITE.search(body)}
     for caller, body in bodies.items():
-        nulls = False
+        null_arg = null_res = False
         for line in body.splitlines()[1:]:  # after the definition's own line
-            nulls = nulls or bool(_NULL_ARG.search(line))
-            for callee, first in _CALL.findall(line):
-                if callee in patched and (first.strip() != "arg1" or nulls):
+            null_arg = null_arg or bool(_NULL_ARG.search(line))
+            null_res = null_res or bool(_NULL_RES.search(line))
+            for callee, arg, res in _CALL.findall(line):
+                if ((callee in reads and (arg.strip() != "arg1" or null_arg))
+                        or (callee in writes and (res.strip() != "res1" or null_res))):
                     raise CodegenError(
-                        f"{caller} may pass a NULL input to {callee} (CasADi {ca.__version__}); "
+                        f"{caller} may pass a NULL pointer to {callee} (CasADi {ca.__version__}); "
                         "the patch in lfh_casadi/codegen.py must be updated")
-                nulls = False
-    if not patched:
-        raise CodegenError(f"CasADi {ca.__version__} generated no SX input reads of the "
+                null_arg = null_res = False
+    if not reads or not writes:
+        raise CodegenError(f"CasADi {ca.__version__} generated no SX reads or writes of the "
                            "expected form; the patch in lfh_casadi/codegen.py must be updated")
-    return _SX_READ.sub(r"arg[\1][\2]", src)
+    return _SX_WRITE.sub(r"\2", _SX_READ.sub(r"arg[\1][\2]", src))
 
 
 def _config_header(fn_name: str, dim: int, m_max: int) -> str:
@@ -306,7 +315,7 @@ def generate_package(out_dir: Path, dim: int = 3, m_max: int = 16) -> Package:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = compiled.generate_c([fn], out / f"{name}.c")
-    src.write_text(drop_null_input_tests(keep_daqp_workspace(
+    src.write_text(drop_null_pointer_tests(keep_daqp_workspace(
         make_pools_thread_local(src.read_text()))))
     for fname in C_SOURCES:
         (out / fname).write_text(_c_src(fname))

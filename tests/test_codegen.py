@@ -12,6 +12,7 @@ The library is checked against three independent references:
 from __future__ import annotations
 
 import ctypes
+import re
 import shutil
 import subprocess
 
@@ -151,7 +152,8 @@ def test_generated_c_is_patched_for_failures_and_threads(package):
     assert "malloc" not in src  # every allocation is inside daqp, routed to the arena
     assert src.count("lfh_daqp_setup(&d->daqp") == 1 and "setup_daqp(" not in src
     assert "lfh_daqp_release(&d->work);" in src and "free_daqp_workspace" not in src
-    assert "]? arg[" not in src  # no NULL test left on the SX functions' reads
+    assert "]? arg[" not in src  # no NULL test left on the SX functions' reads ...
+    assert not re.search(r"if \(res\[\d+\]!=0\) res", src)  # ... nor on their writes
 
 
 def test_unknown_casadi_output_is_refused():
@@ -159,33 +161,39 @@ def test_unknown_casadi_output_is_refused():
         codegen.make_pools_thread_local("int main(void) { return 0; }\n")
     with pytest.raises(codegen.CodegenError, match="daqp glue"):
         codegen.keep_daqp_workspace("int main(void) { return 0; }\n")
-    with pytest.raises(codegen.CodegenError, match="no SX input reads"):
-        codegen.drop_null_input_tests("int main(void) { return 0; }\n")
+    with pytest.raises(codegen.CodegenError, match="no SX reads or writes"):
+        codegen.drop_null_pointer_tests("int main(void) { return 0; }\n")
 
 
 SX_CALLEE = """static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   a0=arg[0]? arg[0][0] : 0;
   a1=arg[1]? arg[1][0] : 0;
+  if (res[0]!=0) res[0][0]=a0;
+  if (res[1]!=0) res[1][2]=a1;
   return 0;
 }
 """
+CALL = "  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n"
 
 
 @pytest.mark.parametrize("call, safe", [
-    ("  arg1[0]=w0;\n  arg1[1]=w1;\n  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n", True),
-    ("  arg1[0]=w0;\n  arg1[1]=0;\n  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n", False),
+    ("  arg1[0]=w0;\n  arg1[1]=w1;\n  res1[0]=w2;\n  res1[1]=w3;\n" + CALL, True),
+    ("  arg1[0]=w0;\n  arg1[1]=0;\n  res1[0]=w2;\n  res1[1]=w3;\n" + CALL, False),
+    ("  arg1[0]=w0;\n  arg1[1]=w1;\n  res1[0]=w2;\n  res1[1]=0;\n" + CALL, False),
     ("  if (casadi_f1(arg+1, res, iw, w, 0)) return 1;\n", False),
+    ("  if (casadi_f1(arg1, res+1, iw, w, 0)) return 1;\n", False),
 ])
-def test_null_input_tests_are_dropped_only_where_no_call_can_pass_null(call, safe):
+def test_null_pointer_tests_are_dropped_only_where_no_call_can_pass_null(call, safe):
     caller = ("static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
               "casadi_real* w, int mem) {\n" + call + "  return 0;\n}\n")
     src = SX_CALLEE + caller
     if safe:
-        out = codegen.drop_null_input_tests(src)
+        out = codegen.drop_null_pointer_tests(src)
         assert "a0=arg[0][0];" in out and "a1=arg[1][0];" in out
+        assert "  res[0][0]=a0;" in out and "  res[1][2]=a1;" in out and "!=0" not in out
     else:
-        with pytest.raises(codegen.CodegenError, match="NULL input to casadi_f1"):
-            codegen.drop_null_input_tests(src)
+        with pytest.raises(codegen.CodegenError, match="NULL pointer to casadi_f1"):
+            codegen.drop_null_pointer_tests(src)
 
 
 def test_size_is_validated():

@@ -155,6 +155,14 @@ int __wrap_clock_gettime(clockid_t clk, struct timespec *ts) {
 int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time);
 void lfh_daqp_release(DAQPWorkspace *work);
 
+/* Bitwise equality of n doubles (memcmp, inlined for the 9 of a 3x3 H). */
+static int same_doubles(const double *a, const double *b, int n) {
+  int i;
+  for (i = 0; i < n; ++i)
+    if (memcmp(&a[i], &b[i], sizeof(double)) != 0) return 0;
+  return 1;
+}
+
 static struct lfh_daqp_slot *daqp_slot(struct lfh_force_work *w, int n, int m) {
   int k;
   for (k = 0; k < 2; ++k)
@@ -176,7 +184,7 @@ int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time) {
   w->daqp_live = NULL;
   hbytes = (size_t)qp->n * (size_t)qp->n * sizeof(double);
   s = daqp_slot(w, qp->n, qp->m);
-  if (s && qp->H && memcmp(s->H, qp->H, hbytes) == 0) {
+  if (s && qp->H && same_doubles(s->H, qp->H, qp->n * qp->n)) {
     s->ws.qp = qp;
     s->ws.settings = work->settings;
     flag = update_ldp(UPDATE_M + UPDATE_v + UPDATE_d + UPDATE_sense, &s->ws);
@@ -522,7 +530,7 @@ int lfh_force_eval_bound(lfh_force_work *work) {
 
 static double now_ns(void) {
   struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
+  __real_clock_gettime(CLOCK_MONOTONIC, &ts); /* the real clock, not daqp's */
   return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
 }
 
