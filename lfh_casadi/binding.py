@@ -203,6 +203,10 @@ class CompiledForce(_Base):
         self._work = lib.lfh_force_work_init(base + offset, size)
         if not self._work:
             raise ValidationError("library", f"{library}: work memory initialisation failed")
+        # the QP workspaces are set up now, not in the first (infeasible) step
+        lib.lfh_force_work_warm_up.argtypes = [_PTR]
+        if lib.lfh_force_work_warm_up(self._work) != 0:
+            raise ValidationError("library", f"{library}: work memory warm-up failed")
         # solve()/step() write one step into a buffer bound to the work block
         # (lfh_force_bind) and call lfh_force_eval_bound(work): one ready-made
         # pointer argument, so ctypes converts nothing per call

@@ -459,6 +459,7 @@ def test_bound_buffers_refuse_a_bad_row_count(solver):
     finally:
         lib.lfh_force_work_destroy(unbound)
     assert lib.lfh_force_eval_bound(None) == ForceStatus.BAD_ARGUMENT
+    assert lib.lfh_force_work_warm_up(None) == ForceStatus.BAD_ARGUMENT
     solver.set_rows(np.ones(2), np.ones((2, D)), k1=np.ones(2), k2=np.ones(2))
     assert solver.step(np.zeros(D), np.zeros(D)).status == ForceStatus.OK
 
@@ -471,6 +472,8 @@ def test_calls_do_not_allocate_from_the_system_heap(solver, bulk):
     assert np.any(bulk[1].status & ForceStatus.RELAXED)
     assert 0 < solver.persistent_bytes() <= cap // 2  # generous headroom
     assert peak == 0
+    # the warm-up of a new instance sets up both: later calls add nothing
+    assert CompiledForce(solver.library).persistent_bytes() == solver.persistent_bytes()
 
 
 def test_bad_arguments_are_refused_without_writing_outside(solver):

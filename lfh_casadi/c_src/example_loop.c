@@ -55,10 +55,11 @@ int main(int argc, char **argv) {
     fprintf(stderr, "usage: %s [steps>0 [fast]]\n", argv[0]);
     return 2;
   }
-  /* Allocation happens here, once, outside the servo loop. */
+  /* Allocation happens here, once, outside the servo loop; the warm-up
+   * sets up the QP solver's workspaces inside the work block. */
   work = lfh_force_work_create();
   solve_us = malloc((size_t)steps * sizeof *solve_us);
-  if (!work || !solve_us) {
+  if (!work || !solve_us || lfh_force_work_warm_up(work) != 0) {
     fprintf(stderr, "out of memory\n");
     return 1;
   }
@@ -86,7 +87,7 @@ int main(int argc, char **argv) {
     counts[status & 63]++;
     {
       size_t peak = 0;
-      heap_fallbacks += lfh_force_arena_stats(work, &peak, &arena_cap);
+      heap_fallbacks = lfh_force_arena_stats(work, &peak, &arena_cap);
       if (peak > arena_peak) arena_peak = peak;
     }
     if ((status & ~(LFH_RELAXED | LFH_DEGENERATE | LFH_SATURATED)) != 0) bad++;
@@ -132,8 +133,10 @@ int main(int argc, char **argv) {
   for (j = 0; j < 64; ++j)
     if (counts[j]) printf(" [%d]=%ld", j, counts[j]);
   printf("\n");
-  printf("solver arena: peak %zu of %zu bytes, heap fallbacks %ld\n",
-         arena_peak, arena_cap, heap_fallbacks);
+  printf("solver workspaces: %zu bytes in the work block; arena: peak %zu of "
+         "%zu bytes, heap fallbacks %ld\n",
+         lfh_force_persistent_bytes(work), arena_peak, arena_cap,
+         heap_fallbacks);
   if (heap_fallbacks != 0) bad++;
   lfh_force_work_destroy(work);
   free(solve_us);

@@ -313,6 +313,24 @@ long lfh_force_arena_stats(const lfh_force_work *work, size_t *peak,
   return work->heap_fallbacks;
 }
 
+int lfh_force_work_warm_up(lfh_force_work *work) {
+  /* rows u_0 >= 1 and -u_0 >= 1 (x_v = 0): infeasible, so both QPs run */
+  static const double zero[LFH_D], h[2] = {-1.0, -1.0}, k1[2] = {1.0, 1.0},
+                      k2[2] = {0.0, 0.0};
+  double g[2 * LFH_D] = {0}, F[LFH_D];
+  int st;
+  if (!work || work->magic != LFH_MAGIC) return LFH_BAD_ARGUMENT;
+  g[0] = 1.0;
+  g[LFH_D] = -1.0;
+  st = lfh_force_eval(work, zero, zero, 0, NULL, NULL, NULL, NULL, NULL, NULL,
+                      1.0, 1.0, F, NULL, NULL);
+  if (st & LFH_BAD_ARGUMENT) return LFH_BAD_ARGUMENT;
+  if (LFH_M >= 2) /* with one row a set is never infeasible */
+    st = lfh_force_eval(work, zero, zero, 2, h, g, NULL, k1, k2, NULL, 1.0,
+                        1.0, F, NULL, NULL);
+  return (st & LFH_BAD_ARGUMENT) ? LFH_BAD_ARGUMENT : 0;
+}
+
 size_t lfh_force_persistent_bytes(const lfh_force_work *work) {
   return (work && work->magic == LFH_MAGIC) ? work->perm_used : 0;
 }

@@ -54,8 +54,14 @@
  * All scratch memory lives in one caller-owned block: either a buffer of
  * lfh_force_work_size() bytes aligned to LFH_FORCE_WORK_ALIGN, handed to
  * lfh_force_work_init() (no allocation at all), or lfh_force_work_create(),
- * which allocates once.  lfh_force_eval() never allocates: the QP solver's
- * internal requests are served from an arena inside the work block.
+ * which allocates once.  lfh_force_eval() never reaches the system
+ * allocator: the QP solver's workspaces live in a persistent region of the
+ * work block, set up by the first call that needs each (the hard QP on the
+ * first call, the relaxed QP on the first infeasible constraint set; that
+ * call takes about 10 us longer here) and reused by every later call,
+ * which then allocates nothing; any other request of the solver is served
+ * from an arena inside the work block.  lfh_force_work_warm_up() sets both
+ * up: call it once before the servo loop starts.
  *
  * Thread safety
  * -------------
@@ -119,6 +125,12 @@ LFH_API lfh_force_work *lfh_force_work_init(void *buf, size_t size);
 LFH_API lfh_force_work *lfh_force_work_create(void);
 /** Free a block from lfh_force_work_create() (NULL is ignored). */
 LFH_API void lfh_force_work_destroy(lfh_force_work *work);
+/**
+ * Set up the QP solver's workspaces in the work block (two calls: a
+ * feasible and an infeasible constraint set), so that no call in the servo
+ * loop pays for it.  Returns 0, or LFH_BAD_ARGUMENT for an invalid block.
+ */
+LFH_API int lfh_force_work_warm_up(lfh_force_work *work);
 
 /**
  * Compute the haptic force of one step; see the top of this file.
