@@ -256,7 +256,10 @@ def test_a_work_block_too_small_for_the_qp_workspaces_gives_the_same_answers(
 
 # ------------------------------------------------------------------- 10^5
 
-BULK = 95_000
+#: random cases; with the adversarial ones (250 x 16), the infeasible sets
+#: (512), the junk-slot cases (80) and the small-arena cases (400) the
+#: library is checked on more than 10^5 cases per run
+BULK = 96_000
 
 
 @pytest.fixture(scope="module")
