@@ -29,7 +29,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Union
+from typing import NamedTuple, Union
 
 import casadi as ca
 import numpy as np
@@ -218,7 +218,8 @@ class CompiledForce(_Base):
                               ctypes.c_void_p(self._out.ctypes.data)) != 0:
             raise ValidationError("library", f"{library}: binding the step buffers failed")
         if self._in.size != 5 + 2 * d + m * (4 + d + d * d):
-            raise ValidationError("library", f"{library}: unexpected step buffer layout; rebuild it")
+            raise ValidationError("library",
+                                  f"{library}: unexpected step buffer layout; rebuild it")
         buf = self._in
         self._head = memoryview(buf[:5])  # n_rows, with_H, with_mask, k_f, f_max
         self._xv, self._ur = buf[5:5 + d], buf[5 + d:5 + 2 * d]

@@ -139,7 +139,8 @@ def _max_of(x: ca.SX) -> ca.SX:
     """
     items = [x[i] for i in range(x.numel())]
     while len(items) > 1:
-        pairs = [0.5 * ((a + b) + ca.fabs(a - b)) for a, b in zip(items[::2], items[1::2])]
+        pairs = [0.5 * ((a + b) + ca.fabs(a - b))
+                 for a, b in zip(items[::2], items[1::2], strict=False)]
         items = pairs + ([items[-1]] if len(items) % 2 else [])
     return items[0]
 

@@ -173,7 +173,8 @@ def make_pools_thread_local(src: str) -> str:
 #: package keeps daqp's workspace in the caller's work block instead
 #: (lfh_daqp_setup / lfh_daqp_release in lfh_force.c).
 _DAQP_SETUP = "flag = setup_daqp(&d->daqp,&d->work,&(d->res.setup_time));"
-_DAQP_FREE = re.compile(r"free_daqp_workspace\(&d->work\);\s*free_daqp_ldp\(&d->work\);")
+_DAQP_FREE = re.compile(
+    r"free_daqp_workspace\(&d->work\);\s*free_daqp_ldp\(&d->work\);")
 _DAQP_INCLUDE = "#include <daqp/api.h>\n"
 _DAQP_PROTOTYPES = """/* lfh_casadi: daqp's workspace persists in the work block (see lfh_force.c) */
 int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time);
@@ -182,8 +183,10 @@ void lfh_daqp_release(DAQPWorkspace *work);
 
 
 def keep_daqp_workspace(src: str) -> str:
-    """Return ``src`` with CasADi's per-call daqp setup and free replaced by
-    the force package's persistent ones.
+    """Return ``src`` with the force package's persistent daqp setup and free.
+
+    CasADi's glue calls ``setup_daqp`` and frees the workspace on every solve;
+    the patched glue calls ``lfh_daqp_setup`` / ``lfh_daqp_release``.
 
     Raises
     ------
@@ -231,7 +234,8 @@ def drop_null_pointer_tests(src: str) -> str:
         If some call could pass a NULL pointer to a function with such tests.
     """
     starts = [(m.start(), m.group(1)) for m in _FUNC.finditer(src)]
-    bodies = {name: src[a:b] for (a, name), (b, _) in zip(starts, starts[1:] + [(len(src), "")])}
+    ends = [a for a, _ in starts[1:]] + [len(src)] * bool(starts)
+    bodies = {name: src[a:b] for (a, name), b in zip(starts, ends, strict=True)}
     reads = {name for name, body in bodies.items() if _SX_READ.search(body)}
     writes = {name for name, body in bodies.items() if _SX_WRITE.search(body)}
     for caller, body in bodies.items():

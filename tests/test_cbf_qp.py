@@ -526,7 +526,7 @@ def test_hugely_violated_opposing_rows_are_relaxed_and_scale_homogeneously(h_sca
 
 
 def test_the_row_major_function_equals_the_column_major_one():
-    """lfh codegen's function differs only in the layout of g and H."""
+    """The function lfh codegen uses differs only in the layout of g and H."""
     d, m = 3, 5
     rng = np.random.default_rng(77)
     col, row = force_function(d, m), cbf_qp.force_function_row_major(d, m)

@@ -230,8 +230,11 @@ def test_copied_folder_builds_with_make_and_runs_the_1khz_example(package, tmp_p
 
 def test_a_work_block_too_small_for_the_qp_workspaces_gives_the_same_answers(
         package, solver, tmp_path):
-    """With an arena far too small, the QP workspaces cannot persist: every call
-    sets daqp up afresh from the system heap (counted), with bit-equal answers."""
+    """With an arena far too small, every call sets daqp up afresh, with bit-equal answers.
+
+    The QP workspaces cannot persist; daqp's memory comes from the system
+    heap (counted).
+    """
     if not shutil.which("make"):
         pytest.skip("make is not installed")
     dest = tmp_path / "tiny"
@@ -431,8 +434,12 @@ def test_infeasible_sets_are_relaxed_exactly_as_interpreted(solver, mapped):
 @settings(settings.get_profile("lfh_codegen"), max_examples=80)
 @given(problem(), st.integers(0, M), st.booleans(), st.sampled_from(SPECIAL))
 def test_rows_left_by_an_earlier_call_do_not_reach_the_answer(package, p, n, no_hessian, junk):
-    """The wrapper only writes the used slots: a call after one that filled every
-    slot (and the Hessian) with junk gives bit for bit the answer of a fresh work block."""
+    """Junk an earlier call left in the slots never reaches an answer.
+
+    The wrapper only writes the used slots: a call after one that filled every
+    slot (and the Hessian) with junk gives bit for bit the answer of a fresh
+    work block.
+    """
     dirty, fresh = CompiledForce(package.library), CompiledForce(package.library)
     full = np.full(M, junk)
     dirty.solve(p["x_v"], p["u_ref"], full, np.full((M, D), junk), np.full((M, D, D), junk),
@@ -441,7 +448,7 @@ def test_rows_left_by_an_earlier_call_do_not_reach_the_answer(package, p, n, no_
                 f_max=p["f_max"])
     rows = (p["x_v"], p["u_ref"], p["h"][:n], p["g"][:n], None if no_hessian else p["H"][:n])
     got, want = dirty.solve(*rows, **args), fresh.solve(*rows, **args)
-    for a, b in zip(got[:3], want[:3]):
+    for a, b in zip(got[:3], want[:3], strict=True):
         np.testing.assert_array_equal(a, b)
     assert got.status == want.status
 
