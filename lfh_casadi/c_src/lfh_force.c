@@ -366,7 +366,7 @@ static int eval_core(lfh_force_work *work, const double *x_v,
                      const double *maskd, int full, double k_f, double f_max,
                      double *F, double *u_cbf, double *mu) {
   casadi_real *in, *out;
-  int i, j, k, status, flag;
+  int i, j, status, flag;
   double nf;
 
   if (!F) return LFH_BAD_ARGUMENT;
