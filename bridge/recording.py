@@ -341,6 +341,18 @@ class _TopRecords:
                 fh.seek(start + length)
 
 
+def _inflate(compression: str, records: bytes, usize: int, report) -> bytes | None:
+    """An MCAP chunk's records, decompressed; None (counted in ``report``) if it cannot be."""
+    try:
+        from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
+
+        return DECOMPRESSORS[compression](records, usize)
+    except Exception as exc:  # noqa: BLE001 - unknown codec or corrupt chunk
+        log.warning("skipping an MCAP chunk (%s): %s", compression, exc)
+        report.bad_chunks += 1
+        return None
+
+
 def _str_at(data: bytes, pos: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(data, pos)
     end = pos + 4 + n
@@ -383,13 +395,8 @@ class _Records:
         (rlen,) = _U64.unpack_from(body, pos)
         records = body[pos + 8:pos + 8 + rlen]
         if compression:
-            try:
-                from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
-
-                records = DECOMPRESSORS[compression](records, usize)
-            except Exception as exc:  # noqa: BLE001 - unknown codec or corrupt chunk
-                log.warning("skipping an MCAP chunk (%s): %s", compression, exc)
-                self.report.bad_chunks += 1
+            records = _inflate(compression, records, usize, self.report)
+            if records is None:
                 return
         i, n = 0, len(records)
         while i + 9 <= n:
@@ -724,13 +731,8 @@ class _FrameIndex:
         records = _take(fh, rlen)
         chunk = None
         if compression:
-            try:
-                from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
-
-                records = DECOMPRESSORS[compression](records, usize)
-            except Exception as exc:  # noqa: BLE001 - unknown codec or corrupt chunk
-                log.warning("skipping an MCAP chunk (%s): %s", compression, exc)
-                self.report.bad_chunks += 1
+            records = _inflate(compression, records, usize, self.report)
+            if records is None:
                 fh.seek(after)
                 return
             chunk = _Chunk(rpos, rlen, compression, usize)
