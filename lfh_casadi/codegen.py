@@ -238,6 +238,7 @@ def drop_null_pointer_tests(src: str) -> str:
     bodies = {name: src[a:b] for (a, name), b in zip(starts, ends, strict=True)}
     reads = {name for name, body in bodies.items() if _SX_READ.search(body)}
     writes = {name for name, body in bodies.items() if _SX_WRITE.search(body)}
+    checked = {name: 0 for name in reads | writes}
     for caller, body in bodies.items():
         null_arg = null_res = False
         for line in body.splitlines()[1:]:  # after the definition's own line
@@ -249,7 +250,14 @@ def drop_null_pointer_tests(src: str) -> str:
                     raise CodegenError(
                         f"{caller} may pass a NULL pointer to {callee} (CasADi {ca.__version__}); "
                         "the patch in lfh_casadi/codegen.py must be updated")
+                if callee in checked:
+                    checked[callee] += 1
                 null_arg = null_res = False
+    for name, calls in checked.items():  # no use other than the definition and checked calls
+        if len(re.findall(rf"\b{name}\(", src)) != 1 + calls:
+            raise CodegenError(
+                f"{name} is used other than by a direct call (CasADi {ca.__version__}); "
+                "the patch in lfh_casadi/codegen.py must be updated")
     if not reads or not writes:
         raise CodegenError(f"CasADi {ca.__version__} generated no SX reads or writes of the "
                            "expected form; the patch in lfh_casadi/codegen.py must be updated")

@@ -182,6 +182,7 @@ CALL = "  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;\n"
     ("  arg1[0]=w0;\n  arg1[1]=w1;\n  res1[0]=w2;\n  res1[1]=0;\n" + CALL, False),
     ("  if (casadi_f1(arg+1, res, iw, w, 0)) return 1;\n", False),
     ("  if (casadi_f1(arg1, res+1, iw, w, 0)) return 1;\n", False),
+    (CALL + "  g = casadi_f1;\n  x = casadi_f1(\n      arg1, res1, iw, w, 0);\n", False),
 ])
 def test_null_pointer_tests_are_dropped_only_where_no_call_can_pass_null(call, safe):
     caller = ("static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
@@ -192,7 +193,7 @@ def test_null_pointer_tests_are_dropped_only_where_no_call_can_pass_null(call, s
         assert "a0=arg[0][0];" in out and "a1=arg[1][0];" in out
         assert "  res[0][0]=a0;" in out and "  res[1][2]=a1;" in out and "!=0" not in out
     else:
-        with pytest.raises(codegen.CodegenError, match="NULL pointer to casadi_f1"):
+        with pytest.raises(codegen.CodegenError, match="NULL pointer to casadi_f1|casadi_f1 is used other"):
             codegen.drop_null_pointer_tests(src)
 
 
