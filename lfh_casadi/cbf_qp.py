@@ -236,7 +236,7 @@ def _pre(d: int, m: int, row_major: bool = False, extras: bool = True) -> ca.Fun
 
     safe_norm = ca.if_else(ok, gnorm, 1)
     # CasADi folds x * (1 / y) into x / y, so the products below are divisions
-    # by safe_norm; sqrt(1 / g_sq) would keep them products, but measured
+    # by safe_norm; sqrt(1 / ||g||^2) would keep them products, but measured
     # slower (one division and one root in a chain on every row).
     inv_norm = 1 / safe_norm
     ok_d = ca.repmat(ok, 1, d)
