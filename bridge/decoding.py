@@ -17,9 +17,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .keys import Keys
-from .messages import Message, decode
-from .msg_base import _int
+from bridge.keys import Keys
+from bridge.messages import Message, decode
+from bridge.messages.base import _int
 
 log = logging.getLogger(__name__)
 

@@ -138,7 +138,7 @@ class KeySpec:
         ):
             raise ValidationError("domain_id", f"expected an int in [0, 232], got {domain_id!r}")
         if type_hash is None:
-            from .msg_base import typestore  # rosbags only when asked
+            from bridge.messages.base import typestore  # rosbags only when asked
 
             type_hash = typestore().hash_rihs01(self.ros_type)
         return f"{domain_id}/{self.key}/{self.dds_type}/{type_hash}"

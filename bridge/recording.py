@@ -24,9 +24,9 @@ Reading
 records in file order (header, schemas, channels, chunks with their
 messages) and stops cleanly at a truncated record, so intact and truncated
 recordings read the same way (rosbags' own reader needs the footer and the
-summary). :func:`load_session` builds a :class:`~lfh_casadi.session.Session`
+summary). :func:`load_session` builds a :class:`~lfh_casadi.session.model.Session`
 from the ``sample`` messages of a recording; ``lfh fit RECORDING`` uses it
-through :data:`lfh_casadi.session_io.READERS`.
+through :data:`lfh_casadi.cli.inputs.READERS`.
 
 :func:`load_frames` indexes the camera frames (``lfh/<robot>/image/<camera>``)
 of a recording for ``lfh annotate``: one walk that skips the chunks whose
@@ -58,10 +58,10 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.session import DEFAULT_THETA_BOUNDS, Session
+from lfh_casadi.session.model import DEFAULT_THETA_BOUNDS, Session
 
-from . import decoding as D
-from . import messages as M
+from bridge import decoding as D
+from bridge import messages as M
 
 log = logging.getLogger(__name__)
 
@@ -822,7 +822,7 @@ def frame_pixels(image: M.Image, depth_max_m: float = 10.0, level_max: int = 255
 class RecordedFrames:
     """The frames of one camera of a recording, looked up by time.
 
-    A frame source for ``lfh annotate`` (:class:`~lfh_casadi.annotate_view.AnnotateView`
+    A frame source for ``lfh annotate`` (:class:`~lfh_casadi.editor.view.AnnotateView`
     takes it as ``frames=``): calling it with a time ``t`` [s] returns the
     frame nearest in time as an RGB uint8 array (see :func:`frame_pixels`),
     or None if that frame cannot be decoded. Frames are decoded when asked

@@ -10,7 +10,7 @@ fits (:class:`PeerTimeout` is a :class:`TimeoutError`, :class:`PeerLost` a
 
 from __future__ import annotations
 
-from .errors import DriverError, MissingExtra
+from drivers.errors import DriverError, MissingExtra
 
 __all__ = [
     "DriverError", "MissingExtra", "HapticDeviceError", "HdLibraryNotFound", "HdError",

@@ -18,18 +18,18 @@ from collections.abc import Callable, Sequence
 
 from lfh_casadi.errors import ValidationError
 
-from .errors import MissingExtra
+from drivers.errors import MissingExtra
 
 log = logging.getLogger(__name__)
 
 #: driver name -> "module:main"
 DRIVERS: dict[str, str] = {
-    "tello": "drivers.tello_node:main",
-    "mavlink": "drivers.mavlink_node:main",
-    "touch": "drivers.haptic_node:main",
-    "keyboard": "drivers.haptic_node:main_keyboard",
-    "natnet": "drivers.natnet_node:main",
-    "airsim": "drivers.airsim_node:main",
+    "tello": "drivers.vehicles.tello_node:main",
+    "mavlink": "drivers.vehicles.mavlink_node:main",
+    "touch": "drivers.devices.node:main",
+    "keyboard": "drivers.devices.node:main_keyboard",
+    "natnet": "drivers.mocap.node:main",
+    "airsim": "drivers.vehicles.airsim_node:main",
 }
 
 #: driver name -> setup.cfg extra it needs (``pip install -e '.[extra]'``), besides ``bus``

@@ -22,8 +22,8 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-from lfh_casadi import session as session_mod
-from lfh_casadi.session import Annotations
+from lfh_casadi.session import model as session_mod
+from lfh_casadi.session.model import Annotations
 
 
 def load_session(path: Path | None, n: int) -> session_mod.Session:
@@ -32,7 +32,7 @@ def load_session(path: Path | None, n: int) -> session_mod.Session:
         return session_mod.load(path)
     cache = Path(tempfile.gettempdir()) / f"lfh-bench-annotate-{n}.lfhs"
     if not cache.exists():
-        from lfh_casadi.synthetic import make_session
+        from lfh_casadi.scripted.synthetic import make_session
 
         print(f"generating a {n}-sample session (cached in {cache}) ...", flush=True)
         s, _ = make_session(n, seed=0)
@@ -53,8 +53,8 @@ def main() -> None:
     import matplotlib.pyplot as plt
     from matplotlib.backend_bases import KeyEvent
 
-    from lfh_casadi.annotate_model import AnnotationModel
-    from lfh_casadi.annotate_view import AnnotateView
+    from lfh_casadi.editor.model import AnnotationModel
+    from lfh_casadi.editor.view import AnnotateView
 
     session = load_session(args.session, args.samples)
     model = AnnotationModel.from_session(session, annotations=Annotations(np.zeros(0), np.zeros(0)),

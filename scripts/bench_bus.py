@@ -55,7 +55,7 @@ def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
-    from lfh_casadi.constraints import ConstraintSet
+    from lfh_casadi.constraints.rows import ConstraintSet
 
     sys.setswitchinterval(2e-4)
     M.warm_up()
@@ -167,15 +167,15 @@ def main(argv: list[str] | None = None) -> int:
         tmp_p = Path(tmp)
         rec_path = tmp_p / "bench-rec"
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        haptic = subprocess.Popen([py, "-m", "lfh_casadi.cli_run", "haptic", "--robot", ROBOT,
+        haptic = subprocess.Popen([py, "-m", "lfh_casadi.cli.run", "haptic", "--robot", ROBOT,
                                    "--listen", endpoint], env=env, start_new_session=True)
-        from lfh_casadi.cli_up import wait_for_port
+        from lfh_casadi.cli.up import wait_for_port
 
         if not wait_for_port(endpoint, 60):
             stop(haptic)
             print("bench_bus: the haptic loop did not start", file=sys.stderr)
             return 1
-        recorder = subprocess.Popen([py, "-m", "lfh_casadi.cli_record", str(rec_path),
+        recorder = subprocess.Popen([py, "-m", "lfh_casadi.cli.record", str(rec_path),
                                      "--robot", ROBOT, "--connect", endpoint], env=env,
                                     start_new_session=True)
         t_end = time.monotonic() + 30

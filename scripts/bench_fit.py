@@ -36,8 +36,8 @@ import numpy as np
 
 
 def _session(n: int, seed: int, cache: Path):
-    from lfh_casadi import session as session_mod
-    from lfh_casadi.synthetic import make_session
+    from lfh_casadi.session import model as session_mod
+    from lfh_casadi.scripted.synthetic import make_session
 
     cache.mkdir(parents=True, exist_ok=True)
     path = cache / f"synthetic-n{n}-s{seed}.lfhs"
@@ -49,8 +49,8 @@ def _session(n: int, seed: int, cache: Path):
 
 def _fit_job(args: tuple) -> dict:
     n, seed, cache, variant, method = args
-    from lfh_casadi import fit as fit_mod
-    from lfh_casadi.objective import build_problem, metrics
+    from lfh_casadi.fit import bilevel as fit_mod
+    from lfh_casadi.fit.problem import build_problem, metrics
 
     s = _session(n, seed, Path(cache))
     prob = build_problem(s, variant)
@@ -70,7 +70,7 @@ def _search_job(args: tuple) -> dict:
     n, seed, cache, variant, evals, extra = args
     import scipy.optimize
 
-    from lfh_casadi.objective import build_problem
+    from lfh_casadi.fit.problem import build_problem
 
     s = _session(n, seed, Path(cache))
     prob = build_problem(s, variant)

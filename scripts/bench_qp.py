@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lfh_casadi.binding import CompiledForce, load
-from lfh_casadi.cbf_qp import force_function
+from lfh_casadi.qp.binding import CompiledForce, load
+from lfh_casadi.qp.cbf_qp import force_function
 
 D, M_MAX = 3, 16
 MS = (1, 4, 8, 16)

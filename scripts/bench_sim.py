@@ -15,7 +15,7 @@ import numpy as np
 
 from drivers.sim.mujoco_sim import MujocoDroneSim, SimSettings
 from drivers.sim.world import CameraSpec, default_world
-from lfh_casadi.operator import ScriptedOperator, record_flight
+from lfh_casadi.scripted.operator import ScriptedOperator, record_flight
 
 
 def _rate(fn, n: int) -> float:

@@ -166,7 +166,7 @@ def osqp_relaxed(geo: Geometry, weight: float) -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="session")
 def small_session():
     """A seeded synthetic annotated session (3-D, 300 samples) and its hidden theta*."""
-    from lfh_casadi import synthetic
+    from lfh_casadi.scripted import synthetic
 
     return synthetic.make_session(300, seed=3)
 

@@ -19,7 +19,7 @@ pytest.importorskip("msgpack")
 
 from peers.airsim_rpc_peer import AirSimRpcPeer  # noqa: E402
 
-from drivers.airsim import (  # noqa: E402
+from drivers.vehicles.airsim import (  # noqa: E402
     DEPTH_PERSPECTIVE,
     SEGMENTATION,
     AirSimClient,
@@ -27,7 +27,7 @@ from drivers.airsim import (  # noqa: E402
     segmentation_labels,
 )
 from drivers.errors_devices import PeerLost, RpcError  # noqa: E402
-from lfh_casadi.fpv import FpvSettings  # noqa: E402
+from lfh_casadi.constraints.fpv import FpvSettings  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -102,7 +102,7 @@ def test_the_node_publishes_fpv_constraints_of_the_wall_forwards_and_fails_safe(
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
-    from drivers.airsim_node import AirSimNode, AirSimSettings
+    from drivers.vehicles.airsim_node import AirSimNode, AirSimSettings
 
     keys = Keys("as")
     bus_port = free_port()

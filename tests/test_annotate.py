@@ -12,17 +12,17 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.backend_bases import KeyEvent, MouseEvent  # noqa: E402
 
-from lfh_casadi import gp  # noqa: E402
-from lfh_casadi.annotate_model import (LENGTH_SCALE_FACTOR, AnnotationModel,  # noqa: E402
+from lfh_casadi.preference import gp  # noqa: E402
+from lfh_casadi.editor.model import (LENGTH_SCALE_FACTOR, AnnotationModel,  # noqa: E402
                                        frame_lookup)
-from lfh_casadi.annotate_view import AnnotateView  # noqa: E402
-from lfh_casadi.cli import main as lfh_main  # noqa: E402
+from lfh_casadi.editor.view import AnnotateView  # noqa: E402
+from lfh_casadi.cli.main import main as lfh_main  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
-from lfh_casadi.files import load_annotations, save_annotations  # noqa: E402
-from lfh_casadi.session import Annotations  # noqa: E402
-from lfh_casadi.session_io import load_any  # noqa: E402
+from lfh_casadi.session.files import load_annotations, save_annotations  # noqa: E402
+from lfh_casadi.session.model import Annotations  # noqa: E402
+from lfh_casadi.cli.inputs import load_any  # noqa: E402
 
-from lfh_casadi.session_io import EXAMPLE  # noqa: E402
+from lfh_casadi.cli.inputs import EXAMPLE  # noqa: E402
 
 
 def flight(n: int = 300, d: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -300,7 +300,7 @@ def test_the_info_line_is_drawn_as_its_glyphs(view):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from lfh_casadi.annotate_view import MonoText
+    from lfh_casadi.editor.view import MonoText
 
     def ink(text: str, mono: bool) -> np.ndarray:
         fig = Figure(figsize=(3, 0.5), dpi=100)

@@ -29,12 +29,12 @@ from bridge import decoding as D  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from lfh_casadi.annotate_model import AnnotationModel  # noqa: E402
-from lfh_casadi.annotate_replay import ForceReplay  # noqa: E402
-from lfh_casadi.annotate_view import AnnotateView  # noqa: E402
-from lfh_casadi.cli_annotate import open_replay  # noqa: E402
+from lfh_casadi.editor.model import AnnotationModel  # noqa: E402
+from bridge.replay import ForceReplay  # noqa: E402
+from lfh_casadi.editor.view import AnnotateView  # noqa: E402
+from lfh_casadi.cli.annotate import open_replay  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
-from lfh_casadi.session import Annotations  # noqa: E402
+from lfh_casadi.session.model import Annotations  # noqa: E402
 
 KEYS = Keys("replay_test")
 DT = 0.005   # 200 Hz

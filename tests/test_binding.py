@@ -9,9 +9,9 @@ import threading
 import numpy as np
 import pytest
 
-from lfh_casadi import binding, codegen, compiled
-from lfh_casadi.binding import CompiledForce, ForceStatus, InterpretedForce
-from lfh_casadi.cli import main as cli_main
+from lfh_casadi.qp import binding, codegen, compiled
+from lfh_casadi.qp.binding import CompiledForce, ForceStatus, InterpretedForce
+from lfh_casadi.cli.main import main as cli_main
 from lfh_casadi.errors import CompilerUnavailable, ValidationError
 
 HAVE_CC = any(shutil.which(c) for c in ("cc", "gcc", "clang"))
@@ -168,7 +168,7 @@ def test_no_compiler_falls_back_with_one_warning(tmp_path, monkeypatch, caplog):
         raise CompilerUnavailable("no C compiler found (test)")
     monkeypatch.setattr(compiled, "find_compiler", no_cc)
     compiled._warn_once.cache_clear()
-    with caplog.at_level(logging.WARNING, logger="lfh_casadi.compiled"):
+    with caplog.at_level(logging.WARNING, logger="lfh_casadi.qp.compiled"):
         a = binding.load(D, 2)
         b = binding.load(D, 2)
     assert isinstance(a, InterpretedForce) and isinstance(b, InterpretedForce)
@@ -205,7 +205,7 @@ def test_cli_codegen_writes_a_buildable_folder(tmp_path, capsys):
 
 
 def test_step_with_resident_rows_equals_solve_and_rows_can_be_replaced():
-    from lfh_casadi.binding import load
+    from lfh_casadi.qp.binding import load
 
     solver = load(3, 16)
     rng = np.random.default_rng(11)
@@ -227,7 +227,7 @@ def test_step_with_resident_rows_equals_solve_and_rows_can_be_replaced():
 
 
 def test_step_refuses_wrong_lengths():
-    from lfh_casadi.binding import load
+    from lfh_casadi.qp.binding import load
     from lfh_casadi.errors import ValidationError
 
     solver = load(3, 16)

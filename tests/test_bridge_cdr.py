@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from bridge import cdr
 from bridge import messages as M
 from bridge.nodes.haptic import _Encoder
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
 PAIRS = [(M.VelocityCommand, "vel_m_s", "ang_vel_rad_s"), (M.Force, "force_n", "torque_nm")]

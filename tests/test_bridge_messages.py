@@ -16,7 +16,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from bridge import keys as K
 from bridge import decoding as D
 from bridge import messages as M
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
 MSG_PKG = Path(__file__).resolve().parents[1] / "bridge" / "msg" / "lfh_msgs"
@@ -178,7 +178,7 @@ def test_msg_package_lists_every_msg_file_and_is_a_rosidl_package() -> None:
 
 
 def test_sample_status_constants_match_the_cbf_qp_status_bits() -> None:
-    from lfh_casadi.cbf_qp import Status
+    from lfh_casadi.qp.cbf_qp import Status
 
     cls = M.typestore().types["lfh_msgs/msg/Sample"]
     for bit in Status:

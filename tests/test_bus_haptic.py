@@ -16,9 +16,9 @@ from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from bridge.nodes.haptic import STATUS_WATCHDOG, HapticLoop, HapticSettings  # noqa: E402
-from lfh_casadi import binding  # noqa: E402
-from lfh_casadi.constraints import ConstraintSet  # noqa: E402
-from lfh_casadi.files import save_gains  # noqa: E402
+from lfh_casadi.qp import binding  # noqa: E402
+from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
+from lfh_casadi.session.files import save_gains  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -18,7 +18,7 @@ pytest.importorskip("rosbags")
 from bridge import messages as M  # noqa: E402
 from bridge import recording as R  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from lfh_casadi.constraints import ConstraintSet  # noqa: E402
+from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,7 +147,7 @@ def test_a_killed_writer_loses_at_most_0_2_s_and_the_cut_file_still_loads(tmp_pa
     session = R.load_session(path)
     assert session.n == len(msgs)
     # the session loader of lfh fit reads it too (folder form and the .mcap file)
-    from lfh_casadi.session_io import load_any
+    from lfh_casadi.cli.inputs import load_any
 
     assert load_any(path).n == session.n
     assert load_any(R.mcap_files(path)[0]).n == session.n

@@ -26,7 +26,7 @@ pytest.importorskip("rosbags")
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from bridge.nodes.rig import load_rig, sim_rig_path  # noqa: E402
+from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "rigtest"
@@ -39,7 +39,7 @@ def free_port() -> int:
 
 
 def lfh(*args: str) -> list[str]:
-    return [sys.executable, "-m", "lfh_casadi.cli", *args]
+    return [sys.executable, "-m", "lfh_casadi.cli.main", *args]
 
 
 @pytest.fixture(scope="module")
@@ -164,9 +164,9 @@ def test_an_independent_subscriber_decodes_every_key_of_the_readme_table(rig_run
 @pytest.mark.timeout(120)
 def test_the_recording_holds_every_step_and_lfh_fit_reads_it(rig_run, tmp_path) -> None:
     from bridge import recording as R
-    from lfh_casadi.files import save_annotations
-    from lfh_casadi.forces import solve
-    from lfh_casadi.session import Annotations
+    from lfh_casadi.session.files import save_annotations
+    from lfh_casadi.qp.forces import solve
+    from lfh_casadi.session.model import Annotations
 
     out = rig_run["out"]
     counts: dict[str, int] = {}

@@ -3,7 +3,7 @@
 References: OSQP at tight tolerance (hard and slack-relaxed QP), the closed
 form of a projection onto one half space, the KKT conditions of the output,
 and central finite differences for the sensitivities.  The compiled, batched
-path (:func:`lfh_casadi.forces.solve`) and :class:`~lfh_casadi.forces.StepSolver`
+path (:func:`lfh_casadi.qp.forces.solve`) and :class:`~lfh_casadi.qp.forces.StepSolver`
 are checked against the interpreted Function.
 """
 
@@ -15,10 +15,10 @@ from conftest import Geometry, call_force, make_geometry, osqp_hard, osqp_relaxe
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from lfh_casadi import cbf_qp, forces
-from lfh_casadi.cbf_qp import RELAX_WEIGHT, Status, force_function, sensitivity_function
-from lfh_casadi.constraints import ConstraintSet
-from lfh_casadi.session import Session
+from lfh_casadi.qp import cbf_qp, forces
+from lfh_casadi.qp.cbf_qp import RELAX_WEIGHT, Status, force_function, sensitivity_function
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.session.model import Session
 
 PROPERTY = settings(max_examples=40)
 seeds = st.integers(0, 2**31 - 1)

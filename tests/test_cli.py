@@ -13,9 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lfh_casadi import cli, files, forces, objective
-from lfh_casadi import session as S
-from lfh_casadi.session_io import EXAMPLE
+from lfh_casadi.cli import main as cli
+from lfh_casadi.session import files
+from lfh_casadi.qp import forces
+from lfh_casadi.fit import problem as objective
+from lfh_casadi.session import model as S
+from lfh_casadi.cli.inputs import EXAMPLE
 
 VARIANT_KEYS = {"mean_error", "mse", "mse_reduction_pct", "fit_seconds", "method", "gains"}
 FAST = ["--variant", "nominal", "--variant", "global", "--quiet"]
@@ -187,7 +190,7 @@ def test_no_command_prints_help_and_exits_2(capsys):
 
 def test_console_script_fits_and_reports_errors_without_traceback(example, tmp_path):
     lfh = Path(sys.executable).with_name("lfh")
-    cmd = [str(lfh)] if lfh.exists() else [sys.executable, "-m", "lfh_casadi.cli"]
+    cmd = [str(lfh)] if lfh.exists() else [sys.executable, "-m", "lfh_casadi.cli.main"]
     out = tmp_path / "o"
     ok = subprocess.run([*cmd, "fit", str(example), "--out", str(out), *FAST],
                         capture_output=True, text=True, timeout=300)

@@ -22,9 +22,9 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lfh_casadi import codegen, compiled
-from lfh_casadi.binding import CompiledForce, ForceStatus
-from lfh_casadi.cbf_qp import force_function
+from lfh_casadi.qp import codegen, compiled
+from lfh_casadi.qp.binding import CompiledForce, ForceStatus
+from lfh_casadi.qp.cbf_qp import force_function
 
 D, M = 3, 16
 RTOL = 1e-8

@@ -10,7 +10,7 @@ from drivers.sim import render as _render  # noqa: F401  (sets MUJOCO_GL before 
 
 pytest.importorskip("mujoco")
 
-from lfh_casadi.cli import main  # noqa: E402
+from lfh_casadi.cli.main import main  # noqa: E402
 
 VARIANT_KEYS = {"mean_error", "mse", "mse_reduction_pct", "fit_seconds", "method",
                 "learned_groups", "gains"}

@@ -12,11 +12,14 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from lfh_casadi import forces, gp, objective, synthetic
-from lfh_casadi.cbf_qp import Status
-from lfh_casadi.fit import fit_bilevel, fit_diffqp
-from lfh_casadi.objective import VARIANTS, FitSettings, build_problem
-from lfh_casadi.session import Annotations, Session
+from lfh_casadi.qp import forces
+from lfh_casadi.preference import gp
+from lfh_casadi.fit import problem as objective
+from lfh_casadi.scripted import synthetic
+from lfh_casadi.qp.cbf_qp import Status
+from lfh_casadi.fit.bilevel import fit_bilevel, fit_diffqp
+from lfh_casadi.fit.problem import VARIANTS, FitSettings, build_problem
+from lfh_casadi.session.model import Annotations, Session
 
 LEARNED = ("global", "grouped", "topk")
 

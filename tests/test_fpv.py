@@ -17,13 +17,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.fpv import (
+from lfh_casadi.constraints.fpv import (
     R_FRD_FROM_OPTICAL,
     CameraIntrinsics,
     FpvConstraintSource,
     FpvSettings,
 )
-from lfh_casadi.rigid import RigidPose, quaternion_to_matrix
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 
 PROPERTY = settings(max_examples=25, derandomize=True, deadline=None)
 SMALL = CameraIntrinsics.from_fov(160, 120, 90.0)      # f = 80 px

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lfh_casadi import gp
-from lfh_casadi.session import Annotations
+from lfh_casadi.preference import gp
+from lfh_casadi.session.model import Annotations
 
 
 def dense_posterior(t_e, rho, r, noise, t):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from drivers.errors_devices import HdError, HdLibraryNotFound
-from drivers.haptic import (
+from drivers.devices.haptic import (
     OpenHapticsDevice,
     StylusMapping,
     axis_matrix,
@@ -27,7 +27,7 @@ from drivers.haptic import (
     force_to_device,
     stylus_to_velocity,
 )
-from drivers.keyboard import KeyboardClosed, KeyboardDevice
+from drivers.devices.keyboard import KeyboardClosed, KeyboardDevice
 from lfh_casadi.errors import ValidationError
 
 FAKE_HD_C = Path(__file__).parent / "peers" / "fake_hd.c"
@@ -255,7 +255,7 @@ def test_the_device_node_publishes_x_vd_renders_the_force_and_fails_safe(fake_hd
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
-    from drivers.haptic_node import DeviceNode, DeviceNodeSettings
+    from drivers.devices.node import DeviceNode, DeviceNodeSettings
 
     fake = _fake(fake_hd)
     fake.fake_hd_set_position(0.0, 0.0, -30.0)    # 25 mm past the band, pushed away

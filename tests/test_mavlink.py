@@ -18,7 +18,7 @@ from peers import Collector, Publisher, free_port, wait_until
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
-from drivers.mavlink import (
+from drivers.vehicles.mavlink import (
     VELOCITY_YAW_RATE_MASK,
     MavlinkClient,
     load_signing_key,
@@ -35,7 +35,7 @@ from peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from drivers.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
+from drivers.vehicles.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -349,7 +349,7 @@ def test_a_node_without_a_vehicle_fails_to_start_in_bounded_time(bus) -> None:
 
 
 def test_registry_loads_the_mavlink_main() -> None:
-    assert registry.load("mavlink").__module__ == "drivers.mavlink_node"
+    assert registry.load("mavlink").__module__ == "drivers.vehicles.mavlink_node"
 
 
 def test_the_driver_process_holds_on_sigterm_and_exits_cleanly() -> None:
@@ -357,7 +357,7 @@ def test_the_driver_process_holds_on_sigterm_and_exits_cleanly() -> None:
     with MavlinkVehicle(f"udpout:127.0.0.1:{port}", armed=True, mode="OFFBOARD") as vehicle:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.mavlink_node", "--robot", "m2",
+            [sys.executable, "-m", "drivers.vehicles.mavlink_node", "--robot", "m2",
              "--address", f"udpin:127.0.0.1:{port}", "--wait-heartbeat", "5",
              "--seconds", "20"],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -381,7 +381,7 @@ class ConstraintSource:
     """The perception stand-in: rows of the seeded analytic world at the drone's bus state."""
 
     def __init__(self, session, keys: Keys, world, rate_hz: float = 30.0) -> None:
-        from lfh_casadi.synthetic import FlightConfig
+        from lfh_casadi.scripted.synthetic import FlightConfig
 
         self.world, self.cfg, self.keys = world, FlightConfig(), keys
         self.states = Collector(session, keys.state.key, M.decode_state)
@@ -417,12 +417,12 @@ def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_tha
     from bridge import recording as R
     from bridge.nodes.haptic import HapticLoop
     from bridge.nodes.recorder import Recorder
-    from bridge.nodes.rig import load_rig, sim_rig_path
+    from lfh_casadi.cli.rig import load_rig, sim_rig_path
     from bridge.nodes.stylus import StylusNode
-    from lfh_casadi.files import save_annotations
-    from lfh_casadi.forces import solve
-    from lfh_casadi.session import Annotations
-    from lfh_casadi.synthetic import make_world
+    from lfh_casadi.session.files import save_annotations
+    from lfh_casadi.qp.forces import solve
+    from lfh_casadi.session.model import Annotations
+    from lfh_casadi.scripted.synthetic import make_world
 
     rig = load_rig(sim_rig_path())
     keys = Keys("e2e")
@@ -472,7 +472,7 @@ def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_tha
     ann = tmp_path / "edits.toml"
     save_annotations(Annotations(session.t[picked], np.array([1.6, 0.5, 1.3])[:len(picked)],
                                  0.3), ann)
-    fit = subprocess.run([sys.executable, "-m", "lfh_casadi.cli", "fit", str(out),
+    fit = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.main", "fit", str(out),
                           "--annotations", str(ann), "--variant", "global", "--method",
                           "diffqp", "--out", str(tmp_path / "fit"), "--quiet"],
                          capture_output=True, text=True, timeout=100, cwd=ROOT)

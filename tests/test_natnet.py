@@ -18,14 +18,14 @@ import pytest
 from peers.natnet_server import Body, NatNetServer
 
 from drivers.errors_devices import PeerTimeout, ProtocolError
-from drivers.natnet import (
+from drivers.mocap.natnet import (
     NAT_FRAMEOFDATA,
     NatNetClient,
     parse_frame,
     parse_model_defs,
     split_packet,
 )
-from drivers.natnet_node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
+from drivers.mocap.node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -146,8 +146,8 @@ def test_the_node_publishes_world_poses_that_move_an_sdf_obstacle_and_fails_safe
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
-    from lfh_casadi.primitives import Sphere
-    from lfh_casadi.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
+    from lfh_casadi.constraints.primitives import Sphere
+    from lfh_casadi.constraints.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
 
     keys = Keys("mc")
     data_port, bus_port = free_udp_port(), free_tcp_port()

@@ -21,11 +21,11 @@ from pathlib import Path
 import pytest
 
 from bridge.keys import Keys
-from bridge.nodes.rig import load_rig, parse_rig
+from lfh_casadi.cli.rig import load_rig, parse_rig
 from bridge.nodes.serve import serve
 from drivers import registry
-from lfh_casadi import cli, cli_run
-from lfh_casadi.cli_up import node_command
+from lfh_casadi.cli import main as cli, run as cli_run
+from lfh_casadi.cli.up import node_command
 from lfh_casadi.errors import ValidationError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +58,7 @@ def test_lfh_run_tello_help_shows_the_tello_drivers_own_options(capsys) -> None:
 
 
 def test_the_module_lfh_up_starts_dispatches_to_drivers_too() -> None:
-    res = subprocess.run([sys.executable, "-m", "lfh_casadi.cli_run", "mavlink", "--help"],
+    res = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.run", "mavlink", "--help"],
                          capture_output=True, text=True, timeout=20, cwd=ROOT)
     assert res.returncode == 0, res.stderr
     assert "usage: lfh run mavlink" in res.stdout and "--address" in res.stdout
@@ -207,15 +207,15 @@ def test_a_rig_with_a_driver_loads_and_lfh_up_builds_the_driver_command(tmp_path
     assert rig.drivers["mavlink"].args == ("--address", "udpin:127.0.0.1:14550")
     ep = "tcp/127.0.0.1:7600"
     assert node_command("mavlink", rig, None, ep) == [
-        sys.executable, "-m", "lfh_casadi.cli_run", "mavlink", "--robot", "px9",
+        sys.executable, "-m", "lfh_casadi.cli.run", "mavlink", "--robot", "px9",
         "--connect", ep, "--address", "udpin:127.0.0.1:14550"]
     assert node_command("mavlink", rig, ep, None)[5:9] == ["px9", "--listen", ep, "--address"]
     # rig nodes still read the rig file
     assert node_command("haptic", rig, ep, None) == [
-        sys.executable, "-m", "lfh_casadi.cli_run", "haptic", "--rig", str(rig_file),
+        sys.executable, "-m", "lfh_casadi.cli.run", "haptic", "--rig", str(rig_file),
         "--listen", ep]
     assert node_command("record", rig, None, ep, tmp_path / "o")[2:5] == [
-        "lfh_casadi.cli_record", str(tmp_path / "o"), "--rig"]
+        "lfh_casadi.cli.record", str(tmp_path / "o"), "--rig"]
 
 
 def test_a_driver_without_a_table_runs_without_arguments() -> None:
@@ -275,7 +275,7 @@ def test_lfh_up_of_the_mavlink_rig_flies_the_vehicle_and_stops_cleanly_on_sigint
     rig_file.write_text(text)
     out = tmp_path / "flight"
     with MavlinkVehicle(f"udpout:127.0.0.1:{mav_port}", armed=True, mode="OFFBOARD") as vehicle:
-        up = subprocess.Popen([sys.executable, "-m", "lfh_casadi.cli", "up", str(rig_file),
+        up = subprocess.Popen([sys.executable, "-m", "lfh_casadi.cli.main", "up", str(rig_file),
                                "--out", str(out), "--grace", "5"], cwd=tmp_path,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         log: list[str] = []

@@ -18,11 +18,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.primitives import Box, Cylinder, Sphere
-from lfh_casadi.rigid import RigidPose, quaternion_to_matrix
-from lfh_casadi.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
+from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
+from lfh_casadi.constraints.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
 
 H = 0.1
 R = 1.0

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 from conftest import tiny_arrays
 
-from lfh_casadi import files, forces, session_io
-from lfh_casadi import session as S
+from lfh_casadi.session import files
+from lfh_casadi.qp import forces
+from lfh_casadi.cli import inputs as session_io
+from lfh_casadi.session import model as S
 from lfh_casadi.errors import LfhError, ValidationError
-from lfh_casadi.session import Annotations, Session
+from lfh_casadi.session.model import Annotations, Session
 
 FIELDS = ("t", "x_p", "x_v", "x_vd", "u_ref", "h", "grad_h", "hess_h", "group", "group_names",
           "theta0", "k_f", "theta_bounds", "dt_ref")

@@ -15,10 +15,10 @@ from drivers.sim.base import DroneSim, SimState  # noqa: E402
 from drivers.sim.mujoco_sim import MujocoDroneSim, SafetySettings, SimSettings  # noqa: E402
 from drivers.sim.world import ObstacleSpec, WorldSpec, default_world  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
-from lfh_casadi.operator import ScriptedOperator, StylusSettings, record_flight  # noqa: E402
-from lfh_casadi.primitives import Box, Cylinder  # noqa: E402
-from lfh_casadi.rigid import RigidPose  # noqa: E402
-from lfh_casadi.sdf import SdfSceneSettings  # noqa: E402
+from lfh_casadi.scripted.operator import ScriptedOperator, StylusSettings, record_flight  # noqa: E402
+from lfh_casadi.constraints.primitives import Box, Cylinder  # noqa: E402
+from lfh_casadi.constraints.rigid import RigidPose  # noqa: E402
+from lfh_casadi.constraints.sdf import SdfSceneSettings  # noqa: E402
 
 Z = 1.2
 GROUPS = ("person", "car", "tree", "building")
@@ -186,8 +186,8 @@ def test_the_synthetic_sessions_still_reproduce_the_bundled_example(tmp_path):
     code may change in the last bit)."""
     from pathlib import Path
 
-    from lfh_casadi import session as session_mod
-    from lfh_casadi.synthetic import make_session
+    from lfh_casadi.session import model as session_mod
+    from lfh_casadi.scripted.synthetic import make_session
 
     example = Path(__file__).resolve().parents[1] / "lfh_casadi" / "data" / "example.lfhs"
     want = session_mod.to_arrays(session_mod.load(example))

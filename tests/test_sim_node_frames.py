@@ -1,7 +1,7 @@
 """The MuJoCo simulator as a bus node on 127.0.0.1: camera frames, state and rows, no faults.
 
 The node is built like ``lfh up`` builds it (the bundled rig with
-``simulator = "mujoco-fpv"``, :func:`lfh_casadi.cli_run.build_node`) and
+``simulator = "mujoco-fpv"``, :func:`lfh_casadi.cli.run.build_node`) and
 started from the test's thread, so the simulator is built and reset (and
 renders its first frame) in one thread and steps and renders in the node's
 own thread: the rig's situation that once left every frame failing with
@@ -33,11 +33,11 @@ from bridge import decoding as D  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from bridge.nodes.rig import load_rig, sim_rig_path  # noqa: E402
-from bridge.nodes.sim_node import SimNode, SimSettings  # noqa: E402
-from bridge.nodes.synthetic_sim import SyntheticSim  # noqa: E402
+from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
+from drivers.sim.node import SimNode, SimSettings  # noqa: E402
+from drivers.sim.synthetic import SyntheticSim  # noqa: E402
 from drivers.sim.world import CameraSpec  # noqa: E402
-from lfh_casadi.cli_run import build_node  # noqa: E402
+from lfh_casadi.cli.run import build_node  # noqa: E402
 
 ROBOT = "framestest"
 IMAGES = ("rgb", "depth", "labels", "instances")

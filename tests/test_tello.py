@@ -17,7 +17,7 @@ from peers.tello_peer import TelloPeer
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout
-from drivers.tello import TelloClient, parse_state, tello_to_world, world_to_rc
+from drivers.vehicles.tello import TelloClient, parse_state, tello_to_world, world_to_rc
 from lfh_casadi.errors import ValidationError
 
 zenoh = pytest.importorskip("zenoh")
@@ -25,7 +25,7 @@ zenoh = pytest.importorskip("zenoh")
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from drivers.tello_node import TelloNode, TelloSettings  # noqa: E402
+from drivers.vehicles.tello_node import TelloNode, TelloSettings  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -260,7 +260,7 @@ def test_low_battery_is_a_fault_that_lands(bus) -> None:
 
 
 def test_registry_knows_the_drivers_and_names_them_on_a_typo() -> None:
-    assert registry.load("tello").__module__ == "drivers.tello_node"
+    assert registry.load("tello").__module__ == "drivers.vehicles.tello_node"
     with pytest.raises(ValidationError, match="unknown driver 'telo'") as err:
         registry.load("telo")
     assert "'mavlink'" in str(err.value) and "'tello'" in str(err.value)
@@ -271,7 +271,7 @@ def test_the_driver_process_lands_on_sigterm() -> None:
     with peer:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.tello_node", "--robot", "t2", "--takeoff",
+            [sys.executable, "-m", "drivers.vehicles.tello_node", "--robot", "t2", "--takeoff",
              "--tello", f"127.0.0.1:{peer.address[1]}", "--local", "127.0.0.1:0",
              "--state", f"127.0.0.1:{peer.state_port}", "--seconds", "20"],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

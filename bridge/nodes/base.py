@@ -21,10 +21,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from .. import decoding as D
-from .. import messages as M
-from ..config import BusSettings
-from ..keys import Keys
+from bridge import decoding as D
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ time since start.
 Math
 ----
 ``u_ref = (x_vd - x_v) / dt_ref``; the generated C solver
-(:func:`lfh_casadi.binding.load`) returns ``F = k_f (u_cbf - u_ref)`` with
+(:func:`lfh_casadi.qp.binding.load`) returns ``F = k_f (u_cbf - u_ref)`` with
 ``|F| <= f_max``. Per-group gains become per-row gains through each row's
 group index. At most ``m_max`` rows enter the QP (the smallest ``h``).
 
@@ -51,14 +51,14 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
-from .. import cdr
-from .. import messages as M
-from ..config import BusSettings
-from ..keys import Keys
-from .base import Node, RateMeter
+from bridge import cdr
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.nodes.base import Node, RateMeter
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +218,7 @@ class HapticLoop(Node):
     bus
         Session settings.
     solver
-        A force solver with the interface of :func:`lfh_casadi.binding.load`
+        A force solver with the interface of :func:`lfh_casadi.qp.binding.load`
         (``set_rows`` / ``step``; default: loaded for ``(dim, m_max)``).
     """
 
@@ -228,7 +228,7 @@ class HapticLoop(Node):
         super().__init__("haptic", keys, bus, period_s=0.005, status_period_s=status_period_s)
         self.settings = settings
         if solver is None:
-            from lfh_casadi import binding
+            from lfh_casadi.qp import binding
 
             solver = binding.load(settings.dim, settings.m_max)
         if solver.dim != settings.dim or solver.m_max < settings.m_max:
@@ -348,7 +348,7 @@ class HapticLoop(Node):
         self._rebuild_gains()
 
     def _poll_gains_file(self, force: bool = False) -> None:
-        from lfh_casadi.files import load_gains
+        from lfh_casadi.session.files import load_gains
 
         path = Path(self.settings.gains_file)  # type: ignore[arg-type]
         try:

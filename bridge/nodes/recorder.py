@@ -33,11 +33,11 @@ from typing import Any
 
 from lfh_casadi.errors import ValidationError
 
-from .. import messages as M
-from ..config import BusSettings
-from ..keys import Keys
-from ..recording import DEFAULT_FLUSH_S, RecordingWriter
-from .base import Node, RateMeter
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.recording import DEFAULT_FLUSH_S, RecordingWriter
+from bridge.nodes.base import Node, RateMeter
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ class RecorderSettings:
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> RecorderSettings:
         """Settings from a TOML table; unknown keys raise naming them."""
-        from .haptic import _from_mapping
+        from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "record")
 

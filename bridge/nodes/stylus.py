@@ -7,7 +7,7 @@ at the moment of sending; subscribes ``force`` (what the operator feels) and
 ``state`` (where the drone is, as the operator sees it). Publishes
 ``status/stylus``.
 
-The operator is :class:`lfh_casadi.operator.ScriptedOperator` (the one of
+The operator is :class:`lfh_casadi.scripted.operator.ScriptedOperator` (the one of
 the synthetic sessions): it flies the simulator's loop of waypoints with a
 slow wobble and yields to the force it feels (``x_vd += compliance * F``).
 It aims and draws its wobble at its own rate (``operator_dt``, 100 Hz, the
@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.operator import ScriptedOperator
-from lfh_casadi.operator import StylusSettings as OperatorSettings
+from lfh_casadi.scripted.operator import ScriptedOperator
+from lfh_casadi.scripted.operator import StylusSettings as OperatorSettings
 
-from .. import messages as M
-from ..config import BusSettings
-from ..keys import Keys
-from .base import Node, RateMeter
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.nodes.base import Node, RateMeter
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class StylusSettings:
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> StylusSettings:
         """Settings from a TOML table; unknown keys raise naming them."""
-        from .haptic import _from_mapping
+        from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "stylus")
 

@@ -28,7 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 
 
 @dataclass(frozen=True, eq=False)   # array fields: identity equality

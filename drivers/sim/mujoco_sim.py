@@ -11,12 +11,12 @@ camera looks where the drone goes.
 Safety sources (``source``):
 
 * ``"fpv"``: every ``camera_every`` steps the camera renders depth and
-  instance labels in one pass and :class:`lfh_casadi.fpv.FpvConstraintSource`
+  instance labels in one pass and :class:`lfh_casadi.constraints.fpv.FpvConstraintSource`
   turns them into one row per visible obstacle (``H = 0``, group = the
   obstacle's group).  Between frames the rows are held with the first-order
   motion correction the FPV model assumes (``n`` locally constant):
   ``h = h_frame + n . (x_p - x_p_frame)``.
-* ``"sdf"``: :class:`lfh_casadi.sdf.SdfScene` grids built from the same
+* ``"sdf"``: :class:`lfh_casadi.constraints.sdf.SdfScene` grids built from the same
   primitives give one row per obstacle within the activation distance, at
   every step.
 
@@ -43,16 +43,16 @@ from typing import Literal
 
 import numpy as np
 
-from lfh_casadi.constraints import ConstraintSet
+from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.fpv import CameraIntrinsics, FpvConstraintSource, FpvDetections, FpvSettings
-from lfh_casadi.operator import VelocityTracking
-from lfh_casadi.rigid import RigidPose
-from lfh_casadi.sdf import SdfSceneSettings
+from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvDetections, FpvSettings
+from lfh_casadi.scripted.operator import VelocityTracking
+from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.sdf import SdfSceneSettings
 
-from .base import SimState
-from .render import CameraRenderer, RenderError, import_mujoco
-from .world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
+from drivers.sim.base import SimState
+from drivers.sim.render import CameraRenderer, RenderError, import_mujoco
+from drivers.sim.world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
 
 Source = Literal["fpv", "sdf"]
 
@@ -186,7 +186,7 @@ class MujocoDroneSim:
         return SimState(self._steps * self.dt, q[:3].copy(), v[:3].copy(), r)
 
     def camera_pose(self) -> RigidPose:
-        """Optical camera-to-world pose (``R_WC`` for :mod:`lfh_casadi.fpv`)."""
+        """Optical camera-to-world pose (``R_WC`` for :mod:`lfh_casadi.constraints.fpv`)."""
         r = self.data.cam_xmat[self._cam_id].reshape(3, 3) @ _R_MJCAM_OPTICAL
         return RigidPose(r, self.data.cam_xpos[self._cam_id].copy())
 

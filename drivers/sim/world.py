@@ -6,9 +6,9 @@ the SDF scenario (:meth:`WorldSpec.sdf_scene`) come from the same primitives
 and poses.  This module does not import MuJoCo (the XML is a string).
 
 Obstacle geometry: an :class:`ObstacleSpec` holds a
-:mod:`lfh_casadi.primitives` shape in the obstacle's own frame (``Sphere``,
+:mod:`lfh_casadi.constraints.primitives` shape in the obstacle's own frame (``Sphere``,
 ``Box`` or a finite vertical ``Cylinder``) and an obstacle-to-world
-:class:`~lfh_casadi.rigid.RigidPose`; MuJoCo gets the same shape as a geom
+:class:`~lfh_casadi.constraints.rigid.RigidPose`; MuJoCo gets the same shape as a geom
 (cylinders and spheres are tessellated by the renderer: the rendered surface
 lies inside the true one by at most ``r (1 - cos(pi / numslices))``, 0.3 %
 of the radius with the 64 slices used here).
@@ -23,10 +23,10 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.operator import VelocityTracking
-from lfh_casadi.primitives import Box, Cylinder, Sphere
-from lfh_casadi.rigid import RigidPose
-from lfh_casadi.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
+from lfh_casadi.scripted.operator import VelocityTracking
+from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
+from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
 
 Shape = Sphere | Box | Cylinder
 
@@ -202,7 +202,7 @@ class WorldSpec:
         The drone is a unit point mass on three slide joints and a yaw hinge,
         gravity off (thrust is assumed to carry the weight).  A velocity
         actuator per translational joint (``kv = 1 / tau_v``) and joint
-        damping ``drag`` give exactly :class:`~lfh_casadi.operator.VelocityTracking`:
+        damping ``drag`` give exactly :class:`~lfh_casadi.scripted.operator.VelocityTracking`:
         ``a = (x_vd - x_v) / tau_v - drag * x_v``.  The yaw hinge has a
         velocity actuator with time constant ``yaw_time_constant``.  The
         drone does not collide (contype 0): the force only advises, the
@@ -275,7 +275,7 @@ class WorldSpec:
 
     # --------------------------------------------------------------------- SDF
     def sdf_scene(self, settings: SdfSceneSettings, spacing: float = 0.05) -> SdfScene:
-        """An :class:`~lfh_casadi.sdf.SdfScene` of the same obstacles (one grid each).
+        """An :class:`~lfh_casadi.constraints.sdf.SdfScene` of the same obstacles (one grid each).
 
         Each grid covers its primitive plus ``activation_distance + 2 spacing``
         at ``spacing`` [m], coarsened where needed to stay under

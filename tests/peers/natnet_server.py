@@ -1,6 +1,6 @@
 """A NatNet 3.1 unicast server on loopback, standing in for Motive in tests.
 
-It speaks the packets :mod:`drivers.natnet` documents, packed here on their
+It speaks the packets :mod:`drivers.mocap.natnet` documents, packed here on their
 own (struct formats written from the NatNet 3.x bitstream, not the client's
 code), so a test exercises the real wire format:
 

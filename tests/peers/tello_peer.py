@@ -1,6 +1,6 @@
 """A Tello-protocol UDP peer: answers SDK commands and streams state at 10 Hz.
 
-It speaks the real wire format (see :mod:`drivers.tello`) on loopback: ASCII
+It speaks the real wire format (see :mod:`drivers.vehicles.tello`) on loopback: ASCII
 commands on its command port, replies to the sender's address (``ok``,
 ``error ...``, ``unknown command: ...``, a number for ``battery?``), no reply
 to ``rc``, and ``key:value;`` state strings at ``state_rate_hz`` to port

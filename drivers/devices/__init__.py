@@ -1,0 +1,1 @@
+"""Haptic and input devices: Geomagic Touch (OpenHaptics), keyboard; the device node."""

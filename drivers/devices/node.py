@@ -1,0 +1,328 @@
+"""The haptic device as a bus node (``lfh run touch``, ``lfh run keyboard``).
+
+Wire format
+-----------
+Publishes ``lfh/<robot>/cmd_vel`` (``VelocityCommand``: ``x_vd`` [m/s] in
+the world frame ``frame_id``, stamped with the wall clock) at ``rate_hz``
+(1 kHz by default, the haptic loop answers each one with a force) and
+``lfh/<robot>/status/device``; subscribes ``lfh/<robot>/force``
+(``Force``, world frame [N]) and renders it on the stylus. Device side: the
+OpenHaptics HD C API (:class:`drivers.devices.haptic.OpenHapticsDevice`) or the
+terminal (:class:`drivers.devices.keyboard.KeyboardDevice`).
+
+Address form
+------------
+``--hd-lib PATH`` (default ``$LFH_HD_LIB`` or ``libHD.so`` on the loader's
+path) and ``--device NAME`` (default the default device) for ``touch``; the
+bus flags of :func:`bridge.config.add_bus_arguments` for both.
+
+Frames and units
+----------------
+Stylus positions are in the OpenHaptics device frame [mm] (x right, y up,
+z towards the operator); :func:`drivers.devices.haptic.stylus_to_velocity` maps them
+to ``x_vd`` with the neutral point, dead band, axis map (default world x =
+-device z, y = -device x, z = device y: push forward to fly forward), scale
+and speed limit of :class:`drivers.devices.haptic.StylusMapping`. The bus force is
+mapped back with the transposed axis map, times ``force_scale``, clamped to
+``max_force_n``.
+
+Failsafes
+---------
+* **force stops** (haptic loop gone): the device renders zero once the last
+  force is older than ``force_timeout_s`` (checked at the servo rate, so it
+  holds even if this node's thread stalls); watchdog WARN.
+* **non-finite or too large force**: zero / clamped to ``max_force_n``
+  (counted as ``force/nonfinite``, ``force/clamped``).
+* **device fault** (HD error, keyboard closed): one zero ``cmd_vel``, then
+  silence (the haptic loop's device timeout sends the stop command);
+  watchdog TRIPPED with the error.
+* **exit**: a zero ``cmd_vel`` and zero force, then the device is released.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.errors import ValidationError
+
+from drivers.errors_devices import HapticDeviceError
+from drivers.devices.haptic import (
+    HD_DEVICE_BUTTON_2,
+    HapticDevice,
+    StylusMapping,
+    force_to_device,
+    stylus_to_velocity,
+)
+from drivers.node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DeviceNodeSettings:
+    """Settings of the device node."""
+
+    #: cmd_vel publication rate [Hz]
+    rate_hz: float = 1000.0
+    #: stylus -> x_vd mapping (neutral point, dead band, axis map, scale, limit)
+    mapping: StylusMapping = field(default_factory=StylusMapping)
+    #: device force per bus force [1]
+    force_scale: float = 1.0
+    #: world frame of cmd_vel and of the expected force
+    frame_id: str = "world"
+    #: take the first stylus reading as the neutral point
+    recentre_on_start: bool = False
+    #: button 2 held re-centres the neutral point on the stylus
+    recentre_button: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz)
+                and 0 < self.rate_hz <= 5000):
+            raise ValidationError("rate_hz", f"expected a rate in (0, 5000] Hz, "
+                                             f"got {self.rate_hz!r}")
+        if not isinstance(self.mapping, StylusMapping):
+            raise ValidationError("mapping", f"expected a StylusMapping, got "
+                                             f"{type(self.mapping).__name__}")
+        if not (isinstance(self.force_scale, (int, float)) and math.isfinite(self.force_scale)
+                and self.force_scale >= 0):
+            raise ValidationError("force_scale", f"expected a finite number >= 0, "
+                                                 f"got {self.force_scale!r}")
+
+
+class DeviceNode(Node):
+    """Stylus -> ``cmd_vel``, ``force`` -> stylus (see the module docstring).
+
+    Parameters
+    ----------
+    keys
+        The robot's keys.
+    device
+        The haptic device (not started; the node starts and stops it).
+    settings
+        Rate, mapping, force scale, frame.
+    bus
+        Bus session settings.
+    name
+        Node name (``status/<name>``).
+    """
+
+    def __init__(self, keys: Keys, device: HapticDevice,
+                 settings: DeviceNodeSettings = DeviceNodeSettings(),
+                 bus: BusSettings | None = None, name: str = "device") -> None:
+        super().__init__(name, keys, bus, period_s=1.0 / settings.rate_hz)
+        self.device = device
+        self.settings = settings
+        self.mapping = settings.mapping
+        self.rates = {k: RateMeter() for k in ("cmd_vel", "force")}
+        self._cmd_pub: Any = None
+        self._next_t = 0.0
+        self._fault: str | None = None
+        self._last_force_rx = -math.inf
+        self._first = True
+        self.last_vel_m_s = np.zeros(3)
+
+    # -------------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        """Start the device, then the bus node."""
+        self.device.start()
+        try:
+            super().start()
+        except BaseException:
+            self.device.stop()
+            raise
+
+    def _declare(self, session: Any) -> None:
+        self._cmd_pub = session.declare_publisher(self.keys.cmd_vel.key)
+        self.subscribe(self.keys.force.key, self._on_force, "force")
+        self._next_t = time.monotonic()
+
+    def _finish(self) -> None:
+        try:
+            self.device.command_force(np.zeros(3))
+            self._publish(np.zeros(3))
+        finally:
+            self.device.stop()
+
+    # -------------------------------------------------------------- loop
+
+    def _next_delay(self, now: float) -> float:
+        self._next_t += self.period_s
+        if self._next_t < now - 10 * self.period_s:   # fell far behind: do not burst
+            self._next_t = now
+        return self._next_t - now
+
+    def _publish(self, vel: np.ndarray) -> None:
+        if self._cmd_pub is None:
+            return
+        msg = M.VelocityCommand(vel, np.zeros(3), time.time_ns(), self.settings.frame_id)
+        self._cmd_pub.put(M.encode(msg))
+
+    def _periodic(self, now: float) -> None:
+        if self._fault is not None:
+            return
+        try:
+            reading = self.device.read()
+        except HapticDeviceError as exc:
+            self._fault = str(exc)
+            self.counters.add("fault/device")
+            log.error("%s: device fault: %s; sending a zero command and going silent",
+                      self.name, exc)
+            self._publish(np.zeros(3))
+            return
+        s = self.settings
+        if (self._first and s.recentre_on_start) or (
+                s.recentre_button and reading.buttons & HD_DEVICE_BUTTON_2):
+            self.mapping = self.mapping.with_neutral(reading.pos_mm)
+            self.counters.add("recentre")
+        self._first = False
+        vel = stylus_to_velocity(reading.pos_mm, self.mapping)
+        self.last_vel_m_s = vel
+        self._publish(vel)
+        self.rates["cmd_vel"].tick()
+
+    # -------------------------------------------------------------- force
+
+    def _on_force(self, sample: Any) -> None:
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "force")
+        if msg is None:
+            return
+        f_dev = force_to_device(msg.force_n, self.mapping, self.settings.force_scale)
+        rendered = self.device.command_force(f_dev)
+        if np.linalg.norm(rendered) < np.linalg.norm(f_dev) - 1e-12:
+            self.counters.add("force/clamped")
+        self._last_force_rx = time.monotonic()
+        self.rates["force"].tick()
+
+    # -------------------------------------------------------------- health
+
+    def health(self) -> tuple[dict[str, float], int, str]:
+        """Rates, watchdog and a one-line state for the status message."""
+        now = time.monotonic()
+        rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
+        for k, v in self.device.stats().items():
+            if k.endswith("_hz"):
+                rates[k] = max(0.0, float(v))
+        if self._fault is not None:
+            return rates, M.WATCHDOG_TRIPPED, f"device fault: {self._fault}"
+        age = now - self._last_force_rx
+        if age > self.device.force_timeout_s:
+            since = "ever" if math.isinf(age) else f"{age:.2f} s"
+            return rates, M.WATCHDOG_WARN, f"no force from the haptic loop for {since}: zero force"
+        v = self.last_vel_m_s
+        return rates, M.WATCHDOG_OK, f"x_vd ({v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f}) m/s"
+
+    def status(self) -> M.Status:
+        """The status, with the device's counters."""
+        st = super().status()
+        extra = {f"device/{k}": int(v) for k, v in self.device.stats().items()
+                 if not k.endswith("_hz")}
+        return M.Status(st.node, st.rates_hz, {**st.counters, **extra}, st.watchdog,
+                        st.message, st.stamp_ns)
+
+
+# ---------------------------------------------------------------- command line
+
+
+def _add_mapping_arguments(p: argparse.ArgumentParser) -> None:
+    d = StylusMapping()
+    g = p.add_argument_group("stylus mapping")
+    g.add_argument("--scale", type=float, default=d.scale_m_s_per_mm, metavar="M_S_PER_MM",
+                   help=f"speed per mm past the dead band (default {d.scale_m_s_per_mm})")
+    g.add_argument("--dead-band", type=float, default=d.dead_band_mm, metavar="MM",
+                   help=f"dead band radius [mm] (default {d.dead_band_mm})")
+    g.add_argument("--max-speed", type=float, default=d.max_speed_m_s, metavar="M_S",
+                   help=f"speed limit [m/s] (default {d.max_speed_m_s})")
+    g.add_argument("--axis-map", default=",".join(d.axis_map), metavar="AX,AX,AX",
+                   help="world x,y,z <- signed device axes (default -z,-x,y)")
+    g.add_argument("--neutral", default="0,0,0", metavar="X,Y,Z",
+                   help="neutral stylus position [mm] (default 0,0,0)")
+    g.add_argument("--dim", type=int, choices=(2, 3), default=3, help="2: no vertical command")
+    g.add_argument("--recentre", action="store_true",
+                   help="take the first stylus position as the neutral point")
+
+
+def _mapping_from_args(args: argparse.Namespace) -> StylusMapping:
+    try:
+        neutral = tuple(float(v) for v in args.neutral.split(","))
+    except ValueError as exc:
+        raise ValidationError("neutral", f"expected X,Y,Z in mm, got {args.neutral!r}") from exc
+    return StylusMapping(neutral, args.scale, args.dead_band, args.max_speed,  # type: ignore[arg-type]
+                         tuple(args.axis_map.split(",")), args.dim)  # type: ignore[arg-type]
+
+
+def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
+    """The ``lfh run touch`` / ``lfh run keyboard`` argument parser."""
+    from bridge.config import add_bus_arguments
+
+    p = driver_parser(prog, __doc__, "r1")
+    if not keyboard:
+        p.add_argument("--hd-lib", metavar="PATH",
+                       help="OpenHaptics HD library (default $LFH_HD_LIB or libHD.so)")
+        p.add_argument("--device", metavar="NAME", help="device name (default: the default)")
+        p.add_argument("--max-force", type=float, default=3.0, metavar="N",
+                       help="force clamp [N] (default 3.0)")
+        p.add_argument("--force-scale", type=float, default=1.0,
+                       help="device force per bus force (default 1.0)")
+        p.add_argument("--force-timeout", type=float, default=0.05, metavar="S",
+                       help="zero force after this long without a force message (default 0.05)")
+    p.add_argument("--rate", type=float, default=1000.0 if not keyboard else 200.0,
+                   metavar="HZ", help="cmd_vel rate (default 1000; keyboard 200)")
+    add_run_arguments(p)  # the stylus mapping group comes before the bus flags
+    _add_mapping_arguments(p)
+    add_bus_arguments(p)
+    return p
+
+
+def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
+    prog = "lfh run keyboard" if keyboard else "lfh run touch"
+    args = build_parser(prog, keyboard).parse_args(argv)
+
+    def build_node(args: argparse.Namespace, bus: BusSettings) -> DeviceNode:
+        mapping = _mapping_from_args(args)
+        device: HapticDevice
+        if keyboard:
+            from drivers.devices.keyboard import KeyboardDevice
+
+            device = KeyboardDevice()
+        else:
+            from drivers.devices.haptic import OpenHapticsDevice
+
+            device = OpenHapticsDevice(args.hd_lib, args.device, args.max_force,
+                                       args.force_timeout)
+        settings = DeviceNodeSettings(args.rate, mapping,
+                                      1.0 if keyboard else args.force_scale,
+                                      recentre_on_start=args.recentre)
+        return DeviceNode(Keys(args.robot), device, settings, bus)
+
+    return run_driver(args, build_node, (HapticDeviceError, ValidationError, OSError),
+                      to_stderr(prog))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the Touch (OpenHaptics) device node until Ctrl-C / SIGTERM."""
+    return _run(argv, keyboard=False)
+
+
+def main_keyboard(argv: Sequence[str] | None = None) -> int:
+    """Run the keyboard device node until Ctrl-C / SIGTERM."""
+    return _run(argv, keyboard=True)
+
+
+if __name__ == "__main__":
+    import sys as _sys
+
+    _keyboard = len(_sys.argv) > 1 and _sys.argv[1] == "--keyboard"
+    raise SystemExit(main_keyboard(_sys.argv[2:]) if _keyboard else main())

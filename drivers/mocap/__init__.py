@@ -1,0 +1,1 @@
+"""Motion capture: OptiTrack NatNet and its bus node."""

@@ -1,0 +1,1 @@
+"""Vehicles: Tello (SDK over UDP), MAVLink 2, AirSim, each with its bus node."""

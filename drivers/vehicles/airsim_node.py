@@ -1,0 +1,449 @@
+"""An AirSim-family simulator as a bus node (``lfh run airsim``).
+
+Wire format
+-----------
+Bus side: subscribes ``lfh/<robot>/cmd_vel`` (world frame); publishes
+``lfh/<robot>/state`` (``State``, at ``state_hz``), ``image/depth``
+(``32FC1``, DepthPerspective [m]) and ``image/labels`` (``16UC1``, labels
+from the segmentation colours) at ``camera_hz``, ``constraints``
+(``ConstraintArray``, one FPV row per visible mapped label, computed with
+:class:`lfh_casadi.constraints.fpv.FpvConstraintSource` exactly as for our own
+simulator) and ``status/airsim``. Simulator side: msgpack-rpc
+(:mod:`drivers.vehicles.airsim`): ``getMultirotorState``, ``simGetImages``
+(DepthPerspective as float + Segmentation uncompressed),
+``moveByVelocity``, ``enableApiControl``, ``armDisarm``, ``ping``.
+
+Address form
+------------
+``--airsim HOST:PORT`` (default ``127.0.0.1:41451``), ``--vehicle NAME``
+(default the first), ``--camera NAME`` (default ``"0"``), plus the bus flags.
+
+Two connections, each with its own thread: the node's thread does commands
+and state on one; a camera thread fetches images and computes constraints on
+the other, so a slow image never delays a command.
+
+Frames
+------
+World = AirSim's NED turned z up (x north, y west, z up; see
+:mod:`drivers.vehicles.airsim`). The constraint rows use the camera pose AirSim
+returns with the images (``R_WC = C R_ned_cam R_FRD_FROM_OPTICAL``), the
+intrinsics from the image size and ``fov_deg`` (AirSim's default 90°).
+Segmentation colour ``(r, g, b)`` -> label comes from ``segmentation_colors``
+(AirSim's palette colour of each object id); label -> group from
+``fpv.label_groups``.
+
+Failsafes
+---------
+* **commands stop**: no ``cmd_vel`` for ``cmd_timeout_s`` (default 0.25 s)
+  -> ``moveByVelocity(0, 0, 0)`` (hold) at ``cmd_rate_hz``, watchdog WARN.
+  Every command carries ``duration = cmd_duration_s`` (0.5 s), so even if
+  this node dies the vehicle hovers after that long.
+* **simulator gone** (closed, crashed, unreachable): calls fail with a
+  bounded timeout; the status goes TRIPPED ``"no connection to AirSim at
+  HOST:PORT: ..."``, no state or constraints are published (the haptic loop
+  sees them go stale and ramps the force down), and the node reconnects
+  every ``reconnect_s``. Stopping never waits longer than the RPC timeout.
+* **exit**: a last hold command, then the connections close.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
+
+from drivers.vehicles.airsim import (
+    DEFAULT_PORT,
+    DEPTH_PERSPECTIVE,
+    SEGMENTATION,
+    AirSimClient,
+    ImageRequest,
+    segmentation_labels,
+)
+from drivers.errors import DriverError
+from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
+
+log = logging.getLogger(__name__)
+
+
+def _default_fpv() -> FpvSettings:
+    return FpvSettings(label_groups={1: 0}, d_safe=1.0, depth_convention="perspective",
+                       max_depth=100.0)
+
+
+@dataclass(frozen=True)
+class AirSimSettings:
+    """Settings of the AirSim node."""
+
+    #: simulator API server
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    #: vehicle name ("" = the first vehicle)
+    vehicle_name: str = ""
+    #: camera name ("0" = front centre)
+    camera_name: str = "0"
+    #: horizontal field of view of the camera [deg]
+    fov_deg: float = 90.0
+    #: segmentation colour (r, g, b) -> label
+    segmentation_colors: Mapping[tuple[int, int, int], int] = field(
+        default_factory=lambda: {(255, 255, 255): 1})
+    #: channel order of uncompressed segmentation images ("bgr" for AirSim)
+    segmentation_channel_order: str = "bgr"
+    #: FPV constraint settings (label -> group, d_safe, ROI, percentile); perspective depth
+    fpv: FpvSettings = field(default_factory=_default_fpv)
+    #: state rate [Hz]
+    state_hz: float = 50.0
+    #: image + constraint rate [Hz] (0: no camera)
+    camera_hz: float = 10.0
+    #: publish the depth and label images (constraints are published either way)
+    publish_images: bool = True
+    #: command forwarding rate [Hz]
+    cmd_rate_hz: float = 20.0
+    #: no cmd_vel for this long -> hold (zero velocity) [s]
+    cmd_timeout_s: float = 0.25
+    #: duration of each moveByVelocity [s] (the vehicle's own failsafe)
+    cmd_duration_s: float = 0.5
+    #: RPC response timeout [s]
+    rpc_timeout_s: float = 1.0
+    #: reconnect period while disconnected [s]
+    reconnect_s: float = 1.0
+    #: no state for this long -> status tripped [s]
+    state_timeout_s: float = 0.5
+    #: enableApiControl + armDisarm on connect
+    take_control: bool = True
+    #: world frame of state, commands and constraints
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        for name in ("fov_deg", "state_hz", "cmd_rate_hz", "cmd_timeout_s", "cmd_duration_s",
+                     "rpc_timeout_s", "reconnect_s", "state_timeout_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
+        if not (isinstance(self.camera_hz, (int, float)) and 0 <= self.camera_hz < 1000):
+            raise ValidationError("camera_hz", f"expected a rate >= 0, got {self.camera_hz!r}")
+        if self.cmd_duration_s <= 1.0 / self.cmd_rate_hz:
+            raise ValidationError("cmd_duration_s", f"must exceed the command period "
+                                                    f"{1.0 / self.cmd_rate_hz:.3f} s, or the "
+                                                    "vehicle hovers between commands")
+        if not isinstance(self.fpv, FpvSettings) or self.fpv.depth_convention != "perspective":
+            raise ValidationError("fpv", "expected FpvSettings with depth_convention="
+                                         "'perspective' (the node requests DepthPerspective)")
+        if self.segmentation_channel_order not in ("bgr", "rgb"):
+            raise ValidationError("segmentation_channel_order", "expected 'bgr' or 'rgb'")
+        colors = {}
+        for rgb, label in dict(self.segmentation_colors).items():
+            rgb_t = tuple(int(c) for c in rgb)
+            if len(rgb_t) != 3 or not all(0 <= c <= 255 for c in rgb_t) or \
+                    isinstance(label, bool) or not isinstance(label, int) or \
+                    not 0 <= label < 65536:
+                raise ValidationError("segmentation_colors", f"expected (r, g, b) -> label "
+                                                             f"in [0, 65535], got {rgb!r}: "
+                                                             f"{label!r}")
+            colors[rgb_t] = label
+        object.__setattr__(self, "segmentation_colors", colors)
+
+
+class AirSimNode(Node):
+    """AirSim state, images and FPV constraints out; ``cmd_vel`` in (see the module docstring).
+
+    Parameters
+    ----------
+    keys
+        The robot's keys.
+    settings
+        Address, rates, camera and constraint settings, failsafe times.
+    bus
+        Bus session settings.
+    name
+        Node name (``status/<name>``).
+    """
+
+    def __init__(self, keys: Keys, settings: AirSimSettings = AirSimSettings(),
+                 bus: BusSettings | None = None, name: str = "airsim") -> None:
+        super().__init__(name, keys, bus, period_s=min(0.01, 0.5 / settings.cmd_rate_hz))
+        self.settings = settings
+        s = settings
+        self.ctl = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
+        self.cam = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
+        self.rates = {k: RateMeter() for k in ("cmd_vel", "commands", "state", "frames")}
+        self._lock = threading.Lock()
+        self._cmd: M.VelocityCommand | None = None
+        self._cmd_rx = -math.inf
+        self.holding = True
+        self._next_cmd = 0.0
+        self._next_state = 0.0
+        self._next_connect = 0.0
+        self._last_state = -math.inf
+        self._ctl_error = "not connected yet"
+        self._cam_error: str | None = None
+        self._cam_thread: threading.Thread | None = None
+        self._cam_stop = threading.Event()
+        self._fpv: FpvConstraintSource | None = None
+        self._pubs: dict[str, Any] = {}
+        self.last_constraints: M.ConstraintArray | None = None
+
+    # -------------------------------------------------------------- lifecycle
+
+    def _declare(self, session: Any) -> None:
+        k = self.keys
+        self._pubs = {"state": session.declare_publisher(k.state.key),
+                      "constraints": session.declare_publisher(k.constraints.key),
+                      "depth": session.declare_publisher(k.image("depth").key),
+                      "labels": session.declare_publisher(k.image("labels").key)}
+        self.subscribe(k.cmd_vel.key, self._on_cmd, "cmd_vel")
+        if self.settings.camera_hz > 0:
+            self._cam_stop.clear()
+            self._cam_thread = threading.Thread(target=self._camera_main, name="lfh-airsim-cam",
+                                                daemon=True)
+            self._cam_thread.start()
+
+    def _finish(self) -> None:
+        self._cam_stop.set()
+        if self._cam_thread is not None:
+            self._cam_thread.join(self.settings.rpc_timeout_s + 1.0)
+            self._cam_thread = None
+        try:
+            if self.ctl.connected:
+                self.ctl.move_by_velocity(np.zeros(3), self.settings.cmd_duration_s)
+        except DriverError:
+            pass
+        finally:
+            self.ctl.close()
+            self.cam.close()
+
+    # -------------------------------------------------------------- commands and state
+
+    def _on_cmd(self, sample: Any) -> None:
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
+        if msg is None:
+            return
+        with self._lock:
+            self._cmd, self._cmd_rx = msg, time.monotonic()
+        self.rates["cmd_vel"].tick()
+
+    def _connect_ctl(self, now: float) -> bool:
+        if self.ctl.connected:
+            return True
+        if now < self._next_connect:
+            return False
+        self._next_connect = now + self.settings.reconnect_s
+        try:
+            self.ctl.connect()
+            if self.settings.take_control:
+                self.ctl.enable_api_control(True)
+                self.ctl.arm_disarm(True)
+        except DriverError as exc:
+            self.ctl.close()
+            self._ctl_error = str(exc)
+            self.counters.add("airsim/connect_failed")
+            return False
+        log.info("airsim: connected to %s", self.ctl.peer)
+        self.counters.add("airsim/connects")
+        self._ctl_error = ""
+        return True
+
+    def _periodic(self, now: float) -> None:
+        if not self._connect_ctl(now):
+            return
+        s = self.settings
+        try:
+            if now >= self._next_cmd:
+                self._next_cmd = max(self._next_cmd + 1.0 / s.cmd_rate_hz, now)
+                with self._lock:
+                    cmd, age = self._cmd, now - self._cmd_rx
+                if cmd is None or age > s.cmd_timeout_s:
+                    if not self.holding:
+                        log.warning("airsim: no cmd_vel for %.2f s: holding", age)
+                        self.counters.add("watchdog/hold")
+                    self.holding = True
+                    self.ctl.move_by_velocity(np.zeros(3), s.cmd_duration_s)
+                else:
+                    self.holding = False
+                    self.ctl.move_by_velocity(cmd.vel_m_s, s.cmd_duration_s,
+                                              float(cmd.ang_vel_rad_s[2]))
+                self.rates["commands"].tick()
+            if now >= self._next_state:
+                self._next_state = max(self._next_state + 1.0 / s.state_hz, now)
+                st = self.ctl.get_multirotor_state()
+                msg = M.State(st.pos_m, st.vel_m_s, st.quat_xyzw, st.ang_vel_rad_s,
+                              time.time_ns(), s.frame_id)
+                self._pubs["state"].put(M.encode(msg))
+                self._last_state = time.monotonic()
+                self.rates["state"].tick()
+        except DriverError as exc:
+            self._ctl_error = str(exc)
+            self.fault("fault/airsim_rpc", str(exc))
+            self.ctl.close()
+            self._next_connect = time.monotonic() + s.reconnect_s
+
+    # -------------------------------------------------------------- camera
+
+    def _requests(self) -> list[ImageRequest]:
+        c = self.settings.camera_name
+        return [ImageRequest(c, DEPTH_PERSPECTIVE, True, False),
+                ImageRequest(c, SEGMENTATION, False, False)]
+
+    def _camera_main(self) -> None:
+        s = self.settings
+        period = 1.0 / s.camera_hz
+        next_t = time.monotonic()
+        while not self._cam_stop.is_set():
+            if not self.cam.connected:
+                try:
+                    self.cam.connect()
+                    self._cam_error = None
+                except DriverError as exc:
+                    self._cam_error = str(exc)
+                    self._cam_stop.wait(s.reconnect_s)
+                    continue
+            try:
+                self._camera_step()
+            except DriverError as exc:
+                self._cam_error = str(exc)
+                self.fault("fault/airsim_images", str(exc))
+                if isinstance(exc, (ConnectionError, TimeoutError)):
+                    self.cam.close()
+            except Exception as exc:  # noqa: BLE001 - the camera thread must keep running
+                self._cam_error = f"{type(exc).__name__}: {exc}"
+                self.fault("fault/constraints", str(exc), exc_info=True)
+            next_t = max(next_t + period, time.monotonic())
+            self._cam_stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _camera_step(self) -> None:
+        s = self.settings
+        depth_r, seg_r = self.cam.sim_get_images(self._requests())
+        if (depth_r.width, depth_r.height) != (seg_r.width, seg_r.height):
+            raise ValidationError("images", f"depth {depth_r.width}x{depth_r.height} and "
+                                            f"segmentation {seg_r.width}x{seg_r.height} differ")
+        depth = depth_r.pixels
+        labels = segmentation_labels(seg_r.pixels, s.segmentation_colors,
+                                     s.segmentation_channel_order)
+        fpv = self._fpv
+        if fpv is None or (fpv.intrinsics.width, fpv.intrinsics.height) != (depth_r.width,
+                                                                             depth_r.height):
+            k = CameraIntrinsics.from_fov(depth_r.width, depth_r.height, s.fov_deg)
+            fpv = self._fpv = FpvConstraintSource(k, s.fpv)
+        pose = depth_r.camera_pose_world()
+        rows = fpv.constraints(depth, labels, pose)
+        stamp = time.time_ns()
+        msg = M.ConstraintArray(rows, stamp, s.frame_id)
+        self._pubs["constraints"].put(M.encode(msg))
+        self.last_constraints = msg
+        if s.publish_images:
+            self._pubs["depth"].put(M.encode(M.Image.from_array(depth, "32FC1", stamp,
+                                                                "camera_depth")))
+            self._pubs["labels"].put(M.encode(M.Image.from_array(labels, "16UC1", stamp,
+                                                                 "camera_labels")))
+        self._cam_error = None
+        self.rates["frames"].tick()
+
+    # -------------------------------------------------------------- health
+
+    def health(self) -> tuple[dict[str, float], int, str]:
+        """Rates, watchdog and a one-line state for the status message."""
+        now = time.monotonic()
+        rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
+        peer = self.ctl.peer
+        if not self.ctl.connected:
+            return (rates, M.WATCHDOG_TRIPPED,
+                    f"no connection to AirSim at {peer}: {self._ctl_error}")
+        age = now - self._last_state
+        if age > self.settings.state_timeout_s:
+            since = "ever" if math.isinf(age) else f"{age:.1f} s"
+            return rates, M.WATCHDOG_TRIPPED, f"no state from AirSim at {peer} for {since}"
+        if self._cam_error is not None and self.settings.camera_hz > 0:
+            return rates, M.WATCHDOG_WARN, f"camera: {self._cam_error}"
+        if self.holding:
+            return rates, M.WATCHDOG_WARN, "no cmd_vel: holding (zero velocity)"
+        m = self.last_constraints.constraints.m if self.last_constraints else 0
+        return rates, M.WATCHDOG_OK, f"forwarding cmd_vel; {m} constraint rows"
+
+
+# ---------------------------------------------------------------- command line
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT such as 127.0.0.1:41451, "
+                                         f"got {text!r}")
+    return host, int(port)
+
+
+def _color(text: str) -> tuple[tuple[int, int, int], int]:
+    try:
+        rgb, label = text.split("=")
+        r, g, b = (int(v) for v in rgb.split(","))
+        return (r, g, b), int(label)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected R,G,B=LABEL such as 153,108,6=1, "
+                                         f"got {text!r}") from exc
+
+
+def _group(text: str) -> tuple[int, int]:
+    try:
+        label, group = text.split("=")
+        return int(label), int(group)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected LABEL=GROUP such as 1=0, got {text!r}") \
+            from exc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lfh run airsim`` argument parser."""
+    d = AirSimSettings()
+    p = driver_parser("lfh run airsim", __doc__, "r1")
+    p.add_argument("--airsim", type=_host_port, default=(d.host, d.port), metavar="HOST:PORT",
+                   help="simulator API server (default 127.0.0.1:41451)")
+    p.add_argument("--vehicle", default="", help="vehicle name (default: the first)")
+    p.add_argument("--camera", default="0", help="camera name (default 0)")
+    p.add_argument("--fov", type=float, default=d.fov_deg, metavar="DEG",
+                   help="camera horizontal FOV (default 90)")
+    p.add_argument("--color", type=_color, action="append", default=[], metavar="R,G,B=LABEL",
+                   help="segmentation colour -> label (repeatable; default 255,255,255=1)")
+    p.add_argument("--group", type=_group, action="append", default=[], metavar="LABEL=GROUP",
+                   help="label -> constraint group (repeatable; default 1=0)")
+    p.add_argument("--d-safe", type=float, default=1.0, metavar="M", help="clearance (1.0)")
+    p.add_argument("--camera-hz", type=float, default=d.camera_hz, help="image rate (10)")
+    p.add_argument("--state-hz", type=float, default=d.state_hz, help="state rate (50)")
+    p.add_argument("--cmd-timeout", type=float, default=d.cmd_timeout_s, metavar="S",
+                   help="hold after this long without cmd_vel (default 0.25)")
+    p.add_argument("--no-images", action="store_true", help="publish constraints only")
+    return finish_parser(p)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the AirSim driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
+    args = build_parser().parse_args(argv)
+    return run_driver(args, _build_node, (DriverError, ValidationError, OSError),
+                      to_stderr("lfh run airsim"))
+
+
+def _build_node(args: argparse.Namespace, bus: BusSettings) -> AirSimNode:
+    groups = dict(args.group) or {1: 0}
+    fpv = FpvSettings(label_groups=groups, d_safe=args.d_safe, depth_convention="perspective")
+    settings = AirSimSettings(args.airsim[0], args.airsim[1], args.vehicle, args.camera,
+                              args.fov, dict(args.color) or {(255, 255, 255): 1},
+                              fpv=fpv, state_hz=args.state_hz, camera_hz=args.camera_hz,
+                              publish_images=not args.no_images,
+                              cmd_timeout_s=args.cmd_timeout)
+    return AirSimNode(Keys(args.robot), settings, bus)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

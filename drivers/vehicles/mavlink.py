@@ -1,0 +1,663 @@
+"""MAVLink 2 client for PX4 and ArduPilot: offboard velocity setpoints, state, heartbeats.
+
+Wire format
+-----------
+MAVLink 2 frames (``0xFD`` magic; the ``ardupilotmega`` dialect, a superset
+of ``common``) through :mod:`pymavlink` (the ``mavlink`` extra:
+``pip install -e '.[mavlink]'``), optionally signed (MAVLink 2 signing,
+SHA-256 keyed, one 32-byte secret key). Sent:
+
+* ``HEARTBEAT`` at ``heartbeat_rate_hz`` (1 Hz) from its own thread, as an
+  onboard controller (``MAV_TYPE_ONBOARD_CONTROLLER``, autopilot invalid);
+* ``SET_POSITION_TARGET_LOCAL_NED`` at ``setpoint_rate_hz`` (>= 20 Hz; PX4
+  leaves offboard below 2 Hz, ArduPilot GUIDED times out after 3 s) from
+  another thread, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask`` =
+  :data:`VELOCITY_YAW_RATE_MASK` (use vx, vy, vz and yaw rate; ignore
+  position, acceleration and yaw);
+* ``COMMAND_LONG`` only when asked (arm/disarm, ``MAV_CMD_DO_SET_MODE``,
+  ``MAV_CMD_NAV_LAND``), waiting for its ``COMMAND_ACK``.
+
+Read: ``HEARTBEAT`` (autopilot, type, armed, mode; its age is the link
+watchdog), ``LOCAL_POSITION_NED`` (position and velocity, NED),
+``ATTITUDE`` (roll, pitch, yaw and rates, FRD body in NED) and ``ODOMETRY``
+(position, quaternion, velocity in ``MAV_FRAME_LOCAL_NED`` or
+``MAV_FRAME_BODY_FRD``), ``COMMAND_ACK``.
+
+Address form
+------------
+pymavlink connection strings: ``udpin:127.0.0.1:14540`` (listen; the
+vehicle sends to us, as PX4 SITL does to 14540 for offboard APIs),
+``udpout:127.0.0.1:14580`` (we send first and receive on the same socket),
+``udp:`` (= ``udpin``), ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, or a serial
+device (``/dev/ttyACM0``, with ``baud``).
+
+Frames
+------
+The bus world frame is ENU-like (x east, y north, z up); MAVLink local is
+NED (x north, y east, z down) with an FRD body. :func:`world_to_ned` (its
+own inverse) and :func:`ned_frd_to_world_flu` are the whole mapping.
+
+No module-level state: each :class:`MavlinkClient` owns its connection and
+three threads (receive, heartbeat, setpoints), and MAVLink 2 is chosen per
+connection, without pymavlink's ``MAVLINK20`` environment variable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import queue
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfh_casadi.errors import ValidationError
+
+from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
+
+log = logging.getLogger(__name__)
+
+# POSITION_TARGET_TYPEMASK bits (common.xml)
+_X, _Y, _Z = 1, 2, 4
+_VX, _VY, _VZ = 8, 16, 32
+_AX, _AY, _AZ = 64, 128, 256
+_FORCE, _YAW, _YAW_RATE = 512, 1024, 2048
+#: type_mask of a velocity + yaw-rate setpoint (0x05C7 = 1479)
+VELOCITY_YAW_RATE_MASK = _X | _Y | _Z | _AX | _AY | _AZ | _YAW
+#: the least setpoint rate we accept [Hz]
+MIN_SETPOINT_RATE_HZ = 20.0
+
+_ADDRESS_RE = re.compile(r"(udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}")
+
+
+def _pymavlink() -> tuple[Any, Any]:
+    """``(mavutil, the MAVLink 2 ardupilotmega dialect)``, or :class:`MissingExtra`."""
+    try:
+        from pymavlink import mavutil
+        from pymavlink.dialects.v20 import ardupilotmega
+    except ImportError as exc:
+        raise MissingExtra("pymavlink", "mavlink") from exc
+    return mavutil, ardupilotmega
+
+
+# ---------------------------------------------------------------- frames
+
+
+def world_to_ned(v: np.ndarray) -> np.ndarray:
+    """Swap a vector between the world frame (ENU: x east, y north, z up) and NED.
+
+    The map (x, y, z) -> (y, x, -z) is its own inverse, so this also turns a
+    NED vector into a world one. Yaw rates flip sign (about up vs about down).
+    """
+    v = np.asarray(v, dtype=float)
+    return np.array([v[1], v[0], -v[2]])
+
+
+def ned_frd_to_world_flu(q_wxyz: np.ndarray) -> np.ndarray:
+    """Attitude of an FRD body in NED (MAVLink ``w, x, y, z``) as FLU body in ENU (``x, y, z, w``).
+
+    ``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu`` with ``q_enu_ned`` a half
+    turn about (1, 1, 0)/sqrt(2) and ``q_frd_flu`` a half turn about x.
+    """
+    w, x, y, z = (float(c) for c in q_wxyz)
+    # q_ned_frd * q_frd_flu, q_frd_flu = (w 0, x 1, y 0, z 0)
+    a = (-x, w, z, -y)
+    # q_enu_ned * a, q_enu_ned = (0, s, s, 0)
+    s = math.sqrt(0.5)
+    aw, ax, ay, az = a
+    qw = -s * ax - s * ay
+    qx = s * aw + s * az
+    qy = s * aw - s * az
+    qz = s * ay - s * ax
+    return np.array([qx, qy, qz, qw])
+
+
+def _quat_from_euler_wxyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+def _rotate_wxyz(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return r @ np.asarray(v, dtype=float)
+
+
+# ---------------------------------------------------------------- state
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleState:
+    """What the vehicle last reported (MAVLink frames, SI units).
+
+    Attributes
+    ----------
+    pos_ned_m
+        (3,) local position, NED [m].
+    vel_ned_m_s
+        (3,) velocity, NED [m/s].
+    quat_ned_frd_wxyz
+        (4,) attitude of the FRD body in NED, ``w, x, y, z``.
+    ang_vel_frd_rad_s
+        (3,) body rates (roll, pitch, yaw rate) [rad/s].
+    t_monotonic
+        When the newest of these fields arrived (``time.monotonic``).
+    source
+        The message that updated it last (``"LOCAL_POSITION_NED"``,
+        ``"ATTITUDE"``, ``"ODOMETRY"``).
+    """
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    quat_ned_frd_wxyz: np.ndarray
+    ang_vel_frd_rad_s: np.ndarray
+    t_monotonic: float
+    source: str
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """The vehicle's last ``HEARTBEAT``, decoded."""
+
+    autopilot: int
+    vehicle_type: int
+    armed: bool
+    mode: str
+    base_mode: int
+    custom_mode: int
+    system_status: int
+    system: int
+    component: int
+    t_monotonic: float
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """Read the 32-byte MAVLink 2 secret key stored in a file.
+
+    The file holds 32 raw bytes, 64 hex digits, or a passphrase whose SHA-256
+    is the key (the convention of MAVProxy's ``signing setup PASSPHRASE``).
+
+    Raises
+    ------
+    ValidationError
+        If the file is empty or cannot be read.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValidationError("signing_key", f"cannot read {path}: {exc.strerror}") from exc
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("utf-8", errors="strict").strip() if raw else ""
+    if not text:
+        raise ValidationError("signing_key", f"{path} is empty; expected 32 bytes, 64 hex "
+                                             "digits or a passphrase")
+    if re.fullmatch(r"[0-9a-fA-F]{64}", text):
+        return bytes.fromhex(text)
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+# ---------------------------------------------------------------- client
+
+
+class MavlinkClient:
+    """One MAVLink 2 vehicle link (see the module docstring).
+
+    Parameters
+    ----------
+    address
+        pymavlink connection string, e.g. ``"udpin:127.0.0.1:14540"``.
+    setpoint_rate_hz
+        Velocity setpoint rate, >= 20 Hz.
+    heartbeat_rate_hz
+        Our heartbeat rate.
+    command_timeout_s
+        A setpoint older than this (no :meth:`set_velocity_ned` since) is
+        replaced by zero velocity: a hold. ``None`` keeps the last one.
+    heartbeat_timeout_s
+        Vehicle heartbeat age after which :attr:`link_ok` is false.
+    source_system, source_component
+        Our ids (255 and 191 = ``MAV_COMP_ID_ONBOARD_COMPUTER`` by default).
+    target_system, target_component
+        The vehicle's ids; ``None``: taken from its first heartbeat.
+    signing_key
+        32-byte MAVLink 2 secret key (:func:`load_signing_key`); sign every
+        message and reject unsigned or badly signed ones.
+    link_id
+        MAVLink 2 signing link id (0..255).
+    baud
+        Baud rate of a serial device.
+    on_state
+        Called as ``on_state(state)`` on the receive thread after every
+        ``LOCAL_POSITION_NED`` or ``ODOMETRY`` (keep it short).
+    """
+
+    def __init__(self, address: str = "udpin:127.0.0.1:14540",
+                 setpoint_rate_hz: float = 50.0, heartbeat_rate_hz: float = 1.0,
+                 command_timeout_s: float | None = 0.5, heartbeat_timeout_s: float = 3.0,
+                 source_system: int = 255, source_component: int = 191,
+                 target_system: int | None = None, target_component: int | None = None,
+                 signing_key: bytes | None = None, link_id: int = 0, baud: int = 57600,
+                 on_state: Callable[[VehicleState], None] | None = None) -> None:
+        if not isinstance(address, str) or not (
+                _ADDRESS_RE.fullmatch(address) or address.startswith(("/dev/", "COM"))):
+            raise ValidationError("address", f"expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                                             f"tcp:HOST:PORT or a serial device, got {address!r}")
+        if not (isinstance(setpoint_rate_hz, (int, float)) and math.isfinite(setpoint_rate_hz)
+                and MIN_SETPOINT_RATE_HZ <= setpoint_rate_hz <= 1000.0):
+            raise ValidationError("setpoint_rate_hz", f"expected {MIN_SETPOINT_RATE_HZ:g}..1000 "
+                                                      f"Hz, got {setpoint_rate_hz!r}")
+        for name, v in (("heartbeat_rate_hz", heartbeat_rate_hz),
+                        ("heartbeat_timeout_s", heartbeat_timeout_s),
+                        ("command_timeout_s", 1.0 if command_timeout_s is None
+                         else command_timeout_s)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v > 0):
+                raise ValidationError(name, f"expected a positive number, got {v!r}")
+        if signing_key is not None and (not isinstance(signing_key, bytes)
+                                        or len(signing_key) != 32):
+            raise ValidationError("signing_key", "expected 32 bytes (see load_signing_key)")
+        if not 0 <= link_id <= 255:
+            raise ValidationError("link_id", f"expected 0..255, got {link_id}")
+        self.address = address
+        self.setpoint_period_s = 1.0 / float(setpoint_rate_hz)
+        self.heartbeat_period_s = 1.0 / float(heartbeat_rate_hz)
+        self.command_timeout_s = command_timeout_s
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.target_component = target_component
+        self.signing_key = signing_key
+        self.link_id = link_id
+        self.baud = baud
+        self.on_state = on_state
+        #: counters: messages sent / received by kind, bad data
+        self.counts: dict[str, int] = {"setpoints": 0, "heartbeats_sent": 0, "heartbeats": 0,
+                                       "bad_data": 0, "state": 0, "holds": 0}
+        self._conn: Any = None
+        self._mav2: Any = None
+        self._send_lock = threading.Lock()
+        self._lock = threading.Lock()
+        self._acks: queue.Queue[Any] = queue.Queue()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._t0 = time.monotonic()
+        self._setpoint = (np.zeros(3), 0.0)
+        self._setpoint_t = -math.inf
+        self.holding = True
+        self._state: VehicleState | None = None
+        self._heartbeat: Heartbeat | None = None
+        self._heartbeat_event = threading.Event()
+
+    def __repr__(self) -> str:
+        return f"MavlinkClient({self.address!r})"
+
+    # ------------------------------------------------------------ lifecycle
+
+    def open(self) -> None:
+        """Open the connection (MAVLink 2, signed if a key is set) and start the threads."""
+        if self._conn is not None:
+            return
+        mavutil, mav2 = _pymavlink()
+        self._mav2 = mav2
+        conn = mavutil.mavlink_connection(self.address, baud=self.baud,
+                                          source_system=self.source_system,
+                                          source_component=self.source_component,
+                                          autoreconnect=False)
+        # MAVLink 2 on this connection only (pymavlink's own switch is a process-wide
+        # environment variable): a v2 encoder/parser, and no auto-detection.
+        conn.mav = mav2.MAVLink(conn, srcSystem=self.source_system,
+                                srcComponent=self.source_component)
+        conn.mav.robust_parsing = True
+        conn.WIRE_PROTOCOL_VERSION = "2.0"
+        conn.first_byte = False
+        if self.signing_key is not None:
+            conn.setup_signing(self.signing_key, sign_outgoing=True,
+                               allow_unsigned_callback=None, link_id=self.link_id)
+        self._conn = conn
+        self._stop.clear()
+        self._t0 = time.monotonic()
+        for name, target in (("rx", self._receive), ("heartbeat", self._heartbeats),
+                             ("setpoints", self._setpoints)):
+            t = threading.Thread(target=target, name=f"mavlink-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def close(self, hold_s: float = 0.0, timeout_s: float = 1.0) -> None:
+        """Hold (zero velocity) for ``hold_s``, stop the threads (bounded), close the link."""
+        if self._conn is None:
+            return
+        if hold_s > 0:
+            self.hold()
+            self._stop.wait(hold_s)
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout_s)
+            if t.is_alive():
+                log.warning("mavlink: thread %s did not stop within %.1f s", t.name, timeout_s)
+        self._threads.clear()
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+        self._conn = None
+
+    def __enter__(self) -> MavlinkClient:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close(hold_s=0.2)
+
+    # ------------------------------------------------------------ setpoints
+
+    def set_velocity_ned(self, vel_ned_m_s: np.ndarray, yaw_rate_rad_s: float = 0.0) -> None:
+        """Stream this velocity (NED [m/s]) and yaw rate (about down [rad/s]) from now on.
+
+        Raises
+        ------
+        ValidationError
+            If a value is not finite.
+        """
+        v = np.asarray(vel_ned_m_s, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(v)) and math.isfinite(yaw_rate_rad_s)):
+            raise ValidationError("vel_ned_m_s", f"expected finite values, got {v}, "
+                                                 f"{yaw_rate_rad_s}")
+        with self._lock:
+            self._setpoint = (v.copy(), float(yaw_rate_rad_s))
+            self._setpoint_t = time.monotonic()
+
+    def hold(self) -> None:
+        """Stream zero velocity (hold position) until the next :meth:`set_velocity_ned`."""
+        with self._lock:
+            self._setpoint = (np.zeros(3), 0.0)
+            self._setpoint_t = -math.inf
+
+    def setpoint(self) -> tuple[np.ndarray, float, bool]:
+        """``(vel_ned_m_s, yaw_rate_rad_s, holding)`` that the stream sends now."""
+        with self._lock:
+            v, r = self._setpoint
+            age = time.monotonic() - self._setpoint_t
+        if math.isinf(age) or (self.command_timeout_s is not None
+                               and age > self.command_timeout_s):
+            return np.zeros(3), 0.0, True
+        return v.copy(), r, False
+
+    # ------------------------------------------------------------ vehicle
+
+    @property
+    def state(self) -> VehicleState | None:
+        """The vehicle's newest state, or ``None`` before any arrived."""
+        with self._lock:
+            return self._state
+
+    @property
+    def heartbeat(self) -> Heartbeat | None:
+        """The vehicle's last heartbeat, or ``None`` before one arrived."""
+        with self._lock:
+            return self._heartbeat
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the vehicle's last heartbeat (``inf`` before one)."""
+        hb = self.heartbeat
+        return math.inf if hb is None else time.monotonic() - hb.t_monotonic
+
+    @property
+    def link_ok(self) -> bool:
+        """Whether a vehicle heartbeat arrived within ``heartbeat_timeout_s``."""
+        return self.heartbeat_age_s() <= self.heartbeat_timeout_s
+
+    def wait_heartbeat(self, timeout_s: float = 5.0) -> Heartbeat:
+        """Block until the vehicle's first heartbeat.
+
+        Raises
+        ------
+        DriverTimeout
+            If none arrives within ``timeout_s``.
+        """
+        if not self._heartbeat_event.wait(timeout_s):
+            raise DriverTimeout("HEARTBEAT", timeout_s, self.address)
+        hb = self.heartbeat
+        assert hb is not None  # the event is set only after the heartbeat is stored
+        return hb
+
+    def command_long(self, command: int, params: tuple[float, ...] = (),
+                     timeout_s: float = 3.0, retries: int = 2) -> int:
+        """Send ``COMMAND_LONG`` and wait for its ``COMMAND_ACK``; the ``MAV_RESULT``.
+
+        Raises
+        ------
+        DriverTimeout
+            If no ack arrived after every attempt.
+        CommandRejected
+            If the result is neither ``MAV_RESULT_ACCEPTED`` nor in progress.
+        """
+        mav2 = self._mav2
+        name = mav2.enums["MAV_CMD"][command].name if command in mav2.enums["MAV_CMD"] else \
+            str(command)
+        p = list(params) + [0.0] * (7 - len(params))
+        target = self._target()
+        while not self._acks.empty():
+            self._acks.get_nowait()
+        for confirmation in range(retries + 1):
+            self._send(lambda m, c=confirmation: m.command_long_send(
+                target[0], target[1], command, c, *p))
+            deadline = time.monotonic() + timeout_s
+            while (left := deadline - time.monotonic()) > 0:
+                try:
+                    ack = self._acks.get(timeout=left)
+                except queue.Empty:
+                    break
+                if ack.command != command:
+                    continue
+                if ack.result == mav2.MAV_RESULT_IN_PROGRESS:
+                    deadline = time.monotonic() + timeout_s
+                    continue
+                if ack.result != mav2.MAV_RESULT_ACCEPTED:
+                    result = mav2.enums["MAV_RESULT"][ack.result].name \
+                        if ack.result in mav2.enums["MAV_RESULT"] else str(ack.result)
+                    raise CommandRejected(name, result)
+                return int(ack.result)
+        raise DriverTimeout(f"COMMAND_ACK for {name}", timeout_s * (retries + 1),
+                            self.address, retries + 1)
+
+    def arm(self, timeout_s: float = 3.0) -> None:
+        """Arm the motors (``MAV_CMD_COMPONENT_ARM_DISARM``, param1 = 1)."""
+        self.command_long(self._mav2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s)
+
+    def disarm(self, timeout_s: float = 3.0) -> None:
+        """Disarm the motors."""
+        self.command_long(self._mav2.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), timeout_s)
+
+    def land(self, timeout_s: float = 3.0) -> None:
+        """Land where the vehicle is (``MAV_CMD_NAV_LAND``)."""
+        self.command_long(self._mav2.MAV_CMD_NAV_LAND, (), timeout_s)
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        """``MAV_CMD_DO_SET_MODE`` params 1-3 of a mode name for this vehicle's autopilot.
+
+        PX4: ``OFFBOARD``, ``POSCTL``, ``LAND``...; ArduPilot: ``GUIDED``,
+        ``LOITER``, ``LAND``... (the mode tables of pymavlink).
+
+        Raises
+        ------
+        ValidationError
+            If no heartbeat has told the autopilot yet, or the name is unknown.
+        """
+        mavutil, mav2 = _pymavlink()
+        hb = self.heartbeat
+        if hb is None:
+            raise ValidationError("mode", "the vehicle's autopilot is not known yet; wait for "
+                                          "its heartbeat first")
+        if hb.autopilot == mav2.MAV_AUTOPILOT_PX4:
+            table = mavutil.px4_map
+            if mode not in table:
+                raise ValidationError("mode", f"unknown PX4 mode {mode!r}; known: {sorted(table)}")
+            base, main, sub = table[mode]
+            return float(base), float(main), float(sub)
+        table = mavutil.mode_mapping_byname(hb.vehicle_type) or {}
+        if mode not in table:
+            raise ValidationError("mode", f"unknown mode {mode!r} for MAV_TYPE {hb.vehicle_type}; "
+                                          f"known: {sorted(table)}")
+        return float(mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(table[mode]), 0.0
+
+    def set_mode(self, mode: str, timeout_s: float = 3.0) -> None:
+        """Switch the flight mode (``MAV_CMD_DO_SET_MODE``), e.g. ``"OFFBOARD"``, ``"GUIDED"``."""
+        self.command_long(self._mav2.MAV_CMD_DO_SET_MODE, self.mode_params(mode), timeout_s)
+
+    # ------------------------------------------------------------ threads
+
+    def _target(self) -> tuple[int, int]:
+        hb = self.heartbeat
+        sys_id = self.target_system if self.target_system is not None else (
+            hb.system if hb else 1)
+        comp = self.target_component if self.target_component is not None else (
+            hb.component if hb else 1)
+        return sys_id, comp
+
+    def _send(self, fn: Callable[[Any], None]) -> None:
+        conn = self._conn
+        if conn is None:
+            raise ValidationError("client", "the MavlinkClient is not open; use open() or 'with'")
+        with self._send_lock:
+            fn(conn.mav)
+
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+
+    def _heartbeats(self) -> None:
+        mav2 = self._mav2
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._send(lambda m: m.heartbeat_send(
+                    mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
+                    mav2.MAV_STATE_ACTIVE))
+                self.counts["heartbeats_sent"] += 1
+            except Exception:  # noqa: BLE001 - keep beating; the link may come back
+                log.debug("mavlink: heartbeat send failed", exc_info=True)
+            next_t += self.heartbeat_period_s
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _setpoints(self) -> None:
+        mav2 = self._mav2
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            v, r, holding = self.setpoint()
+            if holding and not self.holding:
+                self.counts["holds"] += 1
+                log.info("mavlink: no fresh setpoint: holding (zero velocity)")
+            self.holding = holding
+            target = self._target()
+            args = (self._time_boot_ms(), target[0], target[1], mav2.MAV_FRAME_LOCAL_NED,
+                    VELOCITY_YAW_RATE_MASK, 0.0, 0.0, 0.0, float(v[0]), float(v[1]),
+                    float(v[2]), 0.0, 0.0, 0.0, 0.0, float(r))
+            try:
+                self._send(lambda m, a=args: m.set_position_target_local_ned_send(*a))
+                self.counts["setpoints"] += 1
+            except Exception:  # noqa: BLE001 - keep streaming
+                log.debug("mavlink: setpoint send failed", exc_info=True)
+            next_t += self.setpoint_period_s
+            now = time.monotonic()
+            if next_t < now - 0.1:   # fell far behind (suspended): do not burst
+                next_t = now
+            self._stop.wait(max(0.0, next_t - now))
+
+    def _receive(self) -> None:
+        conn = self._conn
+        while not self._stop.is_set():
+            try:
+                msg = conn.recv_match(blocking=True, timeout=0.05)
+            except Exception:  # noqa: BLE001 - a bad datagram or a closing socket
+                if self._stop.is_set():
+                    return
+                self.counts["bad_data"] += 1
+                continue
+            if msg is None:
+                continue
+            try:
+                self._on_message(msg)
+            except Exception:  # noqa: BLE001 - one bad message must not end the thread
+                self.counts["bad_data"] += 1
+                log.debug("mavlink: failed to handle %s", msg.get_type(), exc_info=True)
+
+    def _on_message(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counts["bad_data"] += 1
+            return
+        src = msg.get_srcSystem()
+        if self.target_system is not None and src != self.target_system:
+            return
+        now = time.monotonic()
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg, now)
+        elif kind == "COMMAND_ACK":
+            self._acks.put(msg)
+        elif kind in ("LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY"):
+            self._on_state_message(kind, msg, now)
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        mavutil, mav2 = _pymavlink()
+        if msg.autopilot == mav2.MAV_AUTOPILOT_INVALID or msg.type in (
+                mav2.MAV_TYPE_GCS, mav2.MAV_TYPE_ONBOARD_CONTROLLER):
+            return   # a ground station or companion computer, not the vehicle
+        hb = Heartbeat(int(msg.autopilot), int(msg.type),
+                       bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED),
+                       mavutil.mode_string_v10(msg), int(msg.base_mode), int(msg.custom_mode),
+                       int(msg.system_status), msg.get_srcSystem(), msg.get_srcComponent(), now)
+        with self._lock:
+            self._heartbeat = hb
+        self.counts["heartbeats"] += 1
+        self._heartbeat_event.set()
+
+    def _on_state_message(self, kind: str, msg: Any, now: float) -> None:
+        with self._lock:
+            old = self._state
+            pos = old.pos_ned_m if old else np.zeros(3)
+            vel = old.vel_ned_m_s if old else np.zeros(3)
+            q = old.quat_ned_frd_wxyz if old else np.array([1.0, 0.0, 0.0, 0.0])
+            rates = old.ang_vel_frd_rad_s if old else np.zeros(3)
+            if kind == "LOCAL_POSITION_NED":
+                pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+            elif kind == "ATTITUDE":
+                q = _quat_from_euler_wxyz(msg.roll, msg.pitch, msg.yaw)
+                rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            else:  # ODOMETRY
+                if msg.frame_id not in (self._mav2.MAV_FRAME_LOCAL_NED,
+                                        self._mav2.MAV_FRAME_LOCAL_FRD):
+                    return
+                pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+                q = np.array(msg.q, dtype=float)
+                q = q / np.linalg.norm(q) if np.linalg.norm(q) > 0 else np.array([1.0, 0, 0, 0])
+                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+                if msg.child_frame_id == self._mav2.MAV_FRAME_BODY_FRD:
+                    vel = _rotate_wxyz(q, vel)
+                rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+            arrays = (pos, vel, q, rates)
+            if not all(np.all(np.isfinite(a)) for a in arrays):
+                self.counts["bad_data"] += 1
+                return
+            state = VehicleState(pos, vel, q, rates, now, kind)
+            self._state = state
+        self.counts["state"] += 1
+        if kind != "ATTITUDE" and self.on_state is not None:
+            try:
+                self.on_state(state)
+            except Exception:  # noqa: BLE001 - the callback must not end the receive thread
+                log.exception("mavlink: on_state callback failed")

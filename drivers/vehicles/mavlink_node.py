@@ -1,0 +1,286 @@
+"""The MAVLink drone driver as a bus node (``lfh run mavlink``), for PX4 and ArduPilot.
+
+Wire format
+-----------
+Bus side: subscribes ``lfh/<robot>/cmd_vel`` (``VelocityCommand``, world
+frame), publishes ``lfh/<robot>/state`` (``State``, at the vehicle's
+``LOCAL_POSITION_NED`` / ``ODOMETRY`` rate) and ``lfh/<robot>/status/mavlink``.
+Vehicle side: MAVLink 2 through :mod:`drivers.vehicles.mavlink` (heartbeats,
+``SET_POSITION_TARGET_LOCAL_NED`` velocity setpoints at >= 20 Hz, optional
+signing).
+
+Address form
+------------
+``--address`` takes a pymavlink connection string: ``udpin:127.0.0.1:14540``
+(default; PX4 SITL's offboard port), ``udpout:HOST:PORT``, ``tcp:HOST:PORT``
+or a serial device; plus the bus flags of :func:`bridge.config.add_bus_arguments`.
+
+Frames
+------
+World (bus) = ENU-like, x east, y north, z up; vehicle = local NED.
+``vel_ned = (v_y, v_x, -v_z)``, ``yaw_rate_ned = -yaw_rate_world``; state
+comes back the same way and the attitude is turned from FRD-in-NED to
+FLU-in-ENU (:func:`drivers.vehicles.mavlink.world_to_ned`,
+:func:`drivers.vehicles.mavlink.ned_frd_to_world_flu`).
+
+Safety
+------
+* Arming and mode changes happen only with ``--arm`` and ``--set-mode MODE``
+  (e.g. ``OFFBOARD`` on PX4, ``GUIDED`` on ArduPilot; ArduPilot also needs a
+  takeoff before it follows velocity setpoints, which this driver does not send).
+* **commands stop**: no ``cmd_vel`` for ``cmd_timeout_s`` (default 0.25 s) →
+  the setpoint stream sends zero velocity (hold), watchdog WARN.
+* **exit** → zero velocity for ``hold_on_exit_s``, then the stream stops and
+  the autopilot's own offboard-loss failsafe takes over; with
+  ``--land-on-exit`` a ``MAV_CMD_NAV_LAND`` is sent first.
+* **vehicle silent**: no ``HEARTBEAT`` for ``heartbeat_timeout_s`` → watchdog
+  TRIPPED, message ``"vehicle lost: no HEARTBEAT for X s"``; the node keeps
+  running and recovers when heartbeats return. At start, no heartbeat within
+  ``wait_heartbeat_s`` is an error (exit code 2), not a hang.
+* Commands faster than ``max_speed_m_s`` are scaled down to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge import messages as M
+from bridge.config import BusSettings
+from bridge.keys import Keys
+from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.errors import ValidationError
+
+from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
+from drivers.vehicles.mavlink import (
+    MavlinkClient,
+    VehicleState,
+    load_signing_key,
+    ned_frd_to_world_flu,
+    world_to_ned,
+)
+from drivers.node_cli import driver_parser, finish_parser, run_driver
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MavlinkSettings:
+    """Settings of the MAVLink driver (validated when built)."""
+
+    #: pymavlink connection string
+    address: str = "udpin:127.0.0.1:14540"
+    #: velocity setpoint rate [Hz] (>= 20)
+    setpoint_rate_hz: float = 50.0
+    #: no cmd_vel for this long -> zero-velocity hold [s]
+    cmd_timeout_s: float = 0.25
+    #: vehicle heartbeat age that counts as link lost [s]
+    heartbeat_timeout_s: float = 3.0
+    #: wait this long for the first heartbeat at start [s]
+    wait_heartbeat_s: float = 10.0
+    #: switch to this mode at start (None: leave the mode alone)
+    set_mode: str | None = None
+    #: arm at start
+    arm: bool = False
+    #: send MAV_CMD_NAV_LAND on exit
+    land_on_exit: bool = False
+    #: stream zero velocity this long on exit [s]
+    hold_on_exit_s: float = 0.5
+    #: commanded speeds above this are scaled down to it [m/s]
+    max_speed_m_s: float = 2.0
+    #: MAVLink 2 signing key (32 bytes), None for unsigned
+    signing_key: bytes | None = None
+    #: frame name of commands and state
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        for name in ("cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
+                     "max_speed_m_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v > 0):
+                raise ValidationError(name, f"expected a positive finite number, got {v!r}")
+        if not (isinstance(self.hold_on_exit_s, (int, float)) and 0 <= self.hold_on_exit_s < 10):
+            raise ValidationError("hold_on_exit_s",
+                                  f"expected 0..10 s, got {self.hold_on_exit_s!r}")
+
+
+class MavlinkNode(Node):
+    """Bus node forwarding ``cmd_vel`` to a MAVLink vehicle (see the module docstring).
+
+    Parameters
+    ----------
+    keys
+        The robot's keys.
+    settings
+        Driver settings.
+    bus
+        Session settings.
+    status_period_s
+        Period of the status message [s].
+    """
+
+    def __init__(self, keys: Keys, settings: MavlinkSettings = MavlinkSettings(),
+                 bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
+        super().__init__("mavlink", keys, bus, period_s=0.05, status_period_s=status_period_s)
+        self.settings = settings
+        self.client = MavlinkClient(settings.address, settings.setpoint_rate_hz,
+                                    command_timeout_s=settings.cmd_timeout_s,
+                                    heartbeat_timeout_s=settings.heartbeat_timeout_s,
+                                    signing_key=settings.signing_key,
+                                    on_state=self._on_vehicle_state)
+        self.rates = {k: RateMeter() for k in ("cmd_vel", "state")}
+        self._rate_lock = threading.Lock()
+        self._state_pub: Any = None
+        self._link_was_ok = True
+
+    # -------------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        """Open the link, wait for the vehicle, mode/arm if asked, then the bus node."""
+        s = self.settings
+        self.client.open()
+        try:
+            hb = self.client.wait_heartbeat(s.wait_heartbeat_s)
+            log.info("mavlink: vehicle %d (autopilot %d, type %d) in %s, %s", hb.system,
+                     hb.autopilot, hb.vehicle_type, hb.mode, "armed" if hb.armed else "disarmed")
+            if s.set_mode:
+                self.client.set_mode(s.set_mode)
+            if s.arm:
+                self.client.arm()
+            super().start()
+        except BaseException:
+            self.client.close(hold_s=s.hold_on_exit_s if self.client.link_ok else 0.0)
+            raise
+
+    def _declare(self, session: Any) -> None:
+        self._state_pub = session.declare_publisher(self.keys.state.key)
+        self.subscribe(self.keys.cmd_vel.key, self._on_cmd, "cmd_vel")
+
+    def _finish(self) -> None:
+        s = self.settings
+        try:
+            if s.land_on_exit and self.client.link_ok:
+                try:
+                    self.client.land(timeout_s=1.0)
+                except (DriverTimeout, CommandRejected) as exc:
+                    log.error("mavlink: land on exit failed: %s", exc)
+        finally:
+            self.client.hold()
+            self.client.close(hold_s=s.hold_on_exit_s if self.client.link_ok else 0.0)
+
+    # -------------------------------------------------------------- data
+
+    def _on_cmd(self, sample: Any) -> None:
+        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
+        if msg is None:
+            return
+        v = msg.vel_m_s
+        speed = float(np.linalg.norm(v))
+        if speed > self.settings.max_speed_m_s:
+            v = v * (self.settings.max_speed_m_s / speed)
+            self.counters.add("cmd_vel/clamped")
+        self.client.set_velocity_ned(world_to_ned(v), -float(msg.ang_vel_rad_s[2]))
+        with self._rate_lock:
+            self.rates["cmd_vel"].tick()
+
+    def _on_vehicle_state(self, st: VehicleState) -> None:
+        p, q, r = st.ang_vel_frd_rad_s
+        msg = M.State(world_to_ned(st.pos_ned_m), world_to_ned(st.vel_ned_m_s),
+                      ned_frd_to_world_flu(st.quat_ned_frd_wxyz), np.array([p, -q, -r]),
+                      time.time_ns(), self.settings.frame_id)
+        if self._state_pub is not None:
+            self._state_pub.put(M.encode(msg))
+            with self._rate_lock:
+                self.rates["state"].tick()
+
+    def _periodic(self, now: float) -> None:
+        ok = self.client.link_ok
+        if ok != self._link_was_ok:
+            if ok:
+                log.info("mavlink: vehicle heartbeat back")
+            else:
+                log.error("mavlink: vehicle lost: no HEARTBEAT for %.1f s",
+                          self.client.heartbeat_age_s())
+                self.counters.add("link/lost")
+            self._link_was_ok = ok
+
+    # -------------------------------------------------------------- health
+
+    def health(self) -> tuple[dict[str, float], int, str]:
+        """Rates, watchdog and a one-line state for the status message."""
+        now = time.monotonic()
+        with self._rate_lock:
+            rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
+        age = self.client.heartbeat_age_s()
+        if age > self.settings.heartbeat_timeout_s:
+            return rates, M.WATCHDOG_TRIPPED, f"vehicle lost: no HEARTBEAT for {age:.1f} s"
+        hb = self.client.heartbeat
+        vehicle = f"{hb.mode}, {'armed' if hb.armed else 'disarmed'}" if hb else "?"
+        if self.client.holding:
+            return rates, M.WATCHDOG_WARN, f"no cmd_vel: holding (zero velocity); {vehicle}"
+        return rates, M.WATCHDOG_OK, f"forwarding cmd_vel; {vehicle}"
+
+    def status(self) -> M.Status:
+        """The status, with the MAVLink link's message counters."""
+        st = super().status()
+        extra = {f"mavlink/{k}": v for k, v in self.client.counts.items()}
+        return M.Status(st.node, st.rates_hz, {**st.counters, **extra}, st.watchdog, st.message,
+                        st.stamp_ns)
+
+
+# ---------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lfh run mavlink`` argument parser."""
+    d = MavlinkSettings()
+    p = driver_parser("lfh run mavlink", __doc__, "mav")
+    p.add_argument("--address", default=d.address,
+                   help="pymavlink connection string (default udpin:127.0.0.1:14540)")
+    p.add_argument("--setpoint-rate", type=float, default=d.setpoint_rate_hz, metavar="HZ",
+                   help="velocity setpoint rate, >= 20 (default 50)")
+    p.add_argument("--cmd-timeout", type=float, default=d.cmd_timeout_s, metavar="S",
+                   help="hold (zero velocity) after this long without cmd_vel (default 0.25)")
+    p.add_argument("--wait-heartbeat", type=float, default=d.wait_heartbeat_s, metavar="S",
+                   help="give up if the vehicle sends no heartbeat within this (default 10)")
+    p.add_argument("--max-speed", type=float, default=d.max_speed_m_s, metavar="M_S",
+                   help="scale faster commands down to this speed (default 2.0)")
+    p.add_argument("--arm", action="store_true", help="arm the vehicle at start")
+    p.add_argument("--set-mode", metavar="MODE",
+                   help="switch mode at start (PX4: OFFBOARD, ArduPilot: GUIDED)")
+    p.add_argument("--land-on-exit", action="store_true", help="send MAV_CMD_NAV_LAND on exit")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (32 bytes, 64 hex digits or a passphrase)")
+    return finish_parser(p)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the MAVLink driver until Ctrl-C / SIGTERM; 0 on a clean stop, 2 on an error."""
+    args = build_parser().parse_args(argv)
+    return run_driver(args, _build_node,
+                      (DriverTimeout, CommandRejected, ValidationError, MissingExtra, OSError),
+                      lambda exc: log.error("mavlink: %s", exc))
+
+
+def _build_node(args: argparse.Namespace, bus: BusSettings) -> MavlinkNode:
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    settings = MavlinkSettings(address=args.address, setpoint_rate_hz=args.setpoint_rate,
+                               cmd_timeout_s=args.cmd_timeout,
+                               wait_heartbeat_s=args.wait_heartbeat,
+                               set_mode=args.set_mode, arm=args.arm,
+                               land_on_exit=args.land_on_exit,
+                               max_speed_m_s=args.max_speed, signing_key=key)
+    return MavlinkNode(Keys(args.robot), settings, bus)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,551 @@
+r"""Tello SDK client over UDP: commands, ``rc`` velocity, state packets (no bus code).
+
+Wire format (Tello SDK 1.3 / 2.0, plain ASCII over UDP)
+------------------------------------------------------
+* **Commands** go to the drone at ``192.168.10.1:8889`` from any local port;
+  the drone answers each one to the sender's address: ``ok``, ``error ...``
+  (``error Not joystick``, ``error Motor stop``, ...), or a value for a
+  query (``battery?`` → ``87``). ``command`` enters SDK mode and must come
+  first; the drone starts streaming state after it.
+* **rc a b c d** sets the four stick channels, integers in ``-100..100``:
+  ``a`` left(-)/right(+), ``b`` back(-)/forward(+), ``c`` down(-)/up(+),
+  ``d`` yaw counter-clockwise(-)/clockwise(+). It gets no reply (some
+  firmwares answer ``ok``; a stray reply is ignored). The drone keeps the last
+  ``rc`` until a new one arrives; ``rc 0 0 0 0`` hovers.
+* **State** packets arrive at 10 Hz on UDP port ``8890`` of the commanding
+  host: ``key:value;`` pairs ending in ``\r\n``, e.g.
+  ``pitch:0;roll:0;yaw:12;vgx:3;vgy:0;vgz:0;templ:60;temph:62;tof:10;h:0;
+  bat:87;baro:41.37;time:0;agx:0.00;agy:0.00;agz:-1000.00;`` (SDK 2.0 adds
+  ``mid;x;y;z;mpry`` for mission pads). Units: angles [deg], ``vg*`` [dm/s]
+  (the SDK leaves this unit unstated; :class:`TelloClient` takes it as a
+  parameter), ``tof``/``h`` [cm], ``bat`` [%], ``baro`` [m], ``time`` [s]
+  of motor run time, ``ag*`` [mg].
+
+Address form
+------------
+``(ip, port)`` pairs, each configurable: ``remote=("192.168.10.1", 8889)``
+(the drone), ``local=("0.0.0.0", 0)`` (our command socket; any free port,
+the drone replies to it) and ``state=("0.0.0.0", 8890)`` (the drone sends
+state to port 8890 of whatever host sent ``command``). Unlike the popular
+Python Tello library, nothing is bound at import: each :class:`TelloClient`
+owns its two sockets and its receive thread, so two clients (two drones,
+or a driver next to a test peer on ``127.0.0.1``) run in one machine.
+
+Frames
+------
+:func:`world_to_rc` and :func:`tello_to_world` are the whole frame
+mapping. The bus world frame for a Tello is its takeoff frame: x forward
+at yaw 0, y left, z up (ENU-like, z up). The Tello's own frame for ``yaw``
+and ``vg*`` is taken as x forward, y right, z down with yaw clockwise
+(NED-like, as the Tello reports yaw); ``rc`` is body-frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lfh_casadi.errors import ValidationError
+
+from drivers.errors import CommandRejected, DriverTimeout
+
+log = logging.getLogger(__name__)
+
+#: Default addresses of a Tello on its own Wi-Fi.
+TELLO_IP = "192.168.10.1"
+COMMAND_PORT = 8889
+STATE_PORT = 8890
+
+#: Largest datagram read [bytes]; state packets are ~150 bytes.
+MAX_DATAGRAM = 2048
+#: Keys every state packet must carry.
+REQUIRED_STATE_KEYS = ("pitch", "roll", "yaw", "vgx", "vgy", "vgz", "h", "bat")
+#: Commands that move the drone and take seconds to answer.
+MOTION_COMMANDS = ("takeoff", "land", "up", "down", "left", "right", "forward", "back",
+                   "cw", "ccw", "flip", "go", "curve")
+
+
+# ---------------------------------------------------------------- state packets
+
+
+@dataclass(frozen=True)
+class TelloState:
+    """One parsed state packet (units as the SDK sends them, named).
+
+    Attributes
+    ----------
+    pitch_deg, roll_deg, yaw_deg
+        Attitude [deg]; yaw clockwise from the heading at power-on.
+    vel_units
+        ``(vgx, vgy, vgz)`` as sent (x forward, y right, z down; see
+        :func:`tello_to_world` for the unit).
+    height_cm
+        Height above the takeoff point ``h`` [cm].
+    battery_pct
+        Battery ``bat`` [%].
+    tof_cm
+        Time-of-flight ground distance [cm] (``nan`` if absent).
+    baro_m
+        Barometric altitude [m] (``nan`` if absent).
+    motor_time_s
+        Motor run time [s] (``nan`` if absent).
+    acc_mg
+        ``(agx, agy, agz)`` [mg] (``nan`` if absent).
+    fields
+        Every numeric field of the packet by key (``mpry`` excluded).
+    """
+
+    pitch_deg: float
+    roll_deg: float
+    yaw_deg: float
+    vel_units: tuple[float, float, float]
+    height_cm: float
+    battery_pct: float
+    tof_cm: float = math.nan
+    baro_m: float = math.nan
+    motor_time_s: float = math.nan
+    acc_mg: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    fields: dict[str, float] = field(default_factory=dict, compare=False)
+
+
+def parse_state(packet: bytes | str) -> TelloState:
+    r"""Parse and validate one state packet.
+
+    Parameters
+    ----------
+    packet
+        The datagram, e.g. ``b"pitch:0;roll:0;yaw:12;...;\r\n"``.
+
+    Raises
+    ------
+    ValidationError
+        If it is not ASCII ``key:value;`` pairs, a required key
+        (:data:`REQUIRED_STATE_KEYS`) is missing, a value is not a finite
+        number, or a value is out of range (angles beyond ±360°, battery
+        outside 0..100 %).
+    """
+    if isinstance(packet, (bytes, bytearray)):
+        try:
+            text = bytes(packet).decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise ValidationError("packet", f"expected ASCII, got {bytes(packet[:40])!r}") from exc
+    else:
+        text = packet
+    text = text.strip()
+    if not text:
+        raise ValidationError("packet", "expected 'key:value;' pairs, got an empty packet")
+    values: dict[str, float] = {}
+    for chunk in text.split(";"):
+        chunk = chunk.strip()
+        if not chunk:
+            continue
+        key, sep, raw = chunk.partition(":")
+        if not sep or not key:
+            raise ValidationError("packet", f"expected 'key:value', got {chunk[:40]!r}")
+        if key == "mpry":  # mission-pad pitch,roll,yaw triple: not used
+            continue
+        try:
+            value = float(raw)
+        except ValueError:
+            raise ValidationError(key, f"expected a number, got {raw[:20]!r}") from None
+        if not math.isfinite(value):
+            raise ValidationError(key, f"expected a finite number, got {raw!r}")
+        values[key] = value
+    missing = [k for k in REQUIRED_STATE_KEYS if k not in values]
+    if missing:
+        raise ValidationError("packet", f"missing keys {missing} in {text[:60]!r}")
+    for key in ("pitch", "roll", "yaw"):
+        if abs(values[key]) > 360.0:
+            raise ValidationError(key, f"expected an angle in [-360, 360] deg, got {values[key]}")
+    if not 0.0 <= values["bat"] <= 100.0:
+        raise ValidationError("bat", f"expected a battery level in [0, 100] %, "
+                                     f"got {values['bat']}")
+    nan = math.nan
+    return TelloState(
+        values["pitch"], values["roll"], values["yaw"],
+        (values["vgx"], values["vgy"], values["vgz"]), values["h"], values["bat"],
+        values.get("tof", nan), values.get("baro", nan), values.get("time", nan),
+        (values.get("agx", nan), values.get("agy", nan), values.get("agz", nan)), values)
+
+
+# ---------------------------------------------------------------- frames
+
+
+def world_to_rc(vel_world_m_s: np.ndarray, yaw_rate_rad_s: float, yaw_rad: float,
+                full_scale_m_s: float, full_scale_yaw_rad_s: float) -> tuple[int, int, int, int]:
+    """The ``rc a b c d`` sticks for a world-frame velocity command (scaled, clamped).
+
+    Parameters
+    ----------
+    vel_world_m_s
+        (3,) commanded velocity in the world frame (x forward at yaw 0,
+        y left, z up) [m/s].
+    yaw_rate_rad_s
+        Commanded yaw rate about world z (counter-clockwise seen from above) [rad/s].
+    yaw_rad
+        The drone's current heading in the world frame (counter-clockwise) [rad].
+    full_scale_m_s, full_scale_yaw_rad_s
+        Speed and yaw rate that stick value 100 gives.
+
+    Returns
+    -------
+    tuple of int
+        ``(a, b, c, d)``: right, forward, up, clockwise yaw, each in
+        ``-100..100``; non-finite inputs give 0.
+    """
+    vx, vy, vz = (float(v) for v in vel_world_m_s)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    forward = c * vx + s * vy
+    left = -s * vx + c * vy
+
+    def stick(value: float, full: float) -> int:
+        if not math.isfinite(value):
+            return 0
+        return int(max(-100, min(100, round(100.0 * value / full))))
+
+    return (stick(-left, full_scale_m_s), stick(forward, full_scale_m_s),
+            stick(vz, full_scale_m_s), stick(-yaw_rate_rad_s, full_scale_yaw_rad_s))
+
+
+def tello_to_world(state: TelloState, vel_unit_m_s: float = 0.1) -> tuple[np.ndarray, float]:
+    """World-frame velocity [m/s] and heading [rad] of a state packet.
+
+    Parameters
+    ----------
+    state
+        A parsed packet.
+    vel_unit_m_s
+        Metres per second of one ``vg*`` unit (0.1: decimetres per second).
+
+    Returns
+    -------
+    vel_world_m_s, yaw_rad
+        (3,) velocity in the world frame (x forward at yaw 0, y left, z up)
+        and the heading counter-clockwise from world x.
+    """
+    vgx, vgy, vgz = state.vel_units
+    vel = np.array([vgx, -vgy, -vgz], dtype=float) * vel_unit_m_s
+    return vel, -math.radians(state.yaw_deg)
+
+
+# ---------------------------------------------------------------- client
+
+
+class TelloClient:
+    """One Tello over UDP: owns a command socket, a state socket and a receive thread.
+
+    Parameters
+    ----------
+    remote
+        The drone's command address ``(ip, port)``.
+    local
+        Where our command socket binds; port 0 picks a free one.
+    state
+        Where the state socket binds (the drone sends to port 8890).
+    reply_timeout_s
+        Wait for the reply to a plain command or query [s].
+    motion_timeout_s
+        Wait for the reply to a motion command (``takeoff``, ``land``...) [s].
+    retries
+        Extra sends of a command that got no reply in time.
+    on_state
+        Called as ``on_state(state, t_monotonic)`` on the receive thread for
+        every valid state packet (keep it short; it must not raise).
+
+    Examples
+    --------
+    >>> with TelloClient(remote=("127.0.0.1", 9889)) as tello:   # doctest: +SKIP
+    ...     tello.takeoff()
+    ...     tello.rc(0, 20, 0, 0)
+    """
+
+    def __init__(self, remote: tuple[str, int] = (TELLO_IP, COMMAND_PORT),
+                 local: tuple[str, int] = ("0.0.0.0", 0),
+                 state: tuple[str, int] = ("0.0.0.0", STATE_PORT),
+                 reply_timeout_s: float = 1.0, motion_timeout_s: float = 10.0,
+                 retries: int = 2,
+                 on_state: Callable[[TelloState, float], None] | None = None) -> None:
+        self.remote = _address("remote", remote)
+        self.local = _address("local", local, allow_zero=True)
+        self.state_address = _address("state", state, allow_zero=True)
+        for name, value in (("reply_timeout_s", reply_timeout_s),
+                            ("motion_timeout_s", motion_timeout_s)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValidationError(name, f"expected a positive number of seconds, "
+                                            f"got {value!r}")
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValidationError("retries", f"expected an int >= 0, got {retries!r}")
+        self.reply_timeout_s = float(reply_timeout_s)
+        self.motion_timeout_s = float(motion_timeout_s)
+        self.retries = retries
+        self.on_state = on_state
+        self.flying = False
+        #: counters: state packets good/bad, stray replies, rc sent
+        self.counts = {"state": 0, "state_bad": 0, "stray_replies": 0, "rc": 0}
+        self._cmd_sock: socket.socket | None = None
+        self._state_sock: socket.socket | None = None
+        self._replies: queue.Queue[str] = queue.Queue()
+        self._cmd_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._latest: tuple[TelloState, float] | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._expecting = False
+
+    def __repr__(self) -> str:
+        return f"TelloClient(remote={self.remote}, local={self.local}, state={self.state_address})"
+
+    # ------------------------------------------------------------ lifecycle
+
+    def open(self) -> None:
+        """Bind both sockets and start the receive thread."""
+        if self._thread is not None:
+            return
+        cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        st = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            cmd.bind(self.local)
+            st.bind(self.state_address)
+        except OSError as exc:
+            cmd.close()
+            st.close()
+            raise OSError(exc.errno, f"cannot bind the Tello sockets (command {self.local}, "
+                                     f"state {self.state_address}): {exc.strerror}; is another "
+                                     f"Tello program running? pick other ports") from exc
+        self._cmd_sock, self._state_sock = cmd, st
+        self.local = cmd.getsockname()
+        self.state_address = st.getsockname()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._receive, name="tello-rx", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Stop the receive thread (bounded wait) and close the sockets."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("tello receive thread did not stop within %.1f s", timeout_s)
+            self._thread = None
+        for sock in (self._cmd_sock, self._state_sock):
+            if sock is not None:
+                sock.close()
+        self._cmd_sock = self._state_sock = None
+
+    def __enter__(self) -> TelloClient:
+        self.open()
+        try:
+            self.connect()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self.flying:
+                self.safe_land()
+        finally:
+            self.close()
+
+    # ------------------------------------------------------------ commands
+
+    def send(self, command: str, timeout_s: float | None = None,
+             retries: int | None = None) -> str:
+        """Send a command and return the drone's reply.
+
+        Parameters
+        ----------
+        command
+            SDK command text, e.g. ``"takeoff"``, ``"speed 50"``, ``"battery?"``.
+        timeout_s
+            Wait per attempt [s]; by default ``motion_timeout_s`` for motion
+            commands and ``reply_timeout_s`` otherwise.
+        retries
+            Extra attempts after a timeout (default :attr:`retries`).
+
+        Raises
+        ------
+        DriverTimeout
+            If no reply came after every attempt.
+        CommandRejected
+            If the reply starts with ``error`` (or is ``unknown command``).
+        """
+        sock = self._require_open()
+        word = command.split(" ", 1)[0]
+        if timeout_s is None:
+            timeout_s = self.motion_timeout_s if word in MOTION_COMMANDS else self.reply_timeout_s
+        retries = self.retries if retries is None else retries
+        data = command.encode("ascii")
+        with self._cmd_lock:
+            self._drain()
+            self._expecting = True
+            try:
+                for attempt in range(1, retries + 2):
+                    sock.sendto(data, self.remote)
+                    try:
+                        reply = self._replies.get(timeout=timeout_s)
+                    except queue.Empty:
+                        log.debug("tello: no reply to %r (attempt %d)", command, attempt)
+                        continue
+                    low = reply.lower()
+                    if low.startswith("error") or low.startswith("unknown command"):
+                        raise CommandRejected(command, reply)
+                    return reply
+            finally:
+                self._expecting = False
+        raise DriverTimeout(f"reply to {command!r}", timeout_s * (retries + 1),
+                            f"{self.remote[0]}:{self.remote[1]}", retries + 1)
+
+    def connect(self) -> None:
+        """Enter SDK mode (``command``); the drone then streams state."""
+        self.send("command")
+
+    def takeoff(self) -> None:
+        """Take off (blocks until the drone answers, up to ``motion_timeout_s``)."""
+        self.send("takeoff")
+        self.flying = True
+
+    def land(self) -> None:
+        """Land (blocks until the drone answers)."""
+        self.send("land")
+        self.flying = False
+
+    def safe_land(self) -> bool:
+        """Hover, then land; log instead of raising. Whether the drone said ``ok``."""
+        try:
+            self.hover()
+            self.land()
+            return True
+        except (DriverTimeout, CommandRejected, OSError) as exc:
+            log.error("tello: landing failed: %s", exc)
+            return False
+
+    def emergency(self) -> None:
+        """Stop the motors at once (the drone falls); no reply is awaited."""
+        self._require_open().sendto(b"emergency", self.remote)
+        self.flying = False
+
+    def battery_pct(self) -> int:
+        """Battery level [%] (the ``battery?`` query)."""
+        reply = self.send("battery?")
+        try:
+            return int(float(reply))
+        except ValueError:
+            raise ValidationError("battery?", f"expected a number, got {reply!r}") from None
+
+    def rc(self, a: int, b: int, c: int, d: int) -> None:
+        """Send ``rc a b c d`` (right, forward, up, clockwise yaw; each -100..100).
+
+        Raises
+        ------
+        ValidationError
+            If a channel is not an int in ``-100..100``.
+        """
+        for name, v in zip("abcd", (a, b, c, d), strict=True):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not -100 <= v <= 100:
+                raise ValidationError(f"rc.{name}", f"expected an int in [-100, 100], got {v!r}")
+        self._require_open().sendto(f"rc {int(a)} {int(b)} {int(c)} {int(d)}".encode("ascii"),
+                                    self.remote)
+        self.counts["rc"] += 1
+
+    def hover(self) -> None:
+        """``rc 0 0 0 0``: stop and hold position."""
+        self.rc(0, 0, 0, 0)
+
+    # ------------------------------------------------------------ state
+
+    @property
+    def latest_state(self) -> tuple[TelloState, float] | None:
+        """The newest valid state packet and its receive time (``time.monotonic``)."""
+        with self._state_lock:
+            return self._latest
+
+    def state_age_s(self, now: float | None = None) -> float:
+        """Seconds since the last valid state packet (``inf`` if none yet)."""
+        latest = self.latest_state
+        if latest is None:
+            return math.inf
+        return (time.monotonic() if now is None else now) - latest[1]
+
+    # ------------------------------------------------------------ internals
+
+    def _require_open(self) -> socket.socket:
+        if self._cmd_sock is None:
+            raise ValidationError("client", "the TelloClient is not open; use open() or 'with'")
+        return self._cmd_sock
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._replies.get_nowait()
+            except queue.Empty:
+                return
+
+    def _receive(self) -> None:
+        sel = selectors.DefaultSelector()
+        cmd, st = self._cmd_sock, self._state_sock
+        assert cmd is not None and st is not None  # set by open() before the thread starts
+        sel.register(cmd, selectors.EVENT_READ, "cmd")
+        sel.register(st, selectors.EVENT_READ, "state")
+        try:
+            while not self._stop.is_set():
+                for key, _ in sel.select(timeout=0.1):
+                    try:
+                        data, _addr = key.fileobj.recvfrom(MAX_DATAGRAM)  # type: ignore[union-attr]
+                    except OSError:
+                        continue  # e.g. ICMP port unreachable after a send: not fatal
+                    if key.data == "cmd":
+                        self._on_reply(data)
+                    else:
+                        self._on_state(data)
+        finally:
+            sel.close()
+
+    def _on_reply(self, data: bytes) -> None:
+        reply = data.decode("ascii", errors="replace").strip()
+        if self._expecting:
+            self._replies.put(reply)
+        else:
+            self.counts["stray_replies"] += 1
+            log.debug("tello: stray reply %r", reply)
+
+    def _on_state(self, data: bytes) -> None:
+        try:
+            state = parse_state(data)
+        except ValidationError as exc:
+            self.counts["state_bad"] += 1
+            if self.counts["state_bad"] == 1:
+                log.warning("tello: dropping malformed state packets (%s); counted", exc)
+            return
+        now = time.monotonic()
+        with self._state_lock:
+            self._latest = (state, now)
+        self.counts["state"] += 1
+        if self.on_state is not None:
+            try:
+                self.on_state(state, now)
+            except Exception:  # noqa: BLE001 - a callback must not kill the receive thread
+                log.exception("tello: on_state callback failed")
+
+
+def _address(name: str, value: tuple[str, int], allow_zero: bool = False) -> tuple[str, int]:
+    try:
+        ip, port = value
+    except (TypeError, ValueError):
+        raise ValidationError(name, f"expected an (ip, port) pair, got {value!r}") from None
+    lo = 0 if allow_zero else 1
+    if not isinstance(ip, str) or isinstance(port, bool) or not isinstance(port, int) or not (
+            lo <= port <= 65535):
+        raise ValidationError(name, f"expected (ip str, port int in [{lo}, 65535]), "
+                                    f"got {value!r}")
+    return ip, port

@@ -1,0 +1,196 @@
+"""``lfh run NAME``: run one bus node (a rig node or a drone driver).
+
+Rig nodes (haptic loop, simulator, scripted stylus) take their settings from
+a rig file (``--rig``, default the bundled simulated rig
+``lfh_casadi/data/sim-rig.toml``). Drivers (``drivers.registry.DRIVERS``:
+tello, mavlink, touch, ...) take their own arguments after the name: ``lfh
+run tello --help``. The bus flags (``--listen``, ``--connect``, ...) say
+where the node listens and whom it connects to. Ctrl-C (SIGINT) or SIGTERM
+stops the node cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: nodes ``lfh run`` knows
+NODES = ("haptic", "sim", "stylus")
+
+
+def register(sub) -> None:
+    """Add the ``run`` parser."""
+    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus) or a drone driver "
+                                   "(tello, mavlink, ...)",
+                       description=__doc__.splitlines()[0])
+    add_arguments(p)
+
+
+def drivers_epilog() -> str:
+    """The drivers ``lfh run`` starts, for ``lfh run --help``."""
+    from drivers.registry import DRIVERS, EXTRAS
+
+    lines = ["drivers (their own arguments follow the name; lfh run NAME --help):"]
+    lines += [f"  {n:<10} extra [{EXTRAS.get(n, 'bus')}]" for n in DRIVERS]
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``lfh run`` (the rig nodes' ones; drivers parse their own)."""
+    from bridge.config import add_bus_arguments
+    from drivers.registry import DRIVERS
+
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = drivers_epilog()
+    p.add_argument("node", choices=NODES + tuple(DRIVERS), metavar="NAME",
+                   help=f"rig node ({', '.join(NODES)}) or driver ({', '.join(DRIVERS)})")
+    add_node_arguments(p)
+    p.add_argument("--gains", type=Path, metavar="FILE",
+                   help="haptic: gains-*.toml to start from and hot-reload")
+    add_bus_arguments(p)
+    p.set_defaults(func=run)
+
+
+def dispatch_driver(argv: Sequence[str]) -> int | None:
+    """Run the driver ``argv[0]`` with the rest of ``argv``; ``None`` if it names no driver.
+
+    ``argv`` is what follows ``run``. ``None`` (a rig node, an option such as
+    ``--help``, nothing) leaves the parsing to ``lfh run``'s own parser.
+
+    Returns
+    -------
+    int or None
+        The driver's exit code; 2 for an unknown name (the message lists
+        every rig node and driver) or a missing optional dependency (the
+        message names the extra to install); 130 on Ctrl-C before the driver
+        took over the signals.
+    """
+    from drivers import registry
+    from drivers.errors import MissingExtra
+
+    from lfh_casadi.errors import LfhError
+
+    if not argv or argv[0].startswith("-") or argv[0] in NODES:
+        return None
+    name, rest = argv[0], list(argv[1:])
+    if name not in registry.DRIVERS:
+        print(f"lfh run: error: unknown node or driver {name!r}; rig nodes: "
+              f"{', '.join(NODES)}; drivers: "
+              + ", ".join(f"{n} [{registry.EXTRAS.get(n, 'bus')}]" for n in registry.DRIVERS),
+              file=sys.stderr)
+        return 2
+    try:
+        return int(registry.run(name, rest) or 0)
+    except ModuleNotFoundError as exc:  # a lazily imported dependency, at start
+        missing = (exc.name or "").split(".")[0]
+        if missing in ("drivers", "bridge", "lfh_casadi"):
+            raise  # our own code, not an extra
+        extra = "bus" if missing in ("zenoh", "rosbags") else registry.EXTRAS.get(name, "bus")
+        print(f"lfh run {name}: error: {MissingExtra(missing or str(exc), extra)}",
+              file=sys.stderr)
+        return 2
+    except LfhError as exc:  # MissingExtra at import, or an error the driver does not catch
+        print(f"lfh run {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def add_node_arguments(p: argparse.ArgumentParser) -> None:
+    """``--rig``, ``--robot``, ``--seconds`` (shared by run and record)."""
+    p.add_argument("--rig", type=Path, help="rig file (default: the bundled simulated rig)")
+    p.add_argument("--robot", help="robot id (default: the rig's)")
+    p.add_argument("--seconds", type=float, default=0.0,
+                   help="stop after this many seconds (default: run until Ctrl-C)")
+
+
+def load_rig_args(args: argparse.Namespace) -> Any:
+    """The rig of ``--rig`` (or the bundled one) with ``--robot`` applied."""
+    import dataclasses
+
+    from lfh_casadi.cli.rig import load_rig, sim_rig_path
+
+    rig = load_rig(args.rig or sim_rig_path())
+    if args.robot:
+        from bridge.keys import Keys
+
+        Keys(args.robot)
+        rig = dataclasses.replace(rig, robot=args.robot)
+    return rig
+
+
+def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) -> Any:
+    """The node object ``name`` of a rig."""
+    import dataclasses
+
+    if name == "haptic":
+        from bridge.nodes.haptic import HapticLoop
+
+        settings = rig.haptic
+        gains = rig.gains
+        if gains_file is not None:
+            settings = dataclasses.replace(settings, gains_file=str(gains_file))
+        return HapticLoop(rig.keys, gains, settings, bus)
+    if name == "sim":
+        from drivers.sim.node import SimNode, make_simulator
+
+        return SimNode(rig.keys, make_simulator(rig.sim), rig.sim, bus)
+    if name == "stylus":
+        from drivers.sim.node import simulator_waypoints
+        from bridge.nodes.stylus import StylusNode
+
+        return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus)
+    raise ValueError(name)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``lfh run``."""
+    from bridge.config import settings_from_args
+    from bridge.nodes.serve import serve
+
+    from lfh_casadi.errors import ValidationError
+
+    if args.node not in NODES:  # a driver name after rig options: drivers parse their own
+        raise ValidationError("node", f"{args.node!r} is a driver: give its name first, "
+                                      f"then its own arguments (lfh run {args.node} --help)")
+    if args.node == "haptic":
+        sys.setswitchinterval(2e-4)  # the cmd_vel callback waits less for the GIL
+    rig = load_rig_args(args)
+    node = build_node(args.node, rig, settings_from_args(args), args.gains)
+    return serve(node, args.seconds)
+
+
+def standalone(prog: str, add: Any, argv: list[str] | None = None) -> int:
+    """Run one sub-command without importing the others (``lfh up`` children start faster)."""
+    from lfh_casadi.errors import LfhError
+
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except LfhError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m lfh_casadi.cli.run NAME ...`` (what ``lfh up`` starts): a driver or a node."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    code = dispatch_driver(argv)
+    return code if code is not None else standalone("lfh run", add_arguments, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,815 @@
+"""The matplotlib window of ``lfh annotate``: view and controller.
+
+:class:`AnnotateView` draws an :class:`~lfh_casadi.editor.model.AnnotationModel`
+and turns keys, clicks and widgets into calls on it.  The window shows, at
+the cursor instant, the FPV frame (or a placeholder), the force in the xy,
+xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below, same
+scale), and two timelines over the whole flight: force magnitude (nominal,
+edited, edit points, ±2σ band) and the scale ``rho`` itself (GP mean, ±2σ,
+edits).
+
+Every changing artist is *animated*: a change restores the cached static
+background and redraws only those artists (blitting), so an edit on a
+10^4-sample flight costs about 20 ms; the axis limits are fixed when the
+window is built (what goes beyond is clipped and marked), so a full draw
+(~0.3 s) happens only on the first show and on resize.  Changing text is
+drawn by :class:`MonoText` from a glyph atlas (matplotlib's ``Text`` costs
+~0.2 ms a character).  See ``docs/annotate.md``
+for the key bindings (also in :data:`HELP` and the window title).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING, Callable
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.artist import Artist
+from matplotlib.backend_bases import KeyEvent, MouseEvent
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import to_rgba
+from matplotlib.figure import Figure
+from matplotlib.font_manager import FontProperties, findfont, get_font
+from matplotlib.patches import Polygon
+from matplotlib.ticker import MaxNLocator
+from matplotlib.transforms import Bbox, IdentityTransform
+from matplotlib.widgets import Button, Slider
+
+from lfh_casadi.editor.model import (
+    LENGTH_SCALE_FACTOR,
+    RHO_MAX,
+    RHO_STEP,
+    AnnotationModel,
+    FrameSource,
+    frame_lookup,
+)
+
+if TYPE_CHECKING:   # the bus extra (zenoh, rosbags) only for --replay
+    from bridge.replay import ForceReplay
+
+log = logging.getLogger(__name__)
+
+#: one-line key help (window title, bottom of the window, docs/annotate.md)
+HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause · ↑/↓ ρ±0.1 at cursor · "
+        "a add edit (ρ slider) · d/delete remove nearest edit · u undo delete · "
+        "[ / ] r ÷/× 1.25 · b replay the force on the bus · s save · q quit · "
+        "click timeline: seek, drag a ρ point: set it, right-click: remove nearest edit")
+
+#: column headers of the info line (aligned with the values, monospace)
+INFO_HEADER = f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}{'edits':>7}"
+C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
+PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
+#: the force planes span ± this times the largest nominal force
+PLANE_HEADROOM = 1.5
+#: an arrow longer than this fraction of its plane's half-width is shortened to it
+ARROW_FIT = 0.92
+#: the |F| timeline spans [0, this times the largest nominal force]
+MAG_HEADROOM = 2.0
+#: playback frames per second of the play timer
+PLAY_FPS = 25
+
+
+class _GlyphAtlas:
+    """Alpha bitmaps of monospace characters, one cell per character, for one size and dpi.
+
+    Rendered with matplotlib's own text code on an offscreen Agg figure, once
+    per character; a string is then one numpy gather of its cells.
+    """
+
+    def __init__(self, size_pt: float, dpi: float) -> None:
+        self.prop = FontProperties(family="monospace", size=size_pt)
+        self.dpi = dpi
+        font = get_font(findfont(self.prop))
+        font.set_size(size_pt, dpi)
+        px = size_pt * dpi / 72.0
+        #: cell width: the hinted advance [px]
+        self.width = max(1, int(round(font.load_char(ord("M")).horiAdvance / 64.0)))
+        #: rows below the baseline, and the cell height [px]
+        self.descent = int(np.ceil(-font.descender / font.units_per_EM * px)) + 1
+        self.height = int(np.ceil(font.ascender / font.units_per_EM * px)) + 1 + self.descent
+        self.index: dict[str, int] = {}
+        self.cells = np.zeros((0, self.height, self.width), dtype=np.uint8)
+        self._add(" " + "".join(chr(c) for c in range(33, 127)) + "ρσ±→×÷…")
+
+    def _add(self, chars: str) -> None:
+        chars = "".join(dict.fromkeys(c for c in chars if c not in self.index))
+        if not chars:
+            return
+        w, h = self.width, self.height
+        fig = Figure(figsize=(len(chars) * w / self.dpi, h / self.dpi), dpi=self.dpi)
+        canvas = FigureCanvasAgg(fig)
+        fig.patch.set_alpha(0.0)
+        for k, c in enumerate(chars):
+            fig.text(k * w, self.descent, c, fontproperties=self.prop, color="k",
+                     va="baseline", ha="left", transform=IdentityTransform())
+        canvas.draw()
+        alpha = np.asarray(canvas.buffer_rgba())[:h, : len(chars) * w, 3]
+        cells = alpha.reshape(h, len(chars), w).transpose(1, 0, 2)
+        base = len(self.index)
+        self.index.update((c, base + k) for k, c in enumerate(chars))
+        self.cells = np.concatenate([self.cells, cells])
+
+    def render(self, text: str) -> np.ndarray:
+        """(height, width * len(text)) alpha of ``text``, top row first."""
+        missing = [c for c in text if c not in self.index]
+        if missing:
+            self._add("".join(missing))
+        idx = np.fromiter((self.index[c] for c in text), dtype=np.intp, count=len(text))
+        return self.cells[idx].transpose(1, 0, 2).reshape(self.height, -1)
+
+
+_ATLASES: dict[tuple[float, float], _GlyphAtlas] = {}
+
+
+def _atlas(size_pt: float, dpi: float) -> _GlyphAtlas:
+    key = (float(size_pt), float(dpi))
+    if key not in _ATLASES:
+        _ATLASES[key] = _GlyphAtlas(*key)
+    return _ATLASES[key]
+
+
+class MonoText(Artist):
+    """One line of monospace text drawn as one image from a glyph atlas.
+
+    Matplotlib's ``Text`` renders glyph by glyph in Python (~0.2 ms a
+    character with the Agg renderer); a 70-character info line cost 14 ms
+    per redraw. This artist gathers cached glyph cells with numpy and draws
+    them with a single ``draw_image`` (well under 1 ms), at the price of no
+    kerning and whole-pixel advances (irrelevant for a monospace font).
+
+    Parameters
+    ----------
+    x, y
+        Anchor in ``transform`` coordinates.
+    size_pt
+        Font size [pt].
+    color
+        Text colour.
+    va
+        Vertical alignment of the anchor: ``"baseline"``, ``"center"``, ``"top"``.
+    transform
+        Default: the figure's ``transFigure``.
+    """
+
+    def __init__(self, fig, x: float, y: float, text: str = "", size_pt: float = 9.0,
+                 color="k", va: str = "baseline", transform=None) -> None:
+        super().__init__()
+        if va not in ("baseline", "center", "top"):
+            raise ValueError(f"va must be 'baseline', 'center' or 'top', got {va!r}")
+        self.set_figure(fig)
+        self.set_transform(fig.transFigure if transform is None else transform)
+        self._xy = (float(x), float(y))
+        self._text = str(text)
+        self._size = float(size_pt)
+        self._rgba = to_rgba(color)
+        self._va = va
+
+    def get_text(self) -> str:
+        """Return the text."""
+        return self._text
+
+    def set_text(self, text: str) -> None:
+        """Replace the text."""
+        self._text = str(text)
+        self.stale = True
+
+    def _place(self, dpi: float) -> tuple[_GlyphAtlas, int, int]:
+        atlas = _atlas(self._size, dpi)
+        x, y = self.get_transform().transform(self._xy)
+        if self._va == "baseline":
+            y -= atlas.descent
+        elif self._va == "center":
+            y -= 0.5 * atlas.height
+        else:
+            y -= atlas.height
+        return atlas, int(round(x)), int(round(y))
+
+    def get_window_extent(self, renderer=None) -> Bbox:
+        """Bounding box in display pixels."""
+        atlas, x, y = self._place(self.get_figure(root=True).dpi)
+        return Bbox.from_bounds(x, y, atlas.width * len(self._text), atlas.height)
+
+    def draw(self, renderer) -> None:
+        """Draw the text as one image."""
+        if not self.get_visible() or not self._text:
+            return
+        atlas, x, y = self._place(renderer.dpi)
+        alpha = atlas.render(self._text)[::-1]   # draw_image's first row is the bottom one
+        img = np.empty(alpha.shape + (4,), dtype=np.uint8)
+        r, g, b, a = self._rgba
+        img[..., 0], img[..., 1], img[..., 2] = (int(round(255 * c)) for c in (r, g, b))
+        img[..., 3] = alpha if a >= 1.0 else (alpha * a).astype(np.uint8)
+        gc = renderer.new_gc()
+        try:
+            renderer.draw_image(gc, x, y, img)
+        finally:
+            gc.restore()
+        self.stale = False
+
+
+class Arrow:
+    """A 2-D force arrow from the origin: one line with a rotated triangle at its tip.
+
+    (A ``Line2D`` draws several times faster than a quiver, which matters
+    when nine arrows are redrawn on every cursor step.)
+    """
+
+    def __init__(self, ax, color, alpha: float = 1.0) -> None:
+        (self.line,) = ax.plot([0, 0], [0, 0], color=color, alpha=alpha, lw=2.2,
+                               solid_capstyle="butt", markevery=[1], ms=9, animated=True)
+        #: the arrow was shortened to fit in ``limit`` (drawn dashed)
+        self.clipped = False
+
+    def set(self, u: float, v: float, limit: float = np.inf) -> None:
+        """Point the arrow at ``(u, v)`` [N]; past ``limit`` in x or y, shorten it and dash it.
+
+        "Past" is beyond :data:`ARROW_FIT` of the limit, so the head is never cut off.
+        """
+        reach = max(abs(u), abs(v))
+        fit = ARROW_FIT * limit   # the head stays inside the axes
+        self.clipped = reach > fit
+        if self.clipped:
+            u, v = (fit / reach) * u, (fit / reach) * v
+        self.line.set_linestyle((0, (2.5, 1.2)) if self.clipped else "-")
+        self.line.set_data([0.0, u], [0.0, v])
+        if u == 0.0 and v == 0.0:
+            self.line.set_marker("")
+        else:
+            self.line.set_marker((3, 0, float(np.degrees(np.arctan2(v, u))) - 90.0))
+
+
+class AnnotateView:
+    """The editor window on a model.
+
+    Parameters
+    ----------
+    model
+        The editor state.
+    frames
+        FPV frame source (see :func:`~lfh_casadi.editor.model.frame_lookup`).
+    title
+        Name shown in the window title (e.g. the session file).
+    fig
+        A figure to draw into (default: a new pyplot figure without toolbar).
+    replay
+        An open :class:`~bridge.replay.ForceReplay`: ``b``
+        publishes the edited force from the cursor on to the haptic device.
+    """
+
+    def __init__(self, model: AnnotationModel, frames: FrameSource | None = None,
+                 title: str = "", fig=None, replay: ForceReplay | None = None) -> None:
+        self.model = model
+        self.replay = replay
+        #: playback speed (the replay's, so the cursor follows the force on the device)
+        self.speed = 1.0 if replay is None else float(replay.speed)
+        self.frames: Callable[[float], np.ndarray | None] | None = frame_lookup(frames, model.t_now)
+        self.playing = False
+        self.status = ""
+        self._play_t0 = (0.0, 0.0)   # (wall clock, flight time) when play started
+        self._drag: str | None = None  # "seek" or "rho" while a mouse button is held
+        self._syncing = False
+        self._saving = False
+        # _bgs[k]: the canvas under layer k (0: static background of a full
+        # draw); _keys[k]: the state layer k was drawn for
+        self._bgs: list = [None, None, None]
+        self._keys: list = [None, None]
+        self._frame_obj = None
+        if fig is None:
+            with plt.rc_context({"toolbar": "None"}):
+                fig = plt.figure(figsize=(15, 9), dpi=100)
+        self.fig = fig
+        self.canvas = fig.canvas
+        # widgets draw at construction; one full draw at the end is enough
+        self.canvas.draw_idle = lambda *_a, **_k: None
+        try:
+            self._build()
+        finally:
+            del self.canvas.draw_idle
+        manager = getattr(self.canvas, "manager", None)
+        if manager is not None:
+            # the editor owns the keys (matplotlib's defaults use s, q, left, right, ...)
+            if getattr(manager, "key_press_handler_id", None) is not None:
+                self.canvas.mpl_disconnect(manager.key_press_handler_id)
+            manager.set_window_title(f"lfh annotate {title} — {HELP}")
+        self._cids = [
+            self.canvas.mpl_connect("draw_event", self._on_draw),
+            self.canvas.mpl_connect("key_press_event", self.on_key),
+            self.canvas.mpl_connect("button_press_event", self.on_press),
+            self.canvas.mpl_connect("motion_notify_event", self.on_motion),
+            self.canvas.mpl_connect("button_release_event", self.on_release),
+        ]
+        self.timer = self.canvas.new_timer(interval=int(1000 / PLAY_FPS))
+        self.timer.add_callback(self.tick)
+        self.refresh()
+
+    # ------------------------------------------------------------- layout
+
+    def _build(self) -> None:
+        m, fig = self.model, self.fig
+        # animated artists in three layers, bottom to top: the status layer
+        # (status line, play label) changes rarely, the edit layer with the
+        # edits (curves, band, points, rho and r sliders), the cursor layer
+        # with the cursor (arrows, cursor lines, frame, info line)
+        self._status_layer: list = []
+        self._edit_layer: list = []
+        self._cursor_layer: list = []
+        t = m.t
+        # FPV panel
+        self.ax_fpv = fig.add_axes([0.03, 0.555, 0.30, 0.345])
+        self.ax_fpv.set_xticks([])
+        self.ax_fpv.set_yticks([])
+        self.ax_fpv.set_title("FPV camera", fontsize=10)
+        self.fpv_image = None
+        if self.frames is None:
+            self.ax_fpv.set_facecolor("0.92")
+            self.ax_fpv.text(0.5, 0.5, "no camera frames\nin this recording", ha="center",
+                             va="center", color="0.4", transform=self.ax_fpv.transAxes)
+        else:
+            img = self.frames(m.t_now)
+            self.fpv_image = self.ax_fpv.imshow(np.zeros((2, 2, 3)) if img is None else img,
+                                                animated=True)
+            self._frame_obj = img
+            self._cursor_layer.append(self.fpv_image)
+        # force planes: original (top row) and edited (bottom row), same scale
+        self.ax_plane: list[list] = [[], []]
+        self.arrows: list[list] = [[], []]   # [row][plane] Arrow or None (2-D session)
+        self.ghost = []
+        x0, y0, w, h, gap = 0.385, 0.555, 0.175, 0.17, 0.025
+        for row, label in enumerate((r"original $F_0$", r"edited $\hat\rho\,F_0$")):
+            for col, (name, i, j) in enumerate(PLANES):
+                ax = fig.add_axes([x0 + col * (w + gap), y0 + (1 - row) * (h + 0.03), w, h])
+                ax.set_aspect("equal", adjustable="box")
+                ax.tick_params(labelsize=7, pad=1)
+                ax.xaxis.set_major_locator(MaxNLocator(3))
+                ax.yaxis.set_major_locator(MaxNLocator(3))
+                ax.axhline(0, color="0.85", lw=0.8)
+                ax.axvline(0, color="0.85", lw=0.8)
+                if row == 0:
+                    ax.set_title(f"{name} plane [N]", fontsize=9)
+                if col == 0:
+                    ax.set_ylabel(label, fontsize=9)
+                self.ax_plane[row].append(ax)
+                if j >= m.force0_n.shape[1]:
+                    ax.text(0.5, 0.5, "2-D session", ha="center", va="center", color="0.5",
+                            transform=ax.transAxes)
+                    self.arrows[row].append(None)
+                    continue
+                if row == 1:  # the original, faint, under the edited arrow
+                    g = Arrow(ax, C_NOM, alpha=0.3)
+                    self.ghost.append(g)
+                    self._cursor_layer.append(g.line)
+                q = Arrow(ax, C_NOM if row == 0 else C_EDIT)
+                self.arrows[row].append(q)
+                self._cursor_layer.append(q.line)
+        # timelines
+        self.ax_mag = fig.add_axes([0.055, 0.30, 0.925, 0.205])
+        self.ax_rho = fig.add_axes([0.055, 0.175, 0.925, 0.11], sharex=self.ax_mag)
+        ax = self.ax_mag
+        ax.plot(t, m.norm0_n, color=C_NOM, lw=1.0, label=r"nominal $|F_0|$")
+        self.band_mag = Polygon(np.zeros((1, 2)), closed=True, color=C_EDIT, alpha=0.13, lw=0,
+                                animated=True, label=r"$\pm 2\sigma$")
+        ax.add_patch(self.band_mag)
+        (self.line_edit,) = ax.plot(t, m.norm0_n, color=C_EDIT, lw=1.3, animated=True,
+                                    label=r"edited $\hat\rho\,|F_0|$")
+        (self.pts_mag,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
+                                  animated=True, label="edits")
+        # edit points above the axis: a triangle on its top edge
+        (self.pts_over,) = ax.plot([], [], "^", color=C_EDITPT, mec="k", mew=0.6, ms=7,
+                                   animated=True, clip_on=False)
+        self.cur_mag = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
+        ax.set_ylabel("|F| [N]")
+        ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncol=4, frameon=False,
+                  borderaxespad=0.2)
+        ax.tick_params(labelbottom=False)
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+        ax = self.ax_rho
+        ax.axhline(1.0, color="0.7", lw=0.8, ls="--")
+        self.band_rho = Polygon(np.zeros((1, 2)), closed=True, color=C_CURSOR, alpha=0.15, lw=0,
+                                animated=True)
+        ax.add_patch(self.band_rho)
+        (self.line_rho,) = ax.plot(t, np.ones(m.n), color=C_CURSOR, lw=1.2, animated=True)
+        (self.pts_rho,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
+                                  animated=True)
+        self.cur_rho = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
+        ax.set_ylabel("ρ")
+        ax.set_xlabel("t [s]")
+        self._edit_layer += [self.band_mag, self.line_edit, self.pts_mag, self.pts_over,
+                             self.band_rho, self.line_rho, self.pts_rho]
+        self._cursor_layer += [self.cur_mag, self.cur_rho]
+        self.warn_text = MonoText(fig, 0.005, 0.96, "", 8, "tab:red", va="top",
+                                  transform=ax.transAxes)
+        self.warn_text.set_animated(True)
+        ax.add_artist(self.warn_text)
+        self._edit_layer.append(self.warn_text)
+        # widgets
+        lo, hi = m.length_scale_range
+        self.s_time = Slider(fig.add_axes([0.10, 0.105, 0.50, 0.022]), "time [s]", float(t[0]),
+                             float(max(t[-1], t[0] + 1e-9)), valinit=float(t[0]), valfmt="%.3f")
+        self.s_rho = Slider(fig.add_axes([0.10, 0.075, 0.50, 0.022]), "ρ at cursor", 0.0, RHO_MAX,
+                            valinit=m.rho_pending, valfmt="%.2f")
+        self.s_r = Slider(fig.add_axes([0.10, 0.045, 0.50, 0.022]), "r [s] (log)",
+                          float(np.log10(lo)), float(np.log10(hi)),
+                          valinit=float(np.log10(m.length_scale)), valfmt="%.3f")
+        # the time slider's value is in the info line (one text less per step);
+        # the others' values are MonoText (a Text costs ~0.2 ms a character)
+        self.val_text = {}
+        for s, layer in ((self.s_time, self._cursor_layer), (self.s_rho, self._edit_layer),
+                         (self.s_r, self._edit_layer)):
+            s.drawon = False
+            s.label.set_fontsize(9)
+            s.valtext.set_visible(False)
+            for a in (s.poly, getattr(s, "_handle", None)):
+                if a is not None:
+                    a.set_animated(True)
+                    layer.append(a)
+            if s is not self.s_time:
+                v = MonoText(fig, 1.02, 0.5, "", 9, va="center", transform=s.ax.transAxes)
+                v.set_animated(True)
+                fig.add_artist(v)
+                self.val_text[s] = v
+                layer.append(v)
+        self.s_time.on_changed(self._on_time_slider)
+        self.s_rho.on_changed(self._on_rho_slider)
+        self.s_r.on_changed(self._on_r_slider)
+        self.buttons = {}
+        names = (("play", "▶ play"), ("add", "add edit"), ("delete", "delete"),
+                 ("undo", "undo"), ("save", "save"))
+        for k, (key, label) in enumerate(names):
+            b = Button(fig.add_axes([0.685 + k * 0.06, 0.085, 0.055, 0.045]), label,
+                       color="0.88", hovercolor="0.88")  # no hover redraws
+            b.drawon = False
+            b.label.set_fontsize(9)
+            self.buttons[key] = b
+        self.buttons["play"].label.set_animated(True)
+        self._status_layer.append(self.buttons["play"].label)
+        self.buttons["play"].on_clicked(lambda _e: self.toggle_play())
+        self.buttons["add"].on_clicked(lambda _e: self.add_edit())
+        self.buttons["delete"].on_clicked(lambda _e: self.delete_nearest())
+        self.buttons["undo"].on_clicked(lambda _e: self.undo_delete())
+        self.buttons["save"].on_clicked(lambda _e: self.save())
+        # text
+        # static headers, dynamic values only (text is the costliest thing to blit)
+        fig.add_artist(MonoText(fig, 0.03, 0.975, INFO_HEADER, 9, "0.45"))
+        self.info = MonoText(fig, 0.03, 0.953, "", 9)
+        self.info.set_animated(True)
+        fig.add_artist(self.info)
+        where = ("autosaved on every change" if m.autosave else "saved when s is pressed")
+        fig.text(0.685, 0.058, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
+                 fontsize=8, color="0.3")
+        self._set_limits()
+        self.status_text = MonoText(fig, 0.685, 0.036, "", 8, "0.15")
+        self.status_text.set_animated(True)
+        fig.add_artist(self.status_text)
+        cut = HELP.index(" · click")   # two lines in the window
+        fig.text(0.03, 0.006, HELP[:cut] + "\n" + HELP[cut + 3:], fontsize=7.5, color="0.35",
+                 linespacing=1.3)
+        self._cursor_layer.append(self.info)
+        self._status_layer.append(self.status_text)
+
+    # ------------------------------------------------------------ drawing
+
+    def _set_limits(self) -> None:
+        """Fix every axis's limits once, from the nominal force and the ρ range.
+
+        They never change while editing, so no edit needs a full redraw
+        (a full draw costs ~0.3 s on a 15x9 in window). The force planes span
+        ±:data:`PLANE_HEADROOM` times the largest nominal force, the |F|
+        timeline up to :data:`MAG_HEADROOM` times it, the ρ timeline the ρ
+        slider's range [0, RHO_MAX]. What goes beyond is clipped at the edge
+        and marked: an edited arrow dashed, an edit point as ▲ at the top.
+        """
+        m = self.model
+        fnom = max(float(m.norm0_n.max(initial=0.0)), 1e-9)
+        self.plane_lim = PLANE_HEADROOM * fnom
+        for row in self.ax_plane:
+            for ax in row:
+                ax.set_xlim(-self.plane_lim, self.plane_lim)
+                ax.set_ylim(-self.plane_lim, self.plane_lim)
+        self.mag_top = MAG_HEADROOM * fnom
+        self.ax_mag.set_ylim(0.0, self.mag_top)
+        self.ax_rho.set_ylim(-0.04 * RHO_MAX, 1.04 * RHO_MAX)
+
+    def _update_edit_layer(self) -> None:
+        m = self.model
+        t = m.t
+        rho_hat = m.rho_hat()
+        self.line_edit.set_ydata(rho_hat * m.norm0_n)
+        self.line_rho.set_ydata(rho_hat)
+        lo, hi = float(rho_hat.min()), float(rho_hat.max())
+        self.warn_text.set_text(
+            f"GP ρ overshoots to [{lo:.2f}, {hi:.2f}]: edits close together disagree at this r; "
+            "reduce r ([) or delete one (d)" if lo < -0.05 or hi > RHO_MAX + 0.05 else "")
+        idx, var = m.band()
+        two_sigma = 2.0 * np.sqrt(var)
+        tb = t[idx]
+        lo_r, hi_r = rho_hat[idx] - two_sigma, rho_hat[idx] + two_sigma
+        self.band_rho.set_xy(np.column_stack([np.r_[tb, tb[::-1]], np.r_[lo_r, hi_r[::-1]]]))
+        nb = m.norm0_n[idx]
+        self.band_mag.set_xy(np.column_stack([np.r_[tb, tb[::-1]],
+                                              np.r_[np.maximum(lo_r, 0) * nb, (hi_r * nb)[::-1]]]))
+        edits = np.array(m.edits).reshape(-1, 2)
+        k = np.clip(np.searchsorted(t, edits[:, 0]), 0, m.n - 1)
+        mag = edits[:, 1] * m.norm0_n[k]
+        over = mag > self.mag_top
+        self.pts_mag.set_data(edits[~over, 0], mag[~over])
+        self.pts_over.set_data(edits[over, 0], np.full(int(over.sum()), self.mag_top))
+        self.pts_rho.set_data(edits[:, 0], edits[:, 1])
+        self.s_rho.set_val(m.rho_pending)
+        self.s_r.set_val(float(np.log10(m.length_scale)))
+        self.val_text[self.s_rho].set_text(f"{m.rho_pending:.2f}")
+        self.val_text[self.s_r].set_text(f"{m.length_scale:.3g}")
+
+    def _update_status_layer(self) -> None:
+        m = self.model
+        unsaved = "UNSAVED changes (s: save)  " if (m.dirty and not m.autosave) else ""
+        self.status_text.set_text(unsaved + self.status)
+        self.buttons["play"].label.set_text("❚❚ pause" if self.playing else "▶ play")
+
+    def _update_cursor_layer(self) -> None:
+        m = self.model
+        i = m.index
+        t = m.t
+        rho_i = m.rho_hat()[i]
+        for line in (self.cur_mag, self.cur_rho):
+            line.set_xdata([t[i], t[i]])
+        f0 = m.force0_n[i]
+        fe = rho_i * f0
+        for row, f in ((0, f0), (1, fe)):
+            for col, (_, a, b) in enumerate(PLANES):
+                q = self.arrows[row][col]
+                if q is not None:
+                    q.set(f[a], f[b], self.plane_lim)
+        for g, (_, a, b) in zip(self.ghost, PLANES):
+            g.set(f0[a], f0[b])
+        if self.fpv_image is not None:
+            img = self.frames(m.t_now)
+            if img is not None and img is not self._frame_obj:
+                self.fpv_image.set_data(img)
+                self._frame_obj = img
+        te = m.edit_time_at_cursor()
+        mark = ("" if te is None else "edit" if abs(te - m.t_now) <= m.tolerance
+                else f"edit at {te:.3f} s")
+        self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}{rho_i * m.norm0_n[i]:9.3f}"
+                           f"{rho_i:8.2f}{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
+        self.s_time.set_val(m.t_now)
+
+    def _layer_keys(self) -> list:
+        m = self.model
+        return [(self.status, self.playing, m.dirty and not m.autosave),
+                (m.version, m.rho_pending)]
+
+    @property
+    def _layers(self) -> list:
+        return [self._status_layer, self._edit_layer, self._cursor_layer]
+
+    def _on_draw(self, event) -> None:
+        # a full draw (first show, resize, new limits): cache the static
+        # background and the canvas after each of the lower layers
+        if (event is not None and event.canvas is not self.canvas) or self._saving:
+            return
+        for a in self._mono:  # glyphs for the renderer's dpi now, not at the first edit
+            _atlas(a._size, self.fig.dpi)
+        self._bgs[0] = self.canvas.copy_from_bbox(self.fig.bbox)
+        keys = self._layer_keys()
+        for k in (0, 1):
+            self._draw(self._layers[k])
+            self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
+            self._keys[k] = keys[k]
+        self._draw(self._cursor_layer)
+
+    @property
+    def _mono(self) -> list[MonoText]:
+        return [a for layer in self._layers for a in layer if isinstance(a, MonoText)]
+
+    def _draw(self, layer) -> None:
+        for a in layer:
+            self.fig.draw_artist(a)
+
+    def refresh(self) -> None:
+        """Redraw after a change.
+
+        The lowest layer whose state changed is redrawn over the cached
+        canvas below it, with every layer above; the cursor layer is redrawn
+        always; then one blit.  New axis limits need a full draw.
+        """
+        keys = self._layer_keys()
+        full = self._bgs[0] is None
+        first = 0 if full else next((k for k in (0, 1) if keys[k] != self._keys[k]), 2)
+        self._syncing = True  # setting the widgets must not call back
+        try:
+            if first <= 0:
+                self._update_status_layer()
+            if first <= 1:
+                self._update_edit_layer()
+            self._update_cursor_layer()
+        finally:
+            self._syncing = False
+        if full:
+            self.canvas.draw()
+            return
+        self.canvas.restore_region(self._bgs[first])
+        for k in range(first, 2):
+            self._draw(self._layers[k])
+            self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
+            self._keys[k] = keys[k]
+        self._draw(self._cursor_layer)
+        self.canvas.blit(self.fig.bbox)
+
+    def snapshot(self, path) -> None:
+        """Save the window as an image (animated artists included)."""
+        layers = [a for layer in self._layers for a in layer]
+        for a in layers:
+            a.set_animated(False)
+        self._saving = True   # savefig's draw_event must not draw the layers a second time
+        try:
+            self.fig.savefig(path, dpi=self.fig.dpi)
+        finally:
+            self._saving = False
+            for a in layers:
+                a.set_animated(True)
+            self._bgs[0] = None
+            self.refresh()
+
+    # --------------------------------------------------------- controller
+
+    def delete_nearest(self, t: float | None = None) -> None:
+        """Delete the edit nearest to ``t`` (default: the cursor)."""
+        gone = self.model.delete_nearest(t)
+        self.status = ("nothing to delete" if gone is None
+                       else f"deleted edit t={gone[0]:.3f} s ρ={gone[1]:.2f} (u: undo)")
+        self.refresh()
+
+    def undo_delete(self) -> None:
+        """Restore the last deleted edit."""
+        back = self.model.undo_delete()
+        self.status = "nothing to undo" if back is None else f"restored edit t={back[0]:.3f} s ρ={back[1]:.2f}"
+        self.refresh()
+
+    def add_edit(self) -> None:
+        """Add an edit at the cursor with the ρ slider's value."""
+        self.model.add_edit()
+        self.status = f"edit at t={self.model.t_now:.3f} s ρ={self.model.rho_pending:.2f}"
+        self.refresh()
+
+    def save(self) -> None:
+        """Save the edits to the model's ``out`` file."""
+        try:
+            path = self.model.save()
+            self.status = f"saved {self.model.m} edits to {path}"
+        except Exception as exc:  # shown in the window, the editor keeps running
+            log.error("save failed: %s", exc)
+            self.status = f"save failed: {exc}"
+        self.refresh()
+
+    def toggle_play(self) -> None:
+        """Start or stop playback at real time."""
+        self.playing = not self.playing
+        if self.playing:
+            if self.model.index >= self.model.n - 1:
+                self.model.set_index(0)
+            self._play_t0 = (time.perf_counter(), self.model.t_now)
+            self.timer.start()
+        else:
+            self.timer.stop()
+            self._stop_replay()
+        self.refresh()
+
+    def toggle_replay(self) -> None:
+        """Replay the edited force on the bus from the cursor (with playback), or stop it."""
+        r = self.replay
+        if r is None:
+            self.status = "no --replay ENDPOINT: b does nothing"
+        elif r.running:
+            self._stop_replay()
+            self.status = "replay stopped (zero force sent)"
+            if self.playing:
+                self.toggle_play()
+                return
+        else:
+            m = self.model
+            if m.index >= m.n - 1:
+                m.set_index(0)
+            i = m.index
+            r.start(m.t[i:], m.rho_hat()[i:, None] * m.force0_n[i:])
+            self.status = (f"replaying the edited force on {r.key} from t={m.t_now:.3f} s "
+                           "(b or space: stop)")
+            if not self.playing:
+                self.toggle_play()
+                return
+        self.refresh()
+
+    def _stop_replay(self) -> None:
+        if self.replay is not None and self.replay.running:
+            self.replay.stop()
+
+    def tick(self, elapsed: float | None = None) -> None:
+        """Advance playback (timer callback); ``elapsed`` [s] of flight time overrides the clock."""
+        if not self.playing:
+            return
+        wall0, t0 = self._play_t0
+        dt = (time.perf_counter() - wall0) * self.speed if elapsed is None else elapsed
+        self.model.seek(t0 + dt)
+        if self.model.index >= self.model.n - 1:
+            self.playing = False
+            self.timer.stop()
+        self.refresh()
+
+    def on_key(self, event: KeyEvent) -> None:
+        """Key bindings (see :data:`HELP`)."""
+        m = self.model
+        key = event.key
+        actions = {
+            "left": lambda: m.step(-1), "right": lambda: m.step(1),
+            "shift+left": lambda: m.step(-10), "shift+right": lambda: m.step(10),
+            "home": lambda: m.set_index(0), "end": lambda: m.set_index(m.n - 1),
+            "up": lambda: m.nudge_rho(RHO_STEP), "down": lambda: m.nudge_rho(-RHO_STEP),
+            "shift+up": lambda: m.nudge_rho(RHO_STEP), "shift+down": lambda: m.nudge_rho(-RHO_STEP),
+            "[": lambda: m.scale_length_scale(1.0 / LENGTH_SCALE_FACTOR),
+            "]": lambda: m.scale_length_scale(LENGTH_SCALE_FACTOR),
+        }
+        if key in actions:
+            if self.playing and key in ("left", "right", "shift+left", "shift+right", "home", "end"):
+                self.toggle_play()
+            actions[key]()
+            self.refresh()
+        elif key in ("a", "A"):
+            self.add_edit()
+        elif key in ("d", "delete", "backspace"):
+            self.delete_nearest()
+        elif key in ("u", "ctrl+z"):
+            self.undo_delete()
+        elif key == " ":
+            self.toggle_play()
+        elif key == "b":
+            self.toggle_replay()
+        elif key in ("s", "ctrl+s"):
+            self.save()
+        elif key in ("q", "escape"):
+            self.close()
+
+    def close(self) -> None:
+        """Close the window (edits were autosaved if enabled)."""
+        self.timer.stop()
+        self._stop_replay()
+        if self.model.dirty and not self.model.autosave:
+            log.warning("quitting with %d unsaved change(s)", self.model.version)
+        plt.close(self.fig)
+
+    def _timeline_axes(self, event: MouseEvent) -> bool:
+        return event.inaxes in (self.ax_mag, self.ax_rho) and event.xdata is not None
+
+    def on_press(self, event: MouseEvent) -> None:
+        """Click on a timeline: seek; drag a point on the ρ timeline: set that edit's ρ."""
+        if not self._timeline_axes(event):
+            return
+        m = self.model
+        if event.button == 3:
+            self.delete_nearest(event.xdata)
+            return
+        if event.button != 1:
+            return
+        if event.inaxes is self.ax_rho and m.m:
+            # grab an edit point within 8 px
+            xy = self.ax_rho.transData.transform(np.array(m.edits))
+            dist = np.hypot(xy[:, 0] - event.x, xy[:, 1] - event.y)
+            k = int(np.argmin(dist))
+            if dist[k] <= 8.0:
+                m.seek(m.edits[k][0])
+                self._drag = "rho"
+                m.set_rho(event.ydata)
+                self.refresh()
+                return
+        self._drag = "seek"
+        m.seek(event.xdata)
+        self.refresh()
+
+    def on_motion(self, event: MouseEvent) -> None:
+        """Drag: keep seeking, or keep setting the grabbed edit's ρ."""
+        if self._drag is None or event.inaxes not in (self.ax_mag, self.ax_rho) or event.xdata is None:
+            return
+        if self._drag == "seek":
+            if self.model.seek(event.xdata):
+                self.refresh()
+        elif self._drag == "rho" and event.inaxes is self.ax_rho:
+            if self.model.set_rho(event.ydata):
+                self.refresh()
+
+    def on_release(self, _event: MouseEvent) -> None:
+        """End a drag."""
+        self._drag = None
+
+    def _on_time_slider(self, val: float) -> None:
+        if not self._syncing and self.model.seek(val):
+            self.refresh()
+
+    def _on_rho_slider(self, val: float) -> None:
+        if not self._syncing:
+            self.model.set_rho(val)
+            self.refresh()
+
+    def _on_r_slider(self, val: float) -> None:
+        if not self._syncing:
+            self.model.set_length_scale(10.0 ** val)
+            self.refresh()

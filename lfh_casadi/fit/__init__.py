@@ -1,0 +1,1 @@
+"""The fit: the learning problem, the bilevel and DiffQP solvers, variants and reports."""

@@ -1,0 +1,1 @@
+"""From sparse edits to a desired force scale: the GP on rho(t)."""

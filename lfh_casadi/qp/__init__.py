@@ -1,0 +1,8 @@
+"""The CBF-QP: CasADi Functions, their compiled and generated C forms, one solver front-end.
+
+:mod:`~lfh_casadi.qp.cbf_qp` builds the named Functions;
+:mod:`~lfh_casadi.qp.compiled` compiles them for batch use;
+:mod:`~lfh_casadi.qp.codegen` writes the drop-in C package (``c_src/``);
+:mod:`~lfh_casadi.qp.binding` loads one step solver (generated C or
+interpreted CasADi); :mod:`~lfh_casadi.qp.forces` solves a whole session.
+"""

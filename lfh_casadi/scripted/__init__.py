@@ -1,0 +1,1 @@
+"""The scripted operator and annotator, and synthetic flights (demo, tests, benchmarks)."""
