@@ -23,7 +23,7 @@ sequence is a ``uint32`` count followed by the elements.
 The readers accept only the canonical encoding (the one these writers and
 ``rosbags`` produce) and return ``None`` for anything else, so a caller can
 hand unusual bytes to the generic codec, which decides and explains.
-``tests/test_bridge_cdr.py`` checks every function byte for byte against
+``tests/bridge/test_cdr.py`` checks every function byte for byte against
 ``rosbags``.
 """
 

@@ -13,7 +13,7 @@ which at 1 kHz is about 0.5 s of data: a killed recorder (SIGKILL, power
 loss) loses the open chunk. :class:`RecordingWriter` therefore also closes
 the chunk when it is older than ``flush_s`` (0.1 s by default) and flushes
 the file to the OS, so a killed recorder loses at most ``flush_s`` plus the
-payloads still queued (measured in ``tests/test_bus_recording.py``). A
+payloads still queued (measured in ``tests/bridge/test_recording.py``). A
 killed recorder leaves no ``metadata.yaml`` and no MCAP summary or footer;
 ``ros2 bag reindex`` rebuilds the metadata, and :func:`read_messages` reads
 such a file as it is.
@@ -57,11 +57,11 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.session.model import DEFAULT_THETA_BOUNDS, Session
-
 from bridge import decoding as D
 from bridge import messages as M
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.qp.status import Status
+from lfh_casadi.session.model import DEFAULT_THETA_BOUNDS, Session
 
 log = logging.getLogger(__name__)
 
@@ -69,11 +69,6 @@ log = logging.getLogger(__name__)
 DEFAULT_FLUSH_S = 0.1
 #: rosbag2 metadata version written (ROS 2 Jazzy reads 8).
 ROSBAG2_VERSION = 8
-#: Sample status bit set by the haptic loop when a watchdog scaled the force
-#: (``bridge.nodes.haptic.STATUS_WATCHDOG``); such samples are left out of sessions.
-STATUS_WATCHDOG = 64
-#: Sample status bit of a non-finite QP input (``Sample.msg`` STATUS_BAD_INPUT).
-STATUS_BAD_INPUT = 4
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
@@ -490,7 +485,7 @@ def session_from_samples(items: Iterable[M.Sample], source: str | None = None,
     kept: list[M.Sample] = []
     last_t = -np.inf
     for s in items:
-        if s.status & (STATUS_BAD_INPUT | STATUS_WATCHDOG):
+        if s.status & (Status.BAD_INPUT | Status.WATCHDOG):
             continue
         if not (np.isfinite(s.x_p).all() and np.isfinite(s.x_v).all()
                 and np.isfinite(s.x_vd).all() and np.isfinite(s.u_ref).all()):

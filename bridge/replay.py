@@ -33,7 +33,6 @@ import numpy as np
 from bridge import messages as M
 from bridge.config import BusSettings, open_session
 from bridge.keys import Keys
-
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

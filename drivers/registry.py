@@ -16,9 +16,8 @@ import importlib
 import logging
 from collections.abc import Callable, Sequence
 
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors import MissingExtra
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

@@ -36,8 +36,8 @@ import numpy as np
 
 
 def _session(n: int, seed: int, cache: Path):
-    from lfh_casadi.session import model as session_mod
     from lfh_casadi.scripted.synthetic import make_session
+    from lfh_casadi.session import model as session_mod
 
     cache.mkdir(parents=True, exist_ok=True)
     path = cache / f"synthetic-n{n}-s{seed}.lfhs"

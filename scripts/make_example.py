@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lfh_casadi.session import model as session_mod
 from lfh_casadi.scripted.synthetic import make_session
+from lfh_casadi.session import model as session_mod
 
 
 def main() -> None:

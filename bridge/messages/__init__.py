@@ -48,10 +48,8 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.errors import ValidationError
-
 from bridge import cdr
+
 # the types and the typestore are defined in these modules and used from here
 from bridge.messages.base import LFH_TYPES, MSG_PACKAGE_DIR, ROS_STORE, msg_definitions, typestore
 from bridge.messages.lfh import (
@@ -64,7 +62,19 @@ from bridge.messages.lfh import (
     Status,
 )
 from bridge.messages.standard import IMAGE_ENCODINGS, Force, Image, Pose, State, VelocityCommand
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.errors import ValidationError
 
+__all__ = [
+    "ConstraintArray", "Force", "Gains", "IMAGE_ENCODINGS", "Image", "LFH_TYPES",
+    "MESSAGE_TYPES", "MSG_PACKAGE_DIR", "Message", "Pose", "ROS_STORE", "Sample", "State",
+    "Status", "VelocityCommand", "WATCHDOG_OK", "WATCHDOG_TRIPPED", "WATCHDOG_WARN", "decode",
+    "decode_cmd_vel", "decode_constraints", "decode_force", "decode_gains", "decode_image",
+    "decode_pose", "decode_sample", "decode_state", "decode_status", "encode",
+    "encode_cmd_vel", "encode_constraints", "encode_force", "encode_gains", "encode_image",
+    "encode_pose", "encode_sample", "encode_state", "encode_status", "examples",
+    "msg_definitions", "typestore", "warm_up",
+]
 
 # ---------------------------------------------------------------- encode / decode
 

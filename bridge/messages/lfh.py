@@ -12,9 +12,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.errors import ValidationError
-
 from bridge.keys import NAME_RE
 from bridge.messages.base import (
     _INT32_MAX,
@@ -29,6 +26,8 @@ from bridge.messages.base import (
     _t,
     _vec,
 )
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.errors import ValidationError
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,7 +207,7 @@ class Sample:
     force_n
         (d,) haptic force [N].
     status
-        QP status bits (``lfh_casadi.qp.cbf_qp.Status``; ``STATUS_*`` in Sample.msg).
+        QP status bits (``lfh_casadi.qp.status.Status``; ``STATUS_*`` in Sample.msg).
     seq
         Step counter of the loop.
     frame_id

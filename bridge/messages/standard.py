@@ -12,9 +12,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-
 from bridge.messages.base import (
+    _UINT32,
     _from_header,
     _header,
     _int,
@@ -23,12 +22,12 @@ from bridge.messages.base import (
     _stamp,
     _str,
     _t,
-    _UINT32,
     _vec,
     _vec3,
     _vector3,
     _xyz,
 )
+from lfh_casadi.errors import ValidationError
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,7 +25,7 @@ Safety rules
 * **stale inputs**: when the last ``state`` or ``constraints`` is older than
   ``stale_s`` (receive time; default 0.1 s), or none was received, the force
   ramps to zero over ``ramp_s`` (and back up when they are fresh again); the
-  sample then carries :data:`STATUS_WATCHDOG`.
+  sample then carries ``Status.WATCHDOG``.
 * **device lost**: no ``cmd_vel`` for ``device_timeout_s`` -> a zero force and
   a stop command (zero ``cmd_vel``, which the drone driver executes; it is
   not delivered to this node's own subscriber), repeated every
@@ -51,23 +51,17 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.errors import ValidationError
-
 from bridge import cdr
 from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.qp.status import Status
 
 log = logging.getLogger(__name__)
 
-#: Sample status bit: a watchdog scaled this step's force (stale state or constraints).
-STATUS_WATCHDOG = 64
-#: Sample status bit of a non-finite QP input.
-STATUS_BAD_INPUT = 4
-#: Sample status bit of a solver failure.
-STATUS_SOLVER_FAILED = 8
 
 
 @dataclass(frozen=True)
@@ -139,7 +133,7 @@ class _Encoder:
 
     Byte for byte what ``bridge.messages.encode`` gives for the same
     :class:`~bridge.messages.Force` / :class:`~bridge.messages.Sample`
-    (``tests/test_bus_haptic.py`` checks it), written with :mod:`bridge.cdr`
+    (``tests/bridge/nodes/test_haptic.py`` checks it), written with :mod:`bridge.cdr`
     at a fraction of the cost: the loop's outputs are finite and bounded by
     construction, and the nested constraint rows and gains, which change at
     the constraint rate, are encoded once per message pair, not per step.
@@ -459,14 +453,14 @@ class HapticLoop(Node):
         if not (math.isfinite(norm) and norm <= s.f_max * (1 + 1e-9)):
             self.fault("fault/force_out_of_range", f"|F| = {norm}")
             force = np.zeros(d)
-            status |= STATUS_SOLVER_FAILED
-        if status & STATUS_BAD_INPUT:  # before the first state the inputs are NaN by design
+            status |= Status.SOLVER_FAILED
+        if status & Status.BAD_INPUT:  # before the first state the inputs are NaN by design
             self.counters.add("fault/bad_input" if st is not None else "watchdog/no_state")
-        if status & STATUS_SOLVER_FAILED:
+        if status & Status.SOLVER_FAILED:
             self.counters.add("fault/solver_failed")
         if self._scale < 1.0:
             force = force * self._scale
-            status |= STATUS_WATCHDOG
+            status |= Status.WATCHDOG
         gains = self._gains_msg
         t = now - self.t0
 

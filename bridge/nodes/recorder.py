@@ -31,13 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lfh_casadi.errors import ValidationError
-
 from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from bridge.recording import DEFAULT_FLUSH_S, RecordingWriter
 from bridge.nodes.base import Node, RateMeter
+from bridge.recording import DEFAULT_FLUSH_S, RecordingWriter
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

@@ -25,14 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.scripted.operator import ScriptedOperator
-from lfh_casadi.scripted.operator import StylusSettings as OperatorSettings
-
 from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.scripted.operator import ScriptedOperator
+from lfh_casadi.scripted.operator import StylusSettings as OperatorSettings
 
 
 @dataclass(frozen=True)

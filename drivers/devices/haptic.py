@@ -55,9 +55,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors_devices import HdError, HdLibraryNotFound
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

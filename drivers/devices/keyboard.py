@@ -42,8 +42,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.errors_devices import HapticDeviceError
 from drivers.devices.haptic import HapticDevice, StylusReading
+from drivers.errors_devices import HapticDeviceError
 
 log = logging.getLogger(__name__)
 

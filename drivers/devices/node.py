@@ -55,9 +55,6 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.errors import ValidationError
-
-from drivers.errors_devices import HapticDeviceError
 from drivers.devices.haptic import (
     HD_DEVICE_BUTTON_2,
     HapticDevice,
@@ -65,7 +62,9 @@ from drivers.devices.haptic import (
     force_to_device,
     stylus_to_velocity,
 )
+from drivers.errors_devices import HapticDeviceError
 from drivers.node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

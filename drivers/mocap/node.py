@@ -69,12 +69,11 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
-
 from drivers.errors_devices import PeerTimeout, ProtocolError
 from drivers.mocap.natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
 from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

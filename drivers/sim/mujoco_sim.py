@@ -43,16 +43,20 @@ from typing import Literal
 
 import numpy as np
 
-from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvDetections, FpvSettings
-from lfh_casadi.scripted.operator import VelocityTracking
-from lfh_casadi.constraints.rigid import RigidPose
-from lfh_casadi.constraints.sdf import SdfSceneSettings
-
 from drivers.sim.base import SimState
 from drivers.sim.render import CameraRenderer, RenderError, import_mujoco
 from drivers.sim.world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
+from lfh_casadi.constraints.fpv import (
+    CameraIntrinsics,
+    FpvConstraintSource,
+    FpvDetections,
+    FpvSettings,
+)
+from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.constraints.sdf import SdfSceneSettings
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.scripted.operator import VelocityTracking
 
 Source = Literal["fpv", "sdf"]
 

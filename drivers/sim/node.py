@@ -35,12 +35,11 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-
 from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from lfh_casadi.errors import ValidationError
 
 
 @dataclass(frozen=True)

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.sim.world import GROUP_RGBA, WorldSpec
 from lfh_casadi.qp import forces as forces_mod
 from lfh_casadi.session.model import Session
-
-from drivers.sim.world import GROUP_RGBA, WorldSpec
 
 #: arrow lengths in the top view: metres per (m/s) and per N
 VEL_SCALE_M_PER_M_S = 0.5

@@ -22,11 +22,11 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.scripted.operator import VelocityTracking
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
 from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.scripted.operator import VelocityTracking
 
 Shape = Sphere | Box | Cylinder
 

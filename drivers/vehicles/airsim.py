@@ -60,11 +60,10 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.constraints.fpv import R_FRD_FROM_OPTICAL
-from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
-
 from drivers.errors import MissingExtra
 from drivers.errors_devices import PeerLost, PeerTimeout, ProtocolError, RpcError
+from lfh_casadi.constraints.fpv import R_FRD_FROM_OPTICAL
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 
 log = logging.getLogger(__name__)
 

@@ -63,9 +63,8 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.errors import ValidationError
-from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
-
+from drivers.errors import DriverError
+from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
 from drivers.vehicles.airsim import (
     DEFAULT_PORT,
     DEPTH_PERSPECTIVE,
@@ -74,8 +73,8 @@ from drivers.vehicles.airsim import (
     ImageRequest,
     segmentation_labels,
 )
-from drivers.errors import DriverError
-from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
+from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

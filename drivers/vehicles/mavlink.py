@@ -58,9 +58,8 @@ from typing import Any
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

@@ -57,9 +57,8 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
+from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.mavlink import (
     MavlinkClient,
     VehicleState,
@@ -67,7 +66,7 @@ from drivers.vehicles.mavlink import (
     ned_frd_to_world_flu,
     world_to_ned,
 )
-from drivers.node_cli import driver_parser, finish_parser, run_driver
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

@@ -54,9 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors import CommandRejected, DriverTimeout
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

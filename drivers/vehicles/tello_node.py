@@ -55,8 +55,6 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.errors import ValidationError
-
 from drivers.errors import CommandRejected, DriverTimeout
 from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.tello import (
@@ -68,6 +66,7 @@ from drivers.vehicles.tello import (
     tello_to_world,
     world_to_rc,
 )
+from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,6 @@ from lfh_casadi.errors import LfhError, ValidationError
 
 if TYPE_CHECKING:
     from bridge.recording import RecordedFrames
-
     from bridge.replay import ForceReplay
 
 #: backends that cannot open a window
@@ -111,7 +110,6 @@ def open_replay(args: argparse.Namespace, frames) -> ForceReplay:
     """Open the force replay of ``--replay`` and ``--robot`` (default: a recording's robot)."""
     from bridge.config import BusSettings
     from bridge.keys import Keys
-
     from bridge.replay import ForceReplay
 
     robot = args.robot if args.robot is not None else getattr(frames, "robot", None)
@@ -134,10 +132,10 @@ def run(args: argparse.Namespace) -> int:
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from lfh_casadi.cli.inputs import load_any
     from lfh_casadi.editor.model import AnnotationModel
     from lfh_casadi.editor.view import HELP, AnnotateView
     from lfh_casadi.session.files import load_annotations
-    from lfh_casadi.cli.inputs import load_any
 
     if args.screenshot is None and plt.get_backend().lower() in _NON_INTERACTIVE:
         raise LfhError(f"no interactive matplotlib backend (got {plt.get_backend()!r}; is DISPLAY "

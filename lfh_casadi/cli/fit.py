@@ -7,8 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from lfh_casadi.fit.problem import VARIANTS, FitSettings
 from lfh_casadi.fit.pipeline import METHODS, fit_session
+from lfh_casadi.fit.problem import VARIANTS, FitSettings
 
 
 def register(sub) -> None:
@@ -41,10 +41,10 @@ def progress_printer(quiet: bool):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh fit``."""
-    from lfh_casadi.errors import ValidationError
-    from lfh_casadi.session.files import load_annotations
-    from lfh_casadi.fit.report import table, write_outputs
     from lfh_casadi.cli.inputs import load_any
+    from lfh_casadi.errors import ValidationError
+    from lfh_casadi.fit.report import table, write_outputs
+    from lfh_casadi.session.files import load_annotations
 
     progress = progress_printer(args.quiet)
     session = load_any(args.session)

@@ -12,8 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from lfh_casadi.session import model as session_mod
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.session import model as session_mod
 from lfh_casadi.session.model import Session
 
 #: the bundled example session (a seeded synthetic flight with edits)

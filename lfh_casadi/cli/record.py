@@ -18,7 +18,6 @@ def register(sub) -> None:
 def add_arguments(p) -> None:
     """The arguments of ``lfh record``."""
     from bridge.config import add_bus_arguments
-
     from lfh_casadi.cli.run import add_node_arguments
 
     p.add_argument("out", nargs="?", type=Path,
@@ -37,7 +36,6 @@ def run(args: argparse.Namespace) -> int:
     from bridge.config import settings_from_args
     from bridge.nodes.recorder import Recorder
     from bridge.nodes.serve import serve
-
     from lfh_casadi.cli.run import load_rig_args
 
     rig = load_rig_args(args)

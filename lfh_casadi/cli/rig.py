@@ -43,15 +43,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lfh_casadi.errors import ValidationError
-
 from bridge import messages as M
 from bridge.config import _endpoint
 from bridge.keys import Keys
 from bridge.nodes.haptic import HapticSettings
 from bridge.nodes.recorder import RecorderSettings
-from drivers.sim.node import SimSettings
 from bridge.nodes.stylus import StylusSettings
+from drivers.sim.node import SimSettings
+from lfh_casadi.errors import ValidationError
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -73,7 +73,6 @@ def dispatch_driver(argv: Sequence[str]) -> int | None:
     """
     from drivers import registry
     from drivers.errors import MissingExtra
-
     from lfh_casadi.errors import LfhError
 
     if not argv or argv[0].startswith("-") or argv[0] in NODES:
@@ -142,8 +141,8 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
 
         return SimNode(rig.keys, make_simulator(rig.sim), rig.sim, bus)
     if name == "stylus":
-        from drivers.sim.node import simulator_waypoints
         from bridge.nodes.stylus import StylusNode
+        from drivers.sim.node import simulator_waypoints
 
         return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus)
     raise ValueError(name)
@@ -153,7 +152,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``lfh run``."""
     from bridge.config import settings_from_args
     from bridge.nodes.serve import serve
-
     from lfh_casadi.errors import ValidationError
 
     if args.node not in NODES:  # a driver name after rig options: drivers parse their own

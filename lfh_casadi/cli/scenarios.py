@@ -31,15 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lfh_casadi.qp import forces as forces_mod
-from lfh_casadi.session import model as session_mod
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.fit.problem import FitSettings
-from lfh_casadi.scripted.operator import ScriptedOperator, StylusSettings, record_flight
 from lfh_casadi.fit.pipeline import FitReport, fit_session
+from lfh_casadi.fit.problem import FitSettings
 from lfh_casadi.fit.report import best_variant, table, write_outputs
-from lfh_casadi.session.model import Session
+from lfh_casadi.qp import forces as forces_mod
+from lfh_casadi.scripted.operator import ScriptedOperator, StylusSettings, record_flight
 from lfh_casadi.scripted.synthetic import Annotator
+from lfh_casadi.session import model as session_mod
+from lfh_casadi.session.model import Session
 
 SCENARIOS = ("fpv", "sdf")
 

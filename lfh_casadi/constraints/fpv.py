@@ -44,9 +44,9 @@ from typing import Literal
 
 import numpy as np
 
+from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.constraints.rigid import RigidPose
 
 #: Rotation from the optical camera frame (z fwd, x right, y down) to the FRD
 #: camera body frame (x fwd, y right, z down): ``v_frd = R_FRD_FROM_OPTICAL @ v_opt``.

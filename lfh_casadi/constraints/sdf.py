@@ -19,7 +19,7 @@ therefore *not* the exact derivative of the interpolated value; both are
 second-order accurate where the distance is smooth.
 
 Error bounds (``h`` = grid spacing, ``rho`` = radius of curvature of the
-level set; measured by ``tests/test_sdf.py`` for a sphere with ``R/h = 10``
+level set; measured by ``tests/lfh_casadi/constraints/test_sdf.py`` for a sphere with ``R/h = 10``
 at ``rho`` in ``[R/2, 2R]``): where the distance is smooth (outside a convex
 obstacle, away from the medial axis inside it) all three are ``O(h^2)``:
 ``|value error| <= (d - 1) h^2 / (8 rho)``, ``|gradient error| <= 0.6 h^2 /
@@ -52,10 +52,10 @@ from typing import cast
 import numpy as np
 from scipy import ndimage
 
-from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.errors import ValidationError
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
 from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.errors import ValidationError
 
 #: Largest number of grid nodes one :class:`SdfGrid` may hold (each node stores
 #: ``1 + d + d(d+1)/2`` float64 fields: 80 bytes in 3-D).

@@ -34,8 +34,8 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
-from lfh_casadi.qp.forces import solve
 from lfh_casadi.fit.problem import Problem
+from lfh_casadi.qp.forces import solve
 
 #: expand the NLP to SX (faster evaluation, slower construction)
 EXPAND = False

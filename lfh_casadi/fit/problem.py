@@ -33,10 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lfh_casadi.qp import forces as forces_mod
-from lfh_casadi.preference import gp
-from lfh_casadi.qp.cbf_qp import Status
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.preference import gp
+from lfh_casadi.qp import forces as forces_mod
+from lfh_casadi.qp.status import Status
 from lfh_casadi.session.model import Session
 
 PARAMETERIZATIONS = ("nominal", "global", "grouped", "topk")

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lfh_casadi.fit.pipeline import FitReport
 from lfh_casadi.qp import forces as forces_mod
 from lfh_casadi.session.files import save_gains
-from lfh_casadi.fit.pipeline import FitReport
 
 LABELS = {"nominal": "Nominal CBF", "global": "Global", "grouped": "Grouped",
           "topk": "Top-K grouped", "topk-semantic": "Top-K semantic-weighted",

@@ -9,7 +9,7 @@ interface, announced by one warning.
 
 Both solvers take row-major arrays (``g`` of shape (n, d), ``H`` of shape
 (n, d, d)) for ``n <= m_max`` rows and apply the rule of ``lfh_force.h``:
-``|F| <= f_max``, status bits :class:`ForceStatus`.
+``|F| <= f_max``, status bits :class:`Status`.
 
 Examples
 --------
@@ -21,7 +21,6 @@ Examples
 from __future__ import annotations
 
 import ctypes
-import enum
 import functools
 import logging
 import os
@@ -34,30 +33,16 @@ from typing import NamedTuple, Union
 import casadi as ca
 import numpy as np
 
+from lfh_casadi.errors import CompilerUnavailable, ValidationError
 from lfh_casadi.qp import codegen, compiled
 from lfh_casadi.qp.cbf_qp import force_function
-from lfh_casadi.errors import CompilerUnavailable, ValidationError
+from lfh_casadi.qp.status import BY_VALUE as _STATUS
+from lfh_casadi.qp.status import Status
 
 log = logging.getLogger(__name__)
 
 _F64 = np.float64
 _PTR = ctypes.c_void_p
-
-
-class ForceStatus(enum.IntFlag):
-    """Status bits of ``lfh_force_eval`` (see ``lfh_force.h``)."""
-
-    OK = 0
-    RELAXED = 1
-    DEGENERATE = 2
-    BAD_INPUT = 4
-    SOLVER_FAILED = 8
-    SATURATED = 16
-    BAD_ARGUMENT = 32
-
-
-#: ForceStatus of every possible return value (enum construction is slow)
-_STATUS = tuple(ForceStatus(i) for i in range(64))
 
 
 class ForceResult(NamedTuple):
@@ -72,13 +57,13 @@ class ForceResult(NamedTuple):
     mu
         Multipliers of the rows as given, shape (n,).
     status
-        :class:`ForceStatus` bits.
+        :class:`Status` bits.
     """
 
     F: np.ndarray
     u_cbf: np.ndarray
     mu: np.ndarray
-    status: ForceStatus
+    status: Status
 
 
 _tuple_new = tuple.__new__  # ForceResult without its Python-level __new__ (about 1 us less)
@@ -393,18 +378,18 @@ class InterpretedForce(_Base):
         status = np.asarray(st).ravel().astype(np.int64)
         fmax = a["f_max"]
         bad = ~(fmax >= 0)
-        keep = bad & ((status & ForceStatus.BAD_INPUT) == 0)
+        keep = bad & ((status & Status.BAD_INPUT) == 0)
         u[keep] = a["u_ref"][keep]
-        status[bad] |= ForceStatus.BAD_INPUT
+        status[bad] |= Status.BAD_INPUT
         F[bad], mu[bad] = 0.0, 0.0
         nonfin = ~np.all(np.isfinite(F), axis=1)
-        status[nonfin] |= ForceStatus.SOLVER_FAILED
+        status[nonfin] |= Status.SOLVER_FAILED
         F[nonfin], mu[nonfin] = 0.0, 0.0
         norm = np.linalg.norm(F, axis=1)
         sat = norm > fmax
         with np.errstate(divide="ignore", invalid="ignore"):
             F[sat] *= (fmax[sat] / norm[sat])[:, None]
-        status[sat] |= ForceStatus.SATURATED
+        status[sat] |= Status.SATURATED
         u = np.where(np.isfinite(u), u, 0.0)
         mu = np.where(np.isfinite(mu), mu, 0.0)
         return BatchResult(F.reshape(N, d), u, mu, status)
@@ -420,7 +405,7 @@ class InterpretedForce(_Base):
             k1=np.reshape(k1, (1, n)), k2=np.reshape(k2, (1, n)),
             mask=None if mask is None else np.reshape(mask, (1, n)),
             k_f=[k_f], f_max=[f_max])
-        return ForceResult(r.F[0], r.u_cbf[0], r.mu[0], ForceStatus(int(r.status[0])))
+        return ForceResult(r.F[0], r.u_cbf[0], r.mu[0], Status(int(r.status[0])))
 
 
 ForceSolver = Union[CompiledForce, InterpretedForce]

@@ -33,7 +33,7 @@ name        shape      meaning
 ``k_f``     (1, 1)     force gain [N/(m/s^2)]
 ==========  =========  =====================================================
 
-The rule for everything that is not a clean QP (see :class:`Status`):
+The rule for everything that is not a clean QP (status bits: :class:`lfh_casadi.qp.status.Status`):
 
 * **bad input** -- a non-finite or absurd (``|x| > LIMIT``) ``x_v``,
   ``u_ref`` or ``k_f``, or a negative ``k_f``: zero force, zero multipliers,
@@ -60,7 +60,6 @@ QP's ``u_cbf`` unchanged and keeps the solver well conditioned.
 
 from __future__ import annotations
 
-import enum
 import functools
 
 import casadi as ca
@@ -83,20 +82,6 @@ ACTIVE_TOL = 1e-9
 
 #: The QP plugin: ``daqp`` (dual active set) generates self-contained C.
 QP_PLUGIN = "daqp"
-
-
-class Status(enum.IntFlag):
-    """Status bits of one force evaluation (``status`` output, as a float)."""
-
-    OK = 0
-    #: the constraint set was infeasible; the relaxed answer is returned
-    RELAXED = 1
-    #: at least one used row was degenerate and ignored
-    DEGENERATE = 2
-    #: x_v, u_ref or k_f unusable; zero force
-    BAD_INPUT = 4
-    #: the QP solver returned a non-finite answer; zero force
-    SOLVER_FAILED = 8
 
 
 INPUT_NAMES = ("x_v", "u_ref", "h", "g", "H", "k1", "k2", "mask", "k_f")

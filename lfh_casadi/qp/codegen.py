@@ -54,9 +54,9 @@ from pathlib import Path
 
 import casadi as ca
 
+from lfh_casadi.errors import LfhError, ValidationError
 from lfh_casadi.qp import compiled
 from lfh_casadi.qp.cbf_qp import force_function_row_major
-from lfh_casadi.errors import LfhError, ValidationError
 
 #: Handwritten files copied verbatim from ``lfh_casadi/qp/c_src``.
 C_SOURCES = ("lfh_force.h", "lfh_force.c", "example_loop.c")

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from lfh_casadi.qp.cbf_qp import Status, force_function, sensitivity_function
-from lfh_casadi.qp.compiled import compiled
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.qp.cbf_qp import force_function, sensitivity_function
+from lfh_casadi.qp.compiled import compiled
+from lfh_casadi.qp.status import Status
 from lfh_casadi.session.model import Session
 
 #: samples per mapped call
@@ -35,7 +36,7 @@ class Forces:
     mu
         (N, m) multipliers per slot (``u_cbf = u_ref + sum_i mu_i g_i``).
     status
-        (N,) :class:`~lfh_casadi.qp.cbf_qp.Status` bits.
+        (N,) :class:`~lfh_casadi.qp.status.Status` bits.
     dF_dk1, dF_dk2
         (N, d, m) force sensitivities per slot, when requested.
     """

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lfh_casadi.constraints.primitives import Box, Cylinder, Primitive, Sphere
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.qp.forces import solve
 from lfh_casadi.scripted.operator import (
@@ -25,7 +26,6 @@ from lfh_casadi.scripted.operator import (
     VelocityTracking,
     record_flight,
 )
-from lfh_casadi.constraints.primitives import Box, Cylinder, Primitive, Sphere
 from lfh_casadi.session.model import Annotations, Session
 
 

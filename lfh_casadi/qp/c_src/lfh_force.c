@@ -383,7 +383,7 @@ static int eval_core(lfh_force_work *work, const double *x_v,
    * they are; shorter ones are copied into slots, and slots >= n_rows keep
    * whatever an earlier call left: the generated function reads an unused
    * slot's data only under a selection on its mask, so those values cannot
-   * reach any output (tests/test_codegen.py checks it with junk left
+   * reach any output (tests/lfh_casadi/qp/test_codegen.py checks it with junk left
    * behind).  Values are not inspected here: the generated function
    * classifies every entry itself. */
   if (!x_v) {

@@ -4,7 +4,7 @@
 # header.stamp is the sample time; t is the loop time [s] since the loop
 # started. Vectors have dim = len(x_p) entries (dim in {2, 3}).
 
-# Status bits (the haptic loop's CBF-QP status, lfh_casadi.cbf_qp.Status).
+# Status bits (the haptic loop's CBF-QP status, lfh_casadi.qp.status.Status).
 uint32 STATUS_OK = 0
 uint32 STATUS_RELAXED = 1
 uint32 STATUS_DEGENERATE = 2

@@ -1,0 +1,315 @@
+"""The haptic-loop node over real Zenoh on 127.0.0.1: forces, watchdogs, bad payloads, gains."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from bridge import messages as M  # noqa: E402
+from bridge.config import BusSettings, open_session  # noqa: E402
+from bridge.keys import Keys  # noqa: E402
+from bridge.nodes.haptic import HapticLoop, HapticSettings  # noqa: E402
+from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
+from lfh_casadi.qp import binding  # noqa: E402
+from lfh_casadi.qp.status import Status  # noqa: E402
+from lfh_casadi.session.files import save_gains  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+
+KEYS = Keys("hl_test")
+GAINS = M.Gains(("person", "tree"), [1.0, 0.5], [2.0, 1.5], "nominal")
+SETTINGS = HapticSettings(dim=3, m_max=4, k_f=2.0, f_max=5.0, dt_ref=0.5, stale_s=0.1,
+                          ramp_s=0.1, device_timeout_s=0.05)
+X_P, X_V, X_VD = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([1.5, 0.3, 0.0])
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wall(h: float = 0.2, group: int = 0, k: int = 1) -> ConstraintSet:
+    """``k`` walls ahead in +x (the closest at clearance ``h``)."""
+    g = np.tile([[-1.0, 0.0, 0.0]], (k, 1))
+    return ConstraintSet(h + 0.3 * np.arange(k), g, np.zeros((k, 3, 3)),
+                         np.full(k, group, dtype=np.int64))
+
+
+class Rig:
+    """A haptic loop and a test peer feeding it (cmd_vel 1 kHz, state 100 Hz, rows 30 Hz)."""
+
+    def __init__(self, settings: HapticSettings = SETTINGS) -> None:
+        port = free_port()
+        self.ep = f"tcp/127.0.0.1:{port}"
+        self.loop = HapticLoop(KEYS, GAINS, settings, BusSettings(listen=[self.ep]),
+                               status_period_s=0.2)
+        self.rows = wall()
+        self.send = {"cmd": True, "state": True, "cons": True}
+        self.forces: list[tuple[float, M.Force]] = []
+        self.samples: list[M.Sample] = []
+        self.stops: list[M.VelocityCommand] = []
+        self.status: list[M.Status] = []
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+
+    def __enter__(self) -> Rig:
+        self.loop.start()
+        self._cm = open_session(BusSettings(connect=[self.ep]))
+        s = self.session = self._cm.__enter__()
+        self.subs = [
+            s.declare_subscriber(KEYS.force.key, self._on(lambda b: self.forces.append(
+                (time.monotonic(), M.decode_force(b))))),
+            s.declare_subscriber(KEYS.sample.key, self._on(
+                lambda b: self.samples.append(M.decode_sample(b)))),
+            s.declare_subscriber(KEYS.cmd_vel.key, self._on(
+                lambda b: self.stops.append(M.decode_cmd_vel(b)))),
+            s.declare_subscriber(KEYS.status("haptic").key, self._on(
+                lambda b: self.status.append(M.decode_status(b)))),
+        ]
+        self.pubs = {k: s.declare_publisher(getattr(KEYS, k).key)
+                     for k in ("cmd_vel", "state", "constraints", "gains")}
+        self.thread = threading.Thread(target=self._feed, daemon=True)
+        self.thread.start()
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        for sub in self.subs:
+            sub.undeclare()
+        self._cm.__exit__(None, None, None)
+        self.loop.stop()
+
+    def _on(self, fn):
+        def cb(sample):
+            with self.lock:
+                fn(sample.payload.to_bytes())
+        return cb
+
+    def _feed(self) -> None:
+        j = 0
+        t_next = time.monotonic()
+        while not self._stop.is_set():
+            if self.send["cmd"]:
+                self.pubs["cmd_vel"].put(M.encode(M.VelocityCommand(X_VD, stamp_ns=time.time_ns())))
+            if j % 10 == 0 and self.send["state"]:
+                self.pubs["state"].put(M.encode(M.State(X_P, X_V, stamp_ns=time.time_ns())))
+            if j % 33 == 0 and self.send["cons"]:
+                self.pubs["constraints"].put(M.encode(M.ConstraintArray(self.rows, time.time_ns())))
+            j += 1
+            t_next += 1e-3
+            time.sleep(max(0.0, t_next - time.monotonic()))
+
+    def put(self, key: str, data: bytes) -> None:
+        self.session.put(key, data)
+
+    def clear(self) -> None:
+        with self.lock:
+            self.forces.clear()
+            self.samples.clear()
+            self.stops.clear()
+            self.status.clear()
+
+    def wait_status(self, pred, timeout_s: float = 3.0) -> M.Status:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            with self.lock:
+                hits = [s for s in self.status if pred(s)]
+            if hits:
+                return hits[-1]
+            time.sleep(0.05)
+        with self.lock:
+            last = self.status[-1] if self.status else None
+        raise AssertionError(f"no matching status within {timeout_s} s; last: {last}")
+
+
+def expected_force(rows: ConstraintSet, k1=GAINS.k1, k2=GAINS.k2) -> np.ndarray:
+    s = SETTINGS
+    solver = binding.load(3, s.m_max)
+    u_ref = (X_VD - X_V) / s.dt_ref
+    g = rows.group
+    return solver.solve(X_V, u_ref, rows.h, rows.grad, rows.hess, k1=np.asarray(k1)[g],
+                        k2=np.asarray(k2)[g], k_f=s.k_f, f_max=s.f_max).F
+
+
+def test_each_command_gets_the_generated_solvers_force_and_a_resolvable_sample() -> None:
+    with Rig() as rig:
+        time.sleep(0.5)
+        rig.clear()
+        time.sleep(0.5)
+        with rig.lock:
+            forces, samples = list(rig.forces), list(rig.samples)
+    want = expected_force(wall())
+    assert np.linalg.norm(want) > 0.1                       # the wall is active
+    assert len(forces) > 300 and len(samples) > 300
+    for _, f in forces[-50:]:
+        np.testing.assert_allclose(f.force_n, want, atol=1e-9)
+    s = samples[-1]
+    assert s.status & Status.WATCHDOG == 0
+    np.testing.assert_allclose(s.x_v, X_V)
+    np.testing.assert_allclose(s.u_ref, (X_VD - X_V) / SETTINGS.dt_ref)
+    np.testing.assert_allclose(s.force_n, want, atol=1e-9)
+    # the sample alone re-solves to its force (every QP input is in it)
+    rows = s.constraints.constraints
+    again = binding.load(3, SETTINGS.m_max).solve(
+        s.x_v, s.u_ref, rows.h, rows.grad, rows.hess, k1=s.gains.k1[rows.group],
+        k2=s.gains.k2[rows.group], k_f=s.k_f, f_max=SETTINGS.f_max).F
+    np.testing.assert_allclose(again, s.force_n, atol=1e-12)
+    stamps = {f.stamp_ns for _, f in forces}
+    assert {x.stamp_ns for x in samples} & stamps            # force and sample share the stamp
+
+
+def test_stale_state_ramps_the_force_to_zero_and_back() -> None:
+    with Rig() as rig:
+        time.sleep(0.3)
+        rig.send["state"] = False
+        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_TRIPPED)
+        assert "stale state" in st.message
+        assert st.counters.get("watchdog/state_stale", 0) >= 1
+        rig.clear()
+        time.sleep(0.2)
+        with rig.lock:
+            zero = [f.force_n for _, f in rig.forces]
+            flagged = all(s.status & Status.WATCHDOG for s in rig.samples)
+        assert zero and np.allclose(zero, 0.0) and flagged
+        rig.send["state"] = True
+        rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_OK)
+        time.sleep(0.2)
+        with rig.lock:
+            mags = [np.linalg.norm(f.force_n) for _, f in rig.forces]
+    # the force came back through a ramp, not a jump
+    assert mags[-1] == pytest.approx(np.linalg.norm(expected_force(wall())), rel=1e-9)
+    assert any(0 < m < mags[-1] * 0.9 for m in mags)
+
+
+def test_stale_constraints_trip_the_watchdog_too() -> None:
+    with Rig() as rig:
+        rig.send["cons"] = False
+        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_TRIPPED)
+        assert "constraints" in st.message
+        assert st.counters.get("watchdog/constraints_stale", 0) >= 1
+
+
+def test_a_silent_device_gets_zero_force_and_the_drone_a_stop_command() -> None:
+    with Rig() as rig:
+        time.sleep(0.3)
+        rig.send["cmd"] = False
+        time.sleep(0.05)
+        rig.clear()
+        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_TRIPPED)
+        time.sleep(0.3)
+        with rig.lock:
+            stops, forces = list(rig.stops), [f for _, f in rig.forces]
+        assert "no device input" in st.message
+        assert st.counters["watchdog/device_lost"] >= 1
+        assert stops and all(np.allclose(c.vel_m_s, 0.0) for c in stops)
+        assert forces and np.allclose(forces[-1].force_n, 0.0)
+        # the loop does not take its own stop command for device input
+        assert rig.loop.status().counters.get("watchdog/device_recovered", 0) == 0
+        rig.clear()  # an OK status from before the trip must not count as the recovery
+        rig.send["cmd"] = True
+        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_OK)
+        assert st.counters["watchdog/device_recovered"] >= 1
+
+
+def test_malformed_payloads_at_1_khz_are_dropped_counted_and_the_loop_keeps_going() -> None:
+    rng = np.random.default_rng(0)
+    good = {"cmd_vel": M.encode(M.VelocityCommand(X_VD)), "state": M.encode(M.State(X_P, X_V)),
+            "constraints": M.encode(M.ConstraintArray(wall())), "gains": M.encode(GAINS)}
+    with Rig() as rig:
+        time.sleep(0.3)
+        rig.clear()
+        t_end = time.monotonic() + 1.0
+        n = 0
+        while time.monotonic() < t_end:
+            name = ("cmd_vel", "state", "constraints", "gains")[n % 4]
+            kind = n % 3
+            if kind == 0:
+                data = rng.bytes(int(rng.integers(0, 64)))
+            elif kind == 1:
+                data = good[name][: len(good[name]) // 2]
+            else:
+                data = bytearray(good[name])
+                data[4:12] = rng.bytes(8)
+                data = bytes(data)
+            rig.put(getattr(KEYS, name).key, data)
+            rig.put(KEYS.state.key, b"\x00" * (KEYS.state.max_bytes + 1))    # oversized
+            n += 1
+            time.sleep(1e-3)
+        st = rig.wait_status(lambda s: sum(v for k, v in s.counters.items()
+                                           if k.startswith("dropped/")) > n // 2)
+        with rig.lock:
+            forces = [f.force_n for _, f in rig.forces]
+    drops = {k: v for k, v in st.counters.items() if k.startswith("dropped/")}
+    assert any("cmd_vel/malformed" in k for k in drops), drops
+    assert any("state/oversized" in k for k in drops), drops
+    assert any("constraints/malformed" in k for k in drops), drops
+    assert len(forces) > 500                                   # still ~1 kHz
+    arr = np.asarray(forces)
+    assert np.isfinite(arr).all() and (np.linalg.norm(arr, axis=1) <= SETTINGS.f_max + 1e-9).all()
+    assert rig.loop.counters.get("fault/step") == 0
+
+
+def test_gains_hot_reload_from_a_message_and_from_a_gains_file(tmp_path: Path) -> None:
+    path = tmp_path / "gains-grouped.toml"
+    settings = HapticSettings(**{**SETTINGS.__dict__, "gains_file": str(path)})
+    with Rig(settings) as rig:
+        rig.put(KEYS.gains.key, M.encode(M.Gains(("person",), [4.0], [3.0], "fit:test")))
+        time.sleep(0.3)
+        with rig.lock:
+            s = rig.samples[-1]
+        assert s.gains.as_dict()["person"] == (4.0, 3.0) and s.gains.source == "fit:test"
+        assert s.gains.as_dict()["tree"] == (0.5, 1.5)
+        want = expected_force(wall(), k1=[4.0, 0.5], k2=[3.0, 1.5])
+        np.testing.assert_allclose(s.force_n, want, atol=1e-9)
+        save_gains(path, ["person", "tree"], np.array([[0.2, 0.3], [0.7, 0.8]]), variant="grouped")
+        time.sleep(1.0)
+        with rig.lock:
+            s = rig.samples[-1]
+        assert s.gains.as_dict() == {"person": (0.2, 0.3), "tree": (0.7, 0.8)}
+        assert s.gains.source == "file:gains-grouped.toml"
+        rig.put(KEYS.gains.key, M.encode(M.Gains(("dragon",), [1.0], [1.0])))
+        st = rig.wait_status(lambda s: s.counters.get("gains/rejected", 0) >= 1)
+        assert st.counters["gains/applied"] == 2
+
+
+def test_rows_beyond_m_max_keep_the_closest_and_unknown_groups_get_default_gains() -> None:
+    with Rig() as rig:
+        rig.rows = ConstraintSet(np.array([3.0, 0.2, 2.0, 1.0, 0.5, 4.0]),
+                                 np.tile([[-1.0, 0.0, 0.0]], (6, 1)), np.zeros((6, 3, 3)),
+                                 np.array([0, 0, 1, 1, 5, 0]))
+        time.sleep(0.5)
+        with rig.lock:
+            s = rig.samples[-1]
+        rows = s.constraints.constraints
+        np.testing.assert_allclose(np.sort(rows.h), [0.2, 0.5, 1.0, 2.0])
+        assert s.gains.group_names[5] == "group_5"
+        assert s.gains.as_dict()["group_5"] == SETTINGS.default_gains
+        st = rig.wait_status(lambda s: "rows/truncated" in s.counters)
+        assert st.counters["rows/unknown_group"] >= 1
+
+
+def test_the_loops_fast_encoder_gives_the_bytes_of_bridge_messages() -> None:
+    from bridge.nodes.haptic import _Encoder
+
+    enc = _Encoder()
+    rows = M.ConstraintArray(wall(k=3), 55, "world")
+    for d in (2, 3):
+        v = np.arange(1.0, 1.0 + d)
+        cons = rows if d == 3 else M.ConstraintArray(ConstraintSet(
+            [0.2], [[-1.0, 0.0]], np.zeros((1, 2, 2)), [1]), 9, "world")
+        args = (123_456_789, 0.25, v, -v, 2 * v, 0.5 * v, cons, GAINS, 2.0, 0.5, 0.1 * v,
+                64 | 16, 42, "world")
+        generic = M.typestore().serialize_cdr  # rosbags, not the fast path under test
+        assert enc.sample(*args) == bytes(generic(M.Sample(*args)._to_ros(), M.Sample.ros_type))
+        force = M.Force(0.1 * v, stamp_ns=5, frame_id="odom")
+        assert enc.force(0.1 * v, 5, "odom") == bytes(generic(force._to_ros(), M.Force.ros_type))

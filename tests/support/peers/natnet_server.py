@@ -1,0 +1,242 @@
+"""A NatNet 3.1 unicast server on loopback, standing in for Motive in tests.
+
+It speaks the packets :mod:`drivers.mocap.natnet` documents, packed here on their
+own (struct formats written from the NatNet 3.x bitstream, not the client's
+code), so a test exercises the real wire format:
+
+* command port (UDP, ``127.0.0.1:<port>``): answers ``NAT_CONNECT`` (0) with
+  ``NAT_SERVERINFO`` (1), ``NAT_REQUEST_MODELDEF`` (4) with ``NAT_MODELDEF``
+  (5), counts ``NAT_KEEPALIVE`` (10), forgets the client on
+  ``NAT_DISCONNECT`` (9);
+* data: once a client connected, ``NAT_FRAMEOFDATA`` (7) at ``rate_hz`` to
+  ``(client ip, data_port)``, with a marker set, "other" markers, the rigid
+  bodies, an empty skeleton, one labeled marker, no force plates or devices,
+  the timing tail and an end-of-data tag.
+
+``pause()`` stops answering and streaming (a server that vanishes),
+``send_raw()`` injects arbitrary datagrams on the data port.
+
+Run alone: ``python tests/support/peers/natnet_server.py --port 1510`` streams a
+body circling the origin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+
+
+@dataclass
+class Body:
+    """A rigid body the server streams (Motive frame: y up)."""
+
+    id: int
+    name: str
+    pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    tracked: bool = True
+    mean_error_m: float = 0.0002
+
+
+def _cstr(s: str) -> bytes:
+    return s.encode() + b"\0"
+
+
+def _packet(msg_id: int, payload: bytes) -> bytes:
+    return struct.pack("<HH", msg_id, len(payload)) + payload
+
+
+class NatNetServer:
+    """See the module docstring.
+
+    Parameters
+    ----------
+    bodies
+        The rigid bodies to stream.
+    port
+        Command port on 127.0.0.1 (0: any free port, see :attr:`port`).
+    data_port
+        Where frames are sent on the client's address.
+    rate_hz
+        Frame rate.
+    natnet_version
+        Version announced in ``NAT_SERVERINFO``.
+    """
+
+    def __init__(self, bodies: list[Body], port: int = 0, data_port: int = 1511,
+                 rate_hz: float = 120.0, natnet_version: tuple[int, int, int, int] = (3, 1, 0, 0),
+                 extra_model_types: bool = False) -> None:
+        self.bodies = {b.id: b for b in bodies}
+        self.data_port = data_port
+        self.rate_hz = rate_hz
+        self.natnet_version = natnet_version
+        self.extra_model_types = extra_model_types
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = self.sock.getsockname()[1]
+        self.client: tuple[str, int] | None = None
+        self.frame_number = 0
+        self.frames_sent = 0
+        self.keepalives = 0
+        self.connects = 0
+        self.paused = False
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="natnet-server", daemon=True)
+
+    def __enter__(self) -> NatNetServer:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        """Stop the server thread and close its socket."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.sock.close()
+
+    def pause(self, paused: bool = True, forget_client: bool = True) -> None:
+        """Stop (or resume) answering and streaming; a restart forgets the client."""
+        self.paused = paused
+        if paused and forget_client:
+            self.client = None
+
+    def set_body(self, rb_id: int, **kw: object) -> None:
+        """Change fields of a streamed body (pos_m, quat_xyzw, tracked, ...)."""
+        with self._lock:
+            for k, v in kw.items():
+                setattr(self.bodies[rb_id], k, v)
+
+    def send_raw(self, data: bytes) -> None:
+        """One datagram to the client's data port (malformed-packet tests)."""
+        if self.client is not None:
+            self.sock.sendto(data, (self.client[0], self.data_port))
+
+    # -------------------------------------------------------------- packets
+
+    def server_info(self) -> bytes:
+        """The ``NAT_SERVERINFO`` packet."""
+        sender = b"Motive".ljust(256, b"\0") + bytes((2, 2, 0, 0)) + bytes(self.natnet_version)
+        extra = struct.pack("<QHB4B", 10_000_000, self.data_port, 0, 239, 255, 42, 99)
+        return _packet(1, sender + extra)
+
+    def model_defs(self) -> bytes:
+        """The ``NAT_MODELDEF`` packet: a marker set and the rigid bodies."""
+        items = [struct.pack("<i", 0) + _cstr("all") + struct.pack("<i", 2) + _cstr("m1")
+                 + _cstr("m2")]
+        with self._lock:
+            for b in self.bodies.values():
+                markers = 3
+                items.append(struct.pack("<i", 1) + _cstr(b.name)
+                             + struct.pack("<ii3f", b.id, -1, 0.0, 0.0, 0.0)
+                             + struct.pack("<i", markers)
+                             + struct.pack(f"<{3 * markers}f", *([0.01] * 3 * markers))
+                             + struct.pack(f"<{markers}i", *range(markers)))
+        if self.extra_model_types:        # a force plate: the client stops parsing here
+            items.append(struct.pack("<i", 3) + b"\x01\x02\x03")
+        return _packet(5, struct.pack("<i", len(items)) + b"".join(items))
+
+    def frame(self) -> bytes:
+        """The next ``NAT_FRAMEOFDATA`` packet."""
+        self.frame_number += 1
+        out = [struct.pack("<i", self.frame_number)]
+        out.append(struct.pack("<i", 1) + _cstr("all") + struct.pack("<i", 2)
+                   + struct.pack("<6f", 0.1, 0.2, 0.3, 0.4, 0.5, 0.6))        # marker set
+        out.append(struct.pack("<i", 1) + struct.pack("<3f", 9.0, 9.0, 9.0))  # other markers
+        with self._lock:
+            bodies = list(self.bodies.values())
+            out.append(struct.pack("<i", len(bodies)))
+            for b in bodies:
+                out.append(struct.pack("<i3f4ffh", b.id, *b.pos_m, *b.quat_xyzw,
+                                       b.mean_error_m, 1 if b.tracked else 0))
+        out.append(struct.pack("<i", 1) + struct.pack("<ii", 77, 0))         # empty skeleton
+        out.append(struct.pack("<i", 1) + struct.pack("<i3ffhf", 5, 1.0, 2.0, 3.0, 0.014, 0,
+                                                      0.0001))                # labeled marker
+        out.append(struct.pack("<i", 0))                                      # force plates
+        out.append(struct.pack("<i", 0))                                      # devices
+        t = time.monotonic()
+        ticks = int(t * 10_000_000)
+        out.append(struct.pack("<IIdQQQh", 0, 0, t, ticks, ticks + 100, ticks + 200, 0))
+        out.append(struct.pack("<i", 0))                                      # end of data
+        return _packet(7, b"".join(out))
+
+    # -------------------------------------------------------------- loop
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_frame = time.monotonic()
+        while not self._stop.is_set():
+            timeout = max(0.0, next_frame - time.monotonic())
+            try:
+                ready, _, _ = select.select([self.sock], [], [], timeout)
+            except (OSError, ValueError):
+                return
+            if ready:
+                try:
+                    data, addr = self.sock.recvfrom(65536)
+                except OSError:
+                    continue
+                if not self.paused:
+                    self._command(data, addr)
+            now = time.monotonic()
+            if now >= next_frame:
+                next_frame += period
+                if next_frame < now:
+                    next_frame = now + period
+                if self.client is not None and not self.paused:
+                    try:
+                        self.sock.sendto(self.frame(), (self.client[0], self.data_port))
+                        self.frames_sent += 1
+                    except OSError:
+                        pass
+
+    def _command(self, data: bytes, addr: tuple[str, int]) -> None:
+        if len(data) < 4:
+            return
+        msg_id, n = struct.unpack_from("<HH", data)
+        if n != len(data) - 4:
+            return
+        if msg_id == 0:
+            self.connects += 1
+            self.client = addr
+            self.sock.sendto(self.server_info(), addr)
+        elif msg_id == 4:
+            self.sock.sendto(self.model_defs(), addr)
+        elif msg_id == 10:
+            self.keepalives += 1
+        elif msg_id == 9:
+            self.client = None
+        else:
+            self.sock.sendto(_packet(100, b""), addr)
+
+
+def main() -> None:
+    """Stream one body circling the origin until Ctrl-C."""
+    p = argparse.ArgumentParser(description="NatNet 3.1 test server on 127.0.0.1")
+    p.add_argument("--port", type=int, default=1510)
+    p.add_argument("--data-port", type=int, default=1511)
+    args = p.parse_args()
+    body = Body(1, "drone")
+    with NatNetServer([body], args.port, args.data_port) as srv:
+        print(f"natnet test server on 127.0.0.1:{srv.port}", flush=True)
+        t0 = time.monotonic()
+        try:
+            while True:
+                a = time.monotonic() - t0
+                srv.set_body(1, pos_m=(math.cos(a), 1.0, math.sin(a)))
+                time.sleep(0.01)
+        except KeyboardInterrupt:
+            pass
+
+
+if __name__ == "__main__":
+    main()
