@@ -1,15 +1,34 @@
-"""Exceptions of the drone drivers, under the project's root :class:`LfhError`.
+"""Exceptions of the drivers (vehicles, devices, motion capture, simulator): one root.
 
-Every driver error is a :class:`DriverError`; the specific ones carry fields
-(what was sent, how long was waited) and double as the matching builtin
-(:class:`DriverTimeout` is a :class:`TimeoutError`, :class:`LinkLost` a
-:class:`ConnectionError`, :class:`MissingExtra` an :class:`ImportError`), so
-callers may catch either.
+Every driver error is a :class:`DriverError`, itself an
+:class:`~lfh_casadi.errors.LfhError`. The specific ones carry fields (what
+was sent, how long was waited, who the peer was) and double as the matching
+builtin where one fits, so callers may catch either:
+
+* :class:`MissingExtra` (an ``ImportError``): an optional dependency is not
+  installed; the message names the extra to install;
+* :class:`DriverTimeout` (a ``TimeoutError``): a vehicle, server or simulator
+  did not answer in time;
+* :class:`LinkLost` (a ``ConnectionError``): a connection is gone (closed,
+  refused, reset, or silent for too long);
+* :class:`CommandRejected`: a vehicle answered a command with an error;
+* :class:`ProtocolError` (a ``ValueError``): a peer's packet breaks its wire
+  format; :class:`RpcError`: a msgpack-rpc call returned an error;
+* :class:`HapticDeviceError`: root of the haptic-device errors
+  (:class:`HdLibraryNotFound`, an ``OSError``, and :class:`HdError`);
+* :class:`RenderingUnavailable` and :class:`RenderError` (``RuntimeError``):
+  the simulator's offscreen rendering cannot work here, or one frame failed.
 """
 
 from __future__ import annotations
 
 from lfh_casadi.errors import LfhError
+
+__all__ = [
+    "DriverError", "MissingExtra", "DriverTimeout", "LinkLost", "CommandRejected",
+    "ProtocolError", "RpcError", "HapticDeviceError", "HdLibraryNotFound", "HdError",
+    "RenderingUnavailable", "RenderError",
+]
 
 
 class DriverError(LfhError):
@@ -35,16 +54,17 @@ class MissingExtra(DriverError, ImportError):
 
 
 class DriverTimeout(DriverError, TimeoutError):
-    """A vehicle did not answer in time.
+    """A vehicle, server or simulator did not answer in time.
 
     Parameters
     ----------
     what
-        What was waited for (e.g. ``"reply to 'takeoff'"``, ``"HEARTBEAT"``).
+        What was waited for (``"reply to 'takeoff'"``, ``"HEARTBEAT"``,
+        ``"NAT_SERVERINFO"``, ``"reply to 'simGetImages'"``).
     timeout_s
         How long was waited in total [s].
     peer
-        The address of the vehicle, for the message.
+        The peer's address, for the message (``"127.0.0.1:41451"``).
     attempts
         How many times the request was sent.
     """
@@ -57,7 +77,29 @@ class DriverTimeout(DriverError, TimeoutError):
         at = f" from {peer}" if peer else ""
         tries = f" after {attempts} attempts" if attempts > 1 else ""
         super().__init__(f"no {what}{at} within {timeout_s:.2f} s{tries}; check that the "
-                         f"vehicle is on, reachable and the addresses/ports are right")
+                         "vehicle or server is on and reachable and that the addresses and "
+                         "ports are right")
+
+
+class LinkLost(DriverError, ConnectionError):
+    """The connection to a peer is gone: closed, refused, reset, or silent for too long.
+
+    Parameters
+    ----------
+    peer
+        The peer's address (``"127.0.0.1:41451"``) or name.
+    reason
+        What happened (``"connection refused"``, ``"closed by peer"``,
+        ``"no HEARTBEAT for 3.2 s"``).
+    silent_s
+        How long the peer has been silent [s], when silence is the reason.
+    """
+
+    def __init__(self, peer: str, reason: str, silent_s: float | None = None) -> None:
+        self.peer = peer
+        self.reason = reason
+        self.silent_s = None if silent_s is None else float(silent_s)
+        super().__init__(f"connection to {peer} lost: {reason}")
 
 
 class CommandRejected(DriverError):
@@ -77,18 +119,116 @@ class CommandRejected(DriverError):
         super().__init__(f"vehicle rejected {command!r}: {reply!r}")
 
 
-class LinkLost(DriverError, ConnectionError):
-    """The vehicle stopped sending (no state / heartbeat for too long).
+class ProtocolError(DriverError, ValueError):
+    """A packet or message from a peer does not follow the wire format.
 
     Parameters
     ----------
     what
-        The stream that stopped (``"state packets"``, ``"HEARTBEAT"``).
-    silent_s
-        How long it has been silent [s].
+        The packet kind (``"NAT_FRAMEOFDATA"``, ``"msgpack-rpc response"``).
+    detail
+        What was received and what was expected.
     """
 
-    def __init__(self, what: str, silent_s: float) -> None:
+    def __init__(self, what: str, detail: str) -> None:
         self.what = what
-        self.silent_s = float(silent_s)
-        super().__init__(f"no {what} from the vehicle for {silent_s:.1f} s; link lost")
+        self.detail = detail
+        super().__init__(f"malformed {what}: {detail}")
+
+
+class RpcError(DriverError):
+    """A msgpack-rpc call returned an error object.
+
+    Parameters
+    ----------
+    method
+        The method called.
+    error
+        The error object the server sent (usually a string).
+    """
+
+    def __init__(self, method: str, error: object) -> None:
+        self.method = method
+        self.error = error
+        super().__init__(f"RPC {method!r} failed on the server: {error!r}")
+
+
+class HapticDeviceError(DriverError):
+    """Root of the haptic-device errors."""
+
+
+class HdLibraryNotFound(HapticDeviceError, OSError):
+    """The OpenHaptics HD library could not be loaded.
+
+    Parameters
+    ----------
+    path
+        The library name or path that was tried (e.g. ``"libHD.so"``).
+    reason
+        What the loader said.
+    """
+
+    def __init__(self, path: str, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(
+            f"cannot load the OpenHaptics HD library {path!r} ({reason}); install the "
+            "OpenHaptics runtime and the Touch device driver, or pass the library's path "
+            "(--hd-lib /opt/OpenHaptics/lib/libHD.so, or LFH_HD_LIB)")
+
+
+class HdError(HapticDeviceError):
+    """An HD API call reported an error (``hdGetError()``).
+
+    Parameters
+    ----------
+    call
+        The HD call after which the error was read (``"hdInitDevice"``).
+    code
+        ``HDErrorInfo.errorCode`` (e.g. ``0x0302``, ``HD_COMM_ERROR``).
+    internal
+        ``HDErrorInfo.internalErrorCode`` (device-specific).
+    text
+        ``hdGetErrorString(code)`` if the library has it, else the name we know.
+    """
+
+    def __init__(self, call: str, code: int, internal: int = 0, text: str = "") -> None:
+        self.call = call
+        self.code = int(code)
+        self.internal = int(internal)
+        self.text = text
+        super().__init__(f"{call} failed: HD error 0x{self.code:04x} {text} "
+                         f"(internal {self.internal}); check that the device is plugged in, "
+                         "calibrated and not opened by another program")
+
+
+class RenderingUnavailable(DriverError, RuntimeError):
+    """Offscreen rendering cannot work here (missing libraries, wrong MUJOCO_GL, no mujoco).
+
+    Parameters
+    ----------
+    message
+        What is missing and how to install it.
+    missing
+        Debian packages to install (may be empty when the cause is not a library).
+    """
+
+    def __init__(self, message: str, missing: tuple[str, ...] = ()) -> None:
+        self.missing = missing
+        super().__init__(message)
+
+
+class RenderError(DriverError, RuntimeError):
+    """A frame could not be rendered (the context could not be bound here, or GL failed).
+
+    Parameters
+    ----------
+    message
+        What failed.
+    thread
+        Name of the thread that tried to render.
+    """
+
+    def __init__(self, message: str, thread: str) -> None:
+        self.thread = thread
+        super().__init__(message)

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.errors_devices import PeerTimeout, ProtocolError
+from drivers.errors import DriverTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -416,14 +416,14 @@ class NatNetClient:
         finally:
             with self._lock:
                 self._replies.pop(reply_id, None)
-        raise PeerTimeout(what, timeout_s, self.peer)
+        raise DriverTimeout(what, timeout_s, self.peer)
 
     def connect(self, timeout_s: float = 2.0) -> ServerInfo:
         """``NAT_CONNECT`` -> ``NAT_SERVERINFO``; checks the bitstream version.
 
         Raises
         ------
-        PeerTimeout
+        DriverTimeout
             If the server does not answer.
         ProtocolError
             If it streams a NatNet version other than 3.x.

@@ -48,7 +48,7 @@ Failsafes
 * **malformed packets** (wrong length, truncated, other bitstream version):
   dropped and counted (``natnet/malformed``), never fatal.
 * At start, a server that does not answer ``NAT_CONNECT`` within
-  ``connect_timeout_s`` is an error (``PeerTimeout``): ``lfh run natnet``
+  ``connect_timeout_s`` is an error (``DriverTimeout``): ``lfh run natnet``
   exits with a message instead of waiting silently.
 """
 
@@ -69,7 +69,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.errors_devices import PeerTimeout, ProtocolError
+from drivers.errors import DriverTimeout, ProtocolError
 from drivers.mocap.natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
 from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
@@ -232,7 +232,7 @@ class NatNetNode(Node):
             self.client.connect(self.settings.connect_timeout_s)
             try:
                 self.client.request_model_defs(self.settings.connect_timeout_s)
-            except (PeerTimeout, ProtocolError) as exc:
+            except (DriverTimeout, ProtocolError) as exc:
                 log.warning("mocap: no model definitions (%s); names from the settings only",
                             exc)
             self._update_names()
@@ -355,7 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the mocap driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
     args = build_parser().parse_args(argv)
     return run_driver(args, _build_node,
-                      (PeerTimeout, ProtocolError, ValidationError, ValueError, OSError),
+                      (DriverTimeout, ProtocolError, ValidationError, ValueError, OSError),
                       to_stderr("lfh run natnet"))
 
 

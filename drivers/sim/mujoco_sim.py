@@ -23,7 +23,7 @@ Safety sources (``source``):
 A failing camera does not stop the drone: :meth:`MujocoDroneSim.step` always
 advances the physics; a frame it cannot render is counted
 (``camera_failures``) and, until a frame renders again, :meth:`constraints`
-of the ``"fpv"`` source raises the :class:`~drivers.sim.render.RenderError`
+of the ``"fpv"`` source raises the :class:`~drivers.errors.RenderError`
 (rows of an older frame would pass for current ones).  The renderer works
 from any thread (see :mod:`drivers.sim.render`), so the simulator may be
 built and reset in one thread and stepped in another (one at a time).
@@ -43,8 +43,9 @@ from typing import Literal
 
 import numpy as np
 
+from drivers.errors import RenderError
 from drivers.sim.base import SimState
-from drivers.sim.render import CameraRenderer, RenderError, import_mujoco
+from drivers.sim.render import CameraRenderer, import_mujoco
 from drivers.sim.world import DRONE_GEOM_GROUP, CameraSpec, WorldSpec
 from lfh_casadi.constraints.fpv import (
     CameraIntrinsics,

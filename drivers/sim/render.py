@@ -1,11 +1,12 @@
 """Headless MuJoCo rendering on the CPU: EGL set-up, checks, and a one-pass depth+label renderer.
 
 MuJoCo renders offscreen through EGL with Mesa's software rasteriser
-(``swrast``), so no GPU or display is needed.  Importing this module sets
-``MUJOCO_GL=egl`` when it is unset (MuJoCo reads it when first imported;
-another value is refused by :func:`import_mujoco`), and the renderer creates
-its context with :mod:`mujoco.egl` directly, so it also works when MuJoCo was
-imported earlier without the variable.  The shared libraries it needs and the
+(``swrast``), so no GPU or display is needed.  Importing this module changes
+nothing: :func:`import_mujoco` (which :class:`CameraRenderer` and the
+simulator's constructor call) sets ``MUJOCO_GL=egl`` when it is unset (MuJoCo
+reads it when first imported; another value is refused), and the renderer
+creates its context with :mod:`mujoco.egl` directly, so it also works when
+MuJoCo was imported earlier without the variable.  The shared libraries it needs and the
 Debian packages that hold them are listed in :data:`EGL_LIBRARIES`;
 :func:`check_egl` reports the missing ones (``python -m drivers.sim.render``
 runs the check).
@@ -24,7 +25,8 @@ leaves its context current: every render (and :meth:`CameraRenderer.close`)
 binds it in the calling thread under the renderer's lock and, when done,
 restores whatever context that thread had before (usually none).  A renderer
 built in one thread renders from any other, one thread at a time.  A failed
-render raises :class:`RenderError`.
+render raises :class:`~drivers.errors.RenderError`; missing prerequisites raise
+:class:`~drivers.errors.RenderingUnavailable`.
 """
 
 from __future__ import annotations
@@ -40,10 +42,7 @@ from types import ModuleType
 
 import numpy as np
 
-from lfh_casadi.errors import LfhError
-
-if "MUJOCO_GL" not in os.environ:
-    os.environ["MUJOCO_GL"] = "egl"
+from drivers.errors import RenderError, RenderingUnavailable
 
 #: (shared library, Debian package) pairs MuJoCo's EGL rendering loads on Linux.
 EGL_LIBRARIES: tuple[tuple[str, str], ...] = (
@@ -58,34 +57,6 @@ DRI_DRIVER = ("swrast_dri.so", "libgl1-mesa-dri")
 
 _DRI_DIRS = ("/usr/lib/x86_64-linux-gnu/dri", "/usr/lib/aarch64-linux-gnu/dri", "/usr/lib/dri",
              "/usr/lib64/dri", "/usr/local/lib/dri")
-
-
-class RenderingUnavailable(LfhError, RuntimeError):
-    """Offscreen rendering cannot work here (missing libraries, wrong MUJOCO_GL, no mujoco).
-
-    Attributes
-    ----------
-    missing
-        Debian packages to install (may be empty when the cause is not a library).
-    """
-
-    def __init__(self, message: str, missing: tuple[str, ...] = ()) -> None:
-        self.missing = missing
-        super().__init__(message)
-
-
-class RenderError(LfhError, RuntimeError):
-    """A frame could not be rendered (the context could not be bound here, or GL failed).
-
-    Attributes
-    ----------
-    thread
-        Name of the thread that tried to render.
-    """
-
-    def __init__(self, message: str, thread: str) -> None:
-        self.thread = thread
-        super().__init__(message)
 
 
 def missing_egl_packages() -> tuple[str, ...]:

@@ -60,8 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import MissingExtra
-from drivers.errors_devices import PeerLost, PeerTimeout, ProtocolError, RpcError
+from drivers.errors import DriverTimeout, LinkLost, MissingExtra, ProtocolError, RpcError
 from lfh_casadi.constraints.fpv import R_FRD_FROM_OPTICAL
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 
@@ -148,7 +147,7 @@ class MsgpackRpcClient:
 
         Raises
         ------
-        PeerLost
+        LinkLost
             If the server refuses or does not accept within ``timeout_s``.
         """
         self.close()
@@ -156,7 +155,7 @@ class MsgpackRpcClient:
             sock = socket.create_connection((self.host, self.port), timeout=self.timeout_s)
         except OSError as exc:
             self._closed_reason = f"connect failed: {exc}"
-            raise PeerLost(self.peer, f"connect failed: {exc}") from exc
+            raise LinkLost(self.peer, f"connect failed: {exc}") from exc
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(None)
         self._sock = sock
@@ -166,7 +165,7 @@ class MsgpackRpcClient:
         self._thread.start()
 
     def close(self) -> None:
-        """Close the connection; pending calls fail with :class:`PeerLost`."""
+        """Close the connection; pending calls fail with :class:`LinkLost`."""
         sock, self._sock = self._sock, None
         if sock is not None:
             try:
@@ -192,7 +191,7 @@ class MsgpackRpcClient:
                 self._closed_reason = reason
             pending, self._pending = self._pending, {}
         for p in pending.values():
-            p.error = PeerLost(self.peer, reason)
+            p.error = LinkLost(self.peer, reason)
             p.event.set()
 
     def _reader(self, sock: socket.socket) -> None:
@@ -227,7 +226,7 @@ class MsgpackRpcClient:
     def _send(self, method: str, params: Sequence[Any], track: bool) -> _Pending | None:
         sock = self._sock
         if sock is None or self._closed_reason is not None:
-            raise PeerLost(self.peer, self._closed_reason or "not connected")
+            raise LinkLost(self.peer, self._closed_reason or "not connected")
         msgid = next(self._ids) & 0xFFFFFFFF
         pending = _Pending(method) if track else None
         if pending is not None:
@@ -239,7 +238,7 @@ class MsgpackRpcClient:
                 sock.sendall(data)
         except OSError as exc:
             self._fail_all(f"send failed: {exc}")
-            raise PeerLost(self.peer, f"send failed: {exc}") from exc
+            raise LinkLost(self.peer, f"send failed: {exc}") from exc
         return pending
 
     def call(self, method: str, *params: Any, timeout_s: float | None = None) -> Any:
@@ -247,9 +246,9 @@ class MsgpackRpcClient:
 
         Raises
         ------
-        PeerTimeout
+        DriverTimeout
             No response within ``timeout_s`` (the connection stays up).
-        PeerLost
+        LinkLost
             The connection is or went down.
         RpcError
             The server answered with an error.
@@ -262,8 +261,8 @@ class MsgpackRpcClient:
                 for k, v in list(self._pending.items()):
                     if v is p:
                         del self._pending[k]
-            raise PeerTimeout(f"reply to {method!r}", wait, self.peer)
-        if isinstance(p.error, PeerLost):
+            raise DriverTimeout(f"reply to {method!r}", wait, self.peer)
+        if isinstance(p.error, LinkLost):
             raise p.error
         if p.error is not None:
             raise RpcError(method, p.error)
@@ -500,7 +499,7 @@ class AirSimClient:
         return self.rpc.connected
 
     def connect(self) -> None:
-        """Connect and ``ping``; raises :class:`PeerLost` / :class:`PeerTimeout`."""
+        """Connect and ``ping``; raises :class:`LinkLost` / :class:`DriverTimeout`."""
         self.rpc.connect()
         try:
             if self.ping() is not True:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim import render as render_mod  # sets MUJOCO_GL before mujoco is imported
+from drivers.sim import render as render_mod
 
 pytest.importorskip("mujoco")
 

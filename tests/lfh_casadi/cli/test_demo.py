@@ -6,8 +6,6 @@ import json
 
 import pytest
 
-from drivers.sim import render as _render  # noqa: F401  (sets MUJOCO_GL before mujoco)
-
 pytest.importorskip("mujoco")
 
 from lfh_casadi.cli.main import main  # noqa: E402
