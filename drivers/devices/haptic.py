@@ -29,7 +29,7 @@ callback runs on the HD scheduler thread at its rate (1 kHz on a Touch):
 ``hdEndFrame``, then ``hdGetError``. Force errors (``0x02xx``, e.g.
 ``HD_EXCEEDED_MAX_FORCE``) are counted and the loop goes on; any other error
 stops the callback and :meth:`~OpenHapticsDevice.read` raises
-:class:`~drivers.errors_devices.HdError`. Address form: the library path
+:class:`~drivers.errors.HdError`. Address form: the library path
 (``/opt/OpenHaptics/lib/libHD.so``) plus the device name (``None`` = the
 default device, ``"Default Device"`` in Touch Setup).
 
@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.errors_devices import HdError, HdLibraryNotFound
+from drivers.errors import HdError, HdLibraryNotFound
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

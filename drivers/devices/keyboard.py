@@ -43,7 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from drivers.devices.haptic import HapticDevice, StylusReading
-from drivers.errors_devices import HapticDeviceError
+from drivers.errors import HapticDeviceError
 
 log = logging.getLogger(__name__)
 

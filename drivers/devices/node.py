@@ -62,7 +62,7 @@ from drivers.devices.haptic import (
     force_to_device,
     stylus_to_velocity,
 )
-from drivers.errors_devices import HapticDeviceError
+from drivers.errors import HapticDeviceError
 from drivers.node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
 from lfh_casadi.errors import ValidationError
 
