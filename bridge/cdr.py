@@ -126,40 +126,40 @@ class Writer:
         self._buf += bytes(-(len(self._buf) - 4) % n)
 
     def u8(self, x: int) -> None:
-        """A ``uint8``."""
+        """Return a ``uint8``."""
         self._buf.append(x)
 
     def u32(self, x: int) -> None:
-        """A ``uint32``."""
+        """Return a ``uint32``."""
         self.align(4)
         self._buf += _U32.pack(x)
 
     def string(self, s: str) -> None:
-        """A ``string``."""
+        """Return a ``string``."""
         raw = s.encode("utf-8")
         self.u32(len(raw) + 1)
         self._buf += raw + b"\x00"
 
     def header(self, stamp_ns: int, frame_id: str) -> None:
-        """A ``std_msgs/Header``."""
+        """Return a ``std_msgs/Header``."""
         self.align(4)
         self._buf += _header_bytes(stamp_ns, frame_id)
 
     def seq(self, data: bytes, count: int, item: int) -> None:
-        """A sequence of ``count`` primitives of ``item`` bytes, given as their bytes."""
+        """Return a sequence of ``count`` primitives of ``item`` bytes, given as their bytes."""
         self.u32(count)
         if count:
             self.align(item)
             self._buf += data
 
     def strings(self, items: list[str] | tuple[str, ...]) -> None:
-        """A ``string[]``."""
+        """Return a ``string[]``."""
         self.u32(len(items))
         for s in items:
             self.string(s)
 
     def getvalue(self) -> bytes:
-        """The message bytes, encapsulation header included."""
+        """Return the message bytes, encapsulation header included."""
         return bytes(self._buf)
 
 
@@ -170,7 +170,7 @@ def f64_bytes(a: Any) -> bytes:
 
 def write_rows(w: Writer, stamp_ns: int, frame_id: str, h: Any, grad: Any, hess: Any,
                group: Any) -> None:
-    """An ``lfh_msgs/ConstraintArray`` (m rows in d dimensions; see its ``.msg``)."""
+    """Return an ``lfh_msgs/ConstraintArray`` (m rows in d dimensions; see its ``.msg``)."""
     m, d = np.shape(grad)
     w.header(stamp_ns, frame_id)
     w.u8(d)
@@ -181,7 +181,7 @@ def write_rows(w: Writer, stamp_ns: int, frame_id: str, h: Any, grad: Any, hess:
 
 
 def write_gains(w: Writer, stamp_ns: int, names: Any, k1: Any, k2: Any, source: str) -> None:
-    """An ``lfh_msgs/Gains`` (header frame empty)."""
+    """Return an ``lfh_msgs/Gains`` (header frame empty)."""
     w.header(stamp_ns, "")
     w.strings(list(names))
     w.seq(f64_bytes(k1), len(k1), 8)
@@ -212,11 +212,11 @@ class Reader:
         return pos
 
     def u8(self) -> int:
-        """A ``uint8``."""
+        """Return a ``uint8``."""
         return self._b[self._take(1, 1)]
 
     def u32(self) -> int:
-        """A ``uint32``."""
+        """Return a ``uint32``."""
         return _U32.unpack_from(self._b, self._take(4, 4))[0]
 
     def f64s(self, n: int) -> tuple[float, ...]:
@@ -228,7 +228,7 @@ class Reader:
         self._take(8 * n, 8)
 
     def string(self) -> str:
-        """A ``string`` (UTF-8, NUL-terminated, no NUL inside)."""
+        """Return a ``string`` (UTF-8, NUL-terminated, no NUL inside)."""
         n = self.u32()
         pos = self._take(n, 1)
         if n < 1 or self._b[pos + n - 1] != 0:
@@ -239,14 +239,14 @@ class Reader:
         return s
 
     def stamp(self) -> int:
-        """A ``builtin_interfaces/Time`` as ns (``sec >= 0``, ``nanosec < 1e9``)."""
+        """Return a ``builtin_interfaces/Time`` as ns (``sec >= 0``, ``nanosec < 1e9``)."""
         sec, nanosec = _TIME.unpack_from(self._b, self._take(8, 4))
         if sec < 0 or nanosec >= _NS:
             raise ValueError("stamp out of range")
         return sec * _NS + nanosec
 
     def seq(self, dtype: str, item: int) -> np.ndarray:
-        """A sequence of primitives as a read-only array (``dtype`` e.g. ``"<f8"``)."""
+        """Return a sequence of primitives as a read-only array (``dtype`` e.g. ``"<f8"``)."""
         n = self.u32()
         if n == 0:
             return np.zeros(0, dtype=dtype)

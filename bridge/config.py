@@ -44,7 +44,7 @@ _ENDPOINT_RE = re.compile(r"[a-z][a-z0-9-]*/[^\s]+")
 
 
 def _endpoint(field: str, value: str) -> str:
-    """An endpoint ``<protocol>/<address>``; ``host:port`` means ``tcp/host:port``."""
+    """Return an endpoint ``<protocol>/<address>``; ``host:port`` means ``tcp/host:port``."""
     if not isinstance(value, str) or not value:
         raise ValidationError(field, f"expected an endpoint such as 'tcp/127.0.0.1:7447', "
                                      f"got {value!r}")
@@ -120,7 +120,7 @@ class BusSettings:
         object.__setattr__(self, "connect", connect)
 
     def to_zenoh(self) -> zenoh.Config:
-        """The ``zenoh.Config`` of these settings."""
+        """Return the ``zenoh.Config`` of these settings."""
         import zenoh
 
         cfg = zenoh.Config()
@@ -134,7 +134,7 @@ class BusSettings:
 def bus_config(mode: str = "peer", listen: Sequence[str] | int | None = None,
                connect: Sequence[str] = (), scouting_multicast: bool = False,
                router: str | None = None) -> zenoh.Config:
-    """A ``zenoh.Config`` for the bus; see :class:`BusSettings` for the parameters.
+    """Return a ``zenoh.Config`` for the bus; see :class:`BusSettings` for the parameters.
 
     With no arguments: a peer on ``tcp/127.0.0.1:0`` with multicast scouting off.
     """
@@ -184,6 +184,6 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> BusSettings:
-    """The :class:`BusSettings` of flags added by :func:`add_bus_arguments`."""
+    """Return the :class:`BusSettings` of flags added by :func:`add_bus_arguments`."""
     return BusSettings(mode=args.mode, listen=args.listen, connect=tuple(args.connect),
                        router=args.router, scouting_multicast=bool(args.scout))

@@ -135,7 +135,7 @@ class Decoder:
         return hit
 
     def decode(self, key_expr: Any, payload: Any) -> Message | None:
-        """The message on ``key_expr``, or ``None`` (counted) if it is dropped.
+        """Return the message on ``key_expr``, or ``None`` (counted) if it is dropped.
 
         Parameters
         ----------
@@ -171,7 +171,7 @@ class Decoder:
             log.debug("dropped %s payload on %s", what, key)
 
     def counts(self) -> dict[str, KeyCounts]:
-        """A snapshot of the counts, by key."""
+        """Return a snapshot of the counts, by key."""
         with self._lock:
             return {k: KeyCounts(**vars(c)) for k, c in self._counts.items()}
 

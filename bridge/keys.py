@@ -118,7 +118,7 @@ class KeySpec:
         return f"{pkg}::{kind}::dds_::{typ}_"
 
     def rmw_zenoh_key(self, domain_id: int = 0, type_hash: str | None = None) -> str:
-        """The key rmw_zenoh (ROS 2 Jazzy+) uses for this topic.
+        """Return the key rmw_zenoh (ROS 2 Jazzy+) uses for this topic.
 
         Parameters
         ----------
@@ -281,7 +281,7 @@ class Keys:
         return [self._spec(name) for name in _SPECS]
 
     def spec_for(self, key_expr: str) -> KeySpec | None:
-        """The spec of a concrete key of this robot, or ``None`` if it is not one.
+        """Return the spec of a concrete key of this robot, or ``None`` if it is not one.
 
         Parameters
         ----------
@@ -300,7 +300,7 @@ class Keys:
         return None
 
     def table(self) -> list[dict[str, str | float | int]]:
-        """The key table, one dict per key (used for docs/bus.md).
+        """Return the key table, one dict per key (used for docs/bus.md).
 
         Returns
         -------
@@ -324,7 +324,7 @@ class Keys:
 
 
 def markdown_table(robot: str = "<robot>") -> str:
-    """The key table as Markdown (the one in docs/bus.md).
+    """Return the key table as Markdown (the one in docs/bus.md).
 
     Parameters
     ----------

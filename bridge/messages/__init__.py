@@ -96,9 +96,9 @@ _PAIR_TYPES = {cls.ros_type: cls for cls in _PAIR_FIELDS}
 
 
 def _pair_from(cls: type, stamp_ns: int, frame_id: str, v: tuple[float, ...]) -> Any:
-    """A VelocityCommand / Force from already checked values (bypasses re-validation)."""
+    """Return a VelocityCommand / Force from already checked values (bypasses re-validation)."""
     msg = object.__new__(cls)
-    for name, part in zip(_PAIR_FIELDS[cls], (v[:3], v[3:])):
+    for name, part in zip(_PAIR_FIELDS[cls], (v[:3], v[3:]), strict=True):
         arr = np.array(part, dtype=np.float64)
         arr.flags.writeable = False
         object.__setattr__(msg, name, arr)
@@ -129,7 +129,7 @@ def encode(msg: Message) -> bytes:
 
 
 def decode(ros_type: str, payload: bytes | bytearray | memoryview) -> Message:
-    """The bus message of ``ros_type`` in ``payload``.
+    """Return the bus message of ``ros_type`` in ``payload``.
 
     Raises
     ------

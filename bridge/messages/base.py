@@ -40,7 +40,7 @@ _NS = 1_000_000_000
 
 
 def msg_definitions() -> dict[str, str]:
-    """The ``.msg`` text of every ``lfh_msgs`` type, by full type name."""
+    """Return the ``.msg`` text of every ``lfh_msgs`` type, by full type name."""
     out = {}
     for name in LFH_TYPES:
         path = MSG_PACKAGE_DIR / "msg" / (name.rsplit("/", 1)[1] + ".msg")
@@ -55,7 +55,7 @@ def msg_definitions() -> dict[str, str]:
 
 @functools.lru_cache(maxsize=1)
 def typestore() -> Typestore:
-    """The bus typestore: ROS 2 standard types plus ``lfh_msgs`` (built once)."""
+    """Return the bus typestore: ROS 2 standard types plus ``lfh_msgs`` (built once)."""
     store = get_typestore(ROS_STORE)
     types: dict[str, Any] = {}
     for name, text in msg_definitions().items():
@@ -73,7 +73,7 @@ def _t(name: str) -> Any:
 
 def _vec(name: str, value: Any, n: int | Sequence[int] | None = None,
          finite: bool = True) -> np.ndarray:
-    """A float64 1-D copy of ``value``, length ``n`` (or one of ``n``)."""
+    """Return a float64 1-D copy of ``value``, length ``n`` (or one of ``n``)."""
     if (isinstance(value, np.ndarray) and value.dtype == np.float64 and value.ndim == 1
             and not value.flags.writeable):
         arr = value  # already a read-only vector (e.g. a view of a received payload)

@@ -163,7 +163,8 @@ class Gains:
 
     def as_dict(self) -> dict[str, tuple[float, float]]:
         """``{group name: (k1, k2)}``."""
-        return {n: (float(a), float(b)) for n, a, b in zip(self.group_names, self.k1, self.k2)}
+        rows = zip(self.group_names, self.k1, self.k2, strict=True)
+        return {n: (float(a), float(b)) for n, a, b in rows}
 
     def _to_ros(self) -> Any:
         return _t(self.ros_type)(header=_header(self.stamp_ns, ""),
@@ -343,8 +344,8 @@ class Status:
         for names, values in (("rate_names", "rates_hz"), ("counter_names", "counter_values")):
             if len(getattr(m, names)) != len(getattr(m, values)):
                 raise ValidationError(values, f"expected one value per name in {names}")
-        rates = dict(zip(m.rate_names, (float(x) for x in m.rates_hz)))
-        counters = dict(zip(m.counter_names, (int(x) for x in m.counter_values)))
+        rates = dict(zip(m.rate_names, (float(x) for x in m.rates_hz), strict=True))
+        counters = dict(zip(m.counter_names, (int(x) for x in m.counter_values), strict=True))
         if len(rates) != len(m.rate_names) or len(counters) != len(m.counter_names):
             raise ValidationError("rate_names", "expected unique names")
         return cls(m.node, rates, counters, int(m.watchdog), m.message, stamp_ns)

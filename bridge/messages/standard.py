@@ -332,7 +332,7 @@ class Image:
     @classmethod
     def from_array(cls, pixels: np.ndarray, encoding: str, stamp_ns: int = 0,
                    frame_id: str = "camera") -> Image:
-        """An image from a (height, width[, channels]) array of ``encoding``."""
+        """Return an image from a (height, width[, channels]) array of ``encoding``."""
         if encoding not in IMAGE_ENCODINGS:
             raise ValidationError("encoding", f"expected one of {sorted(IMAGE_ENCODINGS)}, "
                                               f"got {encoding!r}")
@@ -348,7 +348,7 @@ class Image:
                    frame_id)
 
     def to_array(self) -> np.ndarray:
-        """The pixels as a read-only (height, width[, channels]) array."""
+        """Return the pixels as a read-only (height, width[, channels]) array."""
         if self.encoding not in IMAGE_ENCODINGS:
             raise ValidationError("encoding", f"cannot view {self.encoding!r} as an array; "
                                               f"known: {sorted(IMAGE_ENCODINGS)}")

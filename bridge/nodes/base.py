@@ -42,12 +42,12 @@ class Counters:
             self._values[name] = self._values.get(name, 0) + n
 
     def get(self, name: str) -> int:
-        """Current value of ``name`` (0 if never bumped)."""
+        """Return the current value of ``name`` (0 if never bumped)."""
         with self._lock:
             return self._values.get(name, 0)
 
     def snapshot(self) -> dict[str, int]:
-        """A copy of every counter."""
+        """Return a copy of every counter."""
         with self._lock:
             return dict(self._values)
 
@@ -223,7 +223,7 @@ class Node:
             log.debug("%s: %s %s", self.name, counter, message)
 
     def status(self) -> M.Status:
-        """The node's current :class:`~bridge.messages.Status`."""
+        """Return the node's current :class:`~bridge.messages.Status`."""
         rates, watchdog, message = self.health()
         counters = {**self.counters.snapshot(), **self.decoder.counters()}
         return M.Status(self.name, rates, counters, watchdog, message, time.time_ns())

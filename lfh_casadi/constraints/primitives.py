@@ -61,7 +61,8 @@ class Box:
 
     def __post_init__(self) -> None:
         if len(self.center) != len(self.half) or min(self.half) <= 0:
-            raise ValidationError("half", f"need {len(self.center)} positive half extents, got {self.half!r}")
+            raise ValidationError("half", f"need {len(self.center)} positive half extents, "
+                                          f"got {self.half!r}")
 
     def distance(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distance, gradient and Hessian at points ``p`` (n, d)."""

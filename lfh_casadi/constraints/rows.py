@@ -40,14 +40,16 @@ class ConstraintSet:
         grad = np.asarray(self.grad, dtype=float)
         m = h.shape[0]
         if grad.ndim != 2 or grad.shape[0] != m or grad.shape[1] not in (2, 3):
-            raise ValidationError("grad", f"expected shape ({m}, d) with d in (2, 3), got {grad.shape}")
+            raise ValidationError("grad",
+                                  f"expected shape ({m}, d) with d in (2, 3), got {grad.shape}")
         d = grad.shape[1]
         hess = np.asarray(self.hess, dtype=float)
         if hess.shape != (m, d, d):
             raise ValidationError("hess", f"expected shape ({m}, {d}, {d}), got {hess.shape}")
         group = np.asarray(self.group).reshape(-1)
         if group.shape != (m,) or (m and not np.issubdtype(group.dtype, np.integer)):
-            raise ValidationError("group", f"expected {m} integers, got {group.dtype} {group.shape}")
+            raise ValidationError("group",
+                                  f"expected {m} integers, got {group.dtype} {group.shape}")
         if m and group.min() < 0:
             raise ValidationError("group", "group indices must be >= 0")
         object.__setattr__(self, "h", h)
@@ -67,7 +69,7 @@ class ConstraintSet:
 
     @staticmethod
     def empty(d: int = 3) -> "ConstraintSet":
-        """A set with no rows."""
+        """Return a set with no rows."""
         return ConstraintSet(np.zeros(0), np.zeros((0, d)), np.zeros((0, d, d)),
                              np.zeros(0, dtype=np.int64))
 

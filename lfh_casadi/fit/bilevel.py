@@ -15,8 +15,8 @@ of ``tau`` values, each warm-started from the last; the first start point is
 the exact QP solution at the start ``theta`` (a feasible point).  Several
 starts are screened on the exact loss (cheap batched QPs) and the best ones
 solved (on at most ``max_kkt_samples`` informative samples, evenly spaced in
-time; the polish and the reported loss use all of them) (above ``large_rows`` rows only the best one goes to Ipopt, the
-others are polished only); each result is re-evaluated with exact QPs and polished on the exact
+time; the polish and the reported loss use all of them) (above ``large_rows``
+rows only the best one goes to Ipopt, the others are polished only); each result is re-evaluated with exact QPs and polished on the exact
 loss by bounded least squares with the exact sensitivities.  The reported
 loss is always the exact one.
 
@@ -169,7 +169,8 @@ class _BilevelNLP:
             }}
 
         # intermediate tau only need to move towards the right basin: loose tolerance
-        self.solver_loose = ca.nlpsol("lfh_bilevel_loose", "ipopt", nlp, options(settings.stage_tol))
+        self.solver_loose = ca.nlpsol("lfh_bilevel_loose", "ipopt", nlp,
+                                      options(settings.stage_tol))
         self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, options(settings.final_tol))
         lo, hi = problem.bounds
         self.lbx = np.concatenate([np.full(2 * P, lo), np.zeros(2 * R)])
@@ -259,7 +260,8 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         if k == 0 or nlp.R <= settings.large_rows:
             xb, info = nlp.solve(xs)
         else:
-            xb, info = np.asarray(xs, dtype=float), {"ipopt": "skipped (large problem): polish only"}
+            xb = np.asarray(xs, dtype=float)
+            info = {"ipopt": "skipped (large problem): polish only"}
         lb = problem.loss(xb)
         run = {"start_loss": float(losses[order[k]]), "bilevel_loss": lb, **info}
         if settings.polish:
@@ -293,7 +295,7 @@ class DiffQPSettings:
 
 def fit_diffqp(problem: Problem, settings: DiffQPSettings = DiffQPSettings(),
                progress=None) -> FitResult:
-    """The paper's first-order method: Adam with QP sensitivities, projected onto Ω."""
+    """Fit with the paper's first-order method: Adam with QP sensitivities, projected onto Ω."""
     t0 = time.perf_counter()
     x = problem.x0()
     lo, hi = problem.bounds

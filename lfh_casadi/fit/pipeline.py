@@ -37,7 +37,7 @@ class FitReport:
     variants: dict[str, VariantResult]
 
     def to_json(self) -> dict:
-        """The ``metrics.json`` document."""
+        """Return the ``metrics.json`` document."""
         names = self.session.group_names
         return {
             "n_samples": self.session.n,
@@ -47,7 +47,8 @@ class FitReport:
                 k: {"mean_error": v.mean_error, "mse": v.mse,
                     "mse_reduction_pct": v.mse_reduction_pct, "fit_seconds": v.fit_seconds,
                     "method": v.method, "learned_groups": v.learned_groups,
-                    "gains": {g: [float(a), float(b)] for g, (a, b) in zip(names, v.theta)}}
+                    "gains": {g: [float(a), float(b)]
+                              for g, (a, b) in zip(names, v.theta, strict=True)}}
                 for k, v in self.variants.items()},
         }
 
@@ -60,7 +61,8 @@ def expand_variants(requested: list[str] | None) -> list[str]:
     unknown = [v for v in requested if v not in VARIANTS]
     if unknown:
         from lfh_casadi.errors import ValidationError
-        raise ValidationError("variant", f"unknown {unknown}; choose from {list(VARIANTS)} or 'all'")
+        raise ValidationError("variant",
+                              f"unknown {unknown}; choose from {list(VARIANTS)} or 'all'")
     return out
 
 

@@ -114,7 +114,7 @@ class Problem:
         return theta
 
     def x0(self) -> np.ndarray:
-        """The nominal learned vector (2P,)."""
+        """Return the nominal learned vector (2P,)."""
         return self.theta0_pairs.reshape(-1).copy()
 
     def residuals(self, x: np.ndarray, jac: bool = False):
@@ -141,7 +141,7 @@ class Problem:
         return r, J, res
 
     def restricted(self, max_samples: int) -> "Problem":
-        """The problem on at most ``max_samples`` informative samples, evenly spaced in time.
+        """Return the problem on at most ``max_samples`` informative samples, evenly spaced in time.
 
         Returns ``self`` when it is no larger; the weights are renormalized to mean 1.
         """
@@ -183,9 +183,10 @@ def nominal(session: Session, settings: FitSettings = FitSettings()):
 
 def build_problem(session: Session, variant: str, settings: FitSettings = FitSettings(),
                   cache=None) -> Problem:
-    """The learning problem of one named variant (see :data:`VARIANTS`)."""
+    """Return the learning problem of one named variant (see :data:`VARIANTS`)."""
     if variant not in VARIANTS:
-        raise ValidationError("variant", f"unknown variant {variant!r}; choose from {list(VARIANTS)} or 'all'")
+        raise ValidationError("variant",
+                              f"unknown variant {variant!r}; choose from {list(VARIANTS)} or 'all'")
     param, weighting = VARIANTS[variant]
     res, rho_hat, sigma2, f_wish, informative, n_excl, share = cache or nominal(session, settings)
     idx = np.flatnonzero(informative)
@@ -207,7 +208,8 @@ def build_problem(session: Session, variant: str, settings: FitSettings = FitSet
         learn = np.array(sorted(order[: settings.k]), dtype=int)
         pmap[learn] = np.arange(len(learn))
     n_pairs = int(pmap.max(initial=-1) + 1)
-    theta0_pairs = np.array([session.theta0[pmap == p].mean(axis=0) for p in range(n_pairs)]).reshape(-1, 2)
+    theta0_pairs = np.array([session.theta0[pmap == p].mean(axis=0)
+                             for p in range(n_pairs)]).reshape(-1, 2)
     n = len(idx)
     if weighting == "uniform" or n == 0:
         w = np.ones(n)

@@ -17,7 +17,7 @@ LABELS = {"nominal": "Nominal CBF", "global": "Global", "grouped": "Grouped",
 
 
 def table(report: FitReport) -> str:
-    """The result table as Markdown."""
+    """Return the result table as Markdown."""
     lines = ["| Method | Mean Error | MSE | MSE reduction vs nominal | fit [s] |",
              "|---|---:|---:|---:|---:|"]
     for name, v in report.variants.items():
@@ -28,7 +28,7 @@ def table(report: FitReport) -> str:
 
 
 def best_variant(report: FitReport) -> str:
-    """The learned variant with the lowest MSE."""
+    """Return the learned variant with the lowest MSE."""
     learned = {k: v for k, v in report.variants.items() if k != "nominal"} or report.variants
     return min(learned, key=lambda k: learned[k].mse)
 
@@ -90,7 +90,8 @@ def write_outputs(report: FitReport, out: Path) -> dict[str, Path]:
     md = ["# lfh fit report", "",
           f"Session: `{report.session.source}`; {report.session.n} samples, "
           f"{report.problem.idx.size} informative"
-          + (f", {report.problem.n_excluded} excluded (infeasible nominal QP)" if report.problem.n_excluded else "")
+          + (f", {report.problem.n_excluded} excluded (infeasible nominal QP)"
+             if report.problem.n_excluded else "")
           + ".", "", table(report), "", "![forces](forces.png)", ""]
     files["report"] = out / "report.md"
     files["report"].write_text("\n".join(md))

@@ -59,7 +59,7 @@ def save_annotations(ann: Annotations, path: str | Path) -> Path:
     """Write edits and GP settings to a TOML file (atomic rename)."""
     doc = {"format": "lfh-annotations", "version": 1, "length_scale": ann.length_scale,
            "noise": ann.noise,
-           "edit": [{"t": float(t), "rho": float(r)} for t, r in zip(ann.t, ann.rho)]}
+           "edit": [{"t": float(t), "rho": float(r)} for t, r in zip(ann.t, ann.rho, strict=True)]}
     return _atomic_write(Path(path), tomli_w.dumps(doc))
 
 
@@ -68,10 +68,12 @@ def load_annotations(path: str | Path) -> Annotations:
     path = Path(path)
     doc = _read_toml(path)
     if doc.get("format", "lfh-annotations") != "lfh-annotations":
-        raise ValidationError("format", f"expected 'lfh-annotations', got {doc.get('format')!r}", str(path))
+        raise ValidationError("format",
+                              f"expected 'lfh-annotations', got {doc.get('format')!r}", str(path))
     edits = doc.get("edit", [])
     if not isinstance(edits, list):
-        raise ValidationError("edit", "expected an array of tables [[edit]] with t and rho", str(path))
+        raise ValidationError("edit",
+                              "expected an array of tables [[edit]] with t and rho", str(path))
     t, rho = [], []
     for k, e in enumerate(edits):
         if not isinstance(e, dict) or "t" not in e or "rho" not in e:
@@ -80,7 +82,8 @@ def load_annotations(path: str | Path) -> Annotations:
             t.append(float(e["t"]))
             rho.append(float(e["rho"]))
         except (TypeError, ValueError):
-            raise ValidationError(f"edit[{k}]", f"t and rho must be numbers, got {e!r}", str(path)) from None
+            raise ValidationError(f"edit[{k}]",
+                                  f"t and rho must be numbers, got {e!r}", str(path)) from None
     try:
         return Annotations(np.array(t), np.array(rho),
                            float(doc.get("length_scale", DEFAULT_GP_LENGTH_SCALE)),
@@ -95,7 +98,8 @@ def save_gains(path: str | Path, group_names, theta: np.ndarray, **meta) -> Path
     """Write per-group gains (G, 2) with metadata (variant, method, ...)."""
     theta = np.asarray(theta, dtype=float)
     doc = {"format": "lfh-gains", "version": 1, **{k: v for k, v in meta.items() if v is not None},
-           "gains": {str(g): {"k1": float(k[0]), "k2": float(k[1])} for g, k in zip(group_names, theta)}}
+           "gains": {str(g): {"k1": float(k[0]), "k2": float(k[1])}
+                     for g, k in zip(group_names, theta, strict=True)}}
     return _atomic_write(Path(path), tomli_w.dumps(doc))
 
 
@@ -104,7 +108,8 @@ def load_gains(path: str | Path) -> dict[str, tuple[float, float]]:
     path = Path(path)
     doc = _read_toml(path)
     if doc.get("format", "lfh-gains") != "lfh-gains":
-        raise ValidationError("format", f"expected 'lfh-gains', got {doc.get('format')!r}", str(path))
+        raise ValidationError("format",
+                              f"expected 'lfh-gains', got {doc.get('format')!r}", str(path))
     gains = doc.get("gains")
     if not isinstance(gains, dict) or not gains:
         raise ValidationError("gains", "expected tables [gains.GROUP] with k1 and k2", str(path))
@@ -115,6 +120,7 @@ def load_gains(path: str | Path) -> dict[str, tuple[float, float]]:
         except (KeyError, TypeError, ValueError):
             raise ValidationError(f"gains.{name}", "needs numbers k1 and k2", str(path)) from None
         if not (np.isfinite(k1) and np.isfinite(k2) and k1 > 0 and k2 > 0):
-            raise ValidationError(f"gains.{name}", f"k1, k2 must be finite and > 0, got {k1}, {k2}", str(path))
+            raise ValidationError(f"gains.{name}",
+                                  f"k1, k2 must be finite and > 0, got {k1}, {k2}", str(path))
         out[name] = (k1, k2)
     return out

@@ -65,11 +65,13 @@ class Annotations:
         t = np.asarray(self.t, dtype=float).reshape(-1)
         rho = np.asarray(self.rho, dtype=float).reshape(-1)
         if t.shape != rho.shape:
-            raise ValidationError("annot_rho", f"expected {t.shape[0]} values to match annot_t, got {rho.shape[0]}")
+            raise ValidationError("annot_rho", f"expected {t.shape[0]} values to match annot_t, "
+                                               f"got {rho.shape[0]}")
         if not np.all(np.isfinite(t)):
             raise ValidationError("annot_t", "edit times must be finite")
         if not np.all(np.isfinite(rho)) or np.any(rho < 0):
-            raise ValidationError("annot_rho", f"force scales must be finite and >= 0, got {rho.tolist()}")
+            raise ValidationError("annot_rho",
+                                  f"force scales must be finite and >= 0, got {rho.tolist()}")
         if not (np.isfinite(self.length_scale) and self.length_scale > 0):
             raise ValidationError("gp_length_scale", f"must be > 0 [s], got {self.length_scale!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
@@ -165,11 +167,11 @@ class Session:
         return self.group >= 0
 
     def with_annotations(self, annotations: Annotations | None) -> "Session":
-        """A copy with other annotations."""
+        """Return a copy with other annotations."""
         return replace(self, annotations=annotations)
 
     def subset(self, idx: np.ndarray) -> "Session":
-        """A session with the samples ``idx`` only (times stay as recorded)."""
+        """Return a session with the samples ``idx`` only (times stay as recorded)."""
         idx = np.asarray(idx)
         return replace(
             self, t=self.t[idx], x_p=self.x_p[idx], x_v=self.x_v[idx], x_vd=self.x_vd[idx],
@@ -181,7 +183,8 @@ def _arr(value, name: str, source: str | None, dtype=float) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
-        raise ValidationError(name, f"cannot be read as {np.dtype(dtype).name} array ({exc})", source) from None
+        raise ValidationError(name, f"cannot be read as {np.dtype(dtype).name} array ({exc})",
+                              source) from None
     return a
 
 
@@ -195,12 +198,14 @@ def _validate(s: Session) -> None:
         raise ValidationError("t", "sample times must be finite", src)
     if n > 1 and np.any(np.diff(t) <= 0):
         k = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        raise ValidationError("t", f"sample times must increase strictly; t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}", src)
+        raise ValidationError("t", f"sample times must increase strictly; "
+                                   f"t[{k}]={t[k]} >= t[{k+1}]={t[k+1]}", src)
     vecs = {}
     d = None
     for name in ("x_p", "x_v", "x_vd", "u_ref"):
         a = _arr(getattr(s, name), name, src)
-        if a.ndim != 2 or a.shape[0] != n or a.shape[1] not in (2, 3) or (d is not None and a.shape[1] != d):
+        if (a.ndim != 2 or a.shape[0] != n or a.shape[1] not in (2, 3)
+                or (d is not None and a.shape[1] != d)):
             want = f"({n}, {d})" if d else f"({n}, d) with d in (2, 3)"
             raise ValidationError(name, f"expected shape {want}, got {a.shape}", src)
         d = a.shape[1]
@@ -218,18 +223,21 @@ def _validate(s: Session) -> None:
     h = _arr(s.h, "h", src)
     grad = _arr(s.grad_h, "grad_h", src)
     hess = _arr(s.hess_h, "hess_h", src)
-    for name, a, shape in (("h", h, (n, m)), ("grad_h", grad, (n, m, d)), ("hess_h", hess, (n, m, d, d))):
+    for name, a, shape in (("h", h, (n, m)), ("grad_h", grad, (n, m, d)),
+                           ("hess_h", hess, (n, m, d, d))):
         if a.shape != shape:
             raise ValidationError(name, f"expected shape {shape}, got {a.shape}", src)
     names = tuple(str(x) for x in np.asarray(s.group_names, dtype=object).reshape(-1))
     g_count = len(names)
     if g_count == 0 and m > 0 and np.any(group >= 0):
-        raise ValidationError("group_names", "no group names given but constraint slots are used", src)
+        raise ValidationError("group_names",
+                              "no group names given but constraint slots are used", src)
     if len(set(names)) != g_count:
         raise ValidationError("group_names", f"names must be unique, got {list(names)}", src)
     if np.any(group < -1) or np.any(group >= g_count):
         bad = group[(group < -1) | (group >= g_count)][0]
-        raise ValidationError("group", f"group id {bad} out of range; expected -1 or 0..{g_count - 1}", src)
+        raise ValidationError("group",
+                              f"group id {bad} out of range; expected -1 or 0..{g_count - 1}", src)
     used = group >= 0
     for name, a in (("h", h), ("grad_h", grad), ("hess_h", hess)):
         flat = a.reshape(n, m, -1)
@@ -243,7 +251,8 @@ def _validate(s: Session) -> None:
     hess = np.where(used[..., None, None], hess, 0.0)
     theta0 = _arr(s.theta0, "theta0", src)
     if theta0.shape != (g_count, 2):
-        raise ValidationError("theta0", f"expected shape ({g_count}, 2) (k1, k2 per group), got {theta0.shape}", src)
+        raise ValidationError("theta0", f"expected shape ({g_count}, 2) (k1, k2 per group), "
+                                        f"got {theta0.shape}", src)
     if not np.all(np.isfinite(theta0)) or np.any(theta0 <= 0):
         raise ValidationError("theta0", "nominal gains must be finite and > 0", src)
     try:
@@ -254,10 +263,12 @@ def _validate(s: Session) -> None:
         raise ValidationError("k_f", f"force gain must be finite and > 0, got {k_f!r}", src)
     bounds = _arr(s.theta_bounds, "theta_bounds", src).reshape(-1)
     if bounds.shape != (2,):
-        raise ValidationError("theta_bounds", f"expected [k_min, k_max], got {s.theta_bounds!r}", src)
+        raise ValidationError("theta_bounds",
+                              f"expected [k_min, k_max], got {s.theta_bounds!r}", src)
     lo, hi = (float(v) for v in bounds)
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-        raise ValidationError("theta_bounds", f"expected 0 < k_min < k_max, got {s.theta_bounds!r}", src)
+        raise ValidationError("theta_bounds",
+                              f"expected 0 < k_min < k_max, got {s.theta_bounds!r}", src)
     dt_ref = None if s.dt_ref is None else float(s.dt_ref)
     if dt_ref is not None and not (np.isfinite(dt_ref) and dt_ref > 0):
         raise ValidationError("dt_ref", f"must be > 0 [s], got {dt_ref!r}", src)
@@ -298,13 +309,17 @@ def from_arrays(arrays: dict, source: str | None = None) -> Session:
     bounds = arrays.get("theta_bounds", DEFAULT_THETA_BOUNDS)
     bounds = np.asarray(bounds, dtype=float).reshape(-1)
     if bounds.shape != (2,):
-        raise ValidationError("theta_bounds", f"expected shape (2,) [k_min, k_max], got {bounds.shape}", source)
+        raise ValidationError("theta_bounds",
+                              f"expected shape (2,) [k_min, k_max], got {bounds.shape}", source)
     dt_ref = arrays.get("dt_ref")
     return Session(
         t=arrays["t"], x_p=arrays["x_p"], x_v=arrays["x_v"], x_vd=arrays["x_vd"],
         u_ref=arrays["u_ref"], h=arrays["h"], grad_h=arrays["grad_h"], hess_h=arrays["hess_h"],
-        group=arrays["group"], group_names=tuple(np.asarray(arrays["group_names"]).reshape(-1).tolist()),
-        theta0=arrays["theta0"], k_f=np.asarray(arrays["k_f"]).reshape(-1)[0] if np.size(arrays["k_f"]) == 1 else arrays["k_f"],
+        group=arrays["group"],
+        group_names=tuple(np.asarray(arrays["group_names"]).reshape(-1).tolist()),
+        theta0=arrays["theta0"],
+        k_f=np.asarray(arrays["k_f"]).reshape(-1)[0] if np.size(arrays["k_f"]) == 1
+        else arrays["k_f"],
         theta_bounds=(bounds[0], bounds[1]),
         dt_ref=None if dt_ref is None else float(np.asarray(dt_ref).reshape(-1)[0]),
         annotations=annotations, source=source)
@@ -324,7 +339,7 @@ def load_npz(path: str | Path) -> Session:
 
 
 def to_arrays(s: Session) -> dict[str, np.ndarray]:
-    """The plain-array layout of ``s`` (what :func:`save_npz` writes)."""
+    """Return the plain-array layout of ``s`` (what :func:`save_npz` writes)."""
     out = {
         "t": s.t, "x_p": s.x_p, "x_v": s.x_v, "x_vd": s.x_vd, "u_ref": s.u_ref,
         "h": s.h, "grad_h": s.grad_h, "hess_h": s.hess_h, "group": s.group,
@@ -409,10 +424,12 @@ def load(path: str | Path) -> Session:
 
 def _from_lfhs(meta: dict, arrays: dict, source: str) -> Session:
     if not isinstance(meta, dict):
-        raise ValidationError("format", f"session.json must hold an object, got {type(meta).__name__}",
+        raise ValidationError("format",
+                              f"session.json must hold an object, got {type(meta).__name__}",
                               source)
     if meta.get("format") != FORMAT_NAME:
-        raise ValidationError("format", f"expected {FORMAT_NAME!r}, got {meta.get('format')!r}", source)
+        raise ValidationError("format",
+                              f"expected {FORMAT_NAME!r}, got {meta.get('format')!r}", source)
     if meta.get("version") != FORMAT_VERSION:
         raise ValidationError("version", f"this lfh_casadi reads version {FORMAT_VERSION}, "
                               f"got {meta.get('version')!r}; upgrade lfh_casadi", source)

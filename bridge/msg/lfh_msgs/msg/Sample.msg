@@ -4,12 +4,16 @@
 # header.stamp is the sample time; t is the loop time [s] since the loop
 # started. Vectors have dim = len(x_p) entries (dim in {2, 3}).
 
-# Status bits (the haptic loop's CBF-QP status, lfh_casadi.qp.status.Status).
+# Status bits (lfh_casadi.qp.status.Status): the CBF-QP's (1..8), the generated
+# solver's (16, 32) and the haptic loop's (64).
 uint32 STATUS_OK = 0
 uint32 STATUS_RELAXED = 1
 uint32 STATUS_DEGENERATE = 2
 uint32 STATUS_BAD_INPUT = 4
 uint32 STATUS_SOLVER_FAILED = 8
+uint32 STATUS_SATURATED = 16
+uint32 STATUS_BAD_ARGUMENT = 32
+uint32 STATUS_WATCHDOG = 64
 
 std_msgs/Header header
 float64 t
