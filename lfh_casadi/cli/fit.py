@@ -28,7 +28,7 @@ def register(sub) -> None:
 
 
 def progress_printer(quiet: bool):
-    """A callback printing elapsed time and a message on stderr (or nothing)."""
+    """Return a callback printing elapsed time and a message on stderr (or nothing)."""
     if quiet:
         return None
     t0 = time.perf_counter()

@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 
-from lfh_casadi.errors import LfhError
+from lfh_casadi.cli.common import run_parsed
 
 #: sub-command name -> module that registers it
 COMMANDS: dict[str, str] = {
@@ -30,7 +29,7 @@ COMMANDS: dict[str, str] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lfh`` argument parser with every sub-command registered."""
+    """Return the ``lfh`` argument parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="lfh", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -61,18 +60,10 @@ def main(argv: list[str] | None = None) -> int:
             return code
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except LfhError as exc:
-        print(f"lfh {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_parsed(f"lfh {args.command}", args)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ def register(sub) -> None:
 
 
 def add_arguments(p) -> None:
-    """The arguments of ``lfh record``."""
+    """Add the arguments of ``lfh record``."""
     from bridge.config import add_bus_arguments
     from lfh_casadi.cli.run import add_node_arguments
 

@@ -122,7 +122,7 @@ def gains_from_table(table: Any, source: str = "nominal") -> M.Gains:
 
 
 def drivers_from_table(table: Any, nodes: tuple[str, ...]) -> dict[str, DriverSettings]:
-    """The :class:`DriverSettings` of every driver in ``nodes`` from the ``[drivers]`` table."""
+    """Return the :class:`DriverSettings` of every driver in ``nodes`` (``[drivers]`` table)."""
     from drivers.registry import DRIVERS
 
     if not isinstance(table, dict):
@@ -155,7 +155,7 @@ def drivers_from_table(table: Any, nodes: tuple[str, ...]) -> dict[str, DriverSe
 
 
 def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
-    """A :class:`Rig` from a parsed TOML document."""
+    """Return a :class:`Rig` from a parsed TOML document."""
     src = str(path) if path else None
     try:
         if doc.get("format", "lfh-rig") != "lfh-rig":

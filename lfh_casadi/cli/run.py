@@ -33,7 +33,7 @@ def register(sub) -> None:
 
 
 def drivers_epilog() -> str:
-    """The drivers ``lfh run`` starts, for ``lfh run --help``."""
+    """Return the drivers ``lfh run`` starts, for ``lfh run --help``."""
     from drivers.registry import DRIVERS, EXTRAS
 
     lines = ["drivers (their own arguments follow the name; lfh run NAME --help):"]
@@ -42,7 +42,7 @@ def drivers_epilog() -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The arguments of ``lfh run`` (the rig nodes' ones; drivers parse their own)."""
+    """Add the arguments of ``lfh run`` (the rig nodes' ones; drivers parse their own)."""
     from bridge.config import add_bus_arguments
     from drivers.registry import DRIVERS
 
@@ -110,7 +110,7 @@ def add_node_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_rig_args(args: argparse.Namespace) -> Any:
-    """The rig of ``--rig`` (or the bundled one) with ``--robot`` applied."""
+    """Return the rig of ``--rig`` (or the bundled one) with ``--robot`` applied."""
     import dataclasses
 
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
@@ -125,7 +125,7 @@ def load_rig_args(args: argparse.Namespace) -> Any:
 
 
 def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) -> Any:
-    """The node object ``name`` of a rig."""
+    """Return the node object ``name`` of a rig."""
     import dataclasses
 
     if name == "haptic":
@@ -166,21 +166,12 @@ def run(args: argparse.Namespace) -> int:
 
 def standalone(prog: str, add: Any, argv: list[str] | None = None) -> int:
     """Run one sub-command without importing the others (``lfh up`` children start faster)."""
-    from lfh_casadi.errors import LfhError
+    from lfh_casadi.cli.common import run_parsed
 
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except LfhError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_parsed(prog, parser.parse_args(argv))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -107,12 +107,13 @@ class ScenarioResult:
     sim_stats: dict[str, float]
 
     def to_json(self) -> dict:
-        """The scenario's ``metrics.json`` document: ``lfh fit``'s plus a flight summary."""
+        """Return the scenario's ``metrics.json``: ``lfh fit``'s plus a flight summary."""
         doc = self.report.to_json()
         doc["flights"] = {
             "deployed_variant": self.variant,
-            "hidden_theta_star": {g: [float(a), float(b)]
-                                  for g, (a, b) in zip(self.nominal.group_names, self.theta_star)},
+            "hidden_theta_star": {
+                g: [float(a), float(b)]
+                for g, (a, b) in zip(self.nominal.group_names, self.theta_star, strict=True)},
             "n_edits": int(self.nominal.annotations.m) if self.nominal.annotations else 0,
             "group_impulse_nominal_Ns": group_impulse(self.nominal, self.nominal.theta0),
             "group_impulse_learned_Ns": group_impulse(self.learned, self.learned.theta0),
@@ -123,7 +124,10 @@ class ScenarioResult:
 
 
 def preference_theta(group_names: tuple[str, ...], theta0: np.ndarray) -> np.ndarray:
-    """The annotator's hidden ``theta*`` (G, 2): :data:`PREFERENCE`, ``theta0`` for other groups."""
+    """Return the annotator's hidden ``theta*`` (G, 2).
+
+    :data:`PREFERENCE` for the groups it names, ``theta0`` for the others.
+    """
     out = np.array(theta0, dtype=float, copy=True)
     for g, name in enumerate(group_names):
         if name in PREFERENCE:
@@ -132,7 +136,7 @@ def preference_theta(group_names: tuple[str, ...], theta0: np.ndarray) -> np.nda
 
 
 def group_shares(session: Session, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Forces (N, d) at ``theta`` and each group's share (N, G) of the multiplier mass."""
+    """Return forces (N, d) at ``theta`` and each group's share (N, G) of the multiplier mass."""
     res = forces_mod.solve(session, theta)
     share = np.zeros((session.n, session.n_groups))
     for g in range(session.n_groups):
@@ -146,7 +150,7 @@ def group_impulse(session: Session, theta: np.ndarray) -> dict[str, float]:
     force, share = group_shares(session, theta)
     dt = float(np.median(np.diff(session.t))) if session.n > 1 else 0.0
     per = (np.linalg.norm(force, axis=1)[:, None] * share).sum(axis=0) * dt
-    return {g: float(v) for g, v in zip(session.group_names, per)}
+    return {g: float(v) for g, v in zip(session.group_names, per, strict=True)}
 
 
 def group_bars(res: ScenarioResult) -> dict[str, dict[str, float]]:
@@ -158,7 +162,7 @@ def group_bars(res: ScenarioResult) -> dict[str, dict[str, float]]:
     names = s.group_names
     return {
         "nominal flight": group_impulse(s, s.theta0),
-        "desired (edits, GP)": {g: float(v) for g, v in zip(names, wish)},
+        "desired (edits, GP)": {g: float(v) for g, v in zip(names, wish, strict=True)},
         "learned gains, same flight": group_impulse(s, res.learned.theta0),
         "learned gains, 2nd flight": group_impulse(res.learned, res.learned.theta0),
     }
@@ -181,7 +185,8 @@ def run_scenario(source: str, settings: DemoSettings = DemoSettings(),
     t0 = time.perf_counter()
     sim_settings = SimSettings(dt=settings.dt,
                                physics_substeps=max(1, round(settings.dt / 0.002)),
-                               camera_every=max(1, round(1.0 / (settings.dt * settings.camera_rate_hz))))
+                               camera_every=max(1, round(1.0 / (settings.dt
+                                                                * settings.camera_rate_hz))))
     with MujocoDroneSim(world, source, sim_settings) as sim:
         timings["sim_build"] = time.perf_counter() - t0
         n = max(2, int(round(settings.seconds / sim.dt)))
@@ -207,7 +212,8 @@ def run_scenario(source: str, settings: DemoSettings = DemoSettings(),
             return s
 
         nominal = fly(theta0, "nominal")
-        edits = settings.n_edits if settings.n_edits is not None else max(6, int(settings.seconds / 2.5))
+        edits = (settings.n_edits if settings.n_edits is not None
+                 else max(6, int(settings.seconds / 2.5)))
         gap = max(0.3, nominal.t[-1] / (3 * edits))
         ann = Annotator(theta_star, n_edits=edits, length_scale=settings.length_scale,
                         min_gap=gap).annotate(nominal)

@@ -34,7 +34,7 @@ def register(sub) -> None:
 
 
 def format_status(st: Any, age_s: float) -> str:
-    """A few lines for one node's status."""
+    """Return a few lines for one node's status."""
     rates = ", ".join(f"{k} {v:.0f} Hz" for k, v in st.rates_hz.items())
     faults = {k: v for k, v in st.counters.items()
               if v and (k.startswith(("fault/", "watchdog/", "dropped/", "rows/", "gains/")))}

@@ -44,7 +44,7 @@ def register(sub) -> None:
 
 def node_command(name: str, rig: Any, listen: str | None, connect: str | None,
                  out: Path | None = None) -> list[str]:
-    """The command line of one node process of ``rig`` (a loaded :class:`~lfh_casadi.cli.rig.Rig`).
+    """Return the command line of one node process of ``rig`` (a :class:`~lfh_casadi.cli.rig.Rig`).
 
     A rig node reads the rig file (``--rig``); a driver gets ``--robot`` (the
     rig's robot), the bus flags, then its ``[drivers.NAME] args``.
