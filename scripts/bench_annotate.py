@@ -27,7 +27,7 @@ from lfh_casadi.session.model import Annotations
 
 
 def load_session(path: Path | None, n: int) -> session_mod.Session:
-    """The session at ``path``, or a seeded synthetic one cached in the temp folder."""
+    """Return the session at ``path``, or a seeded synthetic one cached in the temp folder."""
     if path is not None:
         return session_mod.load(path)
     cache = Path(tempfile.gettempdir()) / f"lfh-bench-annotate-{n}.lfhs"
@@ -67,7 +67,8 @@ def main() -> None:
     view.canvas.mpl_connect("draw_event", lambda _e: full_draws.__setitem__(0, full_draws[0] + 1))
     rng = np.random.default_rng(args.seed)
     load0 = os.getloadavg()[0]
-    times: dict[str, list[float]] = {k: [] for k in ("step", "new edit", "change rho", "r", "delete")}
+    actions = ("step", "new edit", "change rho", "r", "delete")
+    times: dict[str, list[float]] = {k: [] for k in actions}
     cpu: dict[str, list[float]] = {k: [] for k in times}
     full_in: dict[str, list[bool]] = {k: [] for k in times}
 

@@ -42,14 +42,14 @@ ROBOT = "bench"
 
 
 def free_port() -> int:
-    """A loopback TCP port that was free a moment ago."""
+    """Return a loopback TCP port that was free a moment ago."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
-    """The command source: publish cmd_vel/state/constraints, time the forces."""
+    """Run the command source: publish cmd_vel/state/constraints, time the forces."""
     import zenoh
 
     from bridge import messages as M
@@ -118,7 +118,7 @@ def source(endpoint: str, seconds: float, rate_hz: float, out: Path) -> int:
 
 
 def recording_counts(path: Path) -> tuple[int, int, int | None, list[dict[str, int]]]:
-    """Unique sample seqs, first seq, the loop's last 'steps' counter, its step timings."""
+    """Return unique sample seqs, first seq, the loop's last 'steps' counter, its step timings."""
     from bridge import messages as M
     from bridge import recording as R
 

@@ -12,7 +12,8 @@ from lfh_casadi.session import model as session_mod
 def main() -> None:
     """Write the seeded example session."""
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "lfh_casadi" / "data" / "example.lfhs")
+    default = Path(__file__).resolve().parents[1] / "lfh_casadi" / "data" / "example.lfhs"
+    ap.add_argument("--out", type=Path, default=default)
     ap.add_argument("--samples", type=int, default=600)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
