@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,17 +14,12 @@ from bridge import config as C
 from bridge import keys as K
 from lfh_casadi.errors import ValidationError
 from tests.support import REPO_ROOT
+from tests.support.net import free_tcp_port as free_port
+from tests.support.net import wait_until
 
 zenoh = pytest.importorskip("zenoh")
 
 ROOT = REPO_ROOT
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cfg_json(cfg, path: str):
@@ -168,16 +161,6 @@ def loopback_listeners(port: int) -> list[str]:
     return out
 
 
-def wait_for(pred, timeout_s: float, step) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        step()
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 @pytest.mark.timeout(30)
 def test_two_sessions_exchange_cdr_messages_over_loopback() -> None:
     from bridge import decoding as D
@@ -209,8 +192,8 @@ def test_two_sessions_exchange_cdr_messages_over_loopback() -> None:
                 pub_session.put(key, data)
             pub_session.put(keys.cmd_vel.key, b"\x00\x01\x00\x00not a twist")
 
-        assert wait_for(lambda: len(got) == 2 and decoder.dropped(keys.cmd_vel.key) > 0,
-                        10.0, publish), f"received {sorted(got)}"
+        assert wait_until(lambda: len(got) == 2 and decoder.dropped(keys.cmd_vel.key) > 0,
+                          10.0, 0.02, each=publish), f"received {sorted(got)}"
         sub.undeclare()
         np.testing.assert_array_equal(got[keys.force.key].force_n, force.force_n)
         assert got[keys.gains.key].as_dict() == {"people": (2.0, 3.0)}
@@ -222,6 +205,6 @@ def test_a_peer_with_default_listen_picks_a_loopback_port() -> None:
     port = free_port()
     with C.open_session(C.bus_config(listen=port)) as a, C.open_session(C.BusSettings(
             connect=(f"tcp/127.0.0.1:{port}",))) as b:
-        assert wait_for(lambda: len(list(b.info.peers_zid())) >= 1, 10.0, lambda: None)
+        assert wait_until(lambda: len(list(b.info.peers_zid())) >= 1, 10.0, 0.02)
         links = [str(link) for link in a.info.links()]
         assert links and all("127.0.0.1" in link for link in links)

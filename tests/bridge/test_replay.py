@@ -7,7 +7,6 @@ port, the replay connects to it, multicast scouting is off.
 from __future__ import annotations
 
 import argparse
-import socket
 import threading
 import time
 from pathlib import Path
@@ -35,16 +34,10 @@ from lfh_casadi.editor.model import AnnotationModel  # noqa: E402
 from lfh_casadi.editor.view import AnnotateView  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from lfh_casadi.session.model import Annotations  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
 
 KEYS = Keys("replay_test")
 DT = 0.005   # 200 Hz
-
-
-def free_port() -> int:
-    """Return a free TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Listener:

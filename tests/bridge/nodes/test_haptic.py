@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
 from lfh_casadi.qp import binding  # noqa: E402
 from lfh_casadi.qp.status import Status  # noqa: E402
 from lfh_casadi.session.files import save_gains  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -28,12 +28,6 @@ GAINS = M.Gains(("person", "tree"), [1.0, 0.5], [2.0, 1.5], "nominal")
 SETTINGS = HapticSettings(dim=3, m_max=4, k_f=2.0, f_max=5.0, dt_ref=0.5, stale_s=0.1,
                           ramp_s=0.1, device_timeout_s=0.05)
 X_P, X_V, X_VD = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([1.5, 0.3, 0.0])
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wall(h: float = 0.2, group: int = 0, k: int = 1) -> ConstraintSet:

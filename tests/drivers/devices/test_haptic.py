@@ -10,7 +10,6 @@ from __future__ import annotations
 import ctypes
 import os
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -30,6 +29,8 @@ from drivers.devices.keyboard import KeyboardClosed, KeyboardDevice
 from drivers.errors_devices import HdError, HdLibraryNotFound
 from lfh_casadi.errors import ValidationError
 from tests.support import REPO_ROOT  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
+from tests.support.net import wait_until as _wait
 
 FAKE_HD_C = REPO_ROOT / "tests" / "support" / "peers" / "fake_hd.c"
 
@@ -133,15 +134,6 @@ def _stats(lib: ctypes.CDLL) -> dict[str, float]:
     return dict(zip(names, out[:], strict=True))
 
 
-def _wait(pred, timeout_s: float = 2.0, step_s: float = 0.002) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(step_s)
-    return bool(pred())
-
-
 def test_the_servo_callback_runs_at_the_scheduler_rate_and_reads_the_scripted_stylus(
         fake_hd: Path) -> None:
     fake = _fake(fake_hd)
@@ -177,7 +169,7 @@ def test_commanded_forces_are_clamped_guarded_and_expire(fake_hd: Path) -> None:
         dev.command_force([0.0, 1.0, 0.0])
         assert _wait(lambda: _force(fake)[1] == 1.0)
         t_set = time.monotonic()
-        assert _wait(lambda: np.allclose(_force(fake), 0.0), timeout_s=1.0, step_s=0.0005)
+        assert _wait(lambda: np.allclose(_force(fake), 0.0), timeout_s=1.0, period_s=0.0005)
         expired_after_s = time.monotonic() - t_set
         print(f"haptic: force zero {expired_after_s * 1e3:.1f} ms after the last command")
         assert expired_after_s < 0.05 + 0.02, expired_after_s
@@ -243,13 +235,6 @@ def test_the_keyboard_moves_a_virtual_stylus_and_q_closes_it() -> None:
 # ---------------------------------------------------------------- the node on the bus
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.timeout(40)
 def test_the_device_node_publishes_x_vd_renders_the_force_and_fails_safe(fake_hd: Path) -> None:
     zenoh = pytest.importorskip("zenoh")
@@ -287,7 +272,7 @@ def test_the_device_node_publishes_x_vd_renders_the_force_and_fails_safe(fake_hd
         assert _wait(lambda: np.allclose(_force(fake), [0.0, 0.0, -2.0]))
         # force messages stop -> zero force within the timeout
         t_last = time.monotonic()
-        assert _wait(lambda: np.allclose(_force(fake), 0.0), timeout_s=1.0, step_s=0.0005)
+        assert _wait(lambda: np.allclose(_force(fake), 0.0), timeout_s=1.0, period_s=0.0005)
         hold_s = time.monotonic() - t_last
         print(f"haptic node: force zero {hold_s * 1e3:.1f} ms after the last force message")
         assert hold_s < 0.05 + 0.15, hold_s      # timeout + bus delivery of the last force

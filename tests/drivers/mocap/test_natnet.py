@@ -9,7 +9,6 @@ on a loopback Zenoh bus feeding an SDF scene, and the failsafes (stream stops
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import time
 
@@ -25,32 +24,11 @@ from drivers.mocap.natnet import (
     split_packet,
 )
 from drivers.mocap.node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
+from tests.support.net import free_tcp_port, free_udp_port
+from tests.support.net import wait_until as _wait
 from tests.support.peers.natnet_server import Body, NatNetServer
 
 pytestmark = pytest.mark.timeout(30)
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(pred, timeout_s: float = 3.0, step_s: float = 0.005) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(step_s)
-    return bool(pred())
 
 
 def _bodies() -> list[Body]:

@@ -12,7 +12,6 @@ publishes.
 from __future__ import annotations
 
 import dataclasses
-import socket
 import threading
 import time
 from typing import Any
@@ -38,15 +37,10 @@ from drivers.sim.synthetic import SyntheticSim  # noqa: E402
 from drivers.sim.world import CameraSpec  # noqa: E402
 from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
 from lfh_casadi.cli.run import build_node  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
 
 ROBOT = "framestest"
 IMAGES = ("rgb", "depth", "labels", "instances")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def steps_run(node: SimNode) -> int:

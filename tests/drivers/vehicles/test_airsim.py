@@ -9,7 +9,6 @@ hang).
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -26,27 +25,13 @@ from drivers.vehicles.airsim import (  # noqa: E402
     segmentation_labels,
 )
 from lfh_casadi.constraints.fpv import FpvSettings  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
+from tests.support.net import wait_until as _wait
 from tests.support.peers.airsim_rpc_peer import AirSimRpcPeer  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
 WALL = (153, 108, 6)
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(pred, timeout_s: float = 3.0, step_s: float = 0.005) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(step_s)
-    return bool(pred())
 
 
 # ---------------------------------------------------------------- client

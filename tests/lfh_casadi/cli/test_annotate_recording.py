@@ -23,6 +23,7 @@ pytest.importorskip("rosbags")
 
 from bridge import messages as M  # noqa: E402
 from bridge import recording as R  # noqa: E402
+from bridge.recording import frames as RF  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from lfh_casadi.cli.main import main as lfh_main  # noqa: E402
 from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
@@ -158,7 +159,7 @@ def test_a_recording_without_images_has_no_frames(tmp_path):
 def test_skipping_chunks_by_their_message_index_finds_what_reading_every_chunk_finds(bag):
     found = []
     for use_index in (True, False):
-        idx = R._FrameIndex(R.ReadReport(), use_index)
+        idx = RF._FrameIndex(R.ReadReport(), use_index)
         for fi, file in enumerate(R.mcap_files(bag)):
             idx.walk_file(fi, file)
         found.append(({topic: [(ns, idx.payloads.read(loc)) for ns, loc in items]
@@ -169,7 +170,7 @@ def test_skipping_chunks_by_their_message_index_finds_what_reading_every_chunk_f
 
 def test_the_sample_time_is_read_without_decoding(bag):
     for j in (0, 7, 199):
-        assert R._sample_t(M.encode(sample(j))) == sample(j).t
+        assert RF._sample_t(M.encode(sample(j))) == sample(j).t
 
 
 def test_a_compressed_recording_reads_the_same_frames(tmp_path):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,17 +27,12 @@ from lfh_casadi.cli.rig import load_rig, parse_rig
 from lfh_casadi.cli.up import node_command
 from lfh_casadi.errors import ValidationError
 from tests.support import REPO_ROOT
+from tests.support.net import free_tcp_port, free_udp_port
 
 ROOT = REPO_ROOT
 MAVLINK_RIG = ROOT / "lfh_casadi" / "data" / "mavlink-rig.toml"
 
 pytestmark = pytest.mark.timeout(30)
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rig_doc(**extra) -> dict:
@@ -265,7 +259,7 @@ def test_lfh_up_of_the_mavlink_rig_flies_the_vehicle_and_stops_cleanly_on_sigint
     pytest.importorskip("rosbags")
     from tests.support.peers.mavlink_vehicle import MavlinkVehicle
 
-    port, mav_port = free_port(), free_port(socket.SOCK_DGRAM)
+    port, mav_port = free_tcp_port(), free_udp_port()
     text = MAVLINK_RIG.read_text()
     for old, new in [('robot = "px4"', 'robot = "uptest"'),
                      ("tcp/127.0.0.1:7448", f"tcp/127.0.0.1:{port}"),

@@ -2,28 +2,14 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
+from tests.support.net import free_port, wait_until
 
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    """A port on 127.0.0.1 that was free a moment ago (UDP by default)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], Any], timeout_s: float, period_s: float = 0.01) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout_s`` passed; whether it became true."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return bool(predicate())
+__all__ = ["Collector", "Publisher", "free_port", "wait_until"]
 
 
 class Publisher:
