@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from bridge.errors import PayloadError
+
 #: Encapsulation header of little-endian plain CDR.
 CDR_LE = b"\x00\x01\x00\x00"
 
@@ -192,22 +194,26 @@ def write_gains(w: Writer, stamp_ns: int, names: Any, k1: Any, k2: Any, source: 
 class Reader:
     """A bounds-checked little-endian CDR reader over canonical bytes.
 
-    Every method raises :class:`ValueError` past the end or on a malformed
-    string; :meth:`done` says whether the bytes ended exactly there.
+    Every method raises :class:`bridge.errors.PayloadError` (a
+    :class:`ValueError`) past the end or on a malformed string; :meth:`done`
+    says whether the bytes ended exactly there.
     """
 
     __slots__ = ("_b", "_pos")
 
     def __init__(self, payload: bytes | bytearray | memoryview) -> None:
         if bytes(payload[:4]) != CDR_LE:
-            raise ValueError("not little-endian plain CDR")
+            raise PayloadError("encapsulation header", f"expected {CDR_LE.hex(' ')} (little-endian "
+                               f"plain CDR), got {bytes(payload[:4]).hex(' ')}; publish with "
+                               "bridge.messages.encode")
         self._b = bytes(payload)
         self._pos = 4
 
     def _take(self, n: int, align: int) -> int:
         pos = self._pos + (-(self._pos - 4) % align)
         if pos + n > len(self._b):
-            raise ValueError("truncated")
+            raise PayloadError("payload", f"a field of {n} bytes at byte {pos} runs past the end "
+                               f"({len(self._b)} bytes): truncated; send the whole message")
         self._pos = pos + n
         return pos
 
@@ -232,17 +238,20 @@ class Reader:
         n = self.u32()
         pos = self._take(n, 1)
         if n < 1 or self._b[pos + n - 1] != 0:
-            raise ValueError("string not NUL-terminated")
+            raise PayloadError("string", f"the string at byte {pos} is not NUL-terminated (CDR "
+                               "strings end with one NUL byte, counted in their length)")
         s = self._b[pos:pos + n - 1].decode("utf-8")
         if "\x00" in s:
-            raise ValueError("NUL inside a string")
+            raise PayloadError("string", f"the string at byte {pos} holds a NUL before its end; "
+                               "names and frame ids must not contain NUL")
         return s
 
     def stamp(self) -> int:
         """Return a ``builtin_interfaces/Time`` as ns (``sec >= 0``, ``nanosec < 1e9``)."""
         sec, nanosec = _TIME.unpack_from(self._b, self._take(8, 4))
         if sec < 0 or nanosec >= _NS:
-            raise ValueError("stamp out of range")
+            raise PayloadError("stamp", f"expected sec >= 0 and nanosec < 1e9, got sec={sec}, "
+                               f"nanosec={nanosec}")
         return sec * _NS + nanosec
 
     def seq(self, dtype: str, item: int) -> np.ndarray:
