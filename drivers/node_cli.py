@@ -62,6 +62,24 @@ def finish_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
+def host_port(text: str) -> tuple[str, int]:
+    """Parse ``"HOST:PORT"`` into ``(host, port)``, port 0..65535 (0: any; argparse type)."""
+    return _host_port(text, 0)
+
+
+def server_address(text: str) -> tuple[str, int]:
+    """Parse a server's ``"HOST:PORT"`` into ``(host, port)``, port 1..65535 (argparse type)."""
+    return _host_port(text, 1)
+
+
+def _host_port(text: str, lowest: int) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not lowest <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (port {lowest}..65535) such as "
+                                         f"127.0.0.1:8889, got {text!r}")
+    return host, int(port)
+
+
 def to_stderr(prog: str) -> Reporter:
     """Return a reporter printing ``"<prog>: <error>"`` to stderr."""
     def report(exc: Exception) -> None:

@@ -71,7 +71,7 @@ from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from drivers.errors import DriverTimeout, ProtocolError
 from drivers.mocap.natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
-from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
+from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 from lfh_casadi.errors import ValidationError
 
@@ -316,14 +316,6 @@ class NatNetNode(Node):
 # ---------------------------------------------------------------- command line
 
 
-def _host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT such as 127.0.0.1:1510, "
-                                         f"got {text!r}")
-    return host, int(port)
-
-
 def _body(text: str) -> tuple[int, str]:
     rb_id, sep, name = text.partition("=")
     if not sep or not rb_id.strip().lstrip("-").isdigit() or not name.strip():
@@ -334,7 +326,7 @@ def _body(text: str) -> tuple[int, str]:
 def build_parser() -> argparse.ArgumentParser:
     """The ``lfh run natnet`` argument parser."""
     p = driver_parser("lfh run natnet", __doc__, "r1")
-    p.add_argument("--server", type=_host_port, default=("127.0.0.1", COMMAND_PORT),
+    p.add_argument("--server", type=server_address, default=("127.0.0.1", COMMAND_PORT),
                    metavar="HOST:PORT", help="Motive's command port (default 127.0.0.1:1510)")
     p.add_argument("--local-ip", default="127.0.0.1", help="our interface (default 127.0.0.1)")
     p.add_argument("--data-port", type=int, default=DATA_PORT, help="data port (default 1511)")

@@ -26,16 +26,24 @@ the Tello has no position sensor) and is the height ``h`` in z.
 
 Failsafes
 ---------
+The generic vehicle node (:mod:`drivers.vehicles.node`) runs them around a
+:class:`TelloVehicle`:
+
 * **commands stop**: no ``cmd_vel`` for ``cmd_timeout_s`` (receive time,
-  default 0.25 s) → ``rc 0 0 0 0`` (hover) at the rc rate, watchdog WARN.
+  default 0.25 s) → ``rc 0 0 0 0`` (hover) at the rc rate, counter
+  ``watchdog/hover``, watchdog WARN ``"no cmd_vel: hovering; rc (0, 0, 0, 0)"``.
 * **exit** (Ctrl-C, SIGTERM, :meth:`TelloNode.stop`) → hover, then
   ``land`` (bounded wait), then the sockets close.
-* **fault** → land and stop forwarding: battery below ``min_battery_pct``,
-  or ``rc`` sends failing ``max_send_faults`` times in a row.
+* **fault** → land and stop forwarding (counter ``fault/land``): battery
+  below ``min_battery_pct``, or ``rc`` sends failing ``max_send_faults``
+  times in a row (each counted as ``fault/rc_send``).
 * **Tello silent**: no state packet for ``state_timeout_s`` → watchdog
   TRIPPED with the message ``"no state from the Tello for X s"``; hover
   commands keep going out (the driver never blocks on the link), and the
   land on exit is bounded by ``land_timeout_s``.
+
+Status: rates ``cmd_vel_hz``, ``rc_hz``, ``state_hz``; the link's packet
+counters as ``tello/<key>`` (:attr:`drivers.vehicles.tello.TelloClient.counts`).
 """
 
 from __future__ import annotations
@@ -44,19 +52,17 @@ import argparse
 import logging
 import math
 import threading
-import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from bridge.nodes.base import Node, RateMeter
 from drivers.errors import CommandRejected, DriverTimeout
-from drivers.node_cli import driver_parser, finish_parser, run_driver
+from drivers.node_cli import driver_parser, finish_parser, host_port, run_driver
+from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
+from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from drivers.vehicles.tello import (
     COMMAND_PORT,
     STATE_PORT,
@@ -122,7 +128,127 @@ class TelloSettings:
                                                 f"rc), got {self.rc_rate_hz}")
 
 
-class TelloNode(Node):
+    def node_settings(self) -> VehicleNodeSettings:
+        """Return the generic node's part of these settings."""
+        return VehicleNodeSettings(cmd_timeout_s=self.cmd_timeout_s,
+                                   command_rate_hz=self.rc_rate_hz,
+                                   land_on_exit=self.land_on_exit,
+                                   min_battery_pct=self.min_battery_pct,
+                                   max_send_faults=self.max_send_faults, frame_id=self.frame_id)
+
+
+class TelloVehicle(Vehicle):
+    """A Tello behind the vehicle interface, over one :class:`TelloClient`.
+
+    Commands become ``rc`` sticks through the heading of the latest state
+    (:func:`drivers.vehicles.tello.world_to_rc`); states are dead-reckoned in
+    x and y from the Tello's velocity, with the height ``h`` in z.
+
+    Parameters
+    ----------
+    settings
+        Addresses, scales and timeouts.
+    """
+
+    name = "tello"
+    texts = VehicleTexts(hold_word="hover", hold_text="hovering", command_rate="rc",
+                         send_fault="fault/rc_send")
+
+    def __init__(self, settings: TelloSettings = TelloSettings()) -> None:
+        super().__init__()
+        self.settings = settings
+        self.client = TelloClient(settings.remote, settings.local, settings.state,
+                                  reply_timeout_s=settings.reply_timeout_s,
+                                  motion_timeout_s=settings.land_timeout_s,
+                                  on_state=self._on_tello_state)
+        self._lock = threading.Lock()
+        self._pos_m = np.zeros(3)
+        self._last_state_t: float | None = None
+        self._yaw_rad = 0.0
+        self._latest: VehicleState | None = None
+        #: the last rc sticks sent
+        self.last_rc: tuple[int, int, int, int] = (0, 0, 0, 0)
+
+    def connect(self) -> None:
+        """Open the sockets, enter SDK mode (``command``), take off if asked."""
+        self.client.open()
+        try:
+            self.client.connect()
+            if self.settings.takeoff:
+                self.client.takeoff()
+        except BaseException:
+            if self.client.flying or self.settings.takeoff:   # a takeoff may be under way
+                self.client.safe_land()
+            self.client.close()
+            raise
+
+    def close(self) -> None:
+        """Close the sockets."""
+        self.client.close()
+
+    def send_velocity(self, vel_world_m_s: np.ndarray, yaw_rate_rad_s: float,
+                      stamp_ns: int) -> None:
+        """Send the ``rc`` sticks of a world-frame velocity (scaled, clamped)."""
+        s = self.settings
+        with self._lock:
+            yaw = self._yaw_rad
+        rc = world_to_rc(vel_world_m_s, yaw_rate_rad_s, yaw, s.full_scale_m_s,
+                         s.full_scale_yaw_rad_s)
+        self.client.rc(*rc)
+        self.last_rc = rc
+
+    def hold(self) -> None:
+        """Send ``rc 0 0 0 0`` (hover)."""
+        self.client.hover()
+        self.last_rc = (0, 0, 0, 0)
+
+    def land(self) -> bool:
+        """Hover, then ``land`` (bounded by ``land_timeout_s`` per attempt)."""
+        return self.client.safe_land()
+
+    @property
+    def flying(self) -> bool:
+        """Whether this client took off and has not landed."""
+        return self.client.flying
+
+    def read_state(self) -> VehicleState | None:
+        """Return the newest state (world frame, dead-reckoned x and y)."""
+        with self._lock:
+            return self._latest
+
+    def link_problem(self, now: float) -> str | None:
+        """Return ``"no state from the Tello for X s"`` after ``state_timeout_s`` of silence."""
+        age = self.client.state_age_s(now)
+        if age > self.settings.state_timeout_s:
+            since = "ever" if math.isinf(age) else f"{age:.1f} s"
+            return f"no state from the Tello for {since}"
+        return None
+
+    def counts(self) -> Mapping[str, int]:
+        """Return the link's packet counters."""
+        return dict(self.client.counts)
+
+    def describe(self) -> str:
+        """Return the last sticks, ``"rc (a, b, c, d)"``."""
+        return f"rc {self.last_rc}"
+
+    def _on_tello_state(self, state: TelloState, t: float) -> None:
+        vel, yaw = tello_to_world(state, self.settings.vel_unit_m_s)
+        with self._lock:
+            if self._last_state_t is not None:
+                dt = min(t - self._last_state_t, 0.5)  # a gap does not teleport the estimate
+                self._pos_m[:2] += vel[:2] * dt
+            self._last_state_t = t
+            self._pos_m[2] = state.height_cm / 100.0
+            self._yaw_rad = yaw
+            r, p = math.radians(state.roll_deg), -math.radians(state.pitch_deg)
+            st = VehicleState(self._pos_m.copy(), vel, _quat_from_rpy(r, p, yaw), np.zeros(3),
+                              t, state.battery_pct)
+            self._latest = st
+        self._emit(st)
+
+
+class TelloNode(VehicleNode):
     """Bus node forwarding ``cmd_vel`` to a Tello (see the module docstring).
 
     Parameters
@@ -139,157 +265,25 @@ class TelloNode(Node):
 
     def __init__(self, keys: Keys, settings: TelloSettings = TelloSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
-        super().__init__("tello", keys, bus, period_s=1.0 / settings.rc_rate_hz,
-                         status_period_s=status_period_s)
         self.settings = settings
-        self.client = TelloClient(settings.remote, settings.local, settings.state,
-                                  reply_timeout_s=settings.reply_timeout_s,
-                                  motion_timeout_s=settings.land_timeout_s,
-                                  on_state=self._on_tello_state)
-        self._lock = threading.Lock()
-        self._cmd: M.VelocityCommand | None = None
-        self._cmd_rx = -math.inf
-        self._pos_m = np.zeros(3)
-        self._last_state_t: float | None = None
-        self._yaw_rad = 0.0
-        self._send_faults = 0
-        self._faulted = ""
-        self._taking_off = False
-        self.hovering = True
-        self.last_rc: tuple[int, int, int, int] = (0, 0, 0, 0)
-        self.rates = {k: RateMeter() for k in ("cmd_vel", "rc", "state")}
-        self._state_pub: Any = None
+        self.tello = TelloVehicle(settings)
+        #: the Tello link (packet counters in ``client.counts``)
+        self.client = self.tello.client
+        super().__init__(keys, self.tello, settings.node_settings(), bus, status_period_s)
 
-    # -------------------------------------------------------------- lifecycle
+    @property
+    def hovering(self) -> bool:
+        """Whether the node sends ``rc 0 0 0 0`` for lack of fresh commands."""
+        return self.holding
 
-    def start(self) -> None:
-        """Open the Tello link (``command``; ``takeoff`` if asked), then the bus node."""
-        self.client.open()
-        try:
-            self.client.connect()
-            if self.settings.takeoff:
-                self._taking_off = True
-                try:
-                    self.client.takeoff()
-                finally:
-                    self._taking_off = False
-                if self._faulted:        # a fault during the takeoff: land now
-                    self.client.safe_land()
-            super().start()
-        except BaseException:
-            if self.client.flying or self.settings.takeoff:   # a takeoff may be under way
-                self.client.safe_land()
-            self.client.close()
-            raise
-
-    def _declare(self, session: Any) -> None:
-        self._state_pub = session.declare_publisher(self.keys.state.key)
-        self.subscribe(self.keys.cmd_vel.key, self._on_cmd, "cmd_vel")
-
-    def _finish(self) -> None:
-        try:
-            if self.settings.land_on_exit or self.client.flying:
-                log.info("tello: landing on exit")
-                self.client.safe_land()
-        finally:
-            self.client.close()
-
-    # -------------------------------------------------------------- inputs
-
-    def _on_cmd(self, sample: Any) -> None:
-        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
-        if msg is None:
-            return
-        with self._lock:
-            self._cmd = msg
-            self._cmd_rx = time.monotonic()
-            self.rates["cmd_vel"].tick()
-
-    def _on_tello_state(self, state: TelloState, t: float) -> None:
-        vel, yaw = tello_to_world(state, self.settings.vel_unit_m_s)
-        with self._lock:
-            if self._last_state_t is not None:
-                dt = min(t - self._last_state_t, 0.5)  # a gap does not teleport the estimate
-                self._pos_m[:2] += vel[:2] * dt
-            self._last_state_t = t
-            self._pos_m[2] = state.height_cm / 100.0
-            self._yaw_rad = yaw
-            pos = self._pos_m.copy()
-            self.rates["state"].tick()
-        r, p = math.radians(state.roll_deg), -math.radians(state.pitch_deg)
-        msg = M.State(pos, vel, _quat_from_rpy(r, p, yaw), np.zeros(3), time.time_ns(),
-                      self.settings.frame_id)
-        if self._state_pub is not None:
-            self._state_pub.put(M.encode(msg))
-        if state.battery_pct < self.settings.min_battery_pct and not self._faulted:
-            self._fault_land(f"battery {state.battery_pct:.0f} % below "
-                             f"{self.settings.min_battery_pct:.0f} %")
-
-    # -------------------------------------------------------------- rc loop
-
-    def _periodic(self, now: float) -> None:
-        if self._faulted:
-            return
-        with self._lock:
-            cmd, age, yaw = self._cmd, now - self._cmd_rx, self._yaw_rad
-        if cmd is None or age > self.settings.cmd_timeout_s:
-            if not self.hovering:
-                log.warning("tello: no cmd_vel for %.2f s: hovering", age)
-                self.counters.add("watchdog/hover")
-            self.hovering = True
-            rc = (0, 0, 0, 0)
-        else:
-            self.hovering = False
-            s = self.settings
-            rc = world_to_rc(cmd.vel_m_s, float(cmd.ang_vel_rad_s[2]), yaw, s.full_scale_m_s,
-                             s.full_scale_yaw_rad_s)
-        try:
-            self.client.rc(*rc)
-            self._send_faults = 0
-        except OSError as exc:
-            self._send_faults += 1
-            self.fault("fault/rc_send", str(exc))
-            if self._send_faults >= self.settings.max_send_faults:
-                self._fault_land(f"{self._send_faults} rc sends failed: {exc}")
-            return
-        self.last_rc = rc
-        self.rates["rc"].tick()
-
-    def _fault_land(self, why: str) -> None:
-        self._faulted = why
-        self.counters.add("fault/land")
-        log.error("tello: fault (%s): landing", why)
-        if self._taking_off:     # a land sent now would race the takeoff's reply
-            return               # start() lands once the takeoff is answered
-        threading.Thread(target=self.client.safe_land, name="tello-fault-land",
-                         daemon=True).start()
-
-    # -------------------------------------------------------------- health
-
-    def health(self) -> tuple[dict[str, float], int, str]:
-        """Rates, watchdog and a one-line state for the status message."""
-        now = time.monotonic()
-        rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
-        state_age = self.client.state_age_s(now)
-        if self._faulted:
-            return rates, M.WATCHDOG_TRIPPED, f"fault: {self._faulted}; landed"
-        if state_age > self.settings.state_timeout_s:
-            age = "ever" if math.isinf(state_age) else f"{state_age:.1f} s"
-            return rates, M.WATCHDOG_TRIPPED, f"no state from the Tello for {age}"
-        if self.hovering:
-            return rates, M.WATCHDOG_WARN, "no cmd_vel: hovering (rc 0 0 0 0)"
-        return rates, M.WATCHDOG_OK, f"forwarding cmd_vel, rc {self.last_rc}"
-
-    def status(self) -> M.Status:
-        """The status, with the Tello link's packet counters."""
-        st = super().status()
-        extra = {f"tello/{k}": v for k, v in self.client.counts.items()}
-        return M.Status(st.node, st.rates_hz, {**st.counters, **extra}, st.watchdog, st.message,
-                        st.stamp_ns)
+    @property
+    def last_rc(self) -> tuple[int, int, int, int]:
+        """The last rc sticks sent."""
+        return self.tello.last_rc
 
 
 def _quat_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Quaternion (x, y, z, w) of intrinsic z-y-x (yaw, pitch, roll) angles [rad]."""
+    """Return the quaternion (x, y, z, w) of intrinsic z-y-x (yaw, pitch, roll) angles [rad]."""
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
@@ -300,17 +294,8 @@ def _quat_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 # ---------------------------------------------------------------- command line
 
 
-def host_port(text: str) -> tuple[str, int]:
-    """``"HOST:PORT"`` → ``(host, port)`` (argparse type)."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT such as 127.0.0.1:8889, "
-                                         f"got {text!r}")
-    return host, int(port)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lfh run tello`` argument parser."""
+    """Build the ``lfh run tello`` argument parser."""
     d = TelloSettings()
     p = driver_parser("lfh run tello", __doc__, "tello")
     p.add_argument("--tello", type=host_port, default=d.remote, metavar="HOST:PORT",
