@@ -138,7 +138,7 @@ def _rotate_wxyz(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class VehicleState:
+class MavlinkState:
     """What the vehicle last reported (MAVLink frames, SI units).
 
     Attributes
@@ -250,7 +250,7 @@ class MavlinkClient:
                  source_system: int = 255, source_component: int = 191,
                  target_system: int | None = None, target_component: int | None = None,
                  signing_key: bytes | None = None, link_id: int = 0, baud: int = 57600,
-                 on_state: Callable[[VehicleState], None] | None = None) -> None:
+                 on_state: Callable[[MavlinkState], None] | None = None) -> None:
         if not isinstance(address, str) or not (
                 _ADDRESS_RE.fullmatch(address) or address.startswith(("/dev/", "COM"))):
             raise ValidationError("address", f"expected udpin:HOST:PORT, udpout:HOST:PORT, "
@@ -298,7 +298,7 @@ class MavlinkClient:
         self._setpoint = (np.zeros(3), 0.0)
         self._setpoint_t = -math.inf
         self.holding = True
-        self._state: VehicleState | None = None
+        self._state: MavlinkState | None = None
         self._heartbeat: Heartbeat | None = None
         self._heartbeat_event = threading.Event()
 
@@ -399,7 +399,7 @@ class MavlinkClient:
     # ------------------------------------------------------------ vehicle
 
     @property
-    def state(self) -> VehicleState | None:
+    def state(self) -> MavlinkState | None:
         """The vehicle's newest state, or ``None`` before any arrived."""
         with self._lock:
             return self._state
@@ -652,7 +652,7 @@ class MavlinkClient:
             if not all(np.all(np.isfinite(a)) for a in arrays):
                 self.counts["bad_data"] += 1
                 return
-            state = VehicleState(pos, vel, q, rates, now, kind)
+            state = MavlinkState(pos, vel, q, rates, now, kind)
             self._state = state
         self.counts["state"] += 1
         if kind != "ATTITUDE" and self.on_state is not None:

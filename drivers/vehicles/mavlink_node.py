@@ -25,19 +25,30 @@ FLU-in-ENU (:func:`drivers.vehicles.mavlink.world_to_ned`,
 
 Safety
 ------
+The generic vehicle node (:mod:`drivers.vehicles.node`) runs the failsafes
+around a :class:`MavlinkVehicle`:
+
 * Arming and mode changes happen only with ``--arm`` and ``--set-mode MODE``
   (e.g. ``OFFBOARD`` on PX4, ``GUIDED`` on ArduPilot; ArduPilot also needs a
   takeoff before it follows velocity setpoints, which this driver does not send).
 * **commands stop**: no ``cmd_vel`` for ``cmd_timeout_s`` (default 0.25 s) →
-  the setpoint stream sends zero velocity (hold), watchdog WARN.
-* **exit** → zero velocity for ``hold_on_exit_s``, then the stream stops and
-  the autopilot's own offboard-loss failsafe takes over; with
-  ``--land-on-exit`` a ``MAV_CMD_NAV_LAND`` is sent first.
+  the setpoint stream sends zero velocity (hold), counter ``watchdog/hold``,
+  watchdog WARN ``"no cmd_vel: holding (zero velocity); MODE, armed"``.
+* **exit** → zero velocity; with ``--land-on-exit`` (and the vehicle's
+  heartbeat present) a ``MAV_CMD_NAV_LAND`` (1 s for its ack); zero velocity
+  for ``hold_on_exit_s``; then the stream stops and the autopilot's own
+  offboard-loss failsafe takes over.
 * **vehicle silent**: no ``HEARTBEAT`` for ``heartbeat_timeout_s`` → watchdog
-  TRIPPED, message ``"vehicle lost: no HEARTBEAT for X s"``; the node keeps
+  TRIPPED, message ``"vehicle lost: no HEARTBEAT for X s"``, counter
+  ``link/lost``; the node keeps
   running and recovers when heartbeats return. At start, no heartbeat within
   ``wait_heartbeat_s`` is an error (exit code 2), not a hang.
-* Commands faster than ``max_speed_m_s`` are scaled down to it.
+* Commands faster than ``max_speed_m_s`` are scaled down to it (counter
+  ``cmd_vel/clamped``).
+
+Status: rates ``cmd_vel_hz``, ``commands_hz`` (setpoints handed to the
+stream), ``state_hz``; the link's message counters as ``mavlink/<key>``
+(:attr:`drivers.vehicles.mavlink.MavlinkClient.counts`).
 """
 
 from __future__ import annotations
@@ -46,26 +57,24 @@ import argparse
 import logging
 import math
 import threading
-import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from bridge.nodes.base import Node, RateMeter
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
 from drivers.node_cli import driver_parser, finish_parser, run_driver
+from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.mavlink import (
     MavlinkClient,
-    VehicleState,
+    MavlinkState,
     load_signing_key,
     ned_frd_to_world_flu,
     world_to_ned,
 )
+from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
@@ -112,7 +121,110 @@ class MavlinkSettings:
                                   f"expected 0..10 s, got {self.hold_on_exit_s!r}")
 
 
-class MavlinkNode(Node):
+    def node_settings(self) -> VehicleNodeSettings:
+        """Return the generic node's part of these settings."""
+        return VehicleNodeSettings(cmd_timeout_s=self.cmd_timeout_s,
+                                   command_rate_hz=self.setpoint_rate_hz,
+                                   max_speed_m_s=self.max_speed_m_s,
+                                   land_on_exit=self.land_on_exit, frame_id=self.frame_id)
+
+
+class MavlinkVehicle(Vehicle):
+    """A MAVLink vehicle behind the vehicle interface, over one :class:`MavlinkClient`.
+
+    The client streams the setpoints from its own thread; commands here only
+    change what it streams (world → NED, yaw rate about down).
+
+    Parameters
+    ----------
+    settings
+        Address, rates, timeouts, mode/arm requests, signing key.
+    """
+
+    name = "mavlink"
+    texts = VehicleTexts(hold_word="hold", hold_text="holding (zero velocity)",
+                         command_rate="commands", send_fault="fault/send")
+
+    def __init__(self, settings: MavlinkSettings = MavlinkSettings()) -> None:
+        super().__init__()
+        self.settings = settings
+        self.client = MavlinkClient(settings.address, settings.setpoint_rate_hz,
+                                    command_timeout_s=settings.cmd_timeout_s,
+                                    heartbeat_timeout_s=settings.heartbeat_timeout_s,
+                                    signing_key=settings.signing_key,
+                                    on_state=self._on_mavlink_state)
+        self._lock = threading.Lock()
+        self._latest: VehicleState | None = None
+
+    def connect(self) -> None:
+        """Open the link, wait for the vehicle's heartbeat, set the mode and arm if asked."""
+        s = self.settings
+        self.client.open()
+        hb = self.client.wait_heartbeat(s.wait_heartbeat_s)
+        log.info("mavlink: vehicle %d (autopilot %d, type %d) in %s, %s", hb.system,
+                 hb.autopilot, hb.vehicle_type, hb.mode, "armed" if hb.armed else "disarmed")
+        if s.set_mode:
+            self.client.set_mode(s.set_mode)
+        if s.arm:
+            self.client.arm()
+
+    def close(self) -> None:
+        """Stream zero velocity for ``hold_on_exit_s`` (if the vehicle is there), then stop."""
+        self.client.close(hold_s=self.settings.hold_on_exit_s if self.client.link_ok else 0.0)
+
+    def send_velocity(self, vel_world_m_s: np.ndarray, yaw_rate_rad_s: float,
+                      stamp_ns: int) -> None:
+        """Stream this velocity (sent as NED) and yaw rate (about down)."""
+        self.client.set_velocity_ned(world_to_ned(vel_world_m_s), -float(yaw_rate_rad_s))
+
+    def hold(self) -> None:
+        """Stream zero velocity."""
+        self.client.hold()
+
+    def land(self) -> bool:
+        """Send ``MAV_CMD_NAV_LAND`` (1 s for the ack) if the vehicle is there; log failures."""
+        if not self.client.link_ok:
+            log.error("mavlink: land not sent: vehicle lost")
+            return False
+        try:
+            self.client.land(timeout_s=1.0)
+            return True
+        except (DriverTimeout, CommandRejected) as exc:
+            log.error("mavlink: land failed: %s", exc)
+            return False
+
+    def read_state(self) -> VehicleState | None:
+        """Return the newest state in the world frame."""
+        with self._lock:
+            return self._latest
+
+    def link_problem(self, now: float) -> str | None:
+        """Return ``"vehicle lost: no HEARTBEAT for X s"`` after ``heartbeat_timeout_s``."""
+        age = self.client.heartbeat_age_s()
+        if age > self.settings.heartbeat_timeout_s:
+            return f"vehicle lost: no HEARTBEAT for {age:.1f} s"
+        return None
+
+    def counts(self) -> Mapping[str, int]:
+        """Return the link's message counters."""
+        return dict(self.client.counts)
+
+    def describe(self) -> str:
+        """Return the vehicle's mode and arming state, e.g. ``"OFFBOARD, armed"``."""
+        hb = self.client.heartbeat
+        return f"{hb.mode}, {'armed' if hb.armed else 'disarmed'}" if hb else "?"
+
+    def _on_mavlink_state(self, st: MavlinkState) -> None:
+        p, q, r = st.ang_vel_frd_rad_s
+        state = VehicleState(world_to_ned(st.pos_ned_m), world_to_ned(st.vel_ned_m_s),
+                             ned_frd_to_world_flu(st.quat_ned_frd_wxyz), np.array([p, -q, -r]),
+                             st.t_monotonic)
+        with self._lock:
+            self._latest = state
+        self._emit(state)
+
+
+class MavlinkNode(VehicleNode):
     """Bus node forwarding ``cmd_vel`` to a MAVLink vehicle (see the module docstring).
 
     Parameters
@@ -129,118 +241,18 @@ class MavlinkNode(Node):
 
     def __init__(self, keys: Keys, settings: MavlinkSettings = MavlinkSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
-        super().__init__("mavlink", keys, bus, period_s=0.05, status_period_s=status_period_s)
         self.settings = settings
-        self.client = MavlinkClient(settings.address, settings.setpoint_rate_hz,
-                                    command_timeout_s=settings.cmd_timeout_s,
-                                    heartbeat_timeout_s=settings.heartbeat_timeout_s,
-                                    signing_key=settings.signing_key,
-                                    on_state=self._on_vehicle_state)
-        self.rates = {k: RateMeter() for k in ("cmd_vel", "state")}
-        self._rate_lock = threading.Lock()
-        self._state_pub: Any = None
-        self._link_was_ok = True
-
-    # -------------------------------------------------------------- lifecycle
-
-    def start(self) -> None:
-        """Open the link, wait for the vehicle, mode/arm if asked, then the bus node."""
-        s = self.settings
-        self.client.open()
-        try:
-            hb = self.client.wait_heartbeat(s.wait_heartbeat_s)
-            log.info("mavlink: vehicle %d (autopilot %d, type %d) in %s, %s", hb.system,
-                     hb.autopilot, hb.vehicle_type, hb.mode, "armed" if hb.armed else "disarmed")
-            if s.set_mode:
-                self.client.set_mode(s.set_mode)
-            if s.arm:
-                self.client.arm()
-            super().start()
-        except BaseException:
-            self.client.close(hold_s=s.hold_on_exit_s if self.client.link_ok else 0.0)
-            raise
-
-    def _declare(self, session: Any) -> None:
-        self._state_pub = session.declare_publisher(self.keys.state.key)
-        self.subscribe(self.keys.cmd_vel.key, self._on_cmd, "cmd_vel")
-
-    def _finish(self) -> None:
-        s = self.settings
-        try:
-            if s.land_on_exit and self.client.link_ok:
-                try:
-                    self.client.land(timeout_s=1.0)
-                except (DriverTimeout, CommandRejected) as exc:
-                    log.error("mavlink: land on exit failed: %s", exc)
-        finally:
-            self.client.hold()
-            self.client.close(hold_s=s.hold_on_exit_s if self.client.link_ok else 0.0)
-
-    # -------------------------------------------------------------- data
-
-    def _on_cmd(self, sample: Any) -> None:
-        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
-        if msg is None:
-            return
-        v = msg.vel_m_s
-        speed = float(np.linalg.norm(v))
-        if speed > self.settings.max_speed_m_s:
-            v = v * (self.settings.max_speed_m_s / speed)
-            self.counters.add("cmd_vel/clamped")
-        self.client.set_velocity_ned(world_to_ned(v), -float(msg.ang_vel_rad_s[2]))
-        with self._rate_lock:
-            self.rates["cmd_vel"].tick()
-
-    def _on_vehicle_state(self, st: VehicleState) -> None:
-        p, q, r = st.ang_vel_frd_rad_s
-        msg = M.State(world_to_ned(st.pos_ned_m), world_to_ned(st.vel_ned_m_s),
-                      ned_frd_to_world_flu(st.quat_ned_frd_wxyz), np.array([p, -q, -r]),
-                      time.time_ns(), self.settings.frame_id)
-        if self._state_pub is not None:
-            self._state_pub.put(M.encode(msg))
-            with self._rate_lock:
-                self.rates["state"].tick()
-
-    def _periodic(self, now: float) -> None:
-        ok = self.client.link_ok
-        if ok != self._link_was_ok:
-            if ok:
-                log.info("mavlink: vehicle heartbeat back")
-            else:
-                log.error("mavlink: vehicle lost: no HEARTBEAT for %.1f s",
-                          self.client.heartbeat_age_s())
-                self.counters.add("link/lost")
-            self._link_was_ok = ok
-
-    # -------------------------------------------------------------- health
-
-    def health(self) -> tuple[dict[str, float], int, str]:
-        """Rates, watchdog and a one-line state for the status message."""
-        now = time.monotonic()
-        with self._rate_lock:
-            rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
-        age = self.client.heartbeat_age_s()
-        if age > self.settings.heartbeat_timeout_s:
-            return rates, M.WATCHDOG_TRIPPED, f"vehicle lost: no HEARTBEAT for {age:.1f} s"
-        hb = self.client.heartbeat
-        vehicle = f"{hb.mode}, {'armed' if hb.armed else 'disarmed'}" if hb else "?"
-        if self.client.holding:
-            return rates, M.WATCHDOG_WARN, f"no cmd_vel: holding (zero velocity); {vehicle}"
-        return rates, M.WATCHDOG_OK, f"forwarding cmd_vel; {vehicle}"
-
-    def status(self) -> M.Status:
-        """The status, with the MAVLink link's message counters."""
-        st = super().status()
-        extra = {f"mavlink/{k}": v for k, v in self.client.counts.items()}
-        return M.Status(st.node, st.rates_hz, {**st.counters, **extra}, st.watchdog, st.message,
-                        st.stamp_ns)
+        self.mavlink = MavlinkVehicle(settings)
+        #: the MAVLink link (message counters in ``client.counts``)
+        self.client = self.mavlink.client
+        super().__init__(keys, self.mavlink, settings.node_settings(), bus, status_period_s)
 
 
 # ---------------------------------------------------------------- command line
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lfh run mavlink`` argument parser."""
+    """Build the ``lfh run mavlink`` argument parser."""
     d = MavlinkSettings()
     p = driver_parser("lfh run mavlink", __doc__, "mav")
     p.add_argument("--address", default=d.address,
