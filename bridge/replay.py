@@ -1,15 +1,17 @@
 r"""Replay the edited force of ``lfh annotate`` through the haptic device, over the bus.
 
-:class:`ForceReplay` owns one Zenoh session (:func:`bridge.config.open_session`)
-and one publisher on the robot's force key (``lfh/<robot>/force``,
-:attr:`bridge.keys.Keys.force`). :meth:`ForceReplay.start` takes the sample
-times ``t`` [s] and the forces to render from the cursor on, and a thread
-publishes one :class:`bridge.messages.Force` per sample at the recorded
-spacing (sample ``j`` at ``(t[j] - t[0]) / speed`` after the start), so the
-device driver (``lfh run touch``, ...) renders the edited force as it was
-felt during the flight, scaled. When the last sample is out, or on
-:meth:`ForceReplay.stop`, one zero force follows, so the device does not
-hold the last one.
+:class:`ForceReplay` is the bus's :class:`lfh_casadi.editor.sink.ForceSink`:
+``lfh annotate --replay ENDPOINT`` builds one and hands it to the editor's
+view, so the editor itself never imports the bus. It owns one Zenoh session
+(:func:`bridge.config.open_session`) and one publisher on the robot's force
+key (``lfh/<robot>/force``, :attr:`bridge.keys.Keys.force`).
+:meth:`ForceReplay.start` takes the sample times ``t`` [s] and the forces to
+render from the cursor on, and a thread publishes one
+:class:`bridge.messages.Force` per sample at the recorded spacing (sample
+``j`` at ``(t[j] - t[0]) / speed`` after the start), so the device driver
+(``lfh run touch``, ...) renders the edited force as it was felt during the
+flight, scaled. When the last sample is out, or on :meth:`ForceReplay.stop`,
+one zero force follows, so the device does not hold the last one.
 
 Wire format: the bus's ``geometry_msgs/msg/WrenchStamped`` CDR bytes
 (:func:`bridge.messages.encode`); ``force_n`` the edited force ``rho_hat F0``
@@ -80,6 +82,11 @@ class ForceReplay:
     def key(self) -> str:
         """The force key published on."""
         return self.keys.force.key
+
+    @property
+    def target(self) -> str:
+        """Where the force goes, for the editor's status line: the force key."""
+        return self.key
 
     # ---------------------------------------------------------- lifecycle
 

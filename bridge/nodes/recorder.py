@@ -61,12 +61,12 @@ class RecorderSettings:
                                                       f"got {self.channel_capacity!r}")
 
     def path_for(self, robot: str) -> Path:
-        """The folder for ``robot`` now."""
+        """Return the folder for ``robot`` now."""
         return Path(self.out.format(robot=robot, time=time.strftime("%Y%m%d-%H%M%S")))
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> RecorderSettings:
-        """Settings from a TOML table; unknown keys raise naming them."""
+        """Read the settings from a TOML table; unknown keys raise naming them."""
         from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "record")

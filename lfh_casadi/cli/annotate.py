@@ -80,11 +80,13 @@ def load_frames(path: Path) -> list[tuple[float, np.ndarray]]:
     except FileNotFoundError:
         raise ValidationError("path", "file not found", str(path)) from None
     except KeyError as exc:
-        raise ValidationError(str(exc).strip("'"), "expected arrays 't' and 'images'", str(path)) from None
+        raise ValidationError(str(exc).strip("'"), "expected arrays 't' and 'images'",
+                              str(path)) from None
     except (ValueError, OSError) as exc:
         raise ValidationError("path", f"not a readable .npz file ({exc})", str(path)) from None
     if t.ndim != 1 or images.shape[0] != t.shape[0]:
-        raise ValidationError("images", f"expected {t.shape[0]} images, got shape {images.shape}", str(path))
+        raise ValidationError("images", f"expected {t.shape[0]} images, got shape "
+                                        f"{images.shape}", str(path))
     return [(float(tk), images[k]) for k, tk in enumerate(t)]
 
 
@@ -94,7 +96,7 @@ def is_recording(path: Path) -> bool:
 
 
 def recorded_frames(path: Path, camera: str | None) -> RecordedFrames | None:
-    """The camera frames of a recording (``bridge.recording.load_frames``), or None."""
+    """Return the camera frames of a recording (``bridge.recording.load_frames``), or None."""
     from bridge.recording import load_frames  # rosbags only when a recording is read
 
     frames = load_frames(path, camera=camera)
@@ -170,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         replay = None
         if args.replay and args.screenshot is None:
             replay = stack.enter_context(open_replay(args, frames))
-        view = AnnotateView(model, frames=frames, title=title, replay=replay)
+        view = AnnotateView(model, frames=frames, title=title, sink=replay)
         if args.screenshot is not None:
             view.snapshot(args.screenshot)
             print(f"wrote {args.screenshot}")
@@ -185,7 +187,8 @@ def run(args: argparse.Namespace) -> int:
                   f"(bus: {', '.join(args.replay)})", file=sys.stderr)
         plt.show()
     if model.dirty:
-        print("lfh annotate: changes since the last s were not saved (--no-autosave)", file=sys.stderr)
+        print("lfh annotate: changes since the last s were not saved (--no-autosave)",
+              file=sys.stderr)
     elif model.last_saved is not None:
         print(f"lfh annotate: {model.m} edits in {model.last_saved}", file=sys.stderr)
     return 0

@@ -70,12 +70,13 @@ FrameSource = Union[Callable[[float], "np.ndarray | None"], Sequence[tuple[float
 def _check_image(img, where: str) -> np.ndarray:
     a = np.asarray(img)
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))) or a.size == 0:
-        raise ValidationError("frames", f"{where}: expected an (H, W), (H, W, 3) or (H, W, 4) image, "
-                              f"got shape {a.shape}")
+        raise ValidationError("frames", f"{where}: expected an (H, W), (H, W, 3) or (H, W, 4) "
+                                        f"image, got shape {a.shape}")
     return a
 
 
-def frame_lookup(source: FrameSource | None, t0: float = 0.0) -> Callable[[float], np.ndarray | None] | None:
+def frame_lookup(source: FrameSource | None,
+                 t0: float = 0.0) -> Callable[[float], np.ndarray | None] | None:
     """Turn a frame source into a function ``t -> image or None``.
 
     Parameters
@@ -137,7 +138,8 @@ class AnnotationModel:
         if t.size < 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValidationError("t", "expected finite, strictly increasing sample times (N >= 1)")
         if f0.ndim != 2 or f0.shape[0] != t.size or not np.all(np.isfinite(f0)):
-            raise ValidationError("force0_n", f"expected a finite ({t.size}, d) array, got {f0.shape}")
+            raise ValidationError("force0_n",
+                                  f"expected a finite ({t.size}, d) array, got {f0.shape}")
         self.t = t
         self.force0_n = f0
         self.norm0_n = np.linalg.norm(f0, axis=1)
@@ -167,7 +169,7 @@ class AnnotationModel:
         if not (np.isfinite(r) and r > 0):
             raise ValidationError("length_scale", f"must be > 0 [s], got {r!r}")
         self.length_scale = float(np.clip(r, *self.length_scale_range))
-        self._buf = np.zeros((0, t.size))      # kernel row per edit (self._et order), spare capacity
+        self._buf = np.zeros((0, t.size))      # kernel row per edit (self._et order) + spare
         self._kinv = np.zeros((0, 0))          # (K + noise I)^-1, kept up to date
         self._mean: np.ndarray | None = None   # rho_hat at every sample
         self._var: np.ndarray | None = None    # sigma2 at every sample (on demand)
@@ -179,7 +181,7 @@ class AnnotationModel:
     @classmethod
     def from_session(cls, session: Session, annotations: Annotations | None = None,
                      **kwargs) -> "AnnotationModel":
-        """A model on a session: ``F0`` is solved at ``session.theta0``.
+        """Build a model on a session: ``F0`` is solved at ``session.theta0``.
 
         ``annotations`` defaults to the session's own edits.
         """
@@ -236,7 +238,7 @@ class AnnotationModel:
     @property
     def edits(self) -> list[tuple[float, float]]:
         """The edits ``(t, rho)`` sorted by time."""
-        return sorted(zip(self._et, self._erho))
+        return sorted(zip(self._et, self._erho, strict=True))
 
     @property
     def snap(self) -> float:
@@ -266,7 +268,7 @@ class AnnotationModel:
         return k if d[k] <= within else None
 
     def rho_at_cursor(self) -> float:
-        """The edit's ``rho`` at the cursor, or the GP's ``rho_hat`` there."""
+        """Return the edit's ``rho`` at the cursor, or the GP's ``rho_hat`` there."""
         at = self.edit_at_cursor()
         return self._erho[at] if at is not None else float(self.rho_hat()[self.index])
 
@@ -488,7 +490,7 @@ class AnnotationModel:
     # ---------------------------------------------------------------- I/O
 
     def annotations(self) -> Annotations:
-        """The edits and GP settings as :class:`~lfh_casadi.session.model.Annotations`."""
+        """Return the edits and GP settings as :class:`~lfh_casadi.session.model.Annotations`."""
         return Annotations(np.asarray(self._et, dtype=float), np.asarray(self._erho, dtype=float),
                            self.length_scale, self.noise)
 

@@ -1,7 +1,8 @@
-"""The matplotlib window of ``lfh annotate``: view and controller.
+"""The matplotlib window of ``lfh annotate``.
 
-:class:`AnnotateView` draws an :class:`~lfh_casadi.editor.model.AnnotationModel`
-and turns keys, clicks and widgets into calls on it.  The window shows, at
+:class:`AnnotateView` draws an :class:`~lfh_casadi.editor.model.AnnotationModel`;
+its controller half (:class:`~lfh_casadi.editor.controls.EditorControls`)
+turns keys, clicks and widgets into calls on it.  The window shows, at
 the cursor instant, the FPV frame (or a placeholder), the force in the xy,
 xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below, same
 scale), and two timelines over the whole flight: force magnitude (nominal,
@@ -13,41 +14,26 @@ background and redraws only those artists (blitting), so an edit on a
 10^4-sample flight costs about 20 ms; the axis limits are fixed when the
 window is built (what goes beyond is clipped and marked), so a full draw
 (~0.3 s) happens only on the first show and on resize.  Changing text is
-drawn by :class:`MonoText` from a glyph atlas (matplotlib's ``Text`` costs
-~0.2 ms a character).  See ``docs/annotate.md``
+drawn by :class:`~lfh_casadi.editor.text.MonoText` from a glyph atlas
+(matplotlib's ``Text`` costs ~0.2 ms a character).  See ``docs/annotate.md``
 for the key bindings (also in :data:`HELP` and the window title).
 """
 
 from __future__ import annotations
 
 import logging
-import time
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.artist import Artist
-from matplotlib.backend_bases import KeyEvent, MouseEvent
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import to_rgba
-from matplotlib.figure import Figure
-from matplotlib.font_manager import FontProperties, findfont, get_font
 from matplotlib.patches import Polygon
 from matplotlib.ticker import MaxNLocator
-from matplotlib.transforms import Bbox, IdentityTransform
 from matplotlib.widgets import Button, Slider
 
-from lfh_casadi.editor.model import (
-    LENGTH_SCALE_FACTOR,
-    RHO_MAX,
-    RHO_STEP,
-    AnnotationModel,
-    FrameSource,
-    frame_lookup,
-)
-
-if TYPE_CHECKING:   # the bus extra (zenoh, rosbags) only for --replay
-    from bridge.replay import ForceReplay
+from lfh_casadi.editor.controls import EditorControls
+from lfh_casadi.editor.model import RHO_MAX, AnnotationModel, FrameSource, frame_lookup
+from lfh_casadi.editor.sink import ForceSink
+from lfh_casadi.editor.text import MonoText
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +44,8 @@ HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause 
         "click timeline: seek, drag a ρ point: set it, right-click: remove nearest edit")
 
 #: column headers of the info line (aligned with the values, monospace)
-INFO_HEADER = f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}{'edits':>7}"
+INFO_HEADER = (f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}"
+               f"{'edits':>7}")
 C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
 #: the force planes span ± this times the largest nominal force
@@ -69,144 +56,6 @@ ARROW_FIT = 0.92
 MAG_HEADROOM = 2.0
 #: playback frames per second of the play timer
 PLAY_FPS = 25
-
-
-class _GlyphAtlas:
-    """Alpha bitmaps of monospace characters, one cell per character, for one size and dpi.
-
-    Rendered with matplotlib's own text code on an offscreen Agg figure, once
-    per character; a string is then one numpy gather of its cells.
-    """
-
-    def __init__(self, size_pt: float, dpi: float) -> None:
-        self.prop = FontProperties(family="monospace", size=size_pt)
-        self.dpi = dpi
-        font = get_font(findfont(self.prop))
-        font.set_size(size_pt, dpi)
-        px = size_pt * dpi / 72.0
-        #: cell width: the hinted advance [px]
-        self.width = max(1, int(round(font.load_char(ord("M")).horiAdvance / 64.0)))
-        #: rows below the baseline, and the cell height [px]
-        self.descent = int(np.ceil(-font.descender / font.units_per_EM * px)) + 1
-        self.height = int(np.ceil(font.ascender / font.units_per_EM * px)) + 1 + self.descent
-        self.index: dict[str, int] = {}
-        self.cells = np.zeros((0, self.height, self.width), dtype=np.uint8)
-        self._add(" " + "".join(chr(c) for c in range(33, 127)) + "ρσ±→×÷…")
-
-    def _add(self, chars: str) -> None:
-        chars = "".join(dict.fromkeys(c for c in chars if c not in self.index))
-        if not chars:
-            return
-        w, h = self.width, self.height
-        fig = Figure(figsize=(len(chars) * w / self.dpi, h / self.dpi), dpi=self.dpi)
-        canvas = FigureCanvasAgg(fig)
-        fig.patch.set_alpha(0.0)
-        for k, c in enumerate(chars):
-            fig.text(k * w, self.descent, c, fontproperties=self.prop, color="k",
-                     va="baseline", ha="left", transform=IdentityTransform())
-        canvas.draw()
-        alpha = np.asarray(canvas.buffer_rgba())[:h, : len(chars) * w, 3]
-        cells = alpha.reshape(h, len(chars), w).transpose(1, 0, 2)
-        base = len(self.index)
-        self.index.update((c, base + k) for k, c in enumerate(chars))
-        self.cells = np.concatenate([self.cells, cells])
-
-    def render(self, text: str) -> np.ndarray:
-        """(height, width * len(text)) alpha of ``text``, top row first."""
-        missing = [c for c in text if c not in self.index]
-        if missing:
-            self._add("".join(missing))
-        idx = np.fromiter((self.index[c] for c in text), dtype=np.intp, count=len(text))
-        return self.cells[idx].transpose(1, 0, 2).reshape(self.height, -1)
-
-
-_ATLASES: dict[tuple[float, float], _GlyphAtlas] = {}
-
-
-def _atlas(size_pt: float, dpi: float) -> _GlyphAtlas:
-    key = (float(size_pt), float(dpi))
-    if key not in _ATLASES:
-        _ATLASES[key] = _GlyphAtlas(*key)
-    return _ATLASES[key]
-
-
-class MonoText(Artist):
-    """One line of monospace text drawn as one image from a glyph atlas.
-
-    Matplotlib's ``Text`` renders glyph by glyph in Python (~0.2 ms a
-    character with the Agg renderer); a 70-character info line cost 14 ms
-    per redraw. This artist gathers cached glyph cells with numpy and draws
-    them with a single ``draw_image`` (well under 1 ms), at the price of no
-    kerning and whole-pixel advances (irrelevant for a monospace font).
-
-    Parameters
-    ----------
-    x, y
-        Anchor in ``transform`` coordinates.
-    size_pt
-        Font size [pt].
-    color
-        Text colour.
-    va
-        Vertical alignment of the anchor: ``"baseline"``, ``"center"``, ``"top"``.
-    transform
-        Default: the figure's ``transFigure``.
-    """
-
-    def __init__(self, fig, x: float, y: float, text: str = "", size_pt: float = 9.0,
-                 color="k", va: str = "baseline", transform=None) -> None:
-        super().__init__()
-        if va not in ("baseline", "center", "top"):
-            raise ValueError(f"va must be 'baseline', 'center' or 'top', got {va!r}")
-        self.set_figure(fig)
-        self.set_transform(fig.transFigure if transform is None else transform)
-        self._xy = (float(x), float(y))
-        self._text = str(text)
-        self._size = float(size_pt)
-        self._rgba = to_rgba(color)
-        self._va = va
-
-    def get_text(self) -> str:
-        """Return the text."""
-        return self._text
-
-    def set_text(self, text: str) -> None:
-        """Replace the text."""
-        self._text = str(text)
-        self.stale = True
-
-    def _place(self, dpi: float) -> tuple[_GlyphAtlas, int, int]:
-        atlas = _atlas(self._size, dpi)
-        x, y = self.get_transform().transform(self._xy)
-        if self._va == "baseline":
-            y -= atlas.descent
-        elif self._va == "center":
-            y -= 0.5 * atlas.height
-        else:
-            y -= atlas.height
-        return atlas, int(round(x)), int(round(y))
-
-    def get_window_extent(self, renderer=None) -> Bbox:
-        """Bounding box in display pixels."""
-        atlas, x, y = self._place(self.get_figure(root=True).dpi)
-        return Bbox.from_bounds(x, y, atlas.width * len(self._text), atlas.height)
-
-    def draw(self, renderer) -> None:
-        """Draw the text as one image."""
-        if not self.get_visible() or not self._text:
-            return
-        atlas, x, y = self._place(renderer.dpi)
-        alpha = atlas.render(self._text)[::-1]   # draw_image's first row is the bottom one
-        img = np.empty(alpha.shape + (4,), dtype=np.uint8)
-        r, g, b, a = self._rgba
-        img[..., 0], img[..., 1], img[..., 2] = (int(round(255 * c)) for c in (r, g, b))
-        img[..., 3] = alpha if a >= 1.0 else (alpha * a).astype(np.uint8)
-        gc = renderer.new_gc()
-        try:
-            renderer.draw_image(gc, x, y, img)
-        finally:
-            gc.restore()
-        self.stale = False
 
 
 class Arrow:
@@ -240,7 +89,7 @@ class Arrow:
             self.line.set_marker((3, 0, float(np.degrees(np.arctan2(v, u))) - 90.0))
 
 
-class AnnotateView:
+class AnnotateView(EditorControls):
     """The editor window on a model.
 
     Parameters
@@ -253,17 +102,18 @@ class AnnotateView:
         Name shown in the window title (e.g. the session file).
     fig
         A figure to draw into (default: a new pyplot figure without toolbar).
-    replay
-        An open :class:`~bridge.replay.ForceReplay`: ``b``
-        publishes the edited force from the cursor on to the haptic device.
+    sink
+        Where ``b`` plays the edited force from the cursor on (a
+        :class:`~lfh_casadi.editor.sink.ForceSink`, e.g. the command line's
+        bus replay to the haptic device); None: ``b`` says replay is off.
     """
 
     def __init__(self, model: AnnotationModel, frames: FrameSource | None = None,
-                 title: str = "", fig=None, replay: ForceReplay | None = None) -> None:
+                 title: str = "", fig=None, sink: ForceSink | None = None) -> None:
         self.model = model
-        self.replay = replay
-        #: playback speed (the replay's, so the cursor follows the force on the device)
-        self.speed = 1.0 if replay is None else float(replay.speed)
+        self.sink = sink
+        #: playback speed (the sink's, so the cursor follows the force on the device)
+        self.speed = 1.0 if sink is None else float(sink.speed)
         self.frames: Callable[[float], np.ndarray | None] | None = frame_lookup(frames, model.t_now)
         self.playing = False
         self.status = ""
@@ -338,7 +188,7 @@ class AnnotateView:
         self.ghost = []
         x0, y0, w, h, gap = 0.385, 0.555, 0.175, 0.17, 0.025
         for row, label in enumerate((r"original $F_0$", r"edited $\hat\rho\,F_0$")):
-            for col, (name, i, j) in enumerate(PLANES):
+            for col, (name, _, j) in enumerate(PLANES):
                 ax = fig.add_axes([x0 + col * (w + gap), y0 + (1 - row) * (h + 0.03), w, h])
                 ax.set_aspect("equal", adjustable="box")
                 ax.tick_params(labelsize=7, pad=1)
@@ -456,7 +306,8 @@ class AnnotateView:
         self.info.set_animated(True)
         fig.add_artist(self.info)
         where = ("autosaved on every change" if m.autosave else "saved when s is pressed")
-        fig.text(0.685, 0.058, f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
+        fig.text(0.685, 0.058,
+                 f"edits → {m.out} ({where})" if m.out else "no --out file: s cannot save",
                  fontsize=8, color="0.3")
         self._set_limits()
         self.status_text = MonoText(fig, 0.685, 0.036, "", 8, "0.15")
@@ -541,7 +392,7 @@ class AnnotateView:
                 q = self.arrows[row][col]
                 if q is not None:
                     q.set(f[a], f[b], self.plane_lim)
-        for g, (_, a, b) in zip(self.ghost, PLANES):
+        for g, (_, a, b) in zip(self.ghost, PLANES, strict=False):   # a 2-D session: xy only
             g.set(f0[a], f0[b])
         if self.fpv_image is not None:
             img = self.frames(m.t_now)
@@ -551,8 +402,9 @@ class AnnotateView:
         te = m.edit_time_at_cursor()
         mark = ("" if te is None else "edit" if abs(te - m.t_now) <= m.tolerance
                 else f"edit at {te:.3f} s")
-        self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}{rho_i * m.norm0_n[i]:9.3f}"
-                           f"{rho_i:8.2f}{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
+        self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}"
+                           f"{rho_i * m.norm0_n[i]:9.3f}{rho_i:8.2f}"
+                           f"{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
         self.s_time.set_val(m.t_now)
 
     def _layer_keys(self) -> list:
@@ -570,7 +422,7 @@ class AnnotateView:
         if (event is not None and event.canvas is not self.canvas) or self._saving:
             return
         for a in self._mono:  # glyphs for the renderer's dpi now, not at the first edit
-            _atlas(a._size, self.fig.dpi)
+            a.warm(self.fig.dpi)
         self._bgs[0] = self.canvas.copy_from_bbox(self.fig.bbox)
         keys = self._layer_keys()
         for k in (0, 1):
@@ -630,186 +482,4 @@ class AnnotateView:
             for a in layers:
                 a.set_animated(True)
             self._bgs[0] = None
-            self.refresh()
-
-    # --------------------------------------------------------- controller
-
-    def delete_nearest(self, t: float | None = None) -> None:
-        """Delete the edit nearest to ``t`` (default: the cursor)."""
-        gone = self.model.delete_nearest(t)
-        self.status = ("nothing to delete" if gone is None
-                       else f"deleted edit t={gone[0]:.3f} s ρ={gone[1]:.2f} (u: undo)")
-        self.refresh()
-
-    def undo_delete(self) -> None:
-        """Restore the last deleted edit."""
-        back = self.model.undo_delete()
-        self.status = "nothing to undo" if back is None else f"restored edit t={back[0]:.3f} s ρ={back[1]:.2f}"
-        self.refresh()
-
-    def add_edit(self) -> None:
-        """Add an edit at the cursor with the ρ slider's value."""
-        self.model.add_edit()
-        self.status = f"edit at t={self.model.t_now:.3f} s ρ={self.model.rho_pending:.2f}"
-        self.refresh()
-
-    def save(self) -> None:
-        """Save the edits to the model's ``out`` file."""
-        try:
-            path = self.model.save()
-            self.status = f"saved {self.model.m} edits to {path}"
-        except Exception as exc:  # shown in the window, the editor keeps running
-            log.error("save failed: %s", exc)
-            self.status = f"save failed: {exc}"
-        self.refresh()
-
-    def toggle_play(self) -> None:
-        """Start or stop playback at real time."""
-        self.playing = not self.playing
-        if self.playing:
-            if self.model.index >= self.model.n - 1:
-                self.model.set_index(0)
-            self._play_t0 = (time.perf_counter(), self.model.t_now)
-            self.timer.start()
-        else:
-            self.timer.stop()
-            self._stop_replay()
-        self.refresh()
-
-    def toggle_replay(self) -> None:
-        """Replay the edited force on the bus from the cursor (with playback), or stop it."""
-        r = self.replay
-        if r is None:
-            self.status = "no --replay ENDPOINT: b does nothing"
-        elif r.running:
-            self._stop_replay()
-            self.status = "replay stopped (zero force sent)"
-            if self.playing:
-                self.toggle_play()
-                return
-        else:
-            m = self.model
-            if m.index >= m.n - 1:
-                m.set_index(0)
-            i = m.index
-            r.start(m.t[i:], m.rho_hat()[i:, None] * m.force0_n[i:])
-            self.status = (f"replaying the edited force on {r.key} from t={m.t_now:.3f} s "
-                           "(b or space: stop)")
-            if not self.playing:
-                self.toggle_play()
-                return
-        self.refresh()
-
-    def _stop_replay(self) -> None:
-        if self.replay is not None and self.replay.running:
-            self.replay.stop()
-
-    def tick(self, elapsed: float | None = None) -> None:
-        """Advance playback (timer callback); ``elapsed`` [s] of flight time overrides the clock."""
-        if not self.playing:
-            return
-        wall0, t0 = self._play_t0
-        dt = (time.perf_counter() - wall0) * self.speed if elapsed is None else elapsed
-        self.model.seek(t0 + dt)
-        if self.model.index >= self.model.n - 1:
-            self.playing = False
-            self.timer.stop()
-        self.refresh()
-
-    def on_key(self, event: KeyEvent) -> None:
-        """Key bindings (see :data:`HELP`)."""
-        m = self.model
-        key = event.key
-        actions = {
-            "left": lambda: m.step(-1), "right": lambda: m.step(1),
-            "shift+left": lambda: m.step(-10), "shift+right": lambda: m.step(10),
-            "home": lambda: m.set_index(0), "end": lambda: m.set_index(m.n - 1),
-            "up": lambda: m.nudge_rho(RHO_STEP), "down": lambda: m.nudge_rho(-RHO_STEP),
-            "shift+up": lambda: m.nudge_rho(RHO_STEP), "shift+down": lambda: m.nudge_rho(-RHO_STEP),
-            "[": lambda: m.scale_length_scale(1.0 / LENGTH_SCALE_FACTOR),
-            "]": lambda: m.scale_length_scale(LENGTH_SCALE_FACTOR),
-        }
-        if key in actions:
-            if self.playing and key in ("left", "right", "shift+left", "shift+right", "home", "end"):
-                self.toggle_play()
-            actions[key]()
-            self.refresh()
-        elif key in ("a", "A"):
-            self.add_edit()
-        elif key in ("d", "delete", "backspace"):
-            self.delete_nearest()
-        elif key in ("u", "ctrl+z"):
-            self.undo_delete()
-        elif key == " ":
-            self.toggle_play()
-        elif key == "b":
-            self.toggle_replay()
-        elif key in ("s", "ctrl+s"):
-            self.save()
-        elif key in ("q", "escape"):
-            self.close()
-
-    def close(self) -> None:
-        """Close the window (edits were autosaved if enabled)."""
-        self.timer.stop()
-        self._stop_replay()
-        if self.model.dirty and not self.model.autosave:
-            log.warning("quitting with %d unsaved change(s)", self.model.version)
-        plt.close(self.fig)
-
-    def _timeline_axes(self, event: MouseEvent) -> bool:
-        return event.inaxes in (self.ax_mag, self.ax_rho) and event.xdata is not None
-
-    def on_press(self, event: MouseEvent) -> None:
-        """Click on a timeline: seek; drag a point on the ρ timeline: set that edit's ρ."""
-        if not self._timeline_axes(event):
-            return
-        m = self.model
-        if event.button == 3:
-            self.delete_nearest(event.xdata)
-            return
-        if event.button != 1:
-            return
-        if event.inaxes is self.ax_rho and m.m:
-            # grab an edit point within 8 px
-            xy = self.ax_rho.transData.transform(np.array(m.edits))
-            dist = np.hypot(xy[:, 0] - event.x, xy[:, 1] - event.y)
-            k = int(np.argmin(dist))
-            if dist[k] <= 8.0:
-                m.seek(m.edits[k][0])
-                self._drag = "rho"
-                m.set_rho(event.ydata)
-                self.refresh()
-                return
-        self._drag = "seek"
-        m.seek(event.xdata)
-        self.refresh()
-
-    def on_motion(self, event: MouseEvent) -> None:
-        """Drag: keep seeking, or keep setting the grabbed edit's ρ."""
-        if self._drag is None or event.inaxes not in (self.ax_mag, self.ax_rho) or event.xdata is None:
-            return
-        if self._drag == "seek":
-            if self.model.seek(event.xdata):
-                self.refresh()
-        elif self._drag == "rho" and event.inaxes is self.ax_rho:
-            if self.model.set_rho(event.ydata):
-                self.refresh()
-
-    def on_release(self, _event: MouseEvent) -> None:
-        """End a drag."""
-        self._drag = None
-
-    def _on_time_slider(self, val: float) -> None:
-        if not self._syncing and self.model.seek(val):
-            self.refresh()
-
-    def _on_rho_slider(self, val: float) -> None:
-        if not self._syncing:
-            self.model.set_rho(val)
-            self.refresh()
-
-    def _on_r_slider(self, val: float) -> None:
-        if not self._syncing:
-            self.model.set_length_scale(10.0 ** val)
             self.refresh()

@@ -31,6 +31,7 @@ from bridge.keys import Keys  # noqa: E402
 from bridge.replay import ForceReplay  # noqa: E402
 from lfh_casadi.cli.annotate import open_replay  # noqa: E402
 from lfh_casadi.editor.model import AnnotationModel  # noqa: E402
+from lfh_casadi.editor.sink import ForceSink  # noqa: E402
 from lfh_casadi.editor.view import AnnotateView  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from lfh_casadi.session.model import Annotations  # noqa: E402
@@ -111,7 +112,8 @@ def test_b_replays_the_edited_force_from_the_cursor_at_the_recorded_timing():
     model.set_index(40)   # from t = 3.2 s: 200 samples, 1.0 s
     with Listener() as lis, ForceReplay(KEYS, BusSettings(connect=[lis.endpoint])) as replay:
         assert linked(replay, lis)
-        view = AnnotateView(model, replay=replay)
+        assert isinstance(replay, ForceSink) and replay.target == KEYS.force.key
+        view = AnnotateView(model, sink=replay)
         try:
             t_start = time.perf_counter()
             key(view, "b")
@@ -143,7 +145,7 @@ def test_b_again_stops_the_replay_and_the_device_gets_a_zero_force():
     model = AnnotationModel(t, f)
     with Listener() as lis, ForceReplay(KEYS, BusSettings(connect=[lis.endpoint])) as replay:
         assert linked(replay, lis)
-        view = AnnotateView(model, replay=replay)
+        view = AnnotateView(model, sink=replay)
         try:
             key(view, "b")
             time.sleep(0.4)

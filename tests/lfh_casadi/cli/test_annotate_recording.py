@@ -23,8 +23,8 @@ pytest.importorskip("rosbags")
 
 from bridge import messages as M  # noqa: E402
 from bridge import recording as R  # noqa: E402
-from bridge.recording import frames as RF  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
+from bridge.recording import frames as RF  # noqa: E402
 from lfh_casadi.cli.main import main as lfh_main  # noqa: E402
 from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402

@@ -176,7 +176,8 @@ def click(v: AnnotateView, ax, x: float, y: float, button: int = 1, release: boo
                                MouseEvent("button_press_event", v.canvas, px, py, button=button))
     if release:
         v.canvas.callbacks.process("button_release_event",
-                                   MouseEvent("button_release_event", v.canvas, px, py, button=button))
+                                   MouseEvent("button_release_event", v.canvas, px, py,
+                                              button=button))
 
 
 def test_keys_step_edit_delete_and_change_r_and_the_saved_file_matches(view, tmp_path):
@@ -209,8 +210,8 @@ def test_keys_step_edit_delete_and_change_r_and_the_saved_file_matches(view, tmp
     assert saved.length_scale == pytest.approx(r0 * LENGTH_SCALE_FACTOR)
     # the drawn curves are the GP's, computed independently
     mean, var = gp.posterior(saved, m.t)
-    np.testing.assert_allclose(view.line_edit.get_ydata(), mean * np.linalg.norm(m.force0_n, axis=1),
-                               atol=1e-9)
+    np.testing.assert_allclose(view.line_edit.get_ydata(),
+                               mean * np.linalg.norm(m.force0_n, axis=1), atol=1e-9)
     np.testing.assert_allclose(view.line_rho.get_ydata(), mean, atol=1e-9)
     np.testing.assert_allclose(view.pts_rho.get_ydata(), saved.rho)
 
@@ -263,7 +264,8 @@ def test_lfh_annotate_renders_the_example_and_resumes_from_out(tmp_path):
     out = tmp_path / "ex.toml"
     save_annotations(Annotations([1.0], [2.0], length_scale=0.7), out)
     png = tmp_path / "shot.png"
-    assert lfh_main(["annotate", str(EXAMPLE), "--out", str(out), "--screenshot", str(png), "--at", "1"]) == 0
+    assert lfh_main(["annotate", str(EXAMPLE), "--out", str(out), "--screenshot", str(png),
+                     "--at", "1"]) == 0
     assert png.stat().st_size > 10_000
     assert load_annotations(out).t.tolist() == [1.0]  # opening does not rewrite
     n = load_any(EXAMPLE).n
@@ -299,7 +301,7 @@ def test_the_info_line_is_drawn_as_its_glyphs(view):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from lfh_casadi.editor.view import MonoText
+    from lfh_casadi.editor.text import MonoText
 
     def ink(text: str, mono: bool) -> np.ndarray:
         fig = Figure(figsize=(3, 0.5), dpi=100)
