@@ -20,11 +20,13 @@ method                     params                                       result
 ``getMultirotorState``     ``[vehicle_name]``                           ``MultirotorState``
 ``moveByVelocity``         ``[vx, vy, vz, duration, drivetrain,         bool, **when the
                            yaw_mode, vehicle_name]`` (NED m/s, s)       motion ends**
+``land``                   ``[timeout_sec, vehicle_name]``              bool, **when
+                                                                        landed**
 ``simGetImages``           ``[[ImageRequest...], vehicle_name]``        ``[ImageResponse...]``
 =========================  ===========================================  ==================
 
 ``moveByVelocity`` answers only when the command's ``duration`` ran out or a
-newer command replaced it, so it is sent without waiting
+newer command replaced it (``land`` once landed), so it is sent without waiting
 (:meth:`MsgpackRpcClient.notify_call`); ``duration`` is therefore also a
 failsafe of its own: a vehicle whose driver died stops after it.
 
@@ -556,6 +558,10 @@ class AirSimClient:
         yaw_mode = {"is_rate": True, "yaw_or_rate": -math.degrees(yaw_rate_world_rad_s)}
         self.rpc.notify_call("moveByVelocity", float(v[0]), float(v[1]), float(v[2]),
                              float(duration_s), DRIVETRAIN_MAX_DOF, yaw_mode, self.vehicle_name)
+
+    def land(self, timeout_s: float = 20.0) -> None:
+        """``land`` ``[timeout_sec, vehicle_name]``, not waiting: it answers on touchdown."""
+        self.rpc.notify_call("land", float(timeout_s), self.vehicle_name)
 
     def sim_get_images(self, requests: Sequence[ImageRequest]) -> list[ImageResponse]:
         """``simGetImages``, one response per request."""

@@ -19,8 +19,9 @@ Address form
 (default the first), ``--camera NAME`` (default ``"0"``), plus the bus flags.
 
 Two connections, each with its own thread: the node's thread does commands
-and state on one; a camera thread fetches images and computes constraints on
-the other, so a slow image never delays a command.
+and state on one (an :class:`AirSimVehicle` under the generic vehicle node,
+:mod:`drivers.vehicles.node`); a camera thread fetches images and computes
+constraints on the other, so a slow image never delays a command.
 
 Frames
 ------
@@ -35,7 +36,8 @@ Segmentation colour ``(r, g, b)`` -> label comes from ``segmentation_colors``
 Failsafes
 ---------
 * **commands stop**: no ``cmd_vel`` for ``cmd_timeout_s`` (default 0.25 s)
-  -> ``moveByVelocity(0, 0, 0)`` (hold) at ``cmd_rate_hz``, watchdog WARN.
+  -> ``moveByVelocity(0, 0, 0)`` (hold) at ``cmd_rate_hz``, counter
+  ``watchdog/hold``, watchdog WARN ``"no cmd_vel: holding (zero velocity)..."``.
   Every command carries ``duration = cmd_duration_s`` (0.5 s), so even if
   this node dies the vehicle hovers after that long.
 * **simulator gone** (closed, crashed, unreachable): calls fail with a
@@ -43,7 +45,13 @@ Failsafes
   HOST:PORT: ..."``, no state or constraints are published (the haptic loop
   sees them go stale and ramps the force down), and the node reconnects
   every ``reconnect_s``. Stopping never waits longer than the RPC timeout.
+  A failed call counts as ``fault/airsim_rpc`` (commands and state) or
+  ``fault/airsim_images`` (camera); a failed constraint computation as
+  ``fault/constraints``.
 * **exit**: a last hold command, then the connections close.
+
+Status: rates ``cmd_vel_hz``, ``commands_hz``, ``state_hz``, ``frames_hz``;
+counters ``airsim/connects`` and ``airsim/connect_failed``.
 """
 
 from __future__ import annotations
@@ -62,9 +70,9 @@ import numpy as np
 from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from bridge.nodes.base import Node, RateMeter
+from bridge.nodes.base import RateMeter
 from drivers.errors import DriverError
-from drivers.node_cli import driver_parser, finish_parser, run_driver, to_stderr
+from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from drivers.vehicles.airsim import (
     DEFAULT_PORT,
     DEPTH_PERSPECTIVE,
@@ -73,6 +81,8 @@ from drivers.vehicles.airsim import (
     ImageRequest,
     segmentation_labels,
 )
+from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
+from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
 from lfh_casadi.errors import ValidationError
 
@@ -126,10 +136,12 @@ class AirSimSettings:
     take_control: bool = True
     #: world frame of state, commands and constraints
     frame_id: str = "world"
+    #: the timeout AirSim's ``land`` gets (sent only by a fault or a land on exit) [s]
+    land_timeout_s: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ("fov_deg", "state_hz", "cmd_rate_hz", "cmd_timeout_s", "cmd_duration_s",
-                     "rpc_timeout_s", "reconnect_s", "state_timeout_s"):
+                     "rpc_timeout_s", "land_timeout_s", "reconnect_s", "state_timeout_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
@@ -157,7 +169,135 @@ class AirSimSettings:
         object.__setattr__(self, "segmentation_colors", colors)
 
 
-class AirSimNode(Node):
+    def node_settings(self) -> VehicleNodeSettings:
+        """Return the generic node's part of these settings."""
+        return VehicleNodeSettings(cmd_timeout_s=self.cmd_timeout_s,
+                                   command_rate_hz=self.cmd_rate_hz,
+                                   period_s=min(0.01, 0.5 / self.cmd_rate_hz),
+                                   frame_id=self.frame_id)
+
+
+class AirSimVehicle(Vehicle):
+    """An AirSim multirotor behind the vehicle interface, on one :class:`AirSimClient`.
+
+    It has no thread of its own: :meth:`service` (on the node's thread)
+    connects, reconnects every ``reconnect_s`` and polls the state at
+    ``state_hz``. A failed call closes the connection (a reconnect follows).
+
+    Parameters
+    ----------
+    settings
+        Address, vehicle, rates and timeouts.
+    """
+
+    name = "airsim"
+    texts = VehicleTexts(hold_word="hold", hold_text="holding (zero velocity)",
+                         command_rate="commands", send_fault="fault/airsim_rpc")
+
+    def __init__(self, settings: AirSimSettings = AirSimSettings()) -> None:
+        super().__init__()
+        self.settings = s = settings
+        self.ctl = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
+        self._counts = {"connects": 0, "connect_failed": 0}
+        self._next_connect = 0.0
+        self._next_state = 0.0
+        self._last_state = -math.inf
+        self._latest: VehicleState | None = None
+        self._error = "not connected yet"
+
+    def connect(self) -> None:
+        """Nothing yet: :meth:`service` connects (the node starts without a simulator)."""
+
+    def close(self) -> None:
+        """Close the connection."""
+        self.ctl.close()
+
+    def service(self, now: float) -> bool:
+        """Connect when due, poll the state when due; whether the connection is up."""
+        if not self._connect(now):
+            return False
+        s = self.settings
+        if now >= self._next_state:
+            self._next_state = max(self._next_state + 1.0 / s.state_hz, now)
+            st = self._call(self.ctl.get_multirotor_state)
+            self._last_state = time.monotonic()
+            state = VehicleState(st.pos_m, st.vel_m_s, st.quat_xyzw, st.ang_vel_rad_s,
+                                 self._last_state)
+            self._latest = state
+            self._emit(state)
+        return True
+
+    def _connect(self, now: float) -> bool:
+        if self.ctl.connected:
+            return True
+        if now < self._next_connect:
+            return False
+        self._next_connect = now + self.settings.reconnect_s
+        try:
+            self.ctl.connect()
+            if self.settings.take_control:
+                self.ctl.enable_api_control(True)
+                self.ctl.arm_disarm(True)
+        except DriverError as exc:
+            self.ctl.close()
+            self._error = str(exc)
+            self._counts["connect_failed"] += 1
+            return False
+        log.info("airsim: connected to %s", self.ctl.peer)
+        self._counts["connects"] += 1
+        self._error = ""
+        return True
+
+    def _call(self, fn: Any, *args: Any) -> Any:
+        """Call ``fn``; on a :class:`DriverError` drop the connection (reconnect later), raise."""
+        try:
+            return fn(*args)
+        except DriverError as exc:
+            self._error = str(exc)
+            self.ctl.close()
+            self._next_connect = time.monotonic() + self.settings.reconnect_s
+            raise
+
+    def send_velocity(self, vel_world_m_s: np.ndarray, yaw_rate_rad_s: float,
+                      stamp_ns: int) -> None:
+        """``moveByVelocity`` for ``cmd_duration_s`` (the vehicle hovers after it)."""
+        self._call(self.ctl.move_by_velocity, vel_world_m_s, self.settings.cmd_duration_s,
+                   float(yaw_rate_rad_s))
+
+    def hold(self) -> None:
+        """``moveByVelocity(0, 0, 0)`` for ``cmd_duration_s``."""
+        self._call(self.ctl.move_by_velocity, np.zeros(3), self.settings.cmd_duration_s)
+
+    def land(self) -> bool:
+        """Send AirSim's ``land`` (not waiting for the touchdown); whether it went out."""
+        try:
+            self.ctl.land(self.settings.land_timeout_s)
+            return True
+        except DriverError as exc:
+            log.error("airsim: land failed: %s", exc)
+            return False
+
+    def read_state(self) -> VehicleState | None:
+        """Return the newest polled state."""
+        return self._latest
+
+    def link_problem(self, now: float) -> str | None:
+        """Return why there is no connection or no recent state, or ``None``."""
+        peer = self.ctl.peer
+        if not self.ctl.connected:
+            return f"no connection to AirSim at {peer}: {self._error}"
+        age = now - self._last_state
+        if age > self.settings.state_timeout_s:
+            since = "ever" if math.isinf(age) else f"{age:.1f} s"
+            return f"no state from AirSim at {peer} for {since}"
+        return None
+
+    def counts(self) -> Mapping[str, int]:
+        """Return the connects and failed connects."""
+        return dict(self._counts)
+
+
+class AirSimNode(VehicleNode):
     """AirSim state, images and FPV constraints out; ``cmd_vel`` in (see the module docstring).
 
     Parameters
@@ -174,21 +314,12 @@ class AirSimNode(Node):
 
     def __init__(self, keys: Keys, settings: AirSimSettings = AirSimSettings(),
                  bus: BusSettings | None = None, name: str = "airsim") -> None:
-        super().__init__(name, keys, bus, period_s=min(0.01, 0.5 / settings.cmd_rate_hz))
-        self.settings = settings
-        s = settings
-        self.ctl = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
+        self.settings = s = settings
+        self.airsim = AirSimVehicle(settings)
+        self.ctl = self.airsim.ctl
+        super().__init__(keys, self.airsim, settings.node_settings(), bus, name=name)
         self.cam = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
-        self.rates = {k: RateMeter() for k in ("cmd_vel", "commands", "state", "frames")}
-        self._lock = threading.Lock()
-        self._cmd: M.VelocityCommand | None = None
-        self._cmd_rx = -math.inf
-        self.holding = True
-        self._next_cmd = 0.0
-        self._next_state = 0.0
-        self._next_connect = 0.0
-        self._last_state = -math.inf
-        self._ctl_error = "not connected yet"
+        self.rates["frames"] = RateMeter()
         self._cam_error: str | None = None
         self._cam_thread: threading.Thread | None = None
         self._cam_stop = threading.Event()
@@ -199,12 +330,11 @@ class AirSimNode(Node):
     # -------------------------------------------------------------- lifecycle
 
     def _declare(self, session: Any) -> None:
+        super()._declare(session)
         k = self.keys
-        self._pubs = {"state": session.declare_publisher(k.state.key),
-                      "constraints": session.declare_publisher(k.constraints.key),
+        self._pubs = {"constraints": session.declare_publisher(k.constraints.key),
                       "depth": session.declare_publisher(k.image("depth").key),
                       "labels": session.declare_publisher(k.image("labels").key)}
-        self.subscribe(k.cmd_vel.key, self._on_cmd, "cmd_vel")
         if self.settings.camera_hz > 0:
             self._cam_stop.clear()
             self._cam_thread = threading.Thread(target=self._camera_main, name="lfh-airsim-cam",
@@ -217,78 +347,9 @@ class AirSimNode(Node):
             self._cam_thread.join(self.settings.rpc_timeout_s + 1.0)
             self._cam_thread = None
         try:
-            if self.ctl.connected:
-                self.ctl.move_by_velocity(np.zeros(3), self.settings.cmd_duration_s)
-        except DriverError:
-            pass
+            super()._finish()
         finally:
-            self.ctl.close()
             self.cam.close()
-
-    # -------------------------------------------------------------- commands and state
-
-    def _on_cmd(self, sample: Any) -> None:
-        msg = self.decode_in_frame(sample, self.settings.frame_id, "cmd_vel")
-        if msg is None:
-            return
-        with self._lock:
-            self._cmd, self._cmd_rx = msg, time.monotonic()
-        self.rates["cmd_vel"].tick()
-
-    def _connect_ctl(self, now: float) -> bool:
-        if self.ctl.connected:
-            return True
-        if now < self._next_connect:
-            return False
-        self._next_connect = now + self.settings.reconnect_s
-        try:
-            self.ctl.connect()
-            if self.settings.take_control:
-                self.ctl.enable_api_control(True)
-                self.ctl.arm_disarm(True)
-        except DriverError as exc:
-            self.ctl.close()
-            self._ctl_error = str(exc)
-            self.counters.add("airsim/connect_failed")
-            return False
-        log.info("airsim: connected to %s", self.ctl.peer)
-        self.counters.add("airsim/connects")
-        self._ctl_error = ""
-        return True
-
-    def _periodic(self, now: float) -> None:
-        if not self._connect_ctl(now):
-            return
-        s = self.settings
-        try:
-            if now >= self._next_cmd:
-                self._next_cmd = max(self._next_cmd + 1.0 / s.cmd_rate_hz, now)
-                with self._lock:
-                    cmd, age = self._cmd, now - self._cmd_rx
-                if cmd is None or age > s.cmd_timeout_s:
-                    if not self.holding:
-                        log.warning("airsim: no cmd_vel for %.2f s: holding", age)
-                        self.counters.add("watchdog/hold")
-                    self.holding = True
-                    self.ctl.move_by_velocity(np.zeros(3), s.cmd_duration_s)
-                else:
-                    self.holding = False
-                    self.ctl.move_by_velocity(cmd.vel_m_s, s.cmd_duration_s,
-                                              float(cmd.ang_vel_rad_s[2]))
-                self.rates["commands"].tick()
-            if now >= self._next_state:
-                self._next_state = max(self._next_state + 1.0 / s.state_hz, now)
-                st = self.ctl.get_multirotor_state()
-                msg = M.State(st.pos_m, st.vel_m_s, st.quat_xyzw, st.ang_vel_rad_s,
-                              time.time_ns(), s.frame_id)
-                self._pubs["state"].put(M.encode(msg))
-                self._last_state = time.monotonic()
-                self.rates["state"].tick()
-        except DriverError as exc:
-            self._ctl_error = str(exc)
-            self.fault("fault/airsim_rpc", str(exc))
-            self.ctl.close()
-            self._next_connect = time.monotonic() + s.reconnect_s
 
     # -------------------------------------------------------------- camera
 
@@ -349,39 +410,22 @@ class AirSimNode(Node):
             self._pubs["labels"].put(M.encode(M.Image.from_array(labels, "16UC1", stamp,
                                                                  "camera_labels")))
         self._cam_error = None
-        self.rates["frames"].tick()
+        with self._lock:
+            self.rates["frames"].tick()
 
     # -------------------------------------------------------------- health
 
-    def health(self) -> tuple[dict[str, float], int, str]:
-        """Rates, watchdog and a one-line state for the status message."""
-        now = time.monotonic()
-        rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
-        peer = self.ctl.peer
-        if not self.ctl.connected:
-            return (rates, M.WATCHDOG_TRIPPED,
-                    f"no connection to AirSim at {peer}: {self._ctl_error}")
-        age = now - self._last_state
-        if age > self.settings.state_timeout_s:
-            since = "ever" if math.isinf(age) else f"{age:.1f} s"
-            return rates, M.WATCHDOG_TRIPPED, f"no state from AirSim at {peer} for {since}"
+    def _warning(self) -> str | None:
         if self._cam_error is not None and self.settings.camera_hz > 0:
-            return rates, M.WATCHDOG_WARN, f"camera: {self._cam_error}"
-        if self.holding:
-            return rates, M.WATCHDOG_WARN, "no cmd_vel: holding (zero velocity)"
+            return f"camera: {self._cam_error}"
+        return None
+
+    def _detail(self) -> str:
         m = self.last_constraints.constraints.m if self.last_constraints else 0
-        return rates, M.WATCHDOG_OK, f"forwarding cmd_vel; {m} constraint rows"
+        return f"{m} constraint rows"
 
 
 # ---------------------------------------------------------------- command line
-
-
-def _host_port(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT such as 127.0.0.1:41451, "
-                                         f"got {text!r}")
-    return host, int(port)
 
 
 def _color(text: str) -> tuple[tuple[int, int, int], int]:
@@ -404,10 +448,10 @@ def _group(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lfh run airsim`` argument parser."""
+    """Build the ``lfh run airsim`` argument parser."""
     d = AirSimSettings()
     p = driver_parser("lfh run airsim", __doc__, "r1")
-    p.add_argument("--airsim", type=_host_port, default=(d.host, d.port), metavar="HOST:PORT",
+    p.add_argument("--airsim", type=server_address, default=(d.host, d.port), metavar="HOST:PORT",
                    help="simulator API server (default 127.0.0.1:41451)")
     p.add_argument("--vehicle", default="", help="vehicle name (default: the first)")
     p.add_argument("--camera", default="0", help="camera name (default 0)")
