@@ -39,6 +39,7 @@ import numpy as np
 import scipy.linalg
 
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.preference import gp
 from lfh_casadi.session.files import save_annotations
 from lfh_casadi.session.model import (
     DEFAULT_GP_LENGTH_SCALE,
@@ -351,7 +352,7 @@ class AnnotationModel:
         row[:] = 0.0
         w = KERNEL_CUTOFF * self.length_scale
         a, b = np.searchsorted(self.t, [te - w, te + w])
-        row[a:b] = np.exp(-0.5 * ((self.t[a:b] - te) / self.length_scale) ** 2)
+        row[a:b] = gp.rbf([te], self.t[a:b], self.length_scale)[0]
 
     def _append(self, t: float, rho: float) -> None:
         k = self.m
@@ -361,9 +362,8 @@ class AnnotationModel:
             self._buf = grown
         self._fill_row(k, t)
         # bordered inverse: K' = [[K, c], [c^T, d]] -> O(M^2), no factorization
-        te = np.asarray(self._et)
-        c = np.exp(-0.5 * ((te - t) / self.length_scale) ** 2)
-        d = 1.0 + self._noise_floor
+        c = gp.rbf(self._et, [t], self.length_scale)[:, 0]
+        d = 1.0 + max(self.noise, gp.NOISE_FLOOR)
         v = np.einsum("ab,b->a", self._kinv, c)
         schur = d - float(c @ v)
         kinv = np.empty((k + 1, k + 1))
@@ -389,20 +389,13 @@ class AnnotationModel:
         del self._et[last], self._erho[last]
         self._invalidate(variance=True)
 
-    @property
-    def _noise_floor(self) -> float:
-        return max(self.noise, 1e-10)
-
     def _rebuild_rows(self) -> None:
         if self._buf.shape[0] < self.m:
             self._buf = np.zeros((max(8, 2 * self.m), self.n))
         for k, te in enumerate(self._et):
             self._fill_row(k, te)
         if self._et:  # a fresh factorization (also resets any drift of the updates)
-            te = np.asarray(self._et)
-            diff = (te[:, None] - te[None, :]) / self.length_scale
-            kxx = np.exp(-0.5 * diff * diff)
-            kxx[np.diag_indices_from(kxx)] += self._noise_floor
+            kxx = gp.gram(self._et, self.length_scale, self.noise)
             chol = scipy.linalg.cho_factor(kxx, lower=True, check_finite=False)
             self._kinv = scipy.linalg.cho_solve(chol, np.eye(self.m), check_finite=False)
         else:

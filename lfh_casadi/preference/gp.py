@@ -15,11 +15,22 @@ import scipy.linalg
 
 from lfh_casadi.session.model import Annotations
 
+#: least observation noise variance: keeps ``K + noise I`` positive definite
+#: even for repeated edit times
+NOISE_FLOOR = 1e-10
+
 
 def rbf(a: np.ndarray, b: np.ndarray, length_scale: float) -> np.ndarray:
     """RBF kernel matrix between the times ``a`` (n,) and ``b`` (m,)."""
     diff = np.asarray(a, dtype=float)[:, None] - np.asarray(b, dtype=float)[None, :]
     return np.exp(-0.5 * (diff / length_scale) ** 2)
+
+
+def gram(t: np.ndarray, length_scale: float, noise: float) -> np.ndarray:
+    """Return ``K + noise I`` of the edit times ``t`` (m,), noise floored at :data:`NOISE_FLOOR`."""
+    kxx = rbf(t, t, length_scale)
+    kxx[np.diag_indices_from(kxx)] += max(noise, NOISE_FLOOR)
+    return kxx
 
 
 def posterior(annotations: Annotations | None, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -36,9 +47,7 @@ def posterior(annotations: Annotations | None, t: np.ndarray) -> tuple[np.ndarra
     if annotations is None or annotations.m == 0:
         return np.ones_like(t), np.ones_like(t)
     r = annotations.length_scale
-    kxx = rbf(annotations.t, annotations.t, r)
-    kxx[np.diag_indices_from(kxx)] += max(annotations.noise, 1e-10)
-    chol = scipy.linalg.cho_factor(kxx, lower=True)
+    chol = scipy.linalg.cho_factor(gram(annotations.t, r, annotations.noise), lower=True)
     alpha = scipy.linalg.cho_solve(chol, annotations.rho - 1.0)
     ksx = rbf(t, annotations.t, r)
     mean = 1.0 + ksx @ alpha
