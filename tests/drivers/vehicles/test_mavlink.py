@@ -418,10 +418,8 @@ def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_tha
     from bridge.nodes.recorder import Recorder
     from bridge.nodes.stylus import StylusNode
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
-    from lfh_casadi.qp.forces import solve
     from lfh_casadi.scripted.synthetic import make_world
-    from lfh_casadi.session.files import save_annotations
-    from lfh_casadi.session.model import Annotations
+    from tests.support.fitting import assert_the_fit_reduced_the_mse, edits_at_force_peaks, lfh_fit
 
     rig = load_rig(sim_rig_path())
     keys = Keys("e2e")
@@ -459,21 +457,10 @@ def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_tha
     d_min = np.min(np.linalg.norm(traj_world[None, :, :] - session.x_p[::200, None, :], axis=2),
                    axis=1)
     assert d_min.max() < 0.2, d_min.max()
-    f0 = np.linalg.norm(solve(session, session.theta0).force, axis=1)
-    assert f0.max() > 0.1, "the flight never came near an obstacle"
-    picked: list[int] = []
-    for j in np.argsort(-f0):
-        if all(abs(session.t[j] - session.t[k]) > 0.3 for k in picked):
-            picked.append(int(j))
-        if len(picked) == 3:
-            break
-    picked.sort()
-    ann = tmp_path / "edits.toml"
-    save_annotations(Annotations(session.t[picked], np.array([1.6, 0.5, 1.3])[:len(picked)],
-                                 0.3), ann)
-    fit = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.main", "fit", str(out),
-                          "--annotations", str(ann), "--variant", "global", "--method",
-                          "diffqp", "--out", str(tmp_path / "fit"), "--quiet"],
-                         capture_output=True, text=True, timeout=100, cwd=ROOT)
-    assert fit.returncode == 0, fit.stderr
+    # stronger at the three largest forces: reachable with one global (k1, k2) (h > 0 on a
+    # safe flight, so a smaller k1 lowers every bound B and the projection pushes harder)
+    edits = edits_at_force_peaks(session, (1.6, 1.4, 1.5))
+    assert edits.m == 3, edits
+    metrics = lfh_fit(out, edits, tmp_path / "fit", variant="global", method="diffqp")
     assert (tmp_path / "fit" / "gains-global.toml").exists()
+    assert_the_fit_reduced_the_mse(metrics, "global")

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,16 +25,11 @@ from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
-from tests.support import REPO_ROOT
+from tests.support import REPO_ROOT  # noqa: E402
+from tests.support.net import free_tcp_port as free_port  # noqa: E402
 
 ROOT = REPO_ROOT
 ROBOT = "rigtest"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def lfh(*args: str) -> list[str]:
@@ -164,9 +158,7 @@ def test_an_independent_subscriber_decodes_every_key_of_the_readme_table(rig_run
 @pytest.mark.timeout(120)
 def test_the_recording_holds_every_step_and_lfh_fit_reads_it(rig_run, tmp_path) -> None:
     from bridge import recording as R
-    from lfh_casadi.qp.forces import solve
-    from lfh_casadi.session.files import save_annotations
-    from lfh_casadi.session.model import Annotations
+    from tests.support.fitting import assert_the_fit_reduced_the_mse, edits_at_force_peaks, lfh_fit
 
     out = rig_run["out"]
     counts: dict[str, int] = {}
@@ -184,21 +176,12 @@ def test_the_recording_holds_every_step_and_lfh_fit_reads_it(rig_run, tmp_path) 
     assert np.all(np.diff(seqs) == 1), np.flatnonzero(np.diff(seqs) != 1)
     session = R.load_session(out)
     assert session.group_names == rig_run["rig"].gains.group_names
-    f0 = np.linalg.norm(solve(session, session.theta0).force, axis=1)
-    assert f0.max() > 0.1, "the flight never came near an obstacle"
-    picked: list[int] = []
-    for j in np.argsort(-f0):
-        if all(abs(session.t[j] - session.t[k]) > 0.3 for k in picked):
-            picked.append(int(j))
-        if len(picked) == 3:
-            break
-    picked.sort()
-    ann = tmp_path / "edits.toml"
-    save_annotations(Annotations(session.t[picked], np.array([1.6, 0.5, 1.3])[:len(picked)],
-                                 0.3), ann)
-    fit = subprocess.run(lfh("fit", str(out), "--annotations", str(ann), "--variant", "global",
-                             "--method", "diffqp", "--out", str(tmp_path / "fit"), "--quiet"),
-                         capture_output=True, text=True, timeout=100)
-    assert fit.returncode == 0, fit.stderr
+    # stronger at the three largest forces: reachable with one global (k1, k2) (on a safe
+    # flight h > 0, so a smaller k1 lowers every bound B = x_vᵀHx_v + k2 ḣ + k1 h and the
+    # projection pushes harder), so the fit on the recording must match the edits better
+    edits = edits_at_force_peaks(session, (1.6, 1.4, 1.5))
+    assert edits.m == 3, edits
+    metrics = lfh_fit(out, edits, tmp_path / "fit", variant="global", method="diffqp")
     assert (tmp_path / "fit" / "gains-global.toml").exists()
-    assert "Global" in fit.stdout
+    assert_the_fit_reduced_the_mse(metrics, "global")
+    assert "Global" in metrics["stdout"]
