@@ -1,9 +1,10 @@
 """The learning problem and the fits, against direct formulas and a derivative-free search.
 
 The bilevel fit's reported loss is the exact one; it must not be worse than
-the nominal gains or than the DiffQP baseline, and for the two-parameter
-``global`` variant it must be within 1 % of a dense grid plus Nelder-Mead
-search on the exact loss.
+the nominal gains or than the DiffQP baseline, it must be within 1 % of an
+independent Nelder-Mead search on the exact loss for every learned variant,
+and for the two-parameter ``global`` variant within 1 % of a dense grid plus
+Nelder-Mead search.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def cache(session600):
 
 @pytest.fixture(scope="module")
 def fits(session600, cache):
-    """variant -> (problem, bilevel result, diffqp result)."""
+    """Map each learned variant to (problem, bilevel result, diffqp result)."""
     out = {}
     for v in LEARNED:
         p = build_problem(session600, v, cache=cache)
@@ -188,6 +189,29 @@ def test_session_without_edits_is_rejected():
 # ------------------------------------------------------------ the fits
 
 
+@pytest.fixture(scope="module")
+def independent(fits, session600):
+    """Map each learned variant to a derivative-free optimum of the exact loss (loss, x).
+
+    Nelder-Mead (adaptive simplex) from Θ0 in log coordinates clipped to Ω, on
+    ``Problem.loss`` (exact QP solves at every Θ).  It shares neither the KKT NLP,
+    nor the relaxation, nor the screened starts of :func:`fit_bilevel`.
+    """
+    lo, hi = session600.theta_bounds
+    out = {}
+    for v in LEARNED:
+        p = fits[v][0]
+
+        def f(z, p=p):
+            return p.loss(np.clip(np.exp(z), lo, hi))
+
+        nm = scipy.optimize.minimize(f, np.log(p.x0()), method="Nelder-Mead",
+                                     options={"xatol": 1e-3, "fatol": 1e-9, "adaptive": True,
+                                              "maxiter": 300 * p.x0().size})
+        out[v] = (float(nm.fun), np.clip(np.exp(nm.x), lo, hi))
+    return out
+
+
 @pytest.mark.parametrize("variant", LEARNED)
 def test_bilevel_loss_is_exact_and_not_worse_than_nominal_or_diffqp(fits, variant):
     p, bl, dq = fits[variant]
@@ -198,6 +222,25 @@ def test_bilevel_loss_is_exact_and_not_worse_than_nominal_or_diffqp(fits, varian
     assert bl.loss <= nominal * (1 + 1e-9)
     assert bl.loss <= dq.loss * (1 + 1e-9)
     assert bl.loss < 0.9 * nominal          # the edits are learnable: a real improvement
+
+
+@pytest.mark.parametrize("variant", LEARNED)
+def test_bilevel_is_as_good_as_an_independent_derivative_free_search(fits, independent,
+                                                                      variant):
+    """Θ0 is one of the fit's screened starts, so "not worse than nominal" alone proves little.
+
+    The yardstick here is an independent search on the exact loss (the fixture
+    ``independent``): the bilevel result must be within 1 % of its optimum, and that
+    optimum itself must be a real improvement on the nominal gains (the edits are
+    learnable by a method that knows nothing of the fit).
+    """
+    p, bl, _ = fits[variant]
+    nominal = p.loss(p.x0())
+    nm_loss, nm_x = independent[variant]
+    assert nm_loss == pytest.approx(p.loss(nm_x), rel=1e-12)
+    assert nm_loss < 0.9 * nominal, (nm_loss, nominal)
+    assert bl.loss <= nominal * (1 + 1e-9)
+    assert bl.loss <= 1.01 * nm_loss, (bl.loss, nm_loss, bl.x, nm_x)
 
 
 @pytest.mark.parametrize("variant", LEARNED)
