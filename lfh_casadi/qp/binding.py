@@ -1,15 +1,28 @@
-"""Python binding of the generated C force solver (``lfh_force.h``), via ctypes.
+"""One force-solver front-end over a small table of backends.
 
-:func:`load` returns a solver for ``(dim, m_max)``: the compiled library,
-built on demand into the cache (``$LFH_CACHE``, see
-:func:`lfh_casadi.qp.compiled.cache_dir`) under a key of (dim, m_max, build
-options, CasADi version, sources), or -- when no C compiler works or
-``LFH_NO_COMPILE=1`` -- the interpreted CasADi Function behind the same
-interface, announced by one warning.
+:func:`load` returns a solver for ``(dim, m_max)`` from :data:`BACKENDS`:
 
-Both solvers take row-major arrays (``g`` of shape (n, d), ``H`` of shape
-(n, d, d)) for ``n <= m_max`` rows and apply the rule of ``lfh_force.h``:
-``|F| <= f_max``, status bits :class:`Status`.
+================  ============================================================
+backend           what answers
+================  ============================================================
+``generated_c``   the generated C library of :mod:`lfh_casadi.qp.codegen`
+                  through ctypes (:class:`CompiledForce`), built on demand
+                  into the cache (``$LFH_CACHE``, see
+                  :func:`lfh_casadi.qp.compiled.cache_dir`) under a key of
+                  (dim, m_max, build options, CasADi version, sources, patches)
+``casadi``        the interpreted CasADi Function (:class:`InterpretedForce`),
+                  the same answers, slower
+================  ============================================================
+
+By default it is the generated C, or -- when no C compiler works, CasADi's
+C cannot be patched (:class:`~lfh_casadi.qp.patches.CodegenError`) or
+``LFH_NO_COMPILE=1`` -- the interpreted Function, announced by one warning.
+
+Every solver has the interface of :class:`ForceSolver`: row-major arrays
+(``g`` of shape (n, d), ``H`` of shape (n, d, d)) for ``n <= m_max`` rows,
+the rule of ``lfh_force.h`` (``|F| <= f_max``, status bits :class:`Status`),
+``solve`` / ``solve_batch`` / ``set_rows`` + ``step``, and ``.backend``,
+``.dim``, ``.m_max``.
 
 Examples
 --------
@@ -26,16 +39,18 @@ import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Union
+from typing import NamedTuple, Protocol
 
 import casadi as ca
 import numpy as np
 
 from lfh_casadi.errors import CompilerUnavailable, ValidationError
-from lfh_casadi.qp import codegen, compiled
+from lfh_casadi.qp import codegen, compiled, packing
 from lfh_casadi.qp.cbf_qp import force_function
+from lfh_casadi.qp.patches import CodegenError
 from lfh_casadi.qp.status import BY_VALUE as _STATUS
 from lfh_casadi.qp.status import Status
 
@@ -346,36 +361,17 @@ class InterpretedForce(_Base):
         self.fn = force_function(dim, m_max)
         self.name = self.fn.name()
 
-    def _pad(self, N: int, n: int, a: dict) -> list[np.ndarray]:
-        d, m = self.dim, self.m_max
-        h = np.zeros((N, m))
-        g = np.zeros((N, m, d))
-        H = np.zeros((N, m, d, d))
-        k1 = np.zeros((N, m))
-        k2 = np.zeros((N, m))
-        mask = np.zeros((N, m))
-        h[:, :n], g[:, :n], k1[:, :n], k2[:, :n] = a["h"], a["g"], a["k1"], a["k2"]
-        if a["H"] is not None:
-            H[:, :n] = a["H"]
-        mask[:, :n] = 1.0 if a["mask"] is None else a["mask"]
-        # CasADi is column-major: stack the N problems as columns of each input
-        # (problem p's g is columns p*d .. p*d+d-1 of the mapped input)
-        return [a["x_v"].T, a["u_ref"].T, h.T, g.transpose(1, 0, 2).reshape(m, N * d),
-                H.reshape(N, m, d * d).transpose(1, 0, 2).reshape(m, N * d * d),
-                k1.T, k2.T, mask.T, a["k_f"][None, :]]
-
-    @functools.lru_cache(maxsize=8)
-    def _map(self, N: int) -> ca.Function:
-        return self.fn.map(N)
-
     def solve_batch(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f=1.0,
                     f_max=float("inf"), timed: bool = False) -> BatchResult:
         """Many independent steps through ``Function.map`` (``timed`` is ignored)."""
         N, n, a = self._batch_args(x_v, u_ref, h, g, H, k1, k2, mask, k_f, f_max)
         d = self.dim
-        u, F, mu, st = (np.asarray(o) for o in self._map(N)(*self._pad(N, n, a)))
-        u, F, mu = u.T.copy(), F.T.copy(), mu.T[:, :n].copy()
-        status = np.asarray(st).ravel().astype(np.int64)
+        args = packing.mapped_inputs(a["x_v"], a["u_ref"], a["h"], a["g"], a["H"], a["k1"],
+                                     a["k2"], a["mask"], a["k_f"], m=self.m_max)
+        u, F, mu, st = packing.evaluate(_mapped(d, self.m_max, N), args)
+        u, F = packing.from_columns(u, N).copy(), packing.from_columns(F, N).copy()
+        mu = packing.from_columns(mu, N)[:, :n].copy()
+        status = packing.from_columns(st, N)[:, 0].astype(np.int64)
         fmax = a["f_max"]
         bad = ~(fmax >= 0)
         keep = bad & ((status & Status.BAD_INPUT) == 0)
@@ -405,10 +401,45 @@ class InterpretedForce(_Base):
             k1=np.reshape(k1, (1, n)), k2=np.reshape(k2, (1, n)),
             mask=None if mask is None else np.reshape(mask, (1, n)),
             k_f=[k_f], f_max=[f_max])
-        return ForceResult(r.F[0], r.u_cbf[0], r.mu[0], Status(int(r.status[0])))
+        return ForceResult(r.F[0], r.u_cbf[0], r.mu[0], _STATUS[int(r.status[0])])
 
 
-ForceSolver = Union[CompiledForce, InterpretedForce]
+@functools.lru_cache(maxsize=16)
+def _mapped(dim: int, m_max: int, N: int) -> ca.Function:
+    """``force_function(dim, m_max).map(N)`` (kept: a map costs a few ms to build)."""
+    return force_function(dim, m_max).map(N)
+
+
+class ForceSolver(Protocol):
+    """What every backend of :func:`load` offers (see :class:`CompiledForce` for the contract)."""
+
+    #: name of the backend in :data:`BACKENDS`
+    backend: str
+    #: spatial dimension d
+    dim: int
+    #: constraint slots: the largest row count accepted
+    m_max: int
+    #: name of the solved CasADi Function
+    name: str
+
+    def solve(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
+              f_max: float = float("inf")) -> ForceResult:
+        """Force of one step (also keeps the rows for :meth:`step`)."""
+        ...
+
+    def solve_batch(self, x_v, u_ref, h, g, H=None, *, k1, k2, mask=None, k_f=1.0,
+                    f_max=float("inf"), timed: bool = False) -> BatchResult:
+        """Many independent steps; leading axis N on every array."""
+        ...
+
+    def set_rows(self, h, g, H=None, *, k1, k2, mask=None, k_f: float = 1.0,
+                 f_max: float = float("inf")) -> None:
+        """Keep constraint rows, ``k_f`` and ``f_max`` for the following :meth:`step` calls."""
+        ...
+
+    def step(self, x_v, u_ref) -> ForceResult:
+        """Force of one step with the rows of the last :meth:`set_rows` (or :meth:`solve`)."""
+        ...
 
 
 def package_dir(dim: int, m_max: int) -> Path:
@@ -444,18 +475,54 @@ def build_cached(dim: int, m_max: int) -> Path:
     return lib
 
 
-def load(dim: int = 3, m_max: int = 16) -> ForceSolver:
-    """Solver for ``(dim, m_max)``: the compiled library, else the interpreted Function.
+def _generated_c(dim: int, m_max: int) -> CompiledForce:
+    """Load the generated C library for ``(dim, m_max)``, building it into the cache if needed."""
+    return CompiledForce(build_cached(dim, m_max))
 
-    The fallback (no working C compiler, or ``LFH_NO_COMPILE=1``) logs one
-    warning per reason and gives the same answers, only slower.
+
+#: The solver backends by name: each makes a solver for ``(dim, m_max)``.
+BACKENDS: dict[str, Callable[[int, int], ForceSolver]] = {
+    "generated_c": _generated_c,
+    "casadi": InterpretedForce,
+}
+#: The backend :func:`load` tries first, and the one it falls back to.
+DEFAULT_BACKEND, FALLBACK_BACKEND = "generated_c", "casadi"
+#: Why the default backend may be unavailable (each answered by the fallback).
+UNAVAILABLE = (CompilerUnavailable, CodegenError, OSError)
+
+
+def load(dim: int = 3, m_max: int = 16, backend: str | None = None) -> ForceSolver:
+    """Solver for ``(dim, m_max)``: the generated C library, else the interpreted Function.
+
+    Parameters
+    ----------
+    dim, m_max
+        Spatial dimension (2 or 3) and constraint slots (1..256).
+    backend
+        A name of :data:`BACKENDS` to get exactly that backend (its errors
+        propagate; ``LFH_NO_COMPILE`` is not consulted).  None (default):
+        ``generated_c``, falling back to ``casadi`` -- with one warning per
+        reason, the same answers, only slower -- when ``LFH_NO_COMPILE=1``,
+        no C compiler works or CasADi's C cannot be patched.
+
+    Raises
+    ------
+    ValidationError
+        If the size is not supported or ``backend`` is not a known name
+        (the message lists the known ones).
     """
     codegen.check_size(dim, m_max)
+    if backend is not None:
+        make = BACKENDS.get(backend)
+        if make is None:
+            raise ValidationError("backend", f"got {backend!r}; known backends: "
+                                             f"{', '.join(BACKENDS)}")
+        return make(dim, m_max)
     if os.environ.get("LFH_NO_COMPILE") == "1":
         compiled._warn_once("LFH_NO_COMPILE=1")
-        return InterpretedForce(dim, m_max)
+        return BACKENDS[FALLBACK_BACKEND](dim, m_max)
     try:
-        return CompiledForce(build_cached(dim, m_max))
-    except (CompilerUnavailable, OSError) as exc:
+        return BACKENDS[DEFAULT_BACKEND](dim, m_max)
+    except UNAVAILABLE as exc:
         compiled._warn_once(f"generated C force solver unavailable: {str(exc).splitlines()[0]}")
-        return InterpretedForce(dim, m_max)
+        return BACKENDS[FALLBACK_BACKEND](dim, m_max)

@@ -19,21 +19,31 @@ file                        content
                             from the casadi wheel
 ==========================  ==================================================
 
-The generated C is patched in four places, each checked to match (an
-unexpected CasADi output raises :class:`CodegenError` instead of building
-something different):
+The generated C is patched in four places (:mod:`lfh_casadi.qp.patches`),
+each checked to match: an unexpected CasADi output raises
+:class:`CodegenError`, naming the patch and the CasADi version, instead of
+building something different.  The patches were checked with CasADi 3.8.2
+(:data:`~lfh_casadi.qp.patches.CHECKED_CASADI_VERSIONS`; ``setup.cfg``
+requires ``casadi>=3.8.2,<3.9``).  Older versions were tried: 3.8.1, 3.8.0
+and 3.7.2 emit CasADi's daqp runtime once per QP (duplicate C definitions,
+refused by the daqp patch), and the 3.6.5 wheel has no daqp plugin.  When
+the patches do not apply, :func:`lfh_casadi.qp.binding.load` falls back to
+the interpreted Function with one warning.  The patches:
 
-* failed QPs do not abort the Function (done by
-  :func:`lfh_casadi.qp.compiled.generate_c`);
+* failed QPs do not abort the Function
+  (:func:`~lfh_casadi.qp.patches.keep_qp_failures`, done by
+  :func:`lfh_casadi.qp.compiled.generate_c` for every library);
 * the QP solvers' static memory pools become thread-local, so calls with
-  distinct work blocks may run on different threads concurrently;
+  distinct work blocks may run on different threads concurrently
+  (:func:`~lfh_casadi.qp.patches.make_pools_thread_local`);
 * CasADi's daqp glue sets daqp up and frees it on every solve; it calls
   ``lfh_daqp_setup`` / ``lfh_daqp_release`` of ``lfh_force.c`` instead, which
   keep daqp's workspace in the caller's work memory and redo only the
-  data-dependent part of the setup (:func:`keep_daqp_workspace`);
+  data-dependent part of the setup
+  (:func:`~lfh_casadi.qp.patches.keep_daqp_workspace`);
 * the SX functions' reads and writes drop CasADi's test of the pointer for
   NULL, after checking that no call can pass one
-  (:func:`drop_null_pointer_tests`).
+  (:func:`~lfh_casadi.qp.patches.drop_null_pointer_tests`).
 
 The library is linked with ``-Wl,--wrap=malloc,--wrap=free`` and
 ``lfh_force.c`` serves daqp's allocations from the caller's work memory (a
@@ -46,7 +56,6 @@ reads, free: a call makes no system call.
 from __future__ import annotations
 
 import hashlib
-import re
 import shutil
 from dataclasses import dataclass
 from importlib import resources
@@ -54,9 +63,15 @@ from pathlib import Path
 
 import casadi as ca
 
-from lfh_casadi.errors import LfhError, ValidationError
-from lfh_casadi.qp import compiled
+from lfh_casadi.errors import ValidationError
+from lfh_casadi.qp import compiled, patches
 from lfh_casadi.qp.cbf_qp import force_function_row_major
+from lfh_casadi.qp.patches import (  # noqa: F401  (part of this module's API)
+    CodegenError,
+    drop_null_pointer_tests,
+    keep_daqp_workspace,
+    make_pools_thread_local,
+)
 
 #: Handwritten files copied verbatim from ``lfh_casadi/qp/c_src``.
 C_SOURCES = ("lfh_force.h", "lfh_force.c", "example_loop.c")
@@ -75,10 +90,6 @@ LAYOUT_VERSION = 1
 #: Bounds accepted for the command-line sizes.
 D_CHOICES = (2, 3)
 M_MAX_LIMIT = 256
-
-
-class CodegenError(LfhError, RuntimeError):
-    """CasADi generated code this module does not know how to patch."""
 
 
 @dataclass(frozen=True)
@@ -135,133 +146,6 @@ def arena_bytes(dim: int, m_max: int) -> int:
 
 def _c_src(name: str) -> str:
     return resources.files("lfh_casadi.qp").joinpath("c_src", name).read_text()
-
-
-_POOL = re.compile(
-    r"^static (int|struct \w+) (casadi_f\d+_(?:mem_counter|unused_stack_counter"
-    r"|unused_stack|mem))\b", re.M)
-_TLS_MACRO = """/* lfh_casadi: the solvers' memory pools are thread-local (see codegen.py) */
-#ifndef LFH_TLS
-#ifdef __cplusplus
-#define LFH_TLS thread_local
-#else
-#define LFH_TLS _Thread_local
-#endif
-#endif
-"""
-
-
-def make_pools_thread_local(src: str) -> str:
-    """Return ``src`` with CasADi's static memory pools declared thread-local.
-
-    Raises
-    ------
-    CodegenError
-        If the pools are not declared as expected (four per pooled function).
-    """
-    pooled = len(re.findall(r"^static int casadi_f\d+_mem_counter = 0;", src, re.M))
-    out, count = _POOL.subn(r"static LFH_TLS \1 \2", src)
-    if pooled == 0 or count != 4 * pooled:
-        raise CodegenError(
-            f"CasADi {ca.__version__} declared {count} memory-pool variables for "
-            f"{pooled} pooled functions (expected 4 each); the thread-local patch "
-            "in lfh_casadi/codegen.py must be updated for this CasADi version")
-    return _TLS_MACRO + out
-
-
-#: CasADi's daqp glue sets daqp up and frees it on every call; the force
-#: package keeps daqp's workspace in the caller's work block instead
-#: (lfh_daqp_setup / lfh_daqp_release in lfh_force.c).
-_DAQP_SETUP = "flag = setup_daqp(&d->daqp,&d->work,&(d->res.setup_time));"
-_DAQP_FREE = re.compile(
-    r"free_daqp_workspace\(&d->work\);\s*free_daqp_ldp\(&d->work\);")
-_DAQP_INCLUDE = "#include <daqp/api.h>\n"
-_DAQP_PROTOTYPES = """/* lfh_casadi: daqp's workspace persists in the work block (see lfh_force.c) */
-int lfh_daqp_setup(DAQPProblem *qp, DAQPWorkspace *work, c_float *setup_time);
-void lfh_daqp_release(DAQPWorkspace *work);
-"""
-
-
-def keep_daqp_workspace(src: str) -> str:
-    """Return ``src`` with the force package's persistent daqp setup and free.
-
-    CasADi's glue calls ``setup_daqp`` and frees the workspace on every solve;
-    the patched glue calls ``lfh_daqp_setup`` / ``lfh_daqp_release``.
-
-    Raises
-    ------
-    CodegenError
-        If CasADi's daqp glue does not look as expected.
-    """
-    n_setup = src.count(_DAQP_SETUP)
-    out, n_free = _DAQP_FREE.subn("lfh_daqp_release(&d->work);", src)
-    if n_setup != 1 or n_free != 1 or out.count(_DAQP_INCLUDE) != 1:
-        raise CodegenError(
-            f"CasADi {ca.__version__}'s daqp glue has {n_setup} setup and {n_free} free "
-            "calls (expected one each, after one include of daqp/api.h); the patch in "
-            "lfh_casadi/codegen.py must be updated for this CasADi version")
-    out = out.replace(_DAQP_SETUP,
-                      "flag = lfh_daqp_setup(&d->daqp,&d->work,&(d->res.setup_time));")
-    return out.replace(_DAQP_INCLUDE, _DAQP_INCLUDE + _DAQP_PROTOTYPES)
-
-
-#: An SX function's read of an input entry and write of an output entry,
-#: each with CasADi's NULL test (a NULL input means "all zeros", a NULL
-#: output "not wanted"): ``a012=arg[4]? arg[4][9] : 0;`` and
-#: ``if (res[0]!=0) res[0][3]=a026;``
-_SX_READ = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
-_SX_WRITE = re.compile(r"if \(res\[(\d+)\]!=0\) (res\[\1\]\[\d+\]=)")
-_FUNC = re.compile(r"^(?:static )?int (casadi_f\d+)\(const casadi_real\*\* arg", re.M)
-_CALL = re.compile(r"\b(casadi_f\d+)\(([^,()]+),([^,()]+),")
-_NULL_ARG = re.compile(r"\barg1\[\d+\]=0;")
-_NULL_RES = re.compile(r"\bres1\[\d+\]=0;")
-
-
-def drop_null_pointer_tests(src: str) -> str:
-    """Return ``src`` without the NULL tests of its SX functions' reads and writes.
-
-    CasADi tests the input or output pointer on every read and write of an
-    SX function (about 570 tests per call in the force function, about 4%
-    of its time).  Inside the generated force function every call of an SX
-    function passes all its inputs and outputs; that is checked here: each
-    call of a function with such tests must pass the caller's ``arg1`` and
-    ``res1`` arrays with no entry set to NULL since the caller's previous
-    call.
-
-    Raises
-    ------
-    CodegenError
-        If some call could pass a NULL pointer to a function with such tests.
-    """
-    starts = [(m.start(), m.group(1)) for m in _FUNC.finditer(src)]
-    ends = [a for a, _ in starts[1:]] + [len(src)] * bool(starts)
-    bodies = {name: src[a:b] for (a, name), b in zip(starts, ends, strict=True)}
-    reads = {name for name, body in bodies.items() if _SX_READ.search(body)}
-    writes = {name for name, body in bodies.items() if _SX_WRITE.search(body)}
-    checked = {name: 0 for name in reads | writes}
-    for caller, body in bodies.items():
-        null_arg = null_res = False
-        for line in body.splitlines()[1:]:  # after the definition's own line
-            null_arg = null_arg or bool(_NULL_ARG.search(line))
-            null_res = null_res or bool(_NULL_RES.search(line))
-            for callee, arg, res in _CALL.findall(line):
-                if ((callee in reads and (arg.strip() != "arg1" or null_arg))
-                        or (callee in writes and (res.strip() != "res1" or null_res))):
-                    raise CodegenError(
-                        f"{caller} may pass a NULL pointer to {callee} (CasADi {ca.__version__}); "
-                        "the patch in lfh_casadi/codegen.py must be updated")
-                if callee in checked:
-                    checked[callee] += 1
-                null_arg = null_res = False
-    for name, calls in checked.items():  # no use other than the definition and checked calls
-        if len(re.findall(rf"\b{name}\(", src)) != 1 + calls:
-            raise CodegenError(
-                f"{name} is used other than by a direct call (CasADi {ca.__version__}); "
-                "the patch in lfh_casadi/codegen.py must be updated")
-    if not reads or not writes:
-        raise CodegenError(f"CasADi {ca.__version__} generated no SX reads or writes of the "
-                           "expected form; the patch in lfh_casadi/codegen.py must be updated")
-    return _SX_WRITE.sub(r"\2", _SX_READ.sub(r"arg[\1][\2]", src))
 
 
 def _config_header(fn_name: str, dim: int, m_max: int) -> str:
@@ -327,8 +211,10 @@ def generate_package(out_dir: Path, dim: int = 3, m_max: int = 16) -> Package:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = compiled.generate_c([fn], out / f"{name}.c")
-    src.write_text(drop_null_pointer_tests(keep_daqp_workspace(
-        make_pools_thread_local(src.read_text()))))
+    text = src.read_text()
+    for patch in patches.FORCE_PACKAGE_PATCHES:
+        text = patch(text)
+    src.write_text(text)
     for fname in C_SOURCES:
         (out / fname).write_text(_c_src(fname))
     (out / "lfh_force_config.h").write_text(_config_header(name, dim, m_max))
@@ -353,11 +239,12 @@ def build_package(pkg: Package) -> Path:
 
 
 def package_key(dim: int, m_max: int) -> str:
-    """Cache key: (dim, m_max, build options, CasADi version, sources, graph)."""
+    """Cache key: (dim, m_max, build options, CasADi version, sources, patches, graph)."""
     h = hashlib.sha256()
     for part in (str(LAYOUT_VERSION), str(dim), str(m_max), ca.__version__,
                  " ".join(compiled.CFLAGS + STD_FLAGS + WRAP_FLAGS),
-                 str(arena_bytes(dim, m_max)), force_function_row_major(dim, m_max).serialize(),
+                 str(arena_bytes(dim, m_max)), patches.source_key(),
+                 force_function_row_major(dim, m_max).serialize(),
                  *(_c_src(n) for n in (*C_SOURCES, MAKEFILE_TEMPLATE))):
         h.update(part.encode())
         h.update(b"\0")

@@ -7,8 +7,9 @@ depends only on libc and libm.  Libraries are cached under
 functions' serialized form, the CasADi version and the compiler flags, so a
 second process reuses the first one's build.
 
-When no C compiler works, :func:`compiled` returns the interpreted Function
-and logs one warning: results are identical, only slower.
+When no C compiler works (or the generated C cannot be patched, see
+:mod:`lfh_casadi.qp.patches`), :func:`compiled` returns the interpreted
+Function and logs one warning: results are identical, only slower.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import functools
 import hashlib
 import logging
 import os
-import re
 import shutil
 import subprocess
 import tempfile
@@ -27,6 +27,7 @@ from typing import Sequence
 import casadi as ca
 
 from lfh_casadi.errors import CompilerUnavailable
+from lfh_casadi.qp import patches
 
 log = logging.getLogger(__name__)
 
@@ -68,30 +69,23 @@ def link_args() -> list[str]:
     return [f"-I{cdir / 'include'}", str(cdir / "libdaqpstat.a"), "-lm"]
 
 
-#: CasADi's generated QP wrapper returns an error from the whole Function
-#: when the QP solver reports failure, even with ``error_on_fail=False``
-#: (the interpreted Function honours that option).  Our graphs check the QP
-#: answer themselves (feasibility, finiteness) and switch to the relaxed QP,
-#: so the generated code is patched to behave like the interpreted Function.
-_FAIL_SNIPPET = re.compile(r"if \(!d_qp\.success\) \{\s*return -1;\s*\}")
-
-
 def generate_c(functions: list[ca.Function], path: Path, with_header: bool = True) -> Path:
     """Write the C code of ``functions`` to ``path`` (and ``.h`` beside it).
 
     The QP wrappers are patched so that a QP the solver reports as failed
-    does not abort the Function (see ``_FAIL_SNIPPET``).
+    does not abort the Function (:func:`lfh_casadi.qp.patches.keep_qp_failures`).
+
+    Raises
+    ------
+    CodegenError
+        If CasADi's QP wrappers do not look as that patch expects.
     """
     path = Path(path)
     gen = ca.CodeGenerator(path.name, {"with_header": with_header})
     for fn in functions:
         gen.add(fn)
     gen.generate(str(path.parent) + os.sep)
-    src = path.read_text()
-    patched, count = _FAIL_SNIPPET.subn(
-        "/* lfh_casadi: QP failure is handled by the graph (see compiled.py) */", src)
-    if count:
-        path.write_text(patched)
+    path.write_text(patches.keep_qp_failures(path.read_text()))
     return path
 
 
@@ -102,6 +96,8 @@ def build_library(functions: list[ca.Function], out_dir: Path, stem: str) -> Pat
     ------
     CompilerUnavailable
         If there is no compiler or the build fails.
+    CodegenError
+        If CasADi's generated C cannot be patched.
     """
     find_compiler()
     out_dir = Path(out_dir)
@@ -141,6 +137,7 @@ def _key(functions: list[ca.Function]) -> str:
     h = hashlib.sha256()
     h.update(ca.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
+    h.update(patches.source_key().encode())
     for fn in functions:
         h.update(fn.serialize().encode())
     return h.hexdigest()[:16]
@@ -154,8 +151,9 @@ def _warn_once(reason: str) -> None:
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to C and loaded with ``casadi.external`` (cached on disk).
 
-    Falls back to ``fn`` itself, with one warning, when no compiler works or
-    when ``LFH_NO_COMPILE=1``.
+    Falls back to ``fn`` itself, with one warning, when no compiler works,
+    when CasADi's C cannot be patched (:class:`~lfh_casadi.qp.patches.CodegenError`)
+    or when ``LFH_NO_COMPILE=1``.
     """
     if os.environ.get("LFH_NO_COMPILE") == "1":
         _warn_once("LFH_NO_COMPILE=1")
@@ -171,12 +169,13 @@ def _compiled(name: str, serialized: str) -> ca.Function:
     lib = out / f"lib{name}.so"
     try:
         if not lib.exists():
-            with tempfile.TemporaryDirectory(dir=cache_dir().parent if cache_dir().parent.exists() else None) as tmpd:
+            parent = cache_dir().parent
+            with tempfile.TemporaryDirectory(dir=parent if parent.exists() else None) as tmpd:
                 built = build_library([fn], Path(tmpd), name)
                 out.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(built, out / f".{lib.name}.{os.getpid()}")
                 os.replace(out / f".{lib.name}.{os.getpid()}", lib)
         return ca.external(name, str(lib))
-    except (CompilerUnavailable, OSError, RuntimeError) as exc:
+    except (CompilerUnavailable, patches.CodegenError, OSError, RuntimeError) as exc:
         _warn_once(str(exc).splitlines()[0])
         return fn

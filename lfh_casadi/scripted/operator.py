@@ -17,9 +17,10 @@ same operator through the same loop:
 * :func:`record_flight`: the haptic loop of one flight.  Every step the
   operator commands ``x_vd`` from the force of the previous step,
   ``u_ref = (x_vd - x_v) / dt_ref``, the plant reports its constraint rows
-  (the ``m_max`` closest kept), the compiled CBF-QP gives the force, the
-  sample is recorded, and the plant executes ``x_vd``.  The result is a
-  :class:`~lfh_casadi.session.model.Session` whose forces
+  (the ``m_max`` closest kept, :func:`closest_rows`), the force solver of
+  :func:`lfh_casadi.qp.binding.load` gives the force (no saturation:
+  ``f_max = inf``), the sample is recorded, and the plant executes
+  ``x_vd``.  The result is a :class:`~lfh_casadi.session.model.Session` whose forces
   :func:`lfh_casadi.qp.forces.solve` reproduces exactly.
 """
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.qp.forces import StepSolver
+from lfh_casadi.qp import binding
 from lfh_casadi.session.model import DEFAULT_THETA_BOUNDS, Session
 
 
@@ -84,7 +85,8 @@ class ScriptedOperator:
                  seed: int = 0) -> None:
         wp = np.asarray(waypoints, dtype=float)
         if wp.ndim != 2 or wp.shape[0] < 2 or wp.shape[1] not in (2, 3):
-            raise ValidationError("waypoints", f"expected shape (n >= 2, d in (2, 3)), got {wp.shape}")
+            raise ValidationError("waypoints",
+                                  f"expected shape (n >= 2, d in (2, 3)), got {wp.shape}")
         self.waypoints = wp
         self.settings = settings
         self._rng = np.random.default_rng(seed)
@@ -95,7 +97,7 @@ class ScriptedOperator:
         self.reached = 0
 
     def command(self, x_p: np.ndarray, force: np.ndarray) -> np.ndarray:
-        """The commanded velocity ``x_vd`` [m/s] at position ``x_p`` feeling ``force`` [N]."""
+        """Return the commanded velocity ``x_vd`` [m/s] at ``x_p`` feeling ``force`` [N]."""
         s = self.settings
         goal = self.waypoints[self.target]
         delta = goal - x_p
@@ -120,7 +122,8 @@ class VelocityTracking:
 
     def __post_init__(self) -> None:
         if not self.tau_v > 0 or self.drag < 0:
-            raise ValidationError("tau_v", f"need tau_v > 0 and drag >= 0, got {self.tau_v!r}, {self.drag!r}")
+            raise ValidationError("tau_v", f"need tau_v > 0 and drag >= 0, got {self.tau_v!r}, "
+                                           f"{self.drag!r}")
 
     def acceleration(self, x_v: np.ndarray, x_vd: np.ndarray) -> np.ndarray:
         """Acceleration [m/s^2] commanded by ``x_vd`` at velocity ``x_v``."""
@@ -150,6 +153,18 @@ class Plant(Protocol):
     def step(self, x_vd_m_s: np.ndarray) -> PlantState:
         """Execute the commanded velocity for one step; the new state."""
         ...
+
+
+def closest_rows(rows: ConstraintSet, m_max: int) -> ConstraintSet:
+    """``rows`` with at most ``m_max`` rows: the closest ones (smallest ``h``) if there are more.
+
+    Rows are kept in the order of increasing ``h`` when some are dropped, as
+    given otherwise.
+    """
+    if rows.m <= m_max:
+        return rows
+    keep = np.argsort(rows.h)[:m_max]
+    return ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
 
 
 def record_flight(plant: Plant, state: PlantState, operator: ScriptedOperator,
@@ -182,7 +197,7 @@ def record_flight(plant: Plant, state: PlantState, operator: ScriptedOperator,
     """
     theta = np.asarray(theta, dtype=float)
     d = operator.waypoints.shape[1]
-    solver = StepSolver(d, m_max, k_f)
+    solver = binding.load(d, int(m_max))
     x_p = np.asarray(state.x_p, dtype=float)
     x_v = np.asarray(state.x_v, dtype=float)
     force = np.zeros(d)
@@ -195,12 +210,10 @@ def record_flight(plant: Plant, state: PlantState, operator: ScriptedOperator,
     for j in range(n_samples):
         x_vd = operator.command(x_p, force)
         u_ref = (x_vd - x_v) / dt_ref
-        rows = plant.constraints()
-        if rows.m > m:
-            keep = np.argsort(rows.h)[:m]
-            rows = ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
+        rows = closest_rows(plant.constraints(), m)
         k1, k2 = theta[rows.group, 0], theta[rows.group, 1]
-        force, _, _ = solver.solve(x_v, u_ref, rows, k1, k2)
+        force = solver.solve(x_v, u_ref, rows.h, rows.grad, rows.hess, k1=k1, k2=k2,
+                             k_f=k_f, f_max=np.inf).F
         rec["x_p"][j], rec["x_v"][j], rec["x_vd"][j], rec["u_ref"][j] = x_p, x_v, x_vd, u_ref
         r = rows.m
         H[j, :r], G[j, :r], HS[j, :r], GR[j, :r] = rows.h, rows.grad, rows.hess, rows.group

@@ -6,9 +6,10 @@ from :mod:`lfh_casadi.constraints.primitives`); the scripted operator of
 :mod:`lfh_casadi.scripted.operator` flies a loop of waypoints through it with a
 stylus that sets ``x_vd`` and yields compliantly to the force it feels; the
 drone tracks ``x_vd`` (first-order velocity response with drag).  The
-MuJoCo simulator (:mod:`drivers.sim`) flies the same operator and annotator.  A scripted annotator holds a hidden preferred ``theta``
-per group and edits the nominal force at a few instants of large nominal
-force: ``rho_i = |F(theta*)| / |F(theta0)|`` there.
+MuJoCo simulator (:mod:`drivers.sim`) flies the same operator and annotator.
+A scripted annotator holds a hidden preferred ``theta`` per group and edits
+the nominal force at a few instants of large nominal force:
+``rho_i = |F(theta*)| / |F(theta0)|`` there.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ GROUPS = ("person", "car", "tree", "building")
 
 def make_world(seed: int = 0, n_obstacles: int = 12, d: int = 3, groups=GROUPS,
                size: float = 12.0) -> World:
-    """A seeded field of labelled obstacles around a loop of waypoints."""
+    """Make a seeded field of labelled obstacles around a loop of waypoints."""
     rng = np.random.default_rng(seed)
     angles = np.linspace(0, 2 * np.pi, 9)[:-1]
     radius = size / 2
@@ -128,7 +129,10 @@ def make_world(seed: int = 0, n_obstacles: int = 12, d: int = 3, groups=GROUPS,
 
 
 class _AnalyticDrone:
-    """The analytic world as a :class:`~lfh_casadi.scripted.operator.Plant` (velocity tracking, no camera)."""
+    """The analytic world as a :class:`~lfh_casadi.scripted.operator.Plant`.
+
+    Velocity tracking, no camera.
+    """
 
     def __init__(self, world: World, cfg: FlightConfig) -> None:
         self.world, self.cfg = world, cfg
@@ -183,10 +187,11 @@ class Annotator:
 
 def make_session(n_samples: int = 400, seed: int = 0, n_groups: int = 4, d: int = 3,
                  n_edits: int | None = None) -> tuple[Session, np.ndarray]:
-    """A seeded annotated session and the hidden ``theta*`` that produced its edits."""
+    """Make a seeded annotated session and the hidden ``theta*`` that produced its edits."""
     rng = np.random.default_rng(seed)
     cfg = FlightConfig()
-    groups = GROUPS[:n_groups] if n_groups <= len(GROUPS) else tuple(f"group{k}" for k in range(n_groups))
+    groups = (GROUPS[:n_groups] if n_groups <= len(GROUPS)
+              else tuple(f"group{k}" for k in range(n_groups)))
     world = make_world(seed, n_obstacles=3 * n_groups, d=d, groups=groups)
     theta0 = np.tile([[1.0, 2.0]], (n_groups, 1))
     session = fly(world, theta0, n_samples, cfg, seed=seed)

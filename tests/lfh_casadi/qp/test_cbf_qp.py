@@ -3,11 +3,14 @@
 References: OSQP at tight tolerance (hard and slack-relaxed QP), the closed
 form of a projection onto one half space, the KKT conditions of the output,
 and central finite differences for the sensitivities.  The compiled, batched
-path (:func:`lfh_casadi.qp.forces.solve`) and :class:`~lfh_casadi.qp.forces.StepSolver`
-are checked against the interpreted Function.
+path (:func:`lfh_casadi.qp.forces.solve`) and the step solvers of
+:func:`lfh_casadi.qp.binding.load` as the scripted loop uses them are checked
+against the interpreted Function.
 """
 
 from __future__ import annotations
+
+import shutil
 
 import numpy as np
 import pytest
@@ -15,9 +18,10 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.qp import cbf_qp, forces
+from lfh_casadi.qp import binding, cbf_qp, forces
 from lfh_casadi.qp.cbf_qp import RELAX_WEIGHT, force_function, sensitivity_function
 from lfh_casadi.qp.status import Status
+from lfh_casadi.scripted.operator import closest_rows
 from lfh_casadi.session.model import Session
 from tests.support.problems import Geometry, call_force, make_geometry, osqp_hard, osqp_relaxed
 
@@ -478,21 +482,28 @@ def test_batched_solve_gives_the_same_result_in_small_chunks(mixed_session, monk
     np.testing.assert_array_equal(some.force, full.force[[4, 0, 33]])
 
 
-def test_step_solver_equals_the_interpreted_function_and_keeps_the_closest_rows():
+@pytest.mark.parametrize("backend", ["generated_c", "casadi"])
+def test_the_scripted_loops_solver_keeps_the_closest_rows_and_equals_the_function(backend):
+    if backend == "generated_c" and not any(shutil.which(c) for c in ("cc", "gcc", "clang")):
+        pytest.skip("no C compiler")
     d, m_max = 3, 4
-    solver = forces.StepSolver(d, m_max, k_f=1.3)
+    solver = binding.load(d, m_max, backend=backend)
+    assert solver.backend == backend
     fn = force_function(d, m_max)
     for j in range(6):
         geo = make_geometry(4000 + j, d, 6, garbage=False, k_f=1.3)
-        rows = ConstraintSet(geo.h, geo.g, geo.H, np.zeros(6, dtype=int))
-        force, mu, status = solver.solve(geo.x_v, geo.u_ref, rows, geo.k1, geo.k2)
+        rows = closest_rows(ConstraintSet(geo.h, geo.g, geo.H, np.zeros(6, dtype=int)), m_max)
         keep = np.argsort(geo.h)[:m_max]
+        np.testing.assert_array_equal(rows.h, geo.h[keep])
+        np.testing.assert_array_equal(rows.grad, geo.g[keep])
+        r = solver.solve(geo.x_v, geo.u_ref, rows.h, rows.grad, rows.hess, k1=geo.k1[keep],
+                         k2=geo.k2[keep], k_f=1.3, f_max=np.inf)
         ref = call_force(fn, geo.only(keep))
-        assert status == ref["status"]
-        np.testing.assert_allclose(force, ref["F"], rtol=0, atol=1e-10)
-        np.testing.assert_allclose(mu[keep], ref["mu"], rtol=0, atol=1e-10)
-        dropped = np.setdiff1d(np.arange(6), keep)
-        np.testing.assert_array_equal(mu[dropped], 0.0)
+        assert r.status == ref["status"]
+        np.testing.assert_allclose(r.F, ref["F"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(r.mu, ref["mu"], rtol=0, atol=1e-10)
+    few = ConstraintSet(geo.h[:2], geo.g[:2], geo.H[:2], np.zeros(2, dtype=int))
+    assert closest_rows(few, m_max) is few  # within m_max: the rows as given
 
 
 def test_unsupported_dimensions_are_rejected():
