@@ -66,11 +66,10 @@ def main() -> int:
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        for pat, row, typ in patterns:
-            if pat.match(key):
-                break
-        else:
+        hit = next(((row, typ) for pat, row, typ in patterns if pat.match(key)), None)
+        if hit is None:
             return
+        row, typ = hit
         data = sample.payload.to_bytes()
         with lock:
             st = stats[row]

@@ -103,7 +103,7 @@ def call_force(fn, geo: Geometry) -> dict[str, np.ndarray]:
     """Evaluate a force/sensitivity Function; outputs by name as numpy arrays."""
     res = fn(*_args(geo))
     out = {}
-    for name, val in zip(fn.name_out(), res):
+    for name, val in zip(fn.name_out(), res, strict=True):
         a = np.array(val)
         if name in ("dF_dk1", "dF_dk2"):
             out[name] = a.reshape(geo.d, geo.m)

@@ -8,11 +8,12 @@ from collections.abc import Callable
 from typing import Any
 
 from tests.support.net import free_port, wait_until
+from tests.support.peers.threaded import ThreadedPeer
 
-__all__ = ["Collector", "Publisher", "free_port", "wait_until"]
+__all__ = ["Collector", "Publisher", "ThreadedPeer", "free_port", "wait_until"]
 
 
-class Publisher:
+class Publisher(ThreadedPeer):
     """Publish a payload on a Zenoh key at a fixed rate from a thread until stopped."""
 
     def __init__(self, session: Any, key: str, payload: Callable[[], bytes],
@@ -22,20 +23,11 @@ class Publisher:
         self.period_s = 1.0 / rate_hz
         self.last_t = -1.0
         self.count = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def __enter__(self) -> Publisher:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+        super().__init__(f"publish {key}")
 
     def stop(self) -> float:
         """Stop publishing; the ``time.monotonic`` of the last put."""
-        self._stop.set()
-        self._thread.join(2.0)
+        super().stop()
         return self.last_t
 
     def _run(self) -> None:

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from tests.support.peers.threaded import ThreadedPeer
+
 _VEL_BITS = 8 | 16 | 32
 
 
@@ -39,7 +41,7 @@ class Setpoint:
     signed: bool
 
 
-class MavlinkVehicle:
+class MavlinkVehicle(ThreadedPeer):
     """A simulated autopilot on a pymavlink connection (own socket and thread).
 
     Parameters
@@ -93,26 +95,10 @@ class MavlinkVehicle:
         self.bad_data = 0
         self.trajectory: list[tuple[float, float, float, float]] = []   # t, north, east, down
         self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._t0 = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name="mavlink-vehicle", daemon=True)
+        super().__init__("mavlink-vehicle")
 
-    def __enter__(self) -> MavlinkVehicle:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        """Start the vehicle loop."""
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Vanish: stop sending and answering, close the socket."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+    def _close(self) -> None:
         self.conn.close()
 
     @property

@@ -31,6 +31,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+from tests.support.peers.threaded import ThreadedPeer
+
 
 @dataclass
 class Body:
@@ -52,7 +54,7 @@ def _packet(msg_id: int, payload: bytes) -> bytes:
     return struct.pack("<HH", msg_id, len(payload)) + payload
 
 
-class NatNetServer:
+class NatNetServer(ThreadedPeer):
     """See the module docstring.
 
     Parameters
@@ -87,21 +89,9 @@ class NatNetServer:
         self.connects = 0
         self.paused = False
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="natnet-server", daemon=True)
+        super().__init__("natnet-server")
 
-    def __enter__(self) -> NatNetServer:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        """Stop the server thread and close its socket."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+    def _close(self) -> None:
         self.sock.close()
 
     def pause(self, paused: bool = True, forget_client: bool = True) -> None:

@@ -21,8 +21,10 @@ import socket
 import threading
 import time
 
+from tests.support.peers.threaded import ThreadedPeer
 
-class TelloPeer:
+
+class TelloPeer(ThreadedPeer):
     """One simulated Tello on ``127.0.0.1`` (its own sockets and thread).
 
     Parameters
@@ -72,25 +74,9 @@ class TelloPeer:
         self._pending: list[tuple[float, str, tuple[str, int]]] = []
         self._seen: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="tello-peer", daemon=True)
+        super().__init__("tello-peer")
 
-    def __enter__(self) -> TelloPeer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        """Start answering and streaming."""
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Vanish: stop answering and streaming, close the sockets."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+    def _close(self) -> None:
         self.sock.close()
         self.out.close()
 
