@@ -16,6 +16,7 @@ pytest.importorskip("rosbags")
 
 from bridge import messages as M  # noqa: E402
 from bridge import recording as R  # noqa: E402
+from bridge.errors import BusError, RecordingError  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from lfh_casadi.constraints.rows import ConstraintSet  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
@@ -100,6 +101,7 @@ def test_a_recording_without_samples_is_refused(tmp_path) -> None:
     with pytest.raises(ValidationError) as err:
         R.load_session(tmp_path / "bag")
     assert err.value.field == "sample"
+    assert isinstance(err.value, RecordingError) and "lfh/<robot>/sample" in str(err.value)
 
 
 WRITER = textwrap.dedent("""
@@ -174,5 +176,37 @@ def test_a_file_cut_inside_a_record_reads_up_to_the_cut(tmp_path) -> None:
 def test_not_an_mcap_file_is_refused(tmp_path) -> None:
     f = tmp_path / "x.mcap"
     f.write_bytes(b"not mcap at all")
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError) as err:
         list(R.read_messages(f))
+    assert isinstance(err.value, RecordingError) and isinstance(err.value, BusError)
+    assert err.value.field == "path" and err.value.source == str(f) and "MCAP" in str(err.value)
+    with pytest.raises(RecordingError, match="no such recording"):
+        list(R.read_messages(tmp_path / "missing"))
+
+
+def test_a_corrupt_record_stops_the_file_there_with_a_warning_and_keeps_what_came_before(
+        tmp_path, caplog) -> None:
+    with R.RecordingWriter(tmp_path / "bag", flush_s=1.0) as w:
+        for j in range(30):
+            w.write(KEYS.sample.key, M.Sample.ros_type, j, M.encode(sample(j)))
+            if j % 10 == 9:
+                w.flush()   # three chunks of ten samples
+    data = bytearray(R.mcap_files(tmp_path / "bag")[0].read_bytes())
+    chunks, pos = [], 8
+    while pos + 9 <= len(data):   # the top-level records: opcode, uint64 length, body
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:
+            chunks.append(pos + 9)
+        pos += 9 + length
+    assert len(chunks) == 3
+    # the third chunk's compression string claims more bytes than the chunk holds
+    data[chunks[2] + 28:chunks[2] + 32] = (2**31).to_bytes(4, "little")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    report = R.ReadReport()
+    with caplog.at_level("WARNING", logger="bridge.recording.reader"):
+        seqs = [M.decode_sample(m.data).seq for m in R.read_messages(bad, report)]
+    assert seqs == list(range(20))
+    assert report.truncated   # the file was not read to its footer
+    assert any("corrupt record" in r.getMessage() and "string" in r.getMessage()
+               for r in caplog.records), caplog.records
