@@ -19,6 +19,13 @@ marker ends the writer after everything queued before it. A blocking
 receive, rather than polling the channel, keeps the recorder from adding
 latency to the 1 kHz loop it records. Payloads on keys that are not the
 robot's and payloads above a key's size limit are dropped and counted.
+
+Samples lost before the recorder (by the sender's Zenoh queue, whose
+congestion control drops what does not fit) show as gaps in their ``seq``
+(the last 8 bytes of a ``lfh_msgs/Sample``): the status counts the gaps
+(``samples/gaps``) and the samples missing in them (``samples/missing``);
+every payload the recorder receives is written (``received == written``
+unless something was dropped and counted above).
 """
 
 from __future__ import annotations
@@ -101,6 +108,9 @@ class Recorder(Node):
         self.rate = RateMeter()
         self.written = 0
         self.per_key: dict[str, int] = {}
+        #: samples missing between the ``seq`` of consecutive received samples
+        self.samples_missing = 0
+        self._last_seq: int | None = None
 
     @property
     def received(self) -> int:
@@ -168,6 +178,18 @@ class Recorder(Node):
         self.writer.write(key, route[0], t_ns, data)
         self.written += 1
         self.per_key[key] = self.per_key.get(key, 0) + 1
+        if key == self.keys.sample.key and len(data) >= 12:
+            self._check_seq(int.from_bytes(data[-8:], "little"))
+
+    def _check_seq(self, seq: int) -> None:
+        """Count the samples missing before ``seq`` (a smaller seq: the loop restarted)."""
+        last, self._last_seq = self._last_seq, seq
+        if last is not None and seq > last + 1:
+            missing = seq - last - 1
+            self.samples_missing += missing
+            self.counters.add("samples/missing", missing)
+            self.fault("samples/gaps", f"seq {last} -> {seq}: {missing} samples lost before "
+                                       "the recorder (the sender's queue drops under load)")
 
     def _finish(self) -> None:
         if self._sub is not None:

@@ -210,3 +210,30 @@ def test_a_corrupt_record_stops_the_file_there_with_a_warning_and_keeps_what_cam
     assert report.truncated   # the file was not read to its footer
     assert any("corrupt record" in r.getMessage() and "string" in r.getMessage()
                for r in caplog.records), caplog.records
+
+
+@pytest.mark.timeout(60)
+def test_the_recorder_counts_samples_lost_before_it_by_their_seq(tmp_path) -> None:
+    pytest.importorskip("zenoh")
+    from bridge.config import BusSettings, open_session
+    from bridge.nodes.recorder import Recorder
+    from tests.support.net import loopback_endpoint, wait_until
+
+    ep = loopback_endpoint()
+    with open_session(BusSettings(listen=[ep])) as s:
+        with Recorder(KEYS, tmp_path / "bag", bus=BusSettings(connect=[ep])) as rec:
+            force = M.encode(M.Force([0.0, 0.0, 0.0]))
+            # linked and subscribed once a force arrives
+            assert wait_until(lambda: rec.received > 0, 20.0, 0.05,
+                              each=lambda: s.put(KEYS.force.key, force))
+            sent = [*range(10, 20), *range(25, 30), *range(3, 6)]   # 5 lost; then a restart
+            for j in sent:
+                s.put(KEYS.sample.key, M.encode(sample(j)))
+            assert wait_until(lambda: rec.per_key.get(KEYS.sample.key, 0) == len(sent), 10.0)
+            counters = rec.status().counters
+    assert rec.samples_missing == 5
+    assert counters["samples/missing"] == 5 and counters["samples/gaps"] == 1, counters
+    assert counters["received"] == counters["written"]
+    got = [M.decode_sample(m.data).seq for m in R.read_messages(tmp_path / "bag")
+           if m.key == KEYS.sample.key]
+    assert got == sent
