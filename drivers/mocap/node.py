@@ -69,7 +69,9 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from drivers.checks import require_positive
 from drivers.errors import DriverTimeout, ProtocolError
+from drivers.frames import matrix_to_quat_xyzw
 from drivers.mocap.natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
@@ -80,27 +82,6 @@ log = logging.getLogger(__name__)
 #: ``R_x(+90°)``: Motive's y-up axes to the bus's z-up axes.
 C_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 _BAD_CHARS = re.compile(r"[^A-Za-z0-9_-]")
-
-
-def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, ``w >= 0``."""
-    m = np.asarray(r, dtype=float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    out = np.array(q)
-    out /= np.linalg.norm(out)
-    return -out if out[3] < 0 else out
 
 
 @dataclass(frozen=True)
@@ -181,10 +162,7 @@ class NatNetSettings:
     connect_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("stale_s", "reconnect_s", "connect_timeout_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a finite number > 0 [s], got {v!r}")
+        require_positive(self, "stale_s", "reconnect_s", "connect_timeout_s")
         if not isinstance(self.to_world, MocapToWorld):
             raise ValidationError("to_world", "expected a MocapToWorld")
         names = {}

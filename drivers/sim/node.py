@@ -39,6 +39,8 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from drivers.checks import require_positive
+from drivers.frames import matrix_to_quat_xyzw
 from lfh_casadi.errors import ValidationError
 
 
@@ -62,12 +64,8 @@ class SimSettings:
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
-        for name in ("constraints_hz", "camera_hz", "cmd_timeout_s", "speed"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValidationError(name, f"expected a finite number >= 0, got {v!r}")
-        if self.speed <= 0 or self.cmd_timeout_s <= 0:
-            raise ValidationError("speed", "speed and cmd_timeout_s must be > 0")
+        require_positive(self, "constraints_hz", "camera_hz", allow_zero=True)
+        require_positive(self, "cmd_timeout_s", "speed")
         if self.simulator not in SIMULATORS:
             raise ValidationError("simulator", f"expected one of {SIMULATORS}, "
                                                f"got {self.simulator!r}")
@@ -105,25 +103,6 @@ def simulator_waypoints(settings: SimSettings) -> np.ndarray:
     from drivers.sim.world import default_world
 
     return np.asarray(default_world().waypoints, dtype=float)
-
-
-def quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix."""
-    R = np.asarray(R, dtype=float)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1e-12, 1.0 + R[i, i] - R[j, j] - R[k, k]))
-        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
-        q[i] = s / 4
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
 
 
 _IMAGE_ENCODING = {"depth": "32FC1", "rgb": "rgb8"}
@@ -213,7 +192,7 @@ class SimNode(Node):
         self.last_state = st
         t_ns = time.time_ns()
         self.rates["step"].tick()
-        self._state_pub.put(M.encode(M.State(st.x_p, st.x_v, quat_xyzw(st.R_wb),
+        self._state_pub.put(M.encode(M.State(st.x_p, st.x_v, matrix_to_quat_xyzw(st.R_wb),
                                              stamp_ns=t_ns, frame_id=s.frame_id)))
         if s.constraints_hz > 0 and now >= self._next_cons:
             self._next_cons = max(self._next_cons + 1.0 / s.constraints_hz, now - 0.1)

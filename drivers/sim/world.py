@@ -22,6 +22,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from drivers.frames import matrix_to_quat_xyzw, xyzw_to_wxyz
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
 from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.sdf import SdfGrid, SdfObstacle, SdfScene, SdfSceneSettings
@@ -124,23 +125,8 @@ def _fmt(v) -> str:
 
 
 def _quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix."""
-    m = np.asarray(r, dtype=float)
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
+    """Return the unit quaternion (w, x, y, z) of a rotation matrix (MJCF's order)."""
+    return xyzw_to_wxyz(matrix_to_quat_xyzw(r))
 
 
 @dataclass(frozen=True, eq=False)   # array field: identity equality

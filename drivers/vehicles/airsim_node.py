@@ -71,6 +71,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import RateMeter
+from drivers.checks import require_positive
 from drivers.errors import DriverError
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from drivers.vehicles.airsim import (
@@ -140,11 +141,9 @@ class AirSimSettings:
     land_timeout_s: float = 20.0
 
     def __post_init__(self) -> None:
-        for name in ("fov_deg", "state_hz", "cmd_rate_hz", "cmd_timeout_s", "cmd_duration_s",
-                     "rpc_timeout_s", "land_timeout_s", "reconnect_s", "state_timeout_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
+        require_positive(self, "fov_deg", "state_hz", "cmd_rate_hz", "cmd_timeout_s",
+                         "cmd_duration_s", "rpc_timeout_s", "land_timeout_s", "reconnect_s",
+                         "state_timeout_s")
         if not (isinstance(self.camera_hz, (int, float)) and 0 <= self.camera_hz < 1000):
             raise ValidationError("camera_hz", f"expected a rate >= 0, got {self.camera_hz!r}")
         if self.cmd_duration_s <= 1.0 / self.cmd_rate_hz:
@@ -202,7 +201,6 @@ class AirSimVehicle(Vehicle):
         self._next_connect = 0.0
         self._next_state = 0.0
         self._last_state = -math.inf
-        self._latest: VehicleState | None = None
         self._error = "not connected yet"
 
     def connect(self) -> None:
@@ -223,7 +221,6 @@ class AirSimVehicle(Vehicle):
             self._last_state = time.monotonic()
             state = VehicleState(st.pos_m, st.vel_m_s, st.quat_xyzw, st.ang_vel_rad_s,
                                  self._last_state)
-            self._latest = state
             self._emit(state)
         return True
 
@@ -277,10 +274,6 @@ class AirSimVehicle(Vehicle):
             log.error("airsim: land failed: %s", exc)
             return False
 
-    def read_state(self) -> VehicleState | None:
-        """Return the newest polled state."""
-        return self._latest
-
     def link_problem(self, now: float) -> str | None:
         """Return why there is no connection or no recent state, or ``None``."""
         peer = self.ctl.peer
@@ -314,10 +307,9 @@ class AirSimNode(VehicleNode):
 
     def __init__(self, keys: Keys, settings: AirSimSettings = AirSimSettings(),
                  bus: BusSettings | None = None, name: str = "airsim") -> None:
-        self.settings = s = settings
-        self.airsim = AirSimVehicle(settings)
-        self.ctl = self.airsim.ctl
-        super().__init__(keys, self.airsim, settings.node_settings(), bus, name=name)
+        vehicle = AirSimVehicle(settings)
+        self.settings, self.ctl, s = settings, vehicle.ctl, settings
+        super().__init__(keys, vehicle, settings.node_settings(), bus, name=name)
         self.cam = AirSimClient(s.host, s.port, s.vehicle_name, s.rpc_timeout_s)
         self.rates["frames"] = RateMeter()
         self._cam_error: str | None = None

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import abc
 import math
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -106,6 +107,8 @@ class Vehicle(abc.ABC):
 
     def __init__(self) -> None:
         self._listener: StateListener | None = None
+        self._latest: VehicleState | None = None
+        self._latest_lock = threading.Lock()
 
     # ------------------------------------------------------------ lifecycle
 
@@ -114,7 +117,9 @@ class Vehicle(abc.ABC):
         self._listener = on_state
 
     def _emit(self, state: VehicleState) -> None:
-        """Hand a new state to the listener (for subclasses)."""
+        """Keep a new state as :meth:`read_state` and hand it to the listener (for subclasses)."""
+        with self._latest_lock:
+            self._latest = state
         listener = self._listener
         if listener is not None:
             listener(state)
@@ -171,9 +176,10 @@ class Vehicle(abc.ABC):
 
     # ------------------------------------------------------------ state and health
 
-    @abc.abstractmethod
     def read_state(self) -> VehicleState | None:
         """Return the newest state, or ``None`` before any arrived."""
+        with self._latest_lock:
+            return self._latest
 
     @abc.abstractmethod
     def link_problem(self, now: float) -> str | None:

@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
+from drivers.frames import euler_to_quat_xyzw, xyzw_to_wxyz
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
@@ -116,14 +117,6 @@ def ned_frd_to_world_flu(q_wxyz: np.ndarray) -> np.ndarray:
     qy = s * aw - s * az
     qz = s * ay - s * ax
     return np.array([qx, qy, qz, qw])
-
-
-def _quat_from_euler_wxyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
 
 def _rotate_wxyz(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -635,7 +628,7 @@ class MavlinkClient:
                 pos = np.array([msg.x, msg.y, msg.z], dtype=float)
                 vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
             elif kind == "ATTITUDE":
-                q = _quat_from_euler_wxyz(msg.roll, msg.pitch, msg.yaw)
+                q = xyzw_to_wxyz(euler_to_quat_xyzw(msg.roll, msg.pitch, msg.yaw))
                 rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
             else:  # ODOMETRY
                 if msg.frame_id not in (self._mav2.MAV_FRAME_LOCAL_NED,

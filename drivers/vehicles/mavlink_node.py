@@ -55,8 +55,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -64,6 +62,7 @@ import numpy as np
 
 from bridge.config import BusSettings
 from bridge.keys import Keys
+from drivers.checks import require_positive
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
 from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
@@ -110,12 +109,8 @@ class MavlinkSettings:
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
-        for name in ("cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
-                     "max_speed_m_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                    math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a positive finite number, got {v!r}")
+        require_positive(self, "cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
+                         "max_speed_m_s")
         if not (isinstance(self.hold_on_exit_s, (int, float)) and 0 <= self.hold_on_exit_s < 10):
             raise ValidationError("hold_on_exit_s",
                                   f"expected 0..10 s, got {self.hold_on_exit_s!r}")
@@ -153,8 +148,6 @@ class MavlinkVehicle(Vehicle):
                                     heartbeat_timeout_s=settings.heartbeat_timeout_s,
                                     signing_key=settings.signing_key,
                                     on_state=self._on_mavlink_state)
-        self._lock = threading.Lock()
-        self._latest: VehicleState | None = None
 
     def connect(self) -> None:
         """Open the link, wait for the vehicle's heartbeat, set the mode and arm if asked."""
@@ -193,11 +186,6 @@ class MavlinkVehicle(Vehicle):
             log.error("mavlink: land failed: %s", exc)
             return False
 
-    def read_state(self) -> VehicleState | None:
-        """Return the newest state in the world frame."""
-        with self._lock:
-            return self._latest
-
     def link_problem(self, now: float) -> str | None:
         """Return ``"vehicle lost: no HEARTBEAT for X s"`` after ``heartbeat_timeout_s``."""
         age = self.client.heartbeat_age_s()
@@ -219,33 +207,22 @@ class MavlinkVehicle(Vehicle):
         state = VehicleState(world_to_ned(st.pos_ned_m), world_to_ned(st.vel_ned_m_s),
                              ned_frd_to_world_flu(st.quat_ned_frd_wxyz), np.array([p, -q, -r]),
                              st.t_monotonic)
-        with self._lock:
-            self._latest = state
         self._emit(state)
 
 
 class MavlinkNode(VehicleNode):
-    """Bus node forwarding ``cmd_vel`` to a MAVLink vehicle (see the module docstring).
+    """The ``lfh run mavlink`` node: a :class:`VehicleNode` around a :class:`MavlinkVehicle`.
 
-    Parameters
-    ----------
-    keys
-        The robot's keys.
-    settings
-        Driver settings.
-    bus
-        Session settings.
-    status_period_s
-        Period of the status message [s].
+    Built from the robot's ``keys``, the driver ``settings``, the ``bus``
+    settings and the status period; ``client`` is the vehicle's
+    :class:`~drivers.vehicles.mavlink.MavlinkClient` (see the module docstring).
     """
 
     def __init__(self, keys: Keys, settings: MavlinkSettings = MavlinkSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
-        self.settings = settings
-        self.mavlink = MavlinkVehicle(settings)
-        #: the MAVLink link (message counters in ``client.counts``)
-        self.client = self.mavlink.client
-        super().__init__(keys, self.mavlink, settings.node_settings(), bus, status_period_s)
+        vehicle = MavlinkVehicle(settings)
+        self.settings, self.client = settings, vehicle.client
+        super().__init__(keys, vehicle, settings.node_settings(), bus, status_period_s)
 
 
 # ---------------------------------------------------------------- command line

@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from drivers.checks import require_positive
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from lfh_casadi.errors import ValidationError
 
@@ -62,16 +63,11 @@ class MockVehicle(Vehicle):
                  takeoff: bool = False, battery_pct: float = math.nan,
                  name: str = "mock") -> None:
         super().__init__()
-        for field_name, v in (("state_rate_hz", state_rate_hz),
-                              ("state_timeout_s", state_timeout_s)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValidationError(field_name, f"expected a positive number, got {v!r}")
-        if not (isinstance(tau_s, (int, float)) and math.isfinite(tau_s) and tau_s >= 0):
-            raise ValidationError("tau_s", f"expected a number >= 0, got {tau_s!r}")
         self.name = name
+        self.state_rate_hz, self.tau_s, self.state_timeout_s = state_rate_hz, tau_s, state_timeout_s
+        require_positive(self, "state_rate_hz", "state_timeout_s")
+        require_positive(self, "tau_s", allow_zero=True)
         self.period_s = 1.0 / float(state_rate_hz)
-        self.tau_s = float(tau_s)
-        self.state_timeout_s = float(state_timeout_s)
         self.takeoff = takeoff
         #: reported with every state [%]
         self.battery_pct = float(battery_pct)
@@ -87,7 +83,6 @@ class MockVehicle(Vehicle):
         self._vel = np.zeros(3)
         self._yaw = 0.0
         self._cmd = (np.zeros(3), 0.0)
-        self._latest: VehicleState | None = None
         self._flying = False
         self._silent = threading.Event()
         self._stop = threading.Event()
@@ -159,11 +154,6 @@ class MockVehicle(Vehicle):
         """Report states again."""
         self._silent.clear()
 
-    def read_state(self) -> VehicleState | None:
-        """Return the newest reported state."""
-        with self._lock:
-            return self._latest
-
     def link_problem(self, now: float) -> str | None:
         """Return ``"no state from the mock vehicle for X s"`` once silent too long."""
         latest = self.read_state()
@@ -193,8 +183,6 @@ class MockVehicle(Vehicle):
                                      np.array([0.0, 0.0, math.sin(self._yaw / 2),
                                                math.cos(self._yaw / 2)]),
                                      np.array([0.0, 0.0, yaw_rate]), now, self.battery_pct)
-                if not self._silent.is_set():
-                    self._latest = state
             if not self._silent.is_set():
                 self._counts["states"] += 1
                 try:

@@ -51,6 +51,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from drivers.checks import require_positive
 from drivers.errors import DriverError
 from drivers.vehicles.base import Vehicle, VehicleState
 from lfh_casadi.errors import ValidationError
@@ -83,13 +84,10 @@ class VehicleNodeSettings:
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
-        for name in ("cmd_timeout_s", "command_rate_hz", "period_s", "max_speed_m_s"):
-            v = getattr(self, name)
-            if v is None and name in ("period_s", "max_speed_m_s"):
-                continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                    math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a positive finite number, got {v!r}")
+        for name in ("cmd_timeout_s", "command_rate_hz"):     # required; the others optional
+            if getattr(self, name) is None:
+                raise ValidationError(name, "expected a finite number > 0, got None")
+        require_positive(self, "cmd_timeout_s", "command_rate_hz", "period_s", "max_speed_m_s")
         if self.min_battery_pct is not None and not 0.0 <= self.min_battery_pct <= 100.0:
             raise ValidationError("min_battery_pct", f"expected 0..100, got {self.min_battery_pct}")
         if self.max_send_faults is not None and (
@@ -153,11 +151,14 @@ class VehicleNode(Node):
         try:
             self.vehicle.connect()
         except BaseException:
-            self._connecting = False
+            with self._lock:
+                self._connecting = False
             self._abort()
             raise
-        self._connecting = False
-        if self._faulted:              # a fault during the connect (a takeoff): land now
+        with self._lock:               # a fault during the connect (a takeoff): land now
+            self._connecting = False
+            deferred = bool(self._faulted)
+        if deferred:
             self.vehicle.land()
         try:
             super().start()
@@ -280,10 +281,11 @@ class VehicleNode(Node):
             if self._faulted:
                 return
             self._faulted = why
-        self.counters.add("fault/land")
+            deferred = self._connecting   # a land now would race the takeoff's reply:
+        self.counters.add("fault/land")  # start() lands once connect() returns
         log.error("%s: fault (%s): landing", self.name, why)
-        if self._connecting:     # a land sent now would race the takeoff's reply;
-            return               # start() lands once connect() returns
+        if deferred:
+            return
         threading.Thread(target=self.vehicle.land, name=f"{self.name}-fault-land",
                          daemon=True).start()
 

@@ -59,7 +59,9 @@ import numpy as np
 
 from bridge.config import BusSettings
 from bridge.keys import Keys
+from drivers.checks import require_positive
 from drivers.errors import CommandRejected, DriverTimeout
+from drivers.frames import euler_to_quat_xyzw
 from drivers.node_cli import driver_parser, finish_parser, host_port, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
@@ -115,12 +117,9 @@ class TelloSettings:
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
-        for name in ("full_scale_m_s", "full_scale_yaw_rad_s", "vel_unit_m_s", "rc_rate_hz",
-                     "cmd_timeout_s", "state_timeout_s", "reply_timeout_s", "land_timeout_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                    math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a positive finite number, got {v!r}")
+        require_positive(self, "full_scale_m_s", "full_scale_yaw_rad_s", "vel_unit_m_s",
+                         "rc_rate_hz", "cmd_timeout_s", "state_timeout_s", "reply_timeout_s",
+                         "land_timeout_s")
         if not 0.0 <= self.min_battery_pct <= 100.0:
             raise ValidationError("min_battery_pct", f"expected 0..100, got {self.min_battery_pct}")
         if self.rc_rate_hz > 100:
@@ -165,7 +164,6 @@ class TelloVehicle(Vehicle):
         self._pos_m = np.zeros(3)
         self._last_state_t: float | None = None
         self._yaw_rad = 0.0
-        self._latest: VehicleState | None = None
         #: the last rc sticks sent
         self.last_rc: tuple[int, int, int, int] = (0, 0, 0, 0)
 
@@ -211,11 +209,6 @@ class TelloVehicle(Vehicle):
         """Whether this client took off and has not landed."""
         return self.client.flying
 
-    def read_state(self) -> VehicleState | None:
-        """Return the newest state (world frame, dead-reckoned x and y)."""
-        with self._lock:
-            return self._latest
-
     def link_problem(self, now: float) -> str | None:
         """Return ``"no state from the Tello for X s"`` after ``state_timeout_s`` of silence."""
         age = self.client.state_age_s(now)
@@ -242,53 +235,24 @@ class TelloVehicle(Vehicle):
             self._pos_m[2] = state.height_cm / 100.0
             self._yaw_rad = yaw
             r, p = math.radians(state.roll_deg), -math.radians(state.pitch_deg)
-            st = VehicleState(self._pos_m.copy(), vel, _quat_from_rpy(r, p, yaw), np.zeros(3),
+            st = VehicleState(self._pos_m.copy(), vel, euler_to_quat_xyzw(r, p, yaw), np.zeros(3),
                               t, state.battery_pct)
-            self._latest = st
         self._emit(st)
 
 
 class TelloNode(VehicleNode):
-    """Bus node forwarding ``cmd_vel`` to a Tello (see the module docstring).
+    """The ``lfh run tello`` node: a :class:`VehicleNode` around a :class:`TelloVehicle`.
 
-    Parameters
-    ----------
-    keys
-        The robot's keys.
-    settings
-        Driver settings.
-    bus
-        Session settings.
-    status_period_s
-        Period of the status message [s].
+    Built from the robot's ``keys``, the driver ``settings``, the ``bus``
+    settings and the status period; ``client`` is the drone's
+    :class:`~drivers.vehicles.tello.TelloClient` (see the module docstring).
     """
 
     def __init__(self, keys: Keys, settings: TelloSettings = TelloSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
-        self.settings = settings
-        self.tello = TelloVehicle(settings)
-        #: the Tello link (packet counters in ``client.counts``)
-        self.client = self.tello.client
-        super().__init__(keys, self.tello, settings.node_settings(), bus, status_period_s)
-
-    @property
-    def hovering(self) -> bool:
-        """Whether the node sends ``rc 0 0 0 0`` for lack of fresh commands."""
-        return self.holding
-
-    @property
-    def last_rc(self) -> tuple[int, int, int, int]:
-        """The last rc sticks sent."""
-        return self.tello.last_rc
-
-
-def _quat_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Return the quaternion (x, y, z, w) of intrinsic z-y-x (yaw, pitch, roll) angles [rad]."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
+        vehicle = TelloVehicle(settings)
+        self.settings, self.client = settings, vehicle.client
+        super().__init__(keys, vehicle, settings.node_settings(), bus, status_period_s)
 
 
 # ---------------------------------------------------------------- command line
