@@ -13,10 +13,13 @@ time since start.
 
 Math
 ----
+The force law of :class:`lfh_casadi.loop.law.ForceLaw`:
 ``u_ref = (x_vd - x_v) / dt_ref``; the generated C solver
 (:func:`lfh_casadi.qp.binding.load`) returns ``F = k_f (u_cbf - u_ref)`` with
 ``|F| <= f_max``. Per-group gains become per-row gains through each row's
-group index. At most ``m_max`` rows enter the QP (the smallest ``h``).
+group index. At most ``m_max`` rows enter the QP (the smallest ``h``). This
+node is the law's bus glue: it decodes the inputs, takes their receive times
+as their ages, calls the law once per ``cmd_vel`` and publishes its answer.
 
 Safety rules
 ------------
@@ -25,7 +28,7 @@ Safety rules
 * **stale inputs**: when the last ``state`` or ``constraints`` is older than
   ``stale_s`` (receive time; default 0.1 s), or none was received, the force
   ramps to zero over ``ramp_s`` (and back up when they are fresh again); the
-  sample then carries ``Status.WATCHDOG``.
+  sample then carries ``Status.WATCHDOG`` (the law's ramp).
 * **device lost**: no ``cmd_vel`` for ``device_timeout_s`` -> a zero force and
   a stop command (zero ``cmd_vel``, which the drone driver executes; it is
   not delivered to this node's own subscriber), repeated every
@@ -35,7 +38,8 @@ Safety rules
 
 Gains hot reload: a ``Gains`` message, or a change of ``gains_file`` (a
 ``gains-*.toml`` from ``lfh fit``, polled twice a second), replaces the gains
-of the groups it names; an update naming an unknown group is rejected whole.
+of the groups it names; an update naming an unknown group is rejected whole
+(:class:`lfh_casadi.loop.gains.GainsTable`).
 """
 
 from __future__ import annotations
@@ -58,59 +62,39 @@ from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.qp.status import Status
+from lfh_casadi.loop.gains import GainsTable, UnknownGroups
+from lfh_casadi.loop.law import ForceLaw, LawSettings, check_positive
 
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True)
-class HapticSettings:
-    """Settings of the haptic loop (the ``[haptic]`` table of a rig file)."""
+class HapticSettings(LawSettings):
+    """Settings of the haptic loop (the ``[haptic]`` table of a rig file).
 
-    #: spatial dimension d (2 or 3)
-    dim: int = 3
-    #: constraint rows the QP takes (the closest ones are kept)
-    m_max: int = 16
-    #: force gain k_f [N/(m/s^2)]
-    k_f: float = 1.0
-    #: force limit |F| <= f_max [N]
-    f_max: float = 10.0
-    #: time constant of u_ref = (x_vd - x_v) / dt_ref [s]
-    dt_ref: float = 0.5
-    #: state / constraints older than this ramp the force to zero [s]
-    stale_s: float = 0.1
-    #: time for the force to ramp from full to zero (and back) [s]
-    ramp_s: float = 0.1
+    The law's fields (``dim``, ``m_max``, ``k_f``, ``f_max``, ``dt_ref``,
+    ``stale_s``, ``ramp_s``, ``default_gains``) are those of
+    :class:`lfh_casadi.loop.law.LawSettings`; the node adds its device
+    watchdog, the gains file it watches and the frame it publishes in.
+    """
+
     #: no cmd_vel for this long -> zero force and a stop command [s]
     device_timeout_s: float = 0.05
     #: period of the repeated stop command while the device is silent [s]
     stop_repeat_s: float = 0.1
-    #: gains of rows whose group the loop has no gains for (k1, k2)
-    default_gains: tuple[float, float] = (1.0, 2.0)
     #: gains-*.toml to watch and hot-reload (None: none)
     gains_file: str | None = None
     #: frame of the published force
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
-        if self.dim not in (2, 3):
-            raise ValidationError("dim", f"expected 2 or 3, got {self.dim!r}")
-        if not (isinstance(self.m_max, int) and 1 <= self.m_max <= 64):
-            raise ValidationError("m_max", f"expected an int in [1, 64], got {self.m_max!r}")
-        for name in ("k_f", "f_max", "dt_ref", "stale_s", "ramp_s", "device_timeout_s",
-                     "stop_repeat_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
-        k = tuple(self.default_gains)
-        if len(k) != 2 or not all(isinstance(x, (int, float)) and x > 0 for x in k):
-            raise ValidationError("default_gains", f"expected (k1, k2) > 0, got {k!r}")
-        object.__setattr__(self, "default_gains", (float(k[0]), float(k[1])))
+        """Check every field (see :meth:`LawSettings.__post_init__`)."""
+        super().__post_init__()
+        check_positive(self, ("device_timeout_s", "stop_repeat_s"))
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> HapticSettings:
-        """Settings from a TOML table; unknown keys raise naming them."""
+        """Read the settings from a TOML table; unknown keys raise naming them."""
         return _from_mapping(cls, table, "haptic")
 
 
@@ -221,35 +205,27 @@ class HapticLoop(Node):
                  status_period_s: float = 1.0) -> None:
         super().__init__("haptic", keys, bus, period_s=0.005, status_period_s=status_period_s)
         self.settings = settings
-        if solver is None:
-            from lfh_casadi.qp import binding
-
-            solver = binding.load(settings.dim, settings.m_max)
-        if solver.dim != settings.dim or solver.m_max < settings.m_max:
-            raise ValidationError("solver", f"expected a solver for dim={settings.dim}, "
-                                            f"m_max>={settings.m_max}, got {solver.dim}, "
-                                            f"{solver.m_max}")
-        self.solver = solver
         self._lock = threading.Lock()
-        self._names: list[str] = list(gains.group_names)
-        self._k1 = np.array(gains.k1, dtype=float)
-        self._k2 = np.array(gains.k2, dtype=float)
-        self._gains_source = gains.source or "nominal"
+        table = GainsTable(gains.group_names, gains.k1, gains.k2, gains.source or "nominal",
+                           settings.default_gains)
+        #: the force law (the node holds ``_lock`` around its steps and gains updates)
+        self.law = ForceLaw(settings, table, solver, fault=self.fault, count=self.counters.add)
+        self.solver = self.law.solver
         self._gains_msg = gains
+        self._gains_version = table.version
         d = settings.dim
         self._empty_rows = M.ConstraintArray(ConstraintSet.empty(d), 0, settings.frame_id)
+        self._no_state = np.full(d, np.nan)
+        self._no_state.setflags(write=False)
         self._state: M.State | None = None
         self._state_rx = -math.inf
-        self._cons: M.ConstraintArray | None = None
+        self._cons: M.ConstraintArray = self._empty_rows
         self._cons_rx = -math.inf
-        self._cons_used: tuple[Any, M.ConstraintArray, ConstraintSet] | None = None
-        #: (rows, gains message) last packed into the solver with set_rows
-        self._packed: tuple[ConstraintSet, M.Gains] | None = None
+        #: (message, rows the law used, the message of those rows)
+        self._cons_used: tuple[M.ConstraintArray, ConstraintSet, M.ConstraintArray] | None = None
         self._last_cmd_rx: float | None = None
         self._device_lost = True
         self._next_stop = 0.0
-        self._scale = 0.0
-        self._last_step = None
         self.seq = 0
         self.t0 = time.monotonic()
         self.rates = {k: RateMeter() for k in ("step", "cmd_vel", "state", "constraints")}
@@ -308,38 +284,28 @@ class HapticLoop(Node):
     def apply_gains(self, gains: dict[str, tuple[float, float]], source: str) -> bool:
         """Replace the gains of the groups named in ``gains``; whether it was accepted."""
         with self._lock:
-            unknown = sorted(set(gains) - set(self._names))
-            if unknown:
-                self.fault("gains/rejected", f"from {source}: unknown groups {unknown}; "
-                                             f"the loop has {self._names}")
+            try:
+                self.law.gains.update(gains, source)
+            except UnknownGroups as exc:
+                self.fault("gains/rejected", f"from {source}: unknown groups {exc.unknown}; "
+                                             f"the loop has {exc.known}")
                 return False
-            for name, (k1, k2) in gains.items():
-                i = self._names.index(name)
-                self._k1[i], self._k2[i] = float(k1), float(k2)
-            self._gains_source = source
             self._rebuild_gains()
         self.counters.add("gains/applied")
         log.info("%s: gains from %s applied: %s", self.name, source, gains)
         return True
 
     def _rebuild_gains(self) -> None:
-        self._gains_msg = M.Gains(tuple(self._names), self._k1.copy(), self._k2.copy(),
-                                  self._gains_source, time.time_ns())
+        """Make the gains message of the law's table (after a change of it)."""
+        t = self.law.gains
+        self._gains_msg = M.Gains(tuple(t.names), t.k1.copy(), t.k2.copy(), t.source,
+                                  time.time_ns())
+        self._gains_version = t.version
 
     def gains(self) -> M.Gains:
-        """The gains in use."""
+        """Return the gains in use."""
         with self._lock:
             return self._gains_msg
-
-    def _ensure_groups(self, top: int) -> None:
-        """Give groups ``len(names) .. top`` the default gains (rows of unknown groups)."""
-        while len(self._names) <= top:
-            self._names.append(f"group_{len(self._names)}")
-            self._k1 = np.append(self._k1, self.settings.default_gains[0])
-            self._k2 = np.append(self._k2, self.settings.default_gains[1])
-            self.fault("rows/unknown_group", f"row group {top} has no gains; using "
-                                             f"{self.settings.default_gains}")
-        self._rebuild_gains()
 
     def _poll_gains_file(self, force: bool = False) -> None:
         from lfh_casadi.session.files import load_gains
@@ -395,26 +361,15 @@ class HapticLoop(Node):
                 self.fault("fault/publish_sample", exc_info=True)
         self._step_us.append((time.perf_counter() - t_start) * 1e6)
 
-    def _rows(self) -> tuple[M.ConstraintArray, ConstraintSet]:
-        """The rows the QP takes (at most m_max, the smallest h), cached per message."""
-        cons = self._cons
-        if cons is None:
-            return self._empty_rows, self._empty_rows.constraints
+    def _used(self, cons: M.ConstraintArray, rows: ConstraintSet) -> M.ConstraintArray:
+        """Return the message of the rows the law used (``cons`` itself unless it cut them)."""
         cached = self._cons_used
-        if cached is not None and cached[0] is cons:
-            return cached[1], cached[2]
-        rows = cons.constraints
-        used = cons
-        if rows.m > self.settings.m_max:
-            keep = np.sort(np.argsort(rows.h, kind="stable")[:self.settings.m_max])
-            rows = ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
-            used = M.ConstraintArray(rows, cons.stamp_ns, cons.frame_id)
-            self.fault("rows/truncated", f"{cons.constraints.m} rows, the QP takes "
-                                         f"{self.settings.m_max}")
-        if rows.m and rows.group.max() >= len(self._names):
-            self._ensure_groups(int(rows.group.max()))
-        self._cons_used = (cons, used, rows)
-        return used, rows
+        if cached is not None and cached[0] is cons and cached[1] is rows:
+            return cached[2]
+        used = cons if rows is cons.constraints else M.ConstraintArray(rows, cons.stamp_ns,
+                                                                        cons.frame_id)
+        self._cons_used = (cons, rows, used)
+        return used
 
     def _step(self, cmd: M.VelocityCommand, now: float) -> tuple[np.ndarray, Any]:
         s = self.settings
@@ -422,45 +377,15 @@ class HapticLoop(Node):
         x_vd = cmd.vel_m_s[:d]
         st = self._state
         if st is None:
-            x_p = x_v = np.full(d, np.nan)
+            x_p = x_v = self._no_state
         else:
             x_p, x_v = st.pos_m[:d], st.vel_m_s[:d]
-        stale = (now - self._state_rx > s.stale_s) or (now - self._cons_rx > s.stale_s)
-        dt = 0.0 if self._last_step is None else now - self._last_step
-        self._last_step = now
-        was = self._scale
-        if stale:
-            self._scale = max(0.0, self._scale - dt / s.ramp_s)
-            if was == 1.0:
-                which = "state" if now - self._state_rx > s.stale_s else "constraints"
-                self.fault(f"watchdog/{which}_stale", "force ramps to zero")
-        else:
-            self._scale = min(1.0, self._scale + dt / s.ramp_s) if self.seq else 1.0
-        used, rows = self._rows()
-        u_ref = (x_vd - x_v) / s.dt_ref
-        # rows change at the constraint rate, x_v and u_ref every step: pack the
-        # rows into the solver only when they or the gains changed
-        key = (rows, self._gains_msg)
-        if self._packed is None or self._packed[0] is not rows or self._packed[1] is not key[1]:
-            g = rows.group
-            self.solver.set_rows(rows.h, rows.grad, rows.hess, k1=self._k1[g], k2=self._k2[g],
-                                 k_f=s.k_f, f_max=s.f_max)
-            self._packed = key
-        r = self.solver.step(x_v, u_ref)
-        force = np.asarray(r.F, dtype=float)
-        status = int(r.status)
-        norm = math.hypot(*force.tolist())
-        if not (math.isfinite(norm) and norm <= s.f_max * (1 + 1e-9)):
-            self.fault("fault/force_out_of_range", f"|F| = {norm}")
-            force = np.zeros(d)
-            status |= Status.SOLVER_FAILED
-        if status & Status.BAD_INPUT:  # before the first state the inputs are NaN by design
-            self.counters.add("fault/bad_input" if st is not None else "watchdog/no_state")
-        if status & Status.SOLVER_FAILED:
-            self.counters.add("fault/solver_failed")
-        if self._scale < 1.0:
-            force = force * self._scale
-            status |= Status.WATCHDOG
+        cons = self._cons
+        force, u_ref, status, rows = self.law.step(x_vd, x_v, cons.constraints, now,
+                                                   now - self._state_rx, now - self._cons_rx)
+        if self.law.gains.version != self._gains_version:  # the rows named new groups
+            self._rebuild_gains()
+        used = self._used(cons, rows)
         gains = self._gains_msg
         t = now - self.t0
 
@@ -504,7 +429,7 @@ class HapticLoop(Node):
         now = time.monotonic()
         with self._lock:
             rates = {k: r.rate(now) for k, r in self.rates.items()}
-            lost, scale = self._device_lost, self._scale
+            lost, scale = self._device_lost, self.law.scale
             ages = {"state": now - self._state_rx, "constraints": now - self._cons_rx}
             times, self._step_us = self._step_us, []
         if times:
@@ -524,7 +449,7 @@ class HapticLoop(Node):
             watchdog = M.WATCHDOG_WARN
             message = f"stale {', '.join(stale)}: force ramping" if stale else "force ramping up"
         else:
-            watchdog, message = M.WATCHDOG_OK, f"running, gains {self._gains_source}"
+            watchdog, message = M.WATCHDOG_OK, f"running, gains {self.law.gains.source}"
         return rates, watchdog, message
 
     def status(self) -> M.Status:

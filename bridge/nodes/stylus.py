@@ -58,7 +58,7 @@ class StylusSettings:
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> StylusSettings:
-        """Settings from a TOML table; unknown keys raise naming them."""
+        """Read the settings from a TOML table; unknown keys raise naming them."""
         from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "stylus")

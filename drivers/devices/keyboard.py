@@ -13,7 +13,7 @@ A file descriptor (``fd=0``, the terminal ``lfh run keyboard`` runs in).
 
 Keys move a **virtual stylus** in the OpenHaptics device frame (x right,
 y up, z towards the operator, mm), so the node's usual mapping
-(:func:`drivers.devices.haptic.stylus_to_velocity`) turns it into ``x_vd``:
+(:func:`lfh_casadi.loop.stylus.stylus_to_velocity`) turns it into ``x_vd``:
 
 =====  =====================================  =========================
 key    virtual stylus                         x_vd with the default map
@@ -155,7 +155,7 @@ class KeyboardDevice(HapticDevice):
         return True
 
     def read(self) -> StylusReading:
-        """The virtual stylus; raises :class:`KeyboardClosed` once input ended or ``q``."""
+        """Return the virtual stylus; raise :class:`KeyboardClosed` once input ended or ``q``."""
         if self._closed is not None:
             raise KeyboardClosed(self._closed)
         with self._lock:

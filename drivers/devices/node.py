@@ -19,10 +19,10 @@ bus flags of :func:`bridge.config.add_bus_arguments` for both.
 Frames and units
 ----------------
 Stylus positions are in the OpenHaptics device frame [mm] (x right, y up,
-z towards the operator); :func:`drivers.devices.haptic.stylus_to_velocity` maps them
+z towards the operator); :func:`lfh_casadi.loop.stylus.stylus_to_velocity` maps them
 to ``x_vd`` with the neutral point, dead band, axis map (default world x =
 -device z, y = -device x, z = device y: push forward to fly forward), scale
-and speed limit of :class:`drivers.devices.haptic.StylusMapping`. The bus force is
+and speed limit of :class:`lfh_casadi.loop.stylus.StylusMapping`. The bus force is
 mapped back with the transposed axis map, times ``force_scale``, clamped to
 ``max_force_n``.
 
@@ -55,16 +55,11 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.devices.haptic import (
-    HD_DEVICE_BUTTON_2,
-    HapticDevice,
-    StylusMapping,
-    force_to_device,
-    stylus_to_velocity,
-)
+from drivers.devices.haptic import HD_DEVICE_BUTTON_2, HapticDevice
 from drivers.errors import HapticDeviceError
 from drivers.node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.loop.stylus import StylusMapping, force_to_device, stylus_to_velocity
 
 log = logging.getLogger(__name__)
 
@@ -224,7 +219,7 @@ class DeviceNode(Node):
         return rates, M.WATCHDOG_OK, f"x_vd ({v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f}) m/s"
 
     def status(self) -> M.Status:
-        """The status, with the device's counters."""
+        """Return the status, with the device's counters."""
         st = super().status()
         extra = {f"device/{k}": int(v) for k, v in self.device.stats().items()
                  if not k.endswith("_hz")}
@@ -263,7 +258,7 @@ def _mapping_from_args(args: argparse.Namespace) -> StylusMapping:
 
 
 def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
-    """The ``lfh run touch`` / ``lfh run keyboard`` argument parser."""
+    """Build the ``lfh run touch`` / ``lfh run keyboard`` argument parser."""
     from bridge.config import add_bus_arguments
 
     p = driver_parser(prog, __doc__, "r1")

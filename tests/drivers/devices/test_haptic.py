@@ -1,8 +1,9 @@
 """Haptic device driver tests.
 
-The stylus mapping, the OpenHaptics ctypes path against a stand-in HD library
+The force clamp, the OpenHaptics ctypes path against a stand-in HD library
 (tests/support/peers/fake_hd.c, compiled here with the system cc), the keyboard
-device, and the device node on a loopback Zenoh bus.
+device, and the device node on a loopback Zenoh bus (with the stylus mapping of
+:mod:`lfh_casadi.loop.stylus`, tested on its own in tests/lfh_casadi/loop).
 """
 
 from __future__ import annotations
@@ -17,17 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.devices.haptic import (
-    OpenHapticsDevice,
-    StylusMapping,
-    axis_matrix,
-    clamp_force,
-    force_to_device,
-    stylus_to_velocity,
-)
+from drivers.devices.haptic import OpenHapticsDevice, clamp_force
 from drivers.devices.keyboard import KeyboardClosed, KeyboardDevice
-from drivers.errors_devices import HdError, HdLibraryNotFound
-from lfh_casadi.errors import ValidationError
+from drivers.errors import HdError, HdLibraryNotFound
+from lfh_casadi.loop.stylus import StylusMapping, stylus_to_velocity
 from tests.support import REPO_ROOT  # noqa: E402
 from tests.support.net import free_tcp_port as free_port  # noqa: E402
 from tests.support.net import wait_until as _wait
@@ -37,59 +31,14 @@ FAKE_HD_C = REPO_ROOT / "tests" / "support" / "peers" / "fake_hd.c"
 pytestmark = pytest.mark.timeout(30)
 
 
-# ---------------------------------------------------------------- mapping
+# ---------------------------------------------------------------- force clamp
+# (the stylus mapping itself: tests/lfh_casadi/loop/test_stylus.py)
 
 
-def test_inside_the_dead_band_the_command_is_zero() -> None:
-    m = StylusMapping(dead_band_mm=5.0)
-    assert np.array_equal(stylus_to_velocity([3.0, 2.0, -2.0], m), np.zeros(3))
-    assert np.array_equal(stylus_to_velocity([0.0, 0.0, 0.0], m), np.zeros(3))
-
-
-def test_the_command_is_continuous_at_the_dead_band_edge_and_scales_past_it() -> None:
-    m = StylusMapping(scale_m_s_per_mm=0.02, dead_band_mm=5.0, max_speed_m_s=10.0)
-    just_out = stylus_to_velocity([0.0, 0.0, -5.0001], m)
-    assert np.linalg.norm(just_out) < 1e-5
-    v = stylus_to_velocity([0.0, 0.0, -25.0], m)        # 20 mm past the band, pushed away
-    np.testing.assert_allclose(v, [0.4, 0.0, 0.0], atol=1e-12)
-
-
-def test_the_default_axis_map_flies_forward_left_and_up() -> None:
-    m = StylusMapping(dead_band_mm=0.0, scale_m_s_per_mm=0.01, max_speed_m_s=10.0)
-    np.testing.assert_allclose(stylus_to_velocity([0, 0, -10], m), [0.1, 0, 0])   # away: fwd
-    np.testing.assert_allclose(stylus_to_velocity([-10, 0, 0], m), [0, 0.1, 0])   # left
-    np.testing.assert_allclose(stylus_to_velocity([0, 10, 0], m), [0, 0, 0.1])    # up
-
-
-def test_the_neutral_point_speed_limit_and_planar_mode_apply() -> None:
-    m = StylusMapping(neutral_mm=(0, 0, 50), dead_band_mm=0.0, scale_m_s_per_mm=1.0,
-                      max_speed_m_s=2.0, dim=2)
-    assert np.array_equal(stylus_to_velocity([0, 0, 50], m), np.zeros(3))
-    v = stylus_to_velocity([0, 30, 20], m)     # 30 mm up (dropped: 2-D) and 30 mm away
-    assert v[2] == 0.0
-    np.testing.assert_allclose(v, [2.0, 0.0, 0.0])
-
-
-def test_a_custom_axis_map_is_a_signed_permutation_and_bad_ones_are_rejected() -> None:
-    np.testing.assert_array_equal(axis_matrix("x,y,z"), np.eye(3))
-    np.testing.assert_array_equal(axis_matrix(["-y", "z", "x"]),
-                                  [[0, -1, 0], [0, 0, 1], [1, 0, 0]])
-    for bad in ("x,x,z", "x,y", "x,y,w", "--x,y,z"):
-        with pytest.raises(ValidationError, match="axis_map"):
-            axis_matrix(bad)
-    with pytest.raises(ValidationError, match="dead_band_mm"):
-        StylusMapping(dead_band_mm=-1.0)
-
-
-def test_non_finite_inputs_give_zero_and_the_force_clamp_keeps_the_direction() -> None:
-    m = StylusMapping()
-    assert np.array_equal(stylus_to_velocity([np.nan, 0, 0], m), np.zeros(3))
+def test_the_force_clamp_keeps_the_direction_and_zeroes_non_finite_forces() -> None:
     np.testing.assert_allclose(clamp_force([6.0, 8.0, 0.0], 2.0), [1.2, 1.6, 0.0])
     np.testing.assert_allclose(clamp_force([0.3, 0.0, 0.0], 2.0), [0.3, 0.0, 0.0])
     assert np.array_equal(clamp_force([np.inf, 0, 0], 2.0), np.zeros(3))
-    # world force forward (+x) pushes the stylus away from the operator (-z device)
-    np.testing.assert_allclose(force_to_device([1.0, 0.0, 0.0], m), [0.0, 0.0, -1.0])
-    np.testing.assert_allclose(force_to_device([0.0, 2.0], m, 0.5), [-1.0, 0.0, 0.0])
 
 
 # ---------------------------------------------------------------- the HD stand-in
