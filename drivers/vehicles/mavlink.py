@@ -34,8 +34,10 @@ device (``/dev/ttyACM0``, with ``baud``).
 Frames
 ------
 The bus world frame is ENU-like (x east, y north, z up); MAVLink local is
-NED (x north, y east, z down) with an FRD body. :func:`world_to_ned` (its
-own inverse) and :func:`ned_frd_to_world_flu` are the whole mapping.
+NED (x north, y east, z down) with an FRD body. The client speaks NED;
+:func:`~drivers.vehicles.mavlink_wire.world_to_ned` (its own inverse) and
+:func:`~drivers.vehicles.mavlink_wire.ned_frd_to_world_flu` are the whole
+mapping, with the decoded messages, in :mod:`drivers.vehicles.mavlink_wire`.
 
 No module-level state: each :class:`MavlinkClient` owns its connection and
 three threads (receive, heartbeat, setpoints), and MAVLink 2 is chosen per
@@ -44,7 +46,6 @@ connection, without pymavlink's ``MAVLINK20`` environment variable.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import queue
@@ -52,154 +53,27 @@ import re
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
-from drivers.frames import euler_to_quat_xyzw, xyzw_to_wxyz
+from drivers.errors import CommandRejected, DriverTimeout
+from drivers.vehicles.mavlink_wire import (
+    VELOCITY_YAW_RATE_MASK,
+    Heartbeat,
+    MavlinkState,
+    decode_heartbeat,
+    load_pymavlink,
+    merge_state,
+)
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 
-# POSITION_TARGET_TYPEMASK bits (common.xml)
-_X, _Y, _Z = 1, 2, 4
-_VX, _VY, _VZ = 8, 16, 32
-_AX, _AY, _AZ = 64, 128, 256
-_FORCE, _YAW, _YAW_RATE = 512, 1024, 2048
-#: type_mask of a velocity + yaw-rate setpoint (0x05C7 = 1479)
-VELOCITY_YAW_RATE_MASK = _X | _Y | _Z | _AX | _AY | _AZ | _YAW
 #: the least setpoint rate we accept [Hz]
 MIN_SETPOINT_RATE_HZ = 20.0
 
 _ADDRESS_RE = re.compile(r"(udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}")
-
-
-def _pymavlink() -> tuple[Any, Any]:
-    """``(mavutil, the MAVLink 2 ardupilotmega dialect)``, or :class:`MissingExtra`."""
-    try:
-        from pymavlink import mavutil
-        from pymavlink.dialects.v20 import ardupilotmega
-    except ImportError as exc:
-        raise MissingExtra("pymavlink", "mavlink") from exc
-    return mavutil, ardupilotmega
-
-
-# ---------------------------------------------------------------- frames
-
-
-def world_to_ned(v: np.ndarray) -> np.ndarray:
-    """Swap a vector between the world frame (ENU: x east, y north, z up) and NED.
-
-    The map (x, y, z) -> (y, x, -z) is its own inverse, so this also turns a
-    NED vector into a world one. Yaw rates flip sign (about up vs about down).
-    """
-    v = np.asarray(v, dtype=float)
-    return np.array([v[1], v[0], -v[2]])
-
-
-def ned_frd_to_world_flu(q_wxyz: np.ndarray) -> np.ndarray:
-    """Attitude of an FRD body in NED (MAVLink ``w, x, y, z``) as FLU body in ENU (``x, y, z, w``).
-
-    ``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu`` with ``q_enu_ned`` a half
-    turn about (1, 1, 0)/sqrt(2) and ``q_frd_flu`` a half turn about x.
-    """
-    w, x, y, z = (float(c) for c in q_wxyz)
-    # q_ned_frd * q_frd_flu, q_frd_flu = (w 0, x 1, y 0, z 0)
-    a = (-x, w, z, -y)
-    # q_enu_ned * a, q_enu_ned = (0, s, s, 0)
-    s = math.sqrt(0.5)
-    aw, ax, ay, az = a
-    qw = -s * ax - s * ay
-    qx = s * aw + s * az
-    qy = s * aw - s * az
-    qz = s * ay - s * ax
-    return np.array([qx, qy, qz, qw])
-
-
-def _rotate_wxyz(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-    return r @ np.asarray(v, dtype=float)
-
-
-# ---------------------------------------------------------------- state
-
-
-@dataclass(frozen=True, eq=False)
-class MavlinkState:
-    """What the vehicle last reported (MAVLink frames, SI units).
-
-    Attributes
-    ----------
-    pos_ned_m
-        (3,) local position, NED [m].
-    vel_ned_m_s
-        (3,) velocity, NED [m/s].
-    quat_ned_frd_wxyz
-        (4,) attitude of the FRD body in NED, ``w, x, y, z``.
-    ang_vel_frd_rad_s
-        (3,) body rates (roll, pitch, yaw rate) [rad/s].
-    t_monotonic
-        When the newest of these fields arrived (``time.monotonic``).
-    source
-        The message that updated it last (``"LOCAL_POSITION_NED"``,
-        ``"ATTITUDE"``, ``"ODOMETRY"``).
-    """
-
-    pos_ned_m: np.ndarray
-    vel_ned_m_s: np.ndarray
-    quat_ned_frd_wxyz: np.ndarray
-    ang_vel_frd_rad_s: np.ndarray
-    t_monotonic: float
-    source: str
-
-
-@dataclass(frozen=True)
-class Heartbeat:
-    """The vehicle's last ``HEARTBEAT``, decoded."""
-
-    autopilot: int
-    vehicle_type: int
-    armed: bool
-    mode: str
-    base_mode: int
-    custom_mode: int
-    system_status: int
-    system: int
-    component: int
-    t_monotonic: float
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """Read the 32-byte MAVLink 2 secret key stored in a file.
-
-    The file holds 32 raw bytes, 64 hex digits, or a passphrase whose SHA-256
-    is the key (the convention of MAVProxy's ``signing setup PASSPHRASE``).
-
-    Raises
-    ------
-    ValidationError
-        If the file is empty or cannot be read.
-    """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ValidationError("signing_key", f"cannot read {path}: {exc.strerror}") from exc
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("utf-8", errors="strict").strip() if raw else ""
-    if not text:
-        raise ValidationError("signing_key", f"{path} is empty; expected 32 bytes, 64 hex "
-                                             "digits or a passphrase")
-    if re.fullmatch(r"[0-9a-fA-F]{64}", text):
-        return bytes.fromhex(text)
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 # ---------------------------------------------------------------- client
@@ -304,7 +178,7 @@ class MavlinkClient:
         """Open the connection (MAVLink 2, signed if a key is set) and start the threads."""
         if self._conn is not None:
             return
-        mavutil, mav2 = _pymavlink()
+        mavutil, mav2 = load_pymavlink()
         self._mav2 = mav2
         conn = mavutil.mavlink_connection(self.address, baud=self.baud,
                                           source_system=self.source_system,
@@ -490,7 +364,7 @@ class MavlinkClient:
         ValidationError
             If no heartbeat has told the autopilot yet, or the name is unknown.
         """
-        mavutil, mav2 = _pymavlink()
+        mavutil, mav2 = load_pymavlink()
         hb = self.heartbeat
         if hb is None:
             raise ValidationError("mode", "the vehicle's autopilot is not known yet; wait for "
@@ -604,14 +478,9 @@ class MavlinkClient:
             self._on_state_message(kind, msg, now)
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
-        mavutil, mav2 = _pymavlink()
-        if msg.autopilot == mav2.MAV_AUTOPILOT_INVALID or msg.type in (
-                mav2.MAV_TYPE_GCS, mav2.MAV_TYPE_ONBOARD_CONTROLLER):
+        hb = decode_heartbeat(msg, now)
+        if hb is None:
             return   # a ground station or companion computer, not the vehicle
-        hb = Heartbeat(int(msg.autopilot), int(msg.type),
-                       bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED),
-                       mavutil.mode_string_v10(msg), int(msg.base_mode), int(msg.custom_mode),
-                       int(msg.system_status), msg.get_srcSystem(), msg.get_srcComponent(), now)
         with self._lock:
             self._heartbeat = hb
         self.counts["heartbeats"] += 1
@@ -619,33 +488,13 @@ class MavlinkClient:
 
     def _on_state_message(self, kind: str, msg: Any, now: float) -> None:
         with self._lock:
-            old = self._state
-            pos = old.pos_ned_m if old else np.zeros(3)
-            vel = old.vel_ned_m_s if old else np.zeros(3)
-            q = old.quat_ned_frd_wxyz if old else np.array([1.0, 0.0, 0.0, 0.0])
-            rates = old.ang_vel_frd_rad_s if old else np.zeros(3)
-            if kind == "LOCAL_POSITION_NED":
-                pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-            elif kind == "ATTITUDE":
-                q = xyzw_to_wxyz(euler_to_quat_xyzw(msg.roll, msg.pitch, msg.yaw))
-                rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-            else:  # ODOMETRY
-                if msg.frame_id not in (self._mav2.MAV_FRAME_LOCAL_NED,
-                                        self._mav2.MAV_FRAME_LOCAL_FRD):
-                    return
-                pos = np.array([msg.x, msg.y, msg.z], dtype=float)
-                q = np.array(msg.q, dtype=float)
-                q = q / np.linalg.norm(q) if np.linalg.norm(q) > 0 else np.array([1.0, 0, 0, 0])
-                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-                if msg.child_frame_id == self._mav2.MAV_FRAME_BODY_FRD:
-                    vel = _rotate_wxyz(q, vel)
-                rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-            arrays = (pos, vel, q, rates)
-            if not all(np.all(np.isfinite(a)) for a in arrays):
+            try:
+                state = merge_state(self._state, kind, msg, now)
+            except ValidationError:
                 self.counts["bad_data"] += 1
                 return
-            state = MavlinkState(pos, vel, q, rates, now, kind)
+            if state is None:
+                return
             self._state = state
         self.counts["state"] += 1
         if kind != "ATTITUDE" and self.on_state is not None:

@@ -20,8 +20,8 @@ Frames
 World (bus) = ENU-like, x east, y north, z up; vehicle = local NED.
 ``vel_ned = (v_y, v_x, -v_z)``, ``yaw_rate_ned = -yaw_rate_world``; state
 comes back the same way and the attitude is turned from FRD-in-NED to
-FLU-in-ENU (:func:`drivers.vehicles.mavlink.world_to_ned`,
-:func:`drivers.vehicles.mavlink.ned_frd_to_world_flu`).
+FLU-in-ENU (:func:`drivers.vehicles.mavlink_wire.world_to_ned`,
+:func:`drivers.vehicles.mavlink_wire.ned_frd_to_world_flu`).
 
 Safety
 ------
@@ -66,8 +66,8 @@ from drivers.checks import require_positive
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
 from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
-from drivers.vehicles.mavlink import (
-    MavlinkClient,
+from drivers.vehicles.mavlink import MavlinkClient
+from drivers.vehicles.mavlink_wire import (
     MavlinkState,
     load_signing_key,
     ned_frd_to_world_flu,

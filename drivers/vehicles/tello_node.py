@@ -20,7 +20,7 @@ Frames and units
 World frame = the Tello's takeoff frame: x forward at yaw 0, y left, z up
 (ENU-like, as on the rest of the bus). The command is rotated into the body
 frame with the current heading and scaled so that ``full_scale_m_s`` is stick
-100 (clamped to ±100), see :func:`drivers.vehicles.tello.world_to_rc`. The published
+100 (clamped to ±100), see :func:`drivers.vehicles.tello_wire.world_to_rc`. The published
 position is dead-reckoned in x and y from the Tello's velocity (it drifts;
 the Tello has no position sensor) and is the height ``h`` in z.
 
@@ -65,15 +65,8 @@ from drivers.frames import euler_to_quat_xyzw
 from drivers.node_cli import driver_parser, finish_parser, host_port, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
-from drivers.vehicles.tello import (
-    COMMAND_PORT,
-    STATE_PORT,
-    TELLO_IP,
-    TelloClient,
-    TelloState,
-    tello_to_world,
-    world_to_rc,
-)
+from drivers.vehicles.tello import COMMAND_PORT, STATE_PORT, TELLO_IP, TelloClient
+from drivers.vehicles.tello_wire import TelloState, tello_to_world, world_to_rc
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
@@ -140,7 +133,7 @@ class TelloVehicle(Vehicle):
     """A Tello behind the vehicle interface, over one :class:`TelloClient`.
 
     Commands become ``rc`` sticks through the heading of the latest state
-    (:func:`drivers.vehicles.tello.world_to_rc`); states are dead-reckoned in
+    (:func:`drivers.vehicles.tello_wire.world_to_rc`); states are dead-reckoned in
     x and y from the Tello's velocity, with the height ``h`` in z.
 
     Parameters

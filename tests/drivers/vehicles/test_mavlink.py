@@ -16,9 +16,9 @@ import pytest
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
-from drivers.vehicles.mavlink import (
+from drivers.vehicles.mavlink import MavlinkClient
+from drivers.vehicles.mavlink_wire import (
     VELOCITY_YAW_RATE_MASK,
-    MavlinkClient,
     load_signing_key,
     ned_frd_to_world_flu,
     world_to_ned,

@@ -14,7 +14,8 @@ import pytest
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout
-from drivers.vehicles.tello import TelloClient, parse_state, tello_to_world, world_to_rc
+from drivers.vehicles.tello import TelloClient
+from drivers.vehicles.tello_wire import parse_state, tello_to_world, world_to_rc
 from lfh_casadi.errors import ValidationError
 from tests.support.peers import Collector, Publisher, free_port, wait_until
 from tests.support.peers.tello_peer import TelloPeer
