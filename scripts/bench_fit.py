@@ -66,7 +66,7 @@ def _fit_job(args: tuple) -> dict:
 
 
 def _search_job(args: tuple) -> dict:
-    """Derivative-free search on the exact objective (random points, then Powell and Nelder-Mead)."""
+    """Search the exact objective without derivatives (random points, Powell, Nelder-Mead)."""
     n, seed, cache, variant, evals, extra = args
     import scipy.optimize
 
@@ -107,7 +107,8 @@ def main() -> int:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[360, 3600, 36000])
-    ap.add_argument("--variants", nargs="+", default=["global", "topk", "grouped", "topk-semantic", "topk-gp"])
+    ap.add_argument("--variants", nargs="+",
+                    default=["global", "topk", "grouped", "topk-semantic", "topk-gp"])
     ap.add_argument("--methods", nargs="+", default=["bilevel", "diffqp"])
     ap.add_argument("--search-evals", type=int, default=3000,
                     help="exact-loss evaluations of the derivative-free search (N <= 4000)")
@@ -131,24 +132,28 @@ def main() -> int:
             fits = []
             for method in args.methods:
                 with ctx.Pool(1, maxtasksperchild=1) as pool:
-                    fits.append(pool.apply(_fit_job, ((n, args.seed, str(args.cache), variant, method),)))
+                    job = (n, args.seed, str(args.cache), variant, method)
+                    fits.append(pool.apply(_fit_job, (job,)))
                 print(f"[bench_fit] N={n} {variant} {method}: {fits[-1]['seconds']:.2f} s",
                       file=sys.stderr, flush=True)
             evals = args.search_evals if n <= 4000 else args.large_search_evals
             with ctx.Pool(1) as pool:
-                srch = pool.apply(_search_job, ((n, args.seed, str(args.cache), variant, evals, []),))
+                job = (n, args.seed, str(args.cache), variant, evals, [])
+                srch = pool.apply(_search_job, (job,))
             for f in fits:
                 f["search_loss"] = srch["search_loss"]
-                f["vs_search_pct"] = 100.0 * (f["loss"] - srch["search_loss"]) / max(srch["search_loss"], 1e-300)
+                f["vs_search_pct"] = (100.0 * (f["loss"] - srch["search_loss"])
+                                      / max(srch["search_loss"], 1e-300))
                 rows.append(f)
     hdr = (f"{'N':>6} {'n_inf':>6} {'variant':<14} {'method':<8} {'fit s':>7} {'peak MiB':>9} "
            f"{'nominal':>10} {'loss':>10} {'MSE':>10} {'search':>10} {'vs search':>9}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        print(f"{r['n']:>6} {r['n_inf']:>6} {r['variant']:<14} {r['method']:<8} {r['seconds']:>7.2f} "
-              f"{r['peak_mib']:>9.0f} {r['nominal_loss']:>10.5f} {r['loss']:>10.5f} {r['mse']:>10.5f} "
-              f"{r['search_loss']:>10.5f} {r['vs_search_pct']:>8.2f}%")
+        print(f"{r['n']:>6} {r['n_inf']:>6} {r['variant']:<14} {r['method']:<8} "
+              f"{r['seconds']:>7.2f} {r['peak_mib']:>9.0f} {r['nominal_loss']:>10.5f} "
+              f"{r['loss']:>10.5f} {r['mse']:>10.5f} {r['search_loss']:>10.5f} "
+              f"{r['vs_search_pct']:>8.2f}%")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows}, indent=1))
     return 0

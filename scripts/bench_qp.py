@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lfh_casadi.qp.binding import CompiledForce, load
+from lfh_casadi.qp.binding import CompiledForce, ForceSolver, load
 from lfh_casadi.qp.cbf_qp import force_function
 
 D, M_MAX = 3, 16
@@ -61,18 +61,21 @@ def rows_B(p: dict, i: int, m: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stats(ns: np.ndarray) -> dict:
+    """Median, p99 [us] and count of times ``ns`` [ns]."""
     us = np.asarray(ns, dtype=float) / 1e3
     return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
             "samples": int(us.size)}
 
 
 def bench_c(solver: CompiledForce, p: dict, m: int) -> dict:
+    """Time each call inside the C loop (``lfh_force_eval_batch``, timed)."""
     solver.solve_batch(**{k: v[:200] for k, v in p.items()}, timed=True)  # warm up
     r = solver.solve_batch(**p, timed=True)
     return stats(r.elapsed_ns)
 
 
-def bench_binding(solver, p: dict, m: int, n: int) -> dict:
+def bench_binding(solver: ForceSolver, p: dict, m: int, n: int) -> dict:
+    """Time one ``solve()`` per Python call."""
     ts = np.empty(n)
     clock = time.perf_counter_ns
     for i in range(n):
@@ -85,9 +88,12 @@ def bench_binding(solver, p: dict, m: int, n: int) -> dict:
     return stats(ts[n // 10:])
 
 
-def bench_binding_step(solver, p: dict, m: int, n: int, hold: int = 33) -> dict:
-    """``step(x_v, u_ref)`` with rows kept by ``set_rows`` (new rows every ``hold`` steps,
-    as for constraints at 30 Hz in a 1 kHz loop); only the steps are timed."""
+def bench_binding_step(solver: ForceSolver, p: dict, m: int, n: int, hold: int = 33) -> dict:
+    """Time ``step(x_v, u_ref)`` with rows kept by ``set_rows``.
+
+    New rows every ``hold`` steps, as for constraints at 30 Hz in a 1 kHz
+    loop; only the steps are timed.
+    """
     ts = np.empty(n)
     clock = time.perf_counter_ns
     for i in range(n):
@@ -103,6 +109,7 @@ def bench_binding_step(solver, p: dict, m: int, n: int, hold: int = 33) -> dict:
 
 
 def bench_casadi(p: dict, m: int, n: int) -> dict:
+    """Time one call of the interpreted CasADi Function."""
     fn = force_function(D, M_MAX)
     ts = np.empty(n)
     for i in range(n):
@@ -116,6 +123,7 @@ def bench_casadi(p: dict, m: int, n: int) -> dict:
 
 
 def bench_osqp(p: dict, m: int, n: int) -> dict | None:
+    """Time OSQP's warm-started update and solve (None if OSQP is not installed)."""
     try:
         import osqp
         import scipy.sparse as sp
@@ -139,6 +147,7 @@ def bench_osqp(p: dict, m: int, n: int) -> dict | None:
 
 
 def bench_daqp(p: dict, m: int, n: int) -> dict | None:
+    """Time ``daqp.solve`` (None if daqp's Python API is not installed)."""
     try:
         import daqp
     except ImportError:
@@ -158,13 +167,15 @@ def bench_daqp(p: dict, m: int, n: int) -> dict | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print the table (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write the results to this file")
     ap.add_argument("--samples", type=int, default=20000,
                     help="problems per m for the C loop (Python backends use fewer)")
     args = ap.parse_args(argv)
 
-    solver = load(D, M_MAX)
+    solver: ForceSolver = load(D, M_MAX)
+    generated = solver.backend == "generated_c"
     results: dict[str, dict] = {}
 
     def put(name: str, m: int, s: dict | None) -> None:
@@ -174,11 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     n_py = max(200, args.samples // 4)
     for m in MS:
         p = problems(m, args.samples, seed=m)
-        if isinstance(solver, CompiledForce):
+        if generated:
             put("generated_c", m, bench_c(solver, p, m))
-        put("generated_c_python" if isinstance(solver, CompiledForce) else "casadi_fallback",
+        put("generated_c_python" if generated else "casadi_fallback",
             m, bench_binding(solver, p, m, n_py))
-        if isinstance(solver, CompiledForce):
+        if generated:
             put("generated_c_py_step", m, bench_binding_step(solver, p, m, n_py))
         put("casadi_interpreted", m, bench_casadi(p, m, max(200, n_py // 10)))
         put("osqp", m, bench_osqp(p, m, max(200, n_py // 2)))

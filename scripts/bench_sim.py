@@ -43,9 +43,9 @@ def main() -> None:
                 if source == "sdf":
                     sim.reset(0)
                     cmd = np.array([1.0, 0.2, 0.0])
-                    r = _rate(lambda: sim.step(cmd), 2000)
-                    print(f"{f'physics step only (dt {dt} s, {settings.physics_substeps} substeps)':<52} "
-                          f"{r:8.0f}/s  {r * dt:10.1f}x")
+                    r = _rate(lambda sim=sim, cmd=cmd: sim.step(cmd), 2000)
+                    label = f"physics step only (dt {dt} s, {settings.physics_substeps} substeps)"
+                    print(f"{label:<52} {r:8.0f}/s  {r * dt:10.1f}x")
                 n = int(args.seconds / dt)
                 theta = np.tile([[1.0, 2.0]], (len(world.group_names), 1))
                 t0 = time.perf_counter()
@@ -66,7 +66,8 @@ def main() -> None:
         rate = settings.camera_rate_hz
         print(f"{f'RGB frames {w}x{h}':<52} {r_rgb:8.0f}/s  {r_rgb / rate:10.1f}x")
         print(f"{f'depth+label frames {w}x{h} (one pass)':<52} {r_dl:8.0f}/s  {r_dl / rate:10.1f}x")
-        print(f"{f'depth+label frame + FPV rows {w}x{h}':<52} {r_fpv:8.0f}/s  {r_fpv / rate:10.1f}x")
+        label = f"depth+label frame + FPV rows {w}x{h}"
+        print(f"{label:<52} {r_fpv:8.0f}/s  {r_fpv / rate:10.1f}x")
     print(f"(x real time of frames: versus a {SimSettings().camera_rate_hz:.0f} Hz camera)")
 
 

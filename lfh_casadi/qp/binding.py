@@ -382,7 +382,7 @@ class InterpretedForce(_Base):
         status[nonfin] |= Status.SOLVER_FAILED
         F[nonfin], mu[nonfin] = 0.0, 0.0
         norm = np.linalg.norm(F, axis=1)
-        sat = norm > fmax
+        sat = (norm > fmax) & ~bad       # a zero force is not clipped by a negative f_max
         with np.errstate(divide="ignore", invalid="ignore"):
             F[sat] *= (fmax[sat] / norm[sat])[:, None]
         status[sat] |= Status.SATURATED

@@ -235,3 +235,41 @@ def test_step_refuses_wrong_lengths():
     solver.set_rows(np.ones(2), np.ones((2, 3)), k1=np.ones(2), k2=np.ones(2))
     with pytest.raises(ValidationError):
         solver.step(np.zeros(2), np.zeros(4))
+
+
+def test_an_unknown_backend_name_lists_the_known_ones():
+    with pytest.raises(ValidationError) as err:
+        binding.load(D, 2, backend="fortran")
+    assert err.value.field == "backend"
+    assert "'fortran'" in str(err.value)
+    assert all(name in str(err.value) for name in binding.BACKENDS)
+
+
+@pytest.mark.parametrize("name", list(binding.BACKENDS))
+def test_every_backend_of_the_table_offers_the_one_interface(name, cache):
+    if name == "generated_c" and not HAVE_CC:
+        pytest.skip("no C compiler")
+    s = binding.load(D, M, backend=name)
+    assert (s.backend, s.dim, s.m_max) == (name, D, M)
+    assert isinstance(s.name, str) and s.name
+    for method in ("solve", "solve_batch", "set_rows", "step"):
+        assert callable(getattr(s, method)), method
+    rng = np.random.default_rng(8)
+    p = step(rng, 3)
+    one = s.solve(p["x_v"], p["u_ref"], p["h"], p["g"], p["H"], k1=p["k1"], k2=p["k2"],
+                  k_f=0.6, f_max=2.0)
+    s.set_rows(p["h"], p["g"], p["H"], k1=p["k1"], k2=p["k2"], k_f=0.6, f_max=2.0)
+    again = s.step(p["x_v"], p["u_ref"])
+    batch = s.solve_batch(p["x_v"][None], p["u_ref"][None], p["h"][None], p["g"][None],
+                          p["H"][None], k1=p["k1"][None], k2=p["k2"][None], k_f=0.6, f_max=2.0)
+    assert one.status == again.status == batch.status[0]
+    np.testing.assert_array_equal(one.F, again.F)
+    np.testing.assert_allclose(batch.F[0], one.F, rtol=1e-12, atol=1e-15)
+
+
+def test_the_casadi_backend_by_name_needs_no_compiler(monkeypatch):
+    def no_cc() -> str:
+        raise CompilerUnavailable("no C compiler found (test)")
+    monkeypatch.setattr(compiled, "find_compiler", no_cc)
+    s = binding.load(D, 2, backend="casadi")
+    assert isinstance(s, InterpretedForce) and s.backend == "casadi"

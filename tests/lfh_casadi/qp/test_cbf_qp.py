@@ -120,7 +120,8 @@ def test_one_constraint_force_is_the_projection_onto_the_half_space(d):
         u_star = geo.u_ref + viol / (g @ g) * g
         out = call_force(fn_for(geo), geo)
         assert out["status"] == Status.OK
-        np.testing.assert_allclose(out["u_cbf"], u_star, rtol=0, atol=1e-10 * (1 + abs(u_star).max()))
+        np.testing.assert_allclose(out["u_cbf"], u_star, rtol=0,
+                                   atol=1e-10 * (1 + abs(u_star).max()))
         np.testing.assert_allclose(out["mu"], [viol / (g @ g)], rtol=1e-9, atol=1e-12)
         if trial % 2:
             np.testing.assert_array_equal(out["F"], np.zeros(d))
@@ -231,7 +232,8 @@ def test_degenerate_rows_are_ignored_with_degenerate_status(d):
             out = call_force(fn_for(bad), bad)
             assert out["status"] == Status.DEGENERATE, label
             assert out["mu"][0] == 0.0, label
-            np.testing.assert_allclose(out["u_cbf"], ref["u_cbf"], rtol=0, atol=1e-12, err_msg=label)
+            np.testing.assert_allclose(out["u_cbf"], ref["u_cbf"], rtol=0, atol=1e-12,
+                                       err_msg=label)
             np.testing.assert_allclose(out["mu"][1:], ref["mu"], rtol=0, atol=1e-12, err_msg=label)
 
 
@@ -406,8 +408,11 @@ def test_sensitivities_are_zero_for_bad_input():
 
 
 def session_of(geos: list[Geometry]) -> Session:
-    """A session whose sample j is ``geos[j]`` (one group per slot, gains per sample
-    reproduced through the gains of that slot's group)."""
+    """Build a session whose sample j is ``geos[j]``.
+
+    One group per slot; each sample's gains are reproduced through the gains
+    of that slot's group.
+    """
     d, m, n = geos[0].d, geos[0].m, len(geos)
     group = np.full((n, m), -1)
     k1 = np.ones((n, m))

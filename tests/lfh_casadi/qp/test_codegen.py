@@ -105,7 +105,8 @@ def check_against_reference(r, ref, c) -> None:
     with np.errstate(invalid="ignore", divide="ignore"):
         F_ref[sat] *= (fmax[sat] / ref["norm"][sat])[:, None]
     with np.errstate(over="ignore", invalid="ignore"):
-        scale = np.abs(c["k_f"]) * (1 + np.abs(c["u_ref"]).max(axis=1)) + np.linalg.norm(F_ref, axis=1)
+        scale = (np.abs(c["k_f"]) * (1 + np.abs(c["u_ref"]).max(axis=1))
+                 + np.linalg.norm(F_ref, axis=1))
     scale = np.where(np.isfinite(scale), scale, 1.0)
     ok = close(r.F, F_ref, scale)
     i = np.flatnonzero(~ok)[:1]
@@ -166,7 +167,8 @@ def test_unknown_casadi_output_is_refused():
         codegen.drop_null_pointer_tests("int main(void) { return 0; }\n")
 
 
-SX_CALLEE = """static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+SX_CALLEE = """static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, \
+casadi_real* w, int mem) {
   a0=arg[0]? arg[0][0] : 0;
   a1=arg[1]? arg[1][0] : 0;
   if (res[0]!=0) res[0][0]=a0;
@@ -194,7 +196,8 @@ def test_null_pointer_tests_are_dropped_only_where_no_call_can_pass_null(call, s
         assert "a0=arg[0][0];" in out and "a1=arg[1][0];" in out
         assert "  res[0][0]=a0;" in out and "  res[1][2]=a1;" in out and "!=0" not in out
     else:
-        with pytest.raises(codegen.CodegenError, match="NULL pointer to casadi_f1|casadi_f1 is used other"):
+        with pytest.raises(codegen.CodegenError,
+                           match="NULL pointer to casadi_f1|casadi_f1 is used other"):
             codegen.drop_null_pointer_tests(src)
 
 
