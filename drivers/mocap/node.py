@@ -72,7 +72,8 @@ from bridge.nodes.base import Node, RateMeter
 from drivers.checks import require_positive
 from drivers.errors import DriverTimeout, ProtocolError
 from drivers.frames import matrix_to_quat_xyzw
-from drivers.mocap.natnet import COMMAND_PORT, DATA_PORT, FrameOfData, NatNetClient
+from drivers.mocap.natnet import NatNetClient
+from drivers.mocap.natnet_wire import COMMAND_PORT, DATA_PORT, FrameOfData
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 from lfh_casadi.errors import ValidationError

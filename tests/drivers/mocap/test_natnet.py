@@ -15,14 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from drivers.errors_devices import PeerTimeout, ProtocolError
-from drivers.mocap.natnet import (
-    NAT_FRAMEOFDATA,
-    NatNetClient,
-    parse_frame,
-    parse_model_defs,
-    split_packet,
-)
+from drivers.errors import DriverTimeout, ProtocolError
+from drivers.mocap.natnet import NatNetClient
+from drivers.mocap.natnet_wire import NAT_FRAMEOFDATA, parse_frame, parse_model_defs, split_packet
 from drivers.mocap.node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
 from tests.support.net import free_tcp_port, free_udp_port
 from tests.support.net import wait_until as _wait
@@ -110,7 +105,7 @@ def test_a_server_with_another_bitstream_version_or_none_is_a_clear_error() -> N
     silent = free_udp_port()
     with NatNetClient(("127.0.0.1", silent), data_port=free_udp_port()) as c:
         t0 = time.monotonic()
-        with pytest.raises(PeerTimeout, match=f"127.0.0.1:{silent}"):
+        with pytest.raises(DriverTimeout, match=f"127.0.0.1:{silent}"):
             c.connect(0.3)
         assert time.monotonic() - t0 < 1.0
 
@@ -210,7 +205,7 @@ def test_a_node_whose_server_does_not_answer_fails_to_start_quickly() -> None:
                                                  connect_timeout_s=0.3),
                       BusSettings(listen=free_tcp_port()))
     t0 = time.monotonic()
-    with pytest.raises(PeerTimeout, match="NAT_SERVERINFO"):
+    with pytest.raises(DriverTimeout, match="NAT_SERVERINFO"):
         node.start()
     assert time.monotonic() - t0 < 1.5
     assert node.client._cmd is None                   # sockets closed again

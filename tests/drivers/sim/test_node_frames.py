@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.sim import render as render_mod  # sets MUJOCO_GL before mujoco is imported
+from drivers.sim import render as render_mod
 
 pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")

@@ -16,7 +16,7 @@ import pytest
 
 pytest.importorskip("msgpack")
 
-from drivers.errors_devices import PeerLost, RpcError  # noqa: E402
+from drivers.errors import LinkLost, RpcError  # noqa: E402
 from drivers.vehicles.airsim import (  # noqa: E402
     DEPTH_PERSPECTIVE,
     SEGMENTATION,
@@ -72,7 +72,7 @@ def test_move_by_velocity_does_not_wait_for_the_motion_to_end_and_errors_are_cle
             c.rpc.call("hover", "")
         assert c.ping()                                     # still usable
     t0 = time.monotonic()
-    with pytest.raises(PeerLost, match="connect failed"):
+    with pytest.raises(LinkLost, match="connect failed"):
         AirSimClient("127.0.0.1", free_port(), timeout_s=0.5).connect()
     assert time.monotonic() - t0 < 1.0
 
