@@ -2,7 +2,10 @@
 
 :mod:`~lfh_casadi.qp.cbf_qp` builds the named Functions;
 :mod:`~lfh_casadi.qp.compiled` compiles them for batch use;
-:mod:`~lfh_casadi.qp.codegen` writes the drop-in C package (``c_src/``);
-:mod:`~lfh_casadi.qp.binding` loads one step solver (generated C or
-interpreted CasADi); :mod:`~lfh_casadi.qp.forces` solves a whole session.
+:mod:`~lfh_casadi.qp.codegen` writes the drop-in C package (``c_src/``),
+patching CasADi's C with the checked patches of :mod:`~lfh_casadi.qp.patches`;
+:mod:`~lfh_casadi.qp.binding` loads one step solver from its table of
+backends (generated C or interpreted CasADi);
+:mod:`~lfh_casadi.qp.packing` lays row-major problems out for the mapped
+Functions; :mod:`~lfh_casadi.qp.forces` solves a whole session.
 """
