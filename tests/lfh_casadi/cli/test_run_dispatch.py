@@ -27,7 +27,7 @@ from lfh_casadi.cli.rig import load_rig, parse_rig
 from lfh_casadi.cli.up import node_command
 from lfh_casadi.errors import ValidationError
 from tests.support import REPO_ROOT
-from tests.support.net import free_tcp_port, free_udp_port
+from tests.support.net import free_tcp_port, free_udp_port, loopback_endpoint
 
 ROOT = REPO_ROOT
 MAVLINK_RIG = ROOT / "lfh_casadi" / "data" / "mavlink-rig.toml"
@@ -262,7 +262,7 @@ def test_lfh_up_of_the_mavlink_rig_flies_the_vehicle_and_stops_cleanly_on_sigint
     port, mav_port = free_tcp_port(), free_udp_port()
     text = MAVLINK_RIG.read_text()
     for old, new in [('robot = "px4"', 'robot = "uptest"'),
-                     ("tcp/127.0.0.1:7448", f"tcp/127.0.0.1:{port}"),
+                     ("tcp/127.0.0.1:7448", loopback_endpoint(port)),
                      ("udpin:127.0.0.1:14540", f"udpin:127.0.0.1:{mav_port}")]:
         assert old in text
         text = text.replace(old, new)

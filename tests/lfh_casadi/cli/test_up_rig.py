@@ -26,7 +26,7 @@ from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
 from tests.support import REPO_ROOT  # noqa: E402
-from tests.support.net import free_tcp_port as free_port  # noqa: E402
+from tests.support.net import free_tcp_port, loopback_endpoint  # noqa: E402
 
 ROOT = REPO_ROOT
 ROBOT = "rigtest"
@@ -45,10 +45,11 @@ def rig_run(tmp_path_factory):
     image, pose).
     """
     tmp = tmp_path_factory.mktemp("rig")
-    port = free_port()
+    port = free_tcp_port()
     text = sim_rig_path().read_text()
     text = text.replace('robot = "sim1"', f'robot = "{ROBOT}"')
-    text = text.replace('endpoint = "tcp/127.0.0.1:7448"', f'endpoint = "tcp/127.0.0.1:{port}"')
+    text = text.replace('endpoint = "tcp/127.0.0.1:7448"',
+                        f'endpoint = "{loopback_endpoint(port)}"')
     rig_file = tmp / "rig.toml"
     rig_file.write_text(text)
     rig = load_rig(rig_file)
