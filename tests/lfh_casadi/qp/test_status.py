@@ -57,7 +57,7 @@ def test_the_c_header_enum_has_the_values_of_status():
 
 def test_the_sample_message_constants_have_the_values_of_status():
     consts = sample_constants()
-    assert {"OK", "RELAXED", "DEGENERATE", "BAD_INPUT", "SOLVER_FAILED"} <= set(consts)
+    assert set(consts) == set(Status.__members__)  # every bit a sample can carry is named
     for name, value in consts.items():
         assert name in Status.__members__, f"STATUS_{name} is not a Status member"
         assert Status[name] == value, (name, value, int(Status[name]))
