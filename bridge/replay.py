@@ -19,7 +19,9 @@ Wire format: the bus's ``geometry_msgs/msg/WrenchStamped`` CDR bytes
 recorded sample time ``round(t[j] * 1e9)`` (the session's clock, so a
 listener can tell which sample a force belongs to), ``frame_id`` the
 device's expected frame (``world``). Nothing else may publish on the key
-meanwhile: run the device driver without the haptic loop.
+meanwhile: run the device driver without the haptic loop. The publisher is
+express with congestion control *block*: on a loaded machine a slow link
+delays the replay's thread instead of dropping forces.
 """
 
 from __future__ import annotations
@@ -95,7 +97,12 @@ class ForceReplay:
         if self._stack is None:
             stack = contextlib.ExitStack()
             self.session = stack.enter_context(open_session(self.bus))
-            self._pub = self.session.declare_publisher(self.key, express=True)
+            # block, not drop, when the link is congested: the replay thread only
+            # publishes (a starved process would otherwise lose forces under load)
+            import zenoh
+
+            self._pub = self.session.declare_publisher(
+                self.key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
             self._stack = stack
         return self
 
