@@ -43,7 +43,7 @@ EXTRAS: dict[str, str] = {
 
 
 def load(name: str) -> Callable[[Sequence[str] | None], int]:
-    """The ``main(argv)`` of driver ``name``.
+    """Return the ``main(argv)`` of driver ``name``.
 
     Raises
     ------

@@ -129,12 +129,15 @@ class MocapToWorld:
 
 
 def pose_to_rigid(pose: M.Pose) -> RigidPose:
-    """The :class:`~lfh_casadi.constraints.rigid.RigidPose` of a bus pose (for ``SdfScene.set_pose``)."""
+    """Return the :class:`~lfh_casadi.constraints.rigid.RigidPose` of a bus pose.
+
+    For ``SdfScene.set_pose``.
+    """
     return RigidPose.from_quaternion(pose.quat_xyzw, pose.pos_m, order="xyzw")
 
 
 def body_key_name(name: str) -> str:
-    """A rigid-body name made safe for a key chunk (``"Drone 1"`` -> ``"Drone_1"``)."""
+    """Return a rigid-body name made safe for a key chunk (``"Drone 1"`` -> ``"Drone_1"``)."""
     out = _BAD_CHARS.sub("_", name.strip())
     return out or "_"
 
@@ -230,7 +233,7 @@ class NatNetNode(Node):
         log.info("mocap: rigid bodies %s", names)
 
     def body_name(self, rb_id: int) -> str:
-        """The key name of a rigid-body id."""
+        """Return the key name of a rigid-body id."""
         return self._names.get(rb_id, f"rb{rb_id}")
 
     # -------------------------------------------------------------- frames
@@ -285,7 +288,7 @@ class NatNetNode(Node):
                                       f"{sorted(self.last_poses)}")
 
     def status(self) -> M.Status:
-        """The status, with the NatNet client's packet counters."""
+        """Return the status, with the NatNet client's packet counters."""
         st = super().status()
         extra = {f"natnet/{k}": v for k, v in self.client.counts.items()}
         return M.Status(st.node, st.rates_hz, {**st.counters, **extra}, st.watchdog,
@@ -303,7 +306,7 @@ def _body(text: str) -> tuple[int, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lfh run natnet`` argument parser."""
+    """Build the ``lfh run natnet`` argument parser."""
     p = driver_parser("lfh run natnet", __doc__, "r1")
     p.add_argument("--server", type=server_address, default=("127.0.0.1", COMMAND_PORT),
                    metavar="HOST:PORT", help="Motive's command port (default 127.0.0.1:1510)")

@@ -69,7 +69,7 @@ class DroneSim(Protocol):
         ...
 
     def constraints(self) -> ConstraintSet:
-        """The safety representation's constraint rows at the current state."""
+        """Return the safety representation's constraint rows at the current state."""
         ...
 
     def render(self) -> dict[str, np.ndarray]:

@@ -61,7 +61,8 @@ from lfh_casadi.scripted.operator import VelocityTracking
 
 Source = Literal["fpv", "sdf"]
 
-#: optical camera frame (x right, y down, z forward) in MuJoCo's camera frame (x right, y up, -z forward)
+#: optical camera frame (x right, y down, z forward) in MuJoCo's camera frame
+#: (x right, y up, -z forward)
 _R_MJCAM_OPTICAL = np.diag([1.0, -1.0, -1.0])
 
 
@@ -142,7 +143,8 @@ class MujocoDroneSim:
         self._mj = mj = import_mujoco()
         self.world, self.source, self.settings, self.safety = world, source, settings, safety
         self.dt = float(settings.dt)
-        xml = world.to_mjcf(settings.camera, settings.dynamics, settings.dt / settings.physics_substeps)
+        xml = world.to_mjcf(settings.camera, settings.dynamics,
+                            settings.dt / settings.physics_substeps)
         self.model = mj.MjModel.from_xml_string(xml)
         self.data = mj.MjData(self.model)
         cam = settings.camera
@@ -183,7 +185,7 @@ class MujocoDroneSim:
         return self._renderer
 
     def state(self) -> SimState:
-        """The current state."""
+        """Return the current state."""
         q, v = self.data.qpos, self.data.qvel
         yaw = float(q[3])
         c, s = math.cos(yaw), math.sin(yaw)
@@ -220,7 +222,8 @@ class MujocoDroneSim:
         """Execute the commanded velocity (3,) [m/s] for ``dt`` seconds."""
         cmd = np.asarray(x_vd_m_s, dtype=float).reshape(-1)
         if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
-            raise ValidationError("x_vd_m_s", f"expected 3 finite velocities [m/s], got {x_vd_m_s!r}")
+            raise ValidationError("x_vd_m_s",
+                                  f"expected 3 finite velocities [m/s], got {x_vd_m_s!r}")
         s = self.settings
         d = self.data
         d.ctrl[:3] = cmd

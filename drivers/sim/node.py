@@ -72,7 +72,7 @@ class SimSettings:
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> SimSettings:
-        """Settings from a TOML table; unknown keys raise naming them."""
+        """Read the settings from a TOML table; unknown keys raise naming them."""
         from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "sim")
@@ -83,7 +83,7 @@ SIMULATORS = ("synthetic", "mujoco-fpv", "mujoco-sdf")
 
 
 def make_simulator(settings: SimSettings) -> Any:
-    """The simulator of ``settings.simulator`` (MuJoCo imported only when named)."""
+    """Build the simulator of ``settings.simulator`` (MuJoCo imported only when named)."""
     if settings.simulator == "synthetic":
         from drivers.sim.synthetic import SyntheticSim
 
@@ -95,7 +95,7 @@ def make_simulator(settings: SimSettings) -> Any:
 
 
 def simulator_waypoints(settings: SimSettings) -> np.ndarray:
-    """The waypoint loop of the simulator's world (what the scripted stylus flies)."""
+    """Return the waypoint loop of the simulator's world (what the scripted stylus flies)."""
     if settings.simulator == "synthetic":
         from lfh_casadi.scripted.synthetic import make_world
 
@@ -109,7 +109,7 @@ _IMAGE_ENCODING = {"depth": "32FC1", "rgb": "rgb8"}
 
 
 def image_message(name: str, pixels: np.ndarray, stamp_ns: int) -> M.Image:
-    """The :class:`~bridge.messages.Image` of one rendered image."""
+    """Return the :class:`~bridge.messages.Image` of one rendered image."""
     arr = np.asarray(pixels)
     if name in _IMAGE_ENCODING:
         enc = _IMAGE_ENCODING[name]

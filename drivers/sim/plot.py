@@ -59,7 +59,7 @@ def draw_flight(ax, world: WorldSpec, session: Session, every_s: float = 0.5,
     if edits and ann is not None and ann.m:
         j = np.clip(np.searchsorted(session.t, ann.t), 0, session.n - 1)
         ax.plot(xy[j, 0], xy[j, 1], "k^", ms=6, zorder=8, ls="none")
-        for jj, rho in zip(j, ann.rho):
+        for jj, rho in zip(j, ann.rho, strict=True):
             ax.annotate(f"x{rho:.2f}", xy[jj], xytext=(4, 4), textcoords="offset points",
                         fontsize=7, zorder=8, color="k")
 
@@ -107,8 +107,10 @@ def before_after(world: WorldSpec, nominal: Session, learned: Session, path: Pat
         ax.grid(alpha=0.25)
     handles = [Line2D([], [], color="k", lw=1, label="trajectory"),
                Line2D([], [], marker="*", color="tab:blue", ls="none", ms=10, label="start"),
-               Line2D([], [], color="tab:green", lw=2, label=f"velocity ({VEL_SCALE_M_PER_M_S} m per m/s)"),
-               Line2D([], [], color="tab:red", lw=2, label=f"force ({FORCE_SCALE_M_PER_N} m per N)"),
+               Line2D([], [], color="tab:green", lw=2,
+                      label=f"velocity ({VEL_SCALE_M_PER_M_S} m per m/s)"),
+               Line2D([], [], color="tab:red", lw=2,
+                      label=f"force ({FORCE_SCALE_M_PER_N} m per N)"),
                Line2D([], [], marker="^", color="k", ls="none", label="edit (x force scale)")]
     axes[0].legend(handles=handles, loc="center", fontsize=7.5, framealpha=0.9)
     if group_bars:
@@ -124,7 +126,7 @@ def before_after(world: WorldSpec, nominal: Session, learned: Session, path: Pat
                              else np.nan for g in groups])
             x = np.arange(len(groups)) + (k - (len(series) - 1) / 2) * w
             ax.bar(x, vals, w, label=label, color=colours[k % len(colours)])
-            for xi, vi in zip(x, vals):
+            for xi, vi in zip(x, vals, strict=True):
                 if np.isfinite(vi):
                     ax.text(xi, vi + 0.03, f"{vi:.2f}", ha="center", va="bottom", fontsize=6.5,
                             rotation=90)
@@ -133,7 +135,7 @@ def before_after(world: WorldSpec, nominal: Session, learned: Session, path: Pat
         ax.set_ylim(0, top * 1.25)
         ticks = [f"{g}\n({preference[g]})" if preference and g in preference else g for g in groups]
         ax.set_xticks(np.arange(len(groups)), ticks)
-        for t, g in zip(ax.get_xticklabels(), groups):
+        for t, g in zip(ax.get_xticklabels(), groups, strict=True):
             t.set_color(np.array(GROUP_RGBA.get(g, (0, 0, 0, 1))[:3]) * 0.8)
             t.set_fontweight("bold")
         ax.set_ylabel(f"force impulse per group / {series[0]}")

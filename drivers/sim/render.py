@@ -2,12 +2,14 @@
 
 MuJoCo renders offscreen through EGL with Mesa's software rasteriser
 (``swrast``), so no GPU or display is needed.  Importing this module changes
-nothing: :func:`import_mujoco` (which :class:`CameraRenderer` and the
-simulator's constructor call) sets ``MUJOCO_GL=egl`` when it is unset (MuJoCo
-reads it when first imported; another value is refused), and the renderer
-creates its context with :mod:`mujoco.egl` directly, so it also works when
-MuJoCo was imported earlier without the variable.  The shared libraries it needs and the
-Debian packages that hold them are listed in :data:`EGL_LIBRARIES`;
+nothing: :func:`use_egl` sets ``MUJOCO_GL=egl`` when it is unset (MuJoCo
+reads it when first imported; another value is refused); :func:`import_mujoco`
+(which :class:`CameraRenderer` and the simulator's constructor call) calls it
+before importing MuJoCo, and a program importing MuJoCo itself calls it
+first. The renderer creates its context with :mod:`mujoco.egl` directly, so
+it also works when MuJoCo was imported earlier without the variable.  The
+shared libraries it needs and the Debian packages that hold them are listed
+in :data:`EGL_LIBRARIES`;
 :func:`check_egl` reports the missing ones (``python -m drivers.sim.render``
 runs the check).
 
@@ -80,14 +82,28 @@ def check_egl() -> None:
             f"(sudo apt-get install {' '.join(missing)})", missing)
 
 
+def use_egl() -> None:
+    """Set ``MUJOCO_GL=egl`` if unset, so that MuJoCo, once imported, renders with EGL.
+
+    MuJoCo reads the variable when it is first imported: call this before
+    (as :func:`import_mujoco` does). Idempotent.
+
+    Raises
+    ------
+    RenderingUnavailable
+        If ``MUJOCO_GL`` is set to another back-end.
+    """
+    gl = os.environ.setdefault("MUJOCO_GL", "egl")
+    if gl.lower() != "egl":
+        raise RenderingUnavailable(
+            f"MUJOCO_GL={gl!r}; the simulator renders headless with EGL: unset it or "
+            "export MUJOCO_GL=egl")
+
+
 def import_mujoco(render: bool = True) -> ModuleType:
-    """Import :mod:`mujoco` for headless EGL rendering (set ``MUJOCO_GL=egl`` if unset)."""
+    """Import :mod:`mujoco` for headless EGL rendering (:func:`use_egl` first, then the check)."""
     if render:
-        gl = os.environ.setdefault("MUJOCO_GL", "egl")
-        if gl.lower() != "egl":
-            raise RenderingUnavailable(
-                f"MUJOCO_GL={gl!r}; the simulator renders headless with EGL: unset it or "
-                "export MUJOCO_GL=egl")
+        use_egl()
         check_egl()
     try:
         import mujoco

@@ -26,7 +26,8 @@ class SyntheticSim:
     Parameters
     ----------
     world
-        Obstacles and waypoints; default :func:`lfh_casadi.scripted.synthetic.make_world` of ``seed``.
+        Obstacles and waypoints; default
+        :func:`lfh_casadi.scripted.synthetic.make_world` of ``seed``.
     cfg
         Drone model (``tau_v``, ``drag``), ``d_safe``, ``activation``; ``dt`` is the step.
     seed
@@ -60,7 +61,7 @@ class SyntheticSim:
         return self.state()
 
     def state(self) -> SimState:
-        """The current state (3-vectors; a 2-D world has ``z = 0``)."""
+        """Return the current state (3-vectors; a 2-D world has ``z = 0``)."""
         x_p = np.zeros(3)
         x_v = np.zeros(3)
         x_p[:self.d], x_v[:self.d] = self.x_p, self.x_v

@@ -109,9 +109,11 @@ class CameraSpec:
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
-            raise ValidationError("width", f"images of at least 8x8 pixels, got {self.width}x{self.height}")
+            raise ValidationError("width", f"images of at least 8x8 pixels, got "
+                                           f"{self.width}x{self.height}")
         if not 10 <= self.hfov_deg <= 150:
-            raise ValidationError("hfov_deg", f"must be in [10, 150] degrees, got {self.hfov_deg!r}")
+            raise ValidationError("hfov_deg",
+                                  f"must be in [10, 150] degrees, got {self.hfov_deg!r}")
 
     @property
     def fovy_deg(self) -> float:
@@ -181,9 +183,10 @@ class WorldSpec:
         return np.stack([o.distance(p) for o in self.obstacles], axis=1)
 
     # ------------------------------------------------------------------ MuJoCo
-    def to_mjcf(self, camera: CameraSpec = CameraSpec(), dynamics: VelocityTracking = VelocityTracking(),
-                timestep: float = 0.002, yaw_time_constant: float = 0.1) -> str:
-        """The MuJoCo model (MJCF XML string) of the world, the drone and its camera.
+    def to_mjcf(self, camera: CameraSpec = CameraSpec(),
+                dynamics: VelocityTracking = VelocityTracking(), timestep: float = 0.002,
+                yaw_time_constant: float = 0.1) -> str:
+        """Return the MuJoCo model (MJCF XML string) of the world, the drone and its camera.
 
         The drone is a unit point mass on three slide joints and a yaw hinge,
         gravity off (thrust is assumed to carry the weight).  A velocity
@@ -200,7 +203,8 @@ class WorldSpec:
             f'  <option timestep="{timestep:.9g}" gravity="0 0 0" integrator="implicitfast"/>',
             f'  <statistic extent="{ext:.9g}" center="0 0 1"/>',
             "  <visual>",
-            f'    <global offwidth="{max(640, camera.width)}" offheight="{max(480, camera.height)}"/>',
+            f'    <global offwidth="{max(640, camera.width)}" '
+            f'offheight="{max(480, camera.height)}"/>',
             '    <quality shadowsize="0" offsamples="0" numslices="64" numstacks="32"/>',
             # clipping planes relative to the extent: near 5 cm, far 4 x extent
             f'    <map znear="{0.05 / ext:.9g}" zfar="4"/>',
@@ -215,7 +219,8 @@ class WorldSpec:
             "  </asset>",
             "  <worldbody>",
             '    <light pos="0 0 20" dir="0 0 -1" castshadow="false" diffuse=".5 .5 .5"/>',
-            f'    <geom name="ground" type="plane" size="{ext:.9g} {ext:.9g} 0.1" material="ground" '
+            f'    <geom name="ground" type="plane" size="{ext:.9g} {ext:.9g} 0.1" '
+            'material="ground" '
             'contype="0" conaffinity="0"/>',
         ]
         for o in self.obstacles:
@@ -246,7 +251,8 @@ class WorldSpec:
             f'      <geom name="drone" type="box" size=".12 .12 .03" group="{DRONE_GEOM_GROUP}" '
             'rgba=".1 .1 .1 1" contype="0" conaffinity="0" mass="0"/>',
             # MuJoCo cameras look along -z with y up: xyaxes = (camera x, camera y) in the body
-            f'      <camera name="fpv" pos="0 0 0" xyaxes="0 -1 0 0 0 1" fovy="{camera.fovy_deg:.9g}"/>',
+            '      <camera name="fpv" pos="0 0 0" xyaxes="0 -1 0 0 0 1" '
+            f'fovy="{camera.fovy_deg:.9g}"/>',
             "    </body>",
             "  </worldbody>",
             "  <actuator>",
@@ -261,7 +267,7 @@ class WorldSpec:
 
     # --------------------------------------------------------------------- SDF
     def sdf_scene(self, settings: SdfSceneSettings, spacing: float = 0.05) -> SdfScene:
-        """An :class:`~lfh_casadi.constraints.sdf.SdfScene` of the same obstacles (one grid each).
+        """Build an :class:`~lfh_casadi.constraints.sdf.SdfScene` of these obstacles, one grid each.
 
         Each grid covers its primitive plus ``activation_distance + 2 spacing``
         at ``spacing`` [m], coarsened where needed to stay under
@@ -300,7 +306,7 @@ def _standing(name: str, group: str, shape: Shape, x: float, y: float,
 
 
 def default_world() -> WorldSpec:
-    """The demo world: a 16 m x 11 m loop at 1.2 m past two obstacles of each group.
+    """Return the demo world: a 16 m x 11 m loop at 1.2 m past two obstacles of each group.
 
     People are cylinders (r 0.3 m, 1.8 m tall), cars boxes (4.2 x 1.8 x
     1.5 m), trees cylinders (r 0.35 m, 5 m), buildings boxes (3 x 3 x 6 m).

@@ -146,7 +146,7 @@ def parse_state(packet: bytes | str) -> TelloState:
 
 def world_to_rc(vel_world_m_s: np.ndarray, yaw_rate_rad_s: float, yaw_rad: float,
                 full_scale_m_s: float, full_scale_yaw_rad_s: float) -> tuple[int, int, int, int]:
-    """The ``rc a b c d`` sticks for a world-frame velocity command (scaled, clamped).
+    """Return the ``rc a b c d`` sticks of a world-frame velocity command (scaled, clamped).
 
     Parameters
     ----------

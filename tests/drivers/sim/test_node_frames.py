@@ -23,6 +23,7 @@ from drivers.sim import render as render_mod
 
 pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")
+render_mod.use_egl()    # before mujoco is first imported, as the simulator does
 pytest.importorskip("mujoco")
 if render_mod.missing_egl_packages():
     pytest.skip(f"EGL rendering needs {render_mod.missing_egl_packages()}",

@@ -9,6 +9,7 @@ import pytest
 
 from drivers.sim import render as render_mod
 
+render_mod.use_egl()    # before mujoco is first imported, as the simulator does
 pytest.importorskip("mujoco")
 
 from drivers.sim.base import DroneSim, SimState  # noqa: E402
@@ -19,7 +20,7 @@ from lfh_casadi.constraints.rigid import RigidPose  # noqa: E402
 from lfh_casadi.constraints.sdf import SdfSceneSettings  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from lfh_casadi.scripted.operator import ScriptedOperator, StylusSettings, record_flight  # noqa: E402
-from tests.support import REPO_ROOT
+from tests.support import REPO_ROOT  # noqa: E402
 
 Z = 1.2
 GROUPS = ("person", "car", "tree", "building")
@@ -36,7 +37,8 @@ def facing_x(*obstacles: ObstacleSpec) -> WorldSpec:
 
 
 WALL_X = 2.5   # the near face of the wall is 2.5 m ahead (within the activation range)
-WALL = ObstacleSpec("wall", "building", Box((0.0, 0.0, 3.0), (0.5, 6.0, 3.0)), at(WALL_X + 0.5, 0.0))
+WALL = ObstacleSpec("wall", "building", Box((0.0, 0.0, 3.0), (0.5, 6.0, 3.0)),
+                    at(WALL_X + 0.5, 0.0))
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +138,8 @@ def test_fpv_rows_of_a_person_agree_with_its_distance():
 
 
 def test_fpv_rows_are_held_between_frames_with_the_motion_correction():
-    with MujocoDroneSim(facing_x(WALL), "fpv", SimSettings(start_jitter=0.0, camera_every=1000)) as sim:
+    held = SimSettings(start_jitter=0.0, camera_every=1000)
+    with MujocoDroneSim(facing_x(WALL), "fpv", held) as sim:
         x0 = sim.reset(0).x_p
         row = sim.constraints()
         for _ in range(20):
@@ -183,9 +186,8 @@ def test_the_scripted_operator_flies_a_lap_through_every_waypoint():
 
 
 def test_the_synthetic_sessions_still_reproduce_the_bundled_example(tmp_path):
-    """The shared operator loop flies synthetic sessions as before (to rounding: the QP
-    code may change in the last bit)."""
-
+    # the shared operator loop flies synthetic sessions as before (to rounding: the QP
+    # code may change in the last bit)
     from lfh_casadi.scripted.synthetic import make_session
     from lfh_casadi.session import model as session_mod
 

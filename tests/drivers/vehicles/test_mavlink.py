@@ -33,7 +33,7 @@ from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from drivers.vehicles.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
-from tests.support import REPO_ROOT
+from tests.support import REPO_ROOT  # noqa: E402
 from tests.support.peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
