@@ -1,1 +1,1 @@
-"""Motion capture: OptiTrack NatNet and its bus node."""
+"""Motion capture: OptiTrack NatNet (client, wire format) and its bus node."""

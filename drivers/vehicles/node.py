@@ -24,7 +24,7 @@ Failsafes
   off through this node, then :meth:`Vehicle.close`.
 * **link silent**: :meth:`Vehicle.link_problem` says why → watchdog TRIPPED
   with that message, counter ``link/lost`` (once per loss, after the link
-  was up) ; commands keep going out (a backend never blocks the node).
+  was up); commands keep going out (a backend never blocks the node).
 * **fault** → land once (on a thread; deferred to the end of
   :meth:`Vehicle.connect` if one happens during it, e.g. during a takeoff),
   counter ``fault/land``, watchdog TRIPPED ``"fault: <why>; landed"``, and no
