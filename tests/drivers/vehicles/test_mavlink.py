@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import builtins
 import math
-import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -25,6 +21,7 @@ from drivers.vehicles.mavlink_wire import (
 )
 from lfh_casadi.errors import ValidationError
 from tests.support.peers import Collector, Publisher, free_port, wait_until
+from tests.support.processes import module_process, sigterm
 
 pytest.importorskip("pymavlink")
 zenoh = pytest.importorskip("zenoh")
@@ -33,12 +30,10 @@ from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from drivers.vehicles.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
-from tests.support import REPO_ROOT  # noqa: E402
 from tests.support.peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
-ROOT = REPO_ROOT
 
 
 # ------------------------------------------------------------------ frames
@@ -353,22 +348,13 @@ def test_registry_loads_the_mavlink_main() -> None:
 
 def test_the_driver_process_holds_on_sigterm_and_exits_cleanly() -> None:
     port = free_port()
-    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", armed=True, mode="OFFBOARD") as vehicle:
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.vehicles.mavlink_node", "--robot", "m2",
-             "--address", f"udpin:127.0.0.1:{port}", "--wait-heartbeat", "5",
-             "--seconds", "20"],
-            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        try:
-            assert wait_until(lambda: len(vehicle.setpoints) > 10, 10.0)
-            time.sleep(1.5)   # past the first vehicle heartbeat: the node is up
-            proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=10)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", armed=True, mode="OFFBOARD") as vehicle, \
+            module_process("drivers.vehicles.mavlink_node", "--robot", "m2",
+                           "--address", f"udpin:127.0.0.1:{port}", "--wait-heartbeat", "5",
+                           "--seconds", "20") as proc:
+        assert wait_until(lambda: len(vehicle.setpoints) > 10, 10.0)
+        time.sleep(1.5)   # past the first vehicle heartbeat: the node is up
+        out = sigterm(proc)
     assert proc.returncode == 0, out
     assert vehicle.setpoints[-1].vel_ned_m_s == (0.0, 0.0, 0.0) and vehicle.commands == []
 

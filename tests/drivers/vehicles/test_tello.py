@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -19,6 +15,7 @@ from drivers.vehicles.tello_wire import parse_state, tello_to_world, world_to_rc
 from lfh_casadi.errors import ValidationError
 from tests.support.peers import Collector, Publisher, free_port, wait_until
 from tests.support.peers.tello_peer import TelloPeer
+from tests.support.processes import module_process, sigterm
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -26,11 +23,9 @@ from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from drivers.vehicles.tello_node import TelloNode, TelloSettings  # noqa: E402
-from tests.support import REPO_ROOT  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 
-ROOT = REPO_ROOT
 SDK2 = (b"mid:-1;x:0;y:0;z:0;mpry:0,0,0;pitch:1;roll:-2;yaw:-45;vgx:3;vgy:-4;vgz:0;templ:60;"
         b"temph:62;tof:10;h:0;bat:87;baro:41.37;time:0;agx:0.00;agy:0.00;agz:-1000.00;\r\n")
 
@@ -269,21 +264,12 @@ def test_registry_knows_the_drivers_and_names_them_on_a_typo() -> None:
 
 def test_the_driver_process_lands_on_sigterm() -> None:
     peer = TelloPeer(state_port=free_port())
-    with peer:
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.vehicles.tello_node", "--robot", "t2", "--takeoff",
-             "--tello", f"127.0.0.1:{peer.address[1]}", "--local", "127.0.0.1:0",
-             "--state", f"127.0.0.1:{peer.state_port}", "--seconds", "20"],
-            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        try:
-            assert wait_until(lambda: peer.flying, 10.0)
-            assert wait_until(lambda: len(peer.rc_log) > 3, 5.0)
-            proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=10)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
+    with peer, module_process(
+            "drivers.vehicles.tello_node", "--robot", "t2", "--takeoff",
+            "--tello", f"127.0.0.1:{peer.address[1]}", "--local", "127.0.0.1:0",
+            "--state", f"127.0.0.1:{peer.state_port}", "--seconds", "20") as proc:
+        assert wait_until(lambda: peer.flying, 10.0)
+        assert wait_until(lambda: len(peer.rc_log) > 3, 5.0)
+        out = sigterm(proc)
     assert proc.returncode == 0, out
     assert not peer.flying and peer.words()[-1] == "land"
