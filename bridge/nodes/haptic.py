@@ -4,9 +4,13 @@ Wire format
 -----------
 Subscribes ``cmd_vel`` (device rate, >= 1 kHz), ``state``, ``constraints``
 and ``gains``; publishes ``force`` and ``sample`` once per received
-``cmd_vel``, and ``status/haptic``. Every step (decode, CBF-QP, encode) runs
-in the ``cmd_vel`` callback: the force is published before the sample is
-built, so the sample's encoding does not delay it. The force's and the
+``cmd_vel``, and ``status/haptic``. Every step (decode, CBF-QP, force
+encoding) runs in the ``cmd_vel`` callback and publishes the force there; the
+sample is encoded and published by a sender thread with blocking congestion
+control (:class:`~bridge.nodes.queued.QueuedPublisher`), so the step never
+waits for the bus and no sample is dropped by a full transmission queue (a
+full sender queue, 10 s of samples, is counted as
+``dropped/sample/queue_full``). The force's and the
 sample's ``stamp_ns`` are the ``cmd_vel`` stamp the step answers (a
 receiver matches them and measures the latency); ``Sample.t`` is the loop
 time since start.
@@ -44,6 +48,7 @@ of the groups it names; an update naming an unknown group is rejected whole
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
@@ -60,6 +65,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from bridge.nodes.queued import QueuedPublisher
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.gains import GainsTable, UnknownGroups
@@ -243,7 +249,8 @@ class HapticLoop(Node):
         k = self.keys
         self._force_pub = session.declare_publisher(k.force.key, express=True,
                                                     priority=zenoh.Priority.REAL_TIME)
-        self._sample_pub = session.declare_publisher(k.sample.key)  # batched: for the recorder
+        # for the recorder: none may be lost, and the step must not wait for the bus
+        self._samples = QueuedPublisher(session, k.sample.key, self.counters.add, "sample")
         # the stop command goes to the drone driver, never back to this node
         self._stop_pub = session.declare_publisher(
             k.cmd_vel.key, express=True, allowed_destination=zenoh.Locality.REMOTE)
@@ -253,6 +260,9 @@ class HapticLoop(Node):
         self.subscribe(k.gains.key, self._on_gains, "gains")
         if self.settings.gains_file:
             self._poll_gains_file(force=True)
+
+    def _finish(self) -> None:
+        self._samples.close()  # what the loop stepped before stop reaches the recorder
 
     # -------------------------------------------------------------- inputs
 
@@ -355,10 +365,7 @@ class HapticLoop(Node):
         except Exception:  # noqa: BLE001
             self.fault("fault/publish_force", exc_info=True)
         if smp is not None:
-            try:
-                self._sample_pub.put(smp(seq))
-            except Exception:  # noqa: BLE001
-                self.fault("fault/publish_sample", exc_info=True)
+            self._samples.put(functools.partial(smp, seq))
         self._step_us.append((time.perf_counter() - t_start) * 1e6)
 
     def _used(self, cons: M.ConstraintArray, rows: ConstraintSet) -> M.ConstraintArray:
