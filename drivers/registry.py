@@ -7,7 +7,7 @@ driver is started, so a missing optional dependency only matters for the
 driver that needs it; :func:`load` then names the extra to install.
 
 >>> sorted(DRIVERS)
-['airsim', 'keyboard', 'mavlink', 'natnet', 'tello', 'touch']
+['airsim', 'keyboard', 'mavlink', 'mock', 'natnet', 'tello', 'touch']
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ DRIVERS: dict[str, str] = {
     "keyboard": "drivers.devices.node:main_keyboard",
     "natnet": "drivers.mocap.node:main",
     "airsim": "drivers.vehicles.airsim_node:main",
+    "mock": "drivers.vehicles.mock:main",
 }
 
 #: driver name -> setup.cfg extra it needs (``pip install -e '.[extra]'``), besides ``bus``
@@ -39,6 +40,7 @@ EXTRAS: dict[str, str] = {
     "keyboard": "bus",
     "natnet": "bus",
     "airsim": "airsim",
+    "mock": "bus",
 }
 
 

@@ -15,10 +15,16 @@ a vehicle out of radio range), :meth:`MockVehicle.resume`,
 
 Frames: the bus world frame throughout (x, y, z up); the attitude is level
 with the heading integrated from the commanded yaw rate.
+
+``lfh run mock`` (:func:`main`) serves one on the bus behind the generic
+vehicle node (:mod:`drivers.vehicles.node`): ``status/mock``, ``state`` at
+``--state-rate`` (50 Hz), ``cmd_vel`` obeyed with ``--cmd-timeout`` (0.25 s),
+from ``--start X,Y,Z`` (the origin); a rig without a drone.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import threading
@@ -191,3 +197,47 @@ class MockVehicle(Vehicle):
                     log.exception("%s: state listener failed", self.name)
             next_t += self.period_s
             self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+# ---------------------------------------------------------------- command line
+
+
+def _xyz(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z such as 0,0,1.2, got {text!r}") from exc
+    return x, y, z
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``lfh run mock`` argument parser."""
+    from drivers.node_cli import driver_parser, finish_parser
+
+    p = driver_parser("lfh run mock", __doc__, "mock")
+    p.add_argument("--state-rate", type=float, default=50.0, metavar="HZ",
+                   help="state rate (default 50)")
+    p.add_argument("--tau", type=float, default=0.0, metavar="S",
+                   help="velocity time constant (default 0: follows the command at once)")
+    p.add_argument("--start", type=_xyz, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+                   help="start position [m] (default 0,0,0)")
+    p.add_argument("--cmd-timeout", type=float, default=0.25, metavar="S",
+                   help="hold after this long without cmd_vel (default 0.25)")
+    return finish_parser(p)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Serve a mock vehicle on the bus until Ctrl-C / SIGTERM; 0 on a clean stop."""
+    from bridge.keys import Keys
+    from drivers.node_cli import run_driver, to_stderr
+    from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
+
+    args = build_parser().parse_args(argv)
+    vehicle = MockVehicle(args.state_rate, args.tau, args.start)
+    settings = VehicleNodeSettings(cmd_timeout_s=args.cmd_timeout, command_rate_hz=50.0)
+    return run_driver(args, lambda a, bus: VehicleNode(Keys(a.robot), vehicle, settings, bus),
+                      (ValidationError,), to_stderr("lfh run mock"))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

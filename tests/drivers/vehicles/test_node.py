@@ -11,6 +11,7 @@ import pytest
 from drivers.vehicles.mock import MockVehicle
 from lfh_casadi.errors import ValidationError
 from tests.support.peers import Collector, Publisher, free_port, wait_until
+from tests.support.processes import module_process, sigterm
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -232,3 +233,17 @@ def test_a_simulator_flies_behind_the_same_node(bus) -> None:
         v_later = vehicle.read_state().vel_m_s[0]
     assert v_hold > 0.5 and 0.0 <= v_later < 0.4 * v_hold     # slowing down (tau_v = 0.25 s)
     assert not vehicle.flying                                  # landed on exit
+
+
+def test_lfh_run_mock_serves_a_mock_vehicle_that_obeys_the_bus(bus) -> None:
+    session, bus_settings = bus
+    keys = Keys("mock2")
+    states = Collector(session, keys.state.key, M.decode_state)
+    with module_process("drivers.vehicles.mock", "--robot", "mock2", "--start", "1,2,3",
+                        "--connect", bus_settings.connect[0], "--seconds", "20") as proc:
+        assert wait_until(lambda: states.last() is not None, 10.0)
+        np.testing.assert_allclose(states.last().pos_m, [1.0, 2.0, 3.0])
+        with Publisher(session, keys.cmd_vel.key, lambda: cmd([0.0, -1.0, 0.0])):
+            assert wait_until(lambda: states.last().pos_m[1] < 1.7, 3.0)
+        out = sigterm(proc)
+    assert proc.returncode == 0, out
