@@ -31,16 +31,20 @@ class Counter:
 def test_a_burst_of_samples_arrives_whole_and_in_order() -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     got: list[int] = []
-    n = 20_000
+    n = 4000
+
+    def slow_reader(s) -> None:  # 0.5 ms per sample: the link backs up to the sender
+        got.append(struct.unpack("<Q", bytes(s.payload.to_bytes())[:8])[0])
+        time.sleep(0.0005)
+
     with open_session(BusSettings(listen=[endpoint])) as rx, \
             open_session(BusSettings(listen=[], connect=[endpoint])) as tx:
-        sub = rx.declare_subscriber(KEY, lambda s: got.append(
-            struct.unpack("<Q", bytes(s.payload.to_bytes())[:8])[0]))
+        sub = rx.declare_subscriber(KEY, slow_reader)
         time.sleep(0.5)  # the two peers connect
         events = Counter()
         pub = QueuedPublisher(tx, KEY, events, "sample", max_queued=n)
-        for i in range(n):  # 4 kB each, as fast as Python goes: far above what one link drains
-            assert pub.put(lambda i=i: struct.pack("<Q", i) + bytes(4096))
+        for i in range(n):  # 64 kB each, as fast as Python goes
+            assert pub.put(lambda i=i: struct.pack("<Q", i) + bytes(65536))
         pub.close(timeout_s=30.0)
         assert wait_until(lambda: len(got) == n, 20.0), len(got)
         sub.undeclare()
