@@ -96,8 +96,9 @@ class VehicleTexts:
 class Vehicle(abc.ABC):
     """One drone behind a small interface (see the module docstring).
 
-    Subclasses set :attr:`name` and :attr:`texts` and implement the abstract
-    methods; the others have defaults.
+    Subclasses call ``super().__init__()``, set :attr:`name` and :attr:`texts`,
+    implement the abstract methods and hand every new state to :meth:`_emit`;
+    the other methods have defaults.
     """
 
     #: the backend's name: the node's status is ``status/<name>``, link counters ``<name>/<k>``
