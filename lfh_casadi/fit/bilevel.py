@@ -16,8 +16,9 @@ the exact QP solution at the start ``theta`` (a feasible point).  Several
 starts are screened on the exact loss (cheap batched QPs) and the best ones
 solved (on at most ``max_kkt_samples`` informative samples, evenly spaced in
 time; the polish and the reported loss use all of them) (above ``large_rows``
-rows only the best one goes to Ipopt, the others are polished only); each result is re-evaluated with exact QPs and polished on the exact
-loss by bounded least squares with the exact sensitivities.  The reported
+rows only the best one goes to Ipopt, the others are polished only); each
+result is re-evaluated with exact QPs and polished on the exact loss by
+bounded least squares with the exact sensitivities.  The reported
 loss is always the exact one.
 
 **DiffQP** (:func:`fit_diffqp`).  The paper's method: Adam on ``theta`` with

@@ -77,7 +77,8 @@ def test_metrics_json_has_the_documented_keys_and_exact_values(fit_out, example)
     nom, glob = doc["variants"]["nominal"], doc["variants"]["global"]
     assert nom["method"] == "nominal" and glob["method"] == "bilevel"
     assert nom["mse_reduction_pct"] == 0.0 and nom["fit_seconds"] == 0.0
-    assert nom["gains"] == {g: list(map(float, k)) for g, k in zip(s.group_names, s.theta0)}
+    assert nom["gains"] == {g: list(map(float, k))
+                            for g, k in zip(s.group_names, s.theta0, strict=True)}
     # the reported numbers are the exact ones at the reported gains
     theta = np.array([glob["gains"][g] for g in s.group_names])
     assert np.all(theta == theta[0])
@@ -85,7 +86,8 @@ def test_metrics_json_has_the_documented_keys_and_exact_values(fit_out, example)
     err = np.linalg.norm(f - base.f_wish[base.idx], axis=1)
     assert glob["mean_error"] == pytest.approx(err.mean(), rel=1e-9)
     assert glob["mse"] == pytest.approx(np.mean(err**2), rel=1e-9)
-    assert glob["mse_reduction_pct"] == pytest.approx(100 * (1 - glob["mse"] / nom["mse"]), rel=1e-9)
+    assert glob["mse_reduction_pct"] == pytest.approx(100 * (1 - glob["mse"] / nom["mse"]),
+                                                      rel=1e-9)
     assert glob["mse"] < nom["mse"]
 
 
@@ -102,7 +104,8 @@ def test_report_contains_the_table(fit_out):
     text = (out / "report.md").read_text()
     doc = json.loads((out / "metrics.json").read_text())
     assert "| Method | Mean Error | MSE | MSE reduction vs nominal | fit [s] |" in text
-    rows = [ln for ln in text.splitlines() if ln.startswith("| Nominal CBF") or ln.startswith("| Global")]
+    rows = [ln for ln in text.splitlines()
+            if ln.startswith("| Nominal CBF") or ln.startswith("| Global")]
     assert len(rows) == 2
     glob = next(r for r in rows if r.startswith("| Global"))
     assert f"{doc['variants']['global']['mse']:.4f}" in glob

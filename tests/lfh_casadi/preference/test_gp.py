@@ -12,7 +12,7 @@ from lfh_casadi.session.model import Annotations
 
 
 def dense_posterior(t_e, rho, r, noise, t):
-    """mean = 1 + K_*e (K_ee + s2 I)^-1 (rho - 1), var = 1 - diag(K_*e (K_ee + s2 I)^-1 K_e*)."""
+    """Mean = 1 + K_*e (K_ee + s2 I)^-1 (rho - 1), var = 1 - diag(K_*e (K_ee + s2 I)^-1 K_e*)."""
     k = lambda a, b: np.exp(-((a[:, None] - b[None, :]) ** 2) / (2 * r * r))  # noqa: E731
     kee = k(t_e, t_e) + max(noise, 1e-10) * np.eye(len(t_e))
     kse = k(t, t_e)

@@ -34,7 +34,8 @@ def assert_same_session(a: Session, b: Session) -> None:
         assert b.annotations is None
     else:
         for name in ("t", "rho"):
-            np.testing.assert_array_equal(getattr(a.annotations, name), getattr(b.annotations, name))
+            np.testing.assert_array_equal(getattr(a.annotations, name),
+                                          getattr(b.annotations, name))
         assert a.annotations.length_scale == b.annotations.length_scale
         assert a.annotations.noise == b.annotations.noise
 
