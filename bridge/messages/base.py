@@ -113,18 +113,6 @@ def _quat(name: str, value: Any) -> np.ndarray:
     return q
 
 
-def _float(name: str, value: Any, lo: float | None = None, lo_open: bool = False) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(name, f"expected a number, got {value!r}") from exc
-    if not math.isfinite(x):
-        raise ValidationError(name, f"expected a finite number, got {x}")
-    if lo is not None and (x < lo or (lo_open and x == lo)):
-        raise ValidationError(name, f"expected {'>' if lo_open else '>='} {lo}, got {x}")
-    return x
-
-
 def _int(name: str, value: Any, lo: int, hi: int) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise ValidationError(name, f"expected an integer, got {value!r}")

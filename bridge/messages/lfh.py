@@ -17,7 +17,6 @@ from bridge.messages.base import (
     _INT32_MAX,
     _UINT32,
     _UINT64,
-    _float,
     _from_header,
     _header,
     _int,
@@ -26,6 +25,7 @@ from bridge.messages.base import (
     _t,
     _vec,
 )
+from lfh_casadi.checks import finite_number
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
@@ -252,9 +252,10 @@ class Sample:
             raise ValidationError("group", f"row group {rows.group.max()} has no gains "
                                            f"({len(self.gains.group_names)} groups)")
         object.__setattr__(self, "stamp_ns", _stamp(self.stamp_ns))
-        object.__setattr__(self, "t", _float("t", self.t))
-        object.__setattr__(self, "k_f", _float("k_f", self.k_f, lo=0.0))
-        object.__setattr__(self, "dt_ref", _float("dt_ref", self.dt_ref, lo=0.0, lo_open=True))
+        object.__setattr__(self, "t", finite_number("t", self.t))
+        object.__setattr__(self, "k_f", finite_number("k_f", self.k_f, lo=0.0))
+        object.__setattr__(self, "dt_ref",
+                           finite_number("dt_ref", self.dt_ref, lo=0.0, lo_open=True))
         object.__setattr__(self, "status", _int("status", self.status, 0, _UINT32))
         object.__setattr__(self, "seq", _int("seq", self.seq, 0, _UINT64))
         _str("frame_id", self.frame_id)
@@ -316,7 +317,7 @@ class Status:
         if not isinstance(self.node, str) or NAME_RE.fullmatch(self.node) is None:
             raise ValidationError("node", f"expected letters, digits, '_' or '-', "
                                           f"got {self.node!r}")
-        rates = {_str("rates_hz", k): _float(f"rates_hz[{k}]", v, lo=0.0)
+        rates = {_str("rates_hz", k): finite_number(f"rates_hz[{k}]", v, lo=0.0)
                  for k, v in dict(self.rates_hz).items()}
         counters = {_str("counters", k): _int(f"counters[{k}]", v, 0, _UINT64)
                     for k, v in dict(self.counters).items()}

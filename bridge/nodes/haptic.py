@@ -66,10 +66,11 @@ from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from bridge.nodes.queued import QueuedPublisher
+from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.gains import GainsTable, UnknownGroups
-from lfh_casadi.loop.law import ForceLaw, LawSettings, check_positive
+from lfh_casadi.loop.law import ForceLaw, LawSettings
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +97,7 @@ class HapticSettings(LawSettings):
     def __post_init__(self) -> None:
         """Check every field (see :meth:`LawSettings.__post_init__`)."""
         super().__post_init__()
-        check_positive(self, ("device_timeout_s", "stop_repeat_s"))
+        require_positive(self, "device_timeout_s", "stop_repeat_s")
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> HapticSettings:

@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.errors import HdError, HdLibraryNotFound
-from lfh_casadi.loop.stylus import finite_number as _finite
+from lfh_casadi.checks import finite_number as _finite
 
 log = logging.getLogger(__name__)
 

@@ -69,12 +69,12 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.checks import require_positive
 from drivers.errors import DriverTimeout, ProtocolError
 from drivers.frames import matrix_to_quat_xyzw
 from drivers.mocap.natnet import NatNetClient
 from drivers.mocap.natnet_wire import COMMAND_PORT, DATA_PORT, FrameOfData
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
+from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 from lfh_casadi.errors import ValidationError
 

@@ -39,8 +39,8 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.checks import require_positive
 from drivers.frames import matrix_to_quat_xyzw
+from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
 
 

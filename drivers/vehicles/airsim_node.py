@@ -71,7 +71,6 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import RateMeter
-from drivers.checks import require_positive
 from drivers.errors import DriverError
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from drivers.vehicles.airsim import (
@@ -84,6 +83,7 @@ from drivers.vehicles.airsim import (
 )
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
+from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
 from lfh_casadi.errors import ValidationError
 

@@ -62,7 +62,6 @@ import numpy as np
 
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from drivers.checks import require_positive
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
 from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
@@ -74,6 +73,7 @@ from drivers.vehicles.mavlink_wire import (
     world_to_ned,
 )
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
+from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

@@ -33,8 +33,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from drivers.checks import require_positive
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
+from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

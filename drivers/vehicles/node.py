@@ -51,9 +51,9 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.checks import require_positive
 from drivers.errors import DriverError
 from drivers.vehicles.base import Vehicle, VehicleState
+from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

@@ -59,7 +59,6 @@ import numpy as np
 
 from bridge.config import BusSettings
 from bridge.keys import Keys
-from drivers.checks import require_positive
 from drivers.errors import CommandRejected, DriverTimeout
 from drivers.frames import euler_to_quat_xyzw
 from drivers.node_cli import driver_parser, finish_parser, host_port, run_driver
@@ -67,6 +66,7 @@ from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from drivers.vehicles.tello import COMMAND_PORT, STATE_PORT, TELLO_IP, TelloClient
 from drivers.vehicles.tello_wire import TelloState, tello_to_world, world_to_rc
+from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)

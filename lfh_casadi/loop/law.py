@@ -42,6 +42,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.gains import GainsTable
@@ -84,19 +85,11 @@ class LawSettings:
             raise ValidationError("dim", f"expected 2 or 3, got {self.dim!r}")
         if not (isinstance(self.m_max, int) and 1 <= self.m_max <= 64):
             raise ValidationError("m_max", f"expected an int in [1, 64], got {self.m_max!r}")
-        check_positive(self, self._positive)
+        require_positive(self, *self._positive)
         k = tuple(self.default_gains)
         if len(k) != 2 or not all(isinstance(x, (int, float)) and x > 0 for x in k):
             raise ValidationError("default_gains", f"expected (k1, k2) > 0, got {k!r}")
         object.__setattr__(self, "default_gains", (float(k[0]), float(k[1])))
-
-
-def check_positive(settings: object, names: tuple[str, ...]) -> None:
-    """Raise a :class:`ValidationError` for the first of ``names`` not a finite number > 0."""
-    for name in names:
-        v = getattr(settings, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValidationError(name, f"expected a finite number > 0, got {v!r}")
 
 
 def closest_rows(rows: ConstraintSet, m_max: int) -> ConstraintSet:

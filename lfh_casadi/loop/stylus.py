@@ -15,32 +15,13 @@ inverse path for the force.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from lfh_casadi.checks import finite_number
 from lfh_casadi.errors import ValidationError
-
-
-def finite_number(name: str, value: object, lo: float | None = None,
-                  lo_open: bool = False) -> float:
-    """``value`` as a finite float, at least (or above, ``lo_open``) ``lo`` if given.
-
-    Raises
-    ------
-    ValidationError
-        Naming ``name``, if ``value`` is not a number, not finite or out of range.
-    """
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ValidationError(name, f"expected a number, got {value!r}") from exc
-    if not math.isfinite(x) or (lo is not None and (x < lo or (lo_open and x == lo))):
-        bound = "" if lo is None else f" {'>' if lo_open else '>='} {lo}"
-        raise ValidationError(name, f"expected a finite number{bound}, got {value!r}")
-    return x
 
 
 def axis_matrix(axis_map: Sequence[str]) -> np.ndarray:

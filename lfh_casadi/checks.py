@@ -1,4 +1,7 @@
-"""Checks the drivers' settings dataclasses share (raise, never assert).
+"""Checks of numbers at the boundaries (settings, messages, device data): raise, never assert.
+
+Every package validates its settings dataclasses and inputs with these, so a
+wrong value gets the same message wherever it is caught.
 
 >>> from dataclasses import dataclass
 >>> @dataclass(frozen=True)
@@ -46,3 +49,22 @@ def require_positive(settings: object, *names: str, allow_zero: bool = False) ->
         if not ok:
             bound = ">= 0" if allow_zero else "> 0"
             raise ValidationError(name, f"expected a finite number {bound}, got {v!r}")
+
+
+def finite_number(name: str, value: object, lo: float | None = None,
+                  lo_open: bool = False) -> float:
+    """Return ``value`` as a finite float, at least (or above, ``lo_open``) ``lo`` if given.
+
+    Raises
+    ------
+    ValidationError
+        Naming ``name``, if ``value`` is not a number, not finite or out of range.
+    """
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ValidationError(name, f"expected a number, got {value!r}") from exc
+    if not math.isfinite(x) or (lo is not None and (x < lo or (lo_open and x == lo))):
+        bound = "" if lo is None else f" {'>' if lo_open else '>='} {lo}"
+        raise ValidationError(name, f"expected a finite number{bound}, got {value!r}")
+    return x
