@@ -17,7 +17,7 @@ same operator through the same loop:
 * :func:`record_flight`: the haptic loop of one flight.  Every step the
   operator commands ``x_vd`` from the force of the previous step,
   ``u_ref = (x_vd - x_v) / dt_ref``, the plant reports its constraint rows
-  (the ``m_max`` closest kept, :func:`closest_rows`), the force solver of
+  (the ``m_max`` closest kept, :func:`lfh_casadi.loop.law.closest_rows`), the force solver of
   :func:`lfh_casadi.qp.binding.load` gives the force (no saturation:
   ``f_max = inf``), the sample is recorded, and the plant executes
   ``x_vd``.  The result is a :class:`~lfh_casadi.session.model.Session` whose forces
@@ -34,6 +34,7 @@ import numpy as np
 
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.loop.law import closest_rows
 from lfh_casadi.qp import binding
 from lfh_casadi.session.model import DEFAULT_THETA_BOUNDS, Session
 
@@ -153,18 +154,6 @@ class Plant(Protocol):
     def step(self, x_vd_m_s: np.ndarray) -> PlantState:
         """Execute the commanded velocity for one step; the new state."""
         ...
-
-
-def closest_rows(rows: ConstraintSet, m_max: int) -> ConstraintSet:
-    """``rows`` with at most ``m_max`` rows: the closest ones (smallest ``h``) if there are more.
-
-    Rows are kept in the order of increasing ``h`` when some are dropped, as
-    given otherwise.
-    """
-    if rows.m <= m_max:
-        return rows
-    keep = np.argsort(rows.h)[:m_max]
-    return ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
 
 
 def record_flight(plant: Plant, state: PlantState, operator: ScriptedOperator,

@@ -18,10 +18,10 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from lfh_casadi.constraints.rows import ConstraintSet
+from lfh_casadi.loop.law import closest_rows
 from lfh_casadi.qp import binding, cbf_qp, forces
 from lfh_casadi.qp.cbf_qp import RELAX_WEIGHT, force_function, sensitivity_function
 from lfh_casadi.qp.status import Status
-from lfh_casadi.scripted.operator import closest_rows
 from lfh_casadi.session.model import Session
 from tests.support.problems import Geometry, call_force, make_geometry, osqp_hard, osqp_relaxed
 
@@ -498,7 +498,7 @@ def test_the_scripted_loops_solver_keeps_the_closest_rows_and_equals_the_functio
     for j in range(6):
         geo = make_geometry(4000 + j, d, 6, garbage=False, k_f=1.3)
         rows = closest_rows(ConstraintSet(geo.h, geo.g, geo.H, np.zeros(6, dtype=int)), m_max)
-        keep = np.argsort(geo.h)[:m_max]
+        keep = np.sort(np.argsort(geo.h, kind="stable")[:m_max])  # the closest, in given order
         np.testing.assert_array_equal(rows.h, geo.h[keep])
         np.testing.assert_array_equal(rows.grad, geo.g[keep])
         r = solver.solve(geo.x_v, geo.u_ref, rows.h, rows.grad, rows.hess, k1=geo.k1[keep],
