@@ -132,12 +132,7 @@ class ForceReplay:
     def start(self, t: np.ndarray, force_n: np.ndarray) -> None:
         """Publish ``force_n[j]`` at ``(t[j] - t[0]) / speed`` from now (a running replay stops).
 
-        Parameters
-        ----------
-        t
-            (K,) sample times [s], increasing.
-        force_n
-            (K, 2) or (K, 3) forces [N].
+        The arguments are those of :meth:`lfh_casadi.editor.sink.ForceSink.start`.
         """
         if self._pub is None:
             raise ValidationError("replay", "the bus session is not open; use ForceReplay as a "
