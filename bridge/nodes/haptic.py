@@ -43,7 +43,23 @@ Safety rules
 Gains hot reload: a ``Gains`` message, or a change of ``gains_file`` (a
 ``gains-*.toml`` from ``lfh fit``, polled twice a second), replaces the gains
 of the groups it names; an update naming an unknown group is rejected whole
-(:class:`lfh_casadi.loop.gains.GainsTable`).
+(:class:`lfh_casadi.loop.gains.GainsTable`). The new gains are reached by a
+linear ramp over ``gains_ramp_s`` (default 0.2 s; 0: at once), so the force
+has no step; each sample carries the gains of its tick (source
+``"<source> (ramping)"`` during the ramp).
+
+Blinded A/B
+-----------
+With ``gains_a_file`` and ``gains_b_file`` set, the loop holds two gain
+sets (each the nominal gains overlaid with its file, read at start) and
+flies ``ab_start`` first. A ``Gains`` message on ``gains`` whose source is
+``switch:A``, ``switch:B`` or ``switch:toggle`` (its groups and gains are
+ignored: :func:`switch_request` builds one; the device node sends
+``switch:toggle`` on button 1 with ``--ab-button``) ramps to that set. The
+label is in the samples only, as the nested gains' source ``ab:A`` /
+``ab:B`` (``ab:A (ramping)`` during the ramp; ``lfh study unblind``
+reads it back); the force, the only key the device node subscribes to,
+carries no label, and the status message says ``gains blinded``.
 """
 
 from __future__ import annotations
@@ -91,6 +107,14 @@ class HapticSettings(LawSettings):
     stop_repeat_s: float = 0.1
     #: gains-*.toml to watch and hot-reload (None: none)
     gains_file: str | None = None
+    #: time a gains update ramps from the old gains to the new [s] (0: at once)
+    gains_ramp_s: float = 0.2
+    #: gains-*.toml of the blinded set A (with gains_b_file; None: no A/B)
+    gains_a_file: str | None = None
+    #: gains-*.toml of the blinded set B
+    gains_b_file: str | None = None
+    #: the set flown first ("A" or "B")
+    ab_start: str = "A"
     #: frame of the published force
     frame_id: str = "world"
 
@@ -98,11 +122,58 @@ class HapticSettings(LawSettings):
         """Check every field (see :meth:`LawSettings.__post_init__`)."""
         super().__post_init__()
         require_positive(self, "device_timeout_s", "stop_repeat_s")
+        r = self.gains_ramp_s
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and 0 <= r <= 60):
+            raise ValidationError("gains_ramp_s", f"expected a time in [0, 60] s (0: at once), "
+                                                  f"got {r!r}")
+        if (self.gains_a_file is None) != (self.gains_b_file is None):
+            raise ValidationError("gains_b_file" if self.gains_b_file is None else "gains_a_file",
+                                  "set both gains_a_file and gains_b_file (or neither)")
+        if self.gains_a_file is not None and self.gains_file is not None:
+            raise ValidationError("gains_file", "a watched gains_file would override the "
+                                                "blinded A/B sets; set one or the other")
+        if self.ab_start not in AB_LABELS:
+            raise ValidationError("ab_start", f"expected one of {AB_LABELS}, "
+                                              f"got {self.ab_start!r}")
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> HapticSettings:
         """Read the settings from a TOML table; unknown keys raise naming them."""
         return _from_mapping(cls, table, "haptic")
+
+
+#: the labels of the blinded sets
+AB_LABELS = ("A", "B")
+#: source prefix of a switch request (a Gains message whose groups are ignored)
+SWITCH_PREFIX = "switch:"
+#: source prefix of the gains of a blinded set in the samples
+AB_PREFIX = "ab:"
+
+
+def switch_request(target: str = "toggle", stamp_ns: int = 0) -> M.Gains:
+    """Return the ``Gains`` message asking the loop to switch to set ``target``.
+
+    Parameters
+    ----------
+    target
+        ``"A"``, ``"B"`` or ``"toggle"`` (the other set; says neither label).
+
+    Raises
+    ------
+    ValidationError
+        If ``target`` is none of them.
+    """
+    if target not in (*AB_LABELS, "toggle"):
+        raise ValidationError("target", f"expected A, B or toggle, got {target!r}")
+    return M.Gains(("switch",), [1.0], [1.0], SWITCH_PREFIX + target, stamp_ns)
+
+
+def ab_label(source: str) -> str | None:
+    """Return the blinded set (``"A"``/``"B"``) a sample's gains source names, else None."""
+    if not source.startswith(AB_PREFIX):
+        return None
+    label = source[len(AB_PREFIX):].split(" ", 1)[0]
+    return label if label in AB_LABELS else None
 
 
 def _from_mapping(cls: type, table: dict[str, Any], where: str) -> Any:
@@ -112,8 +183,9 @@ def _from_mapping(cls: type, table: dict[str, Any], where: str) -> Any:
         raise ValidationError(f"{where}.{unknown[0]}", f"unknown setting; expected one of "
                                                        f"{sorted(known)}")
     table = dict(table)
-    if table.get("gains_file") == "":
-        table["gains_file"] = None
+    for name in ("gains_file", "gains_a_file", "gains_b_file"):
+        if table.get(name) == "":
+            table[name] = None
     if "default_gains" in table:
         table["default_gains"] = tuple(table["default_gains"])
     return cls(**table)
@@ -218,6 +290,16 @@ class HapticLoop(Node):
         #: the force law (the node holds ``_lock`` around its steps and gains updates)
         self.law = ForceLaw(settings, table, solver, fault=self.fault, count=self.counters.add)
         self.solver = self.law.solver
+        #: the blinded sets ``{label: {group: (k1, k2)}}`` (empty: no A/B) and the one flown
+        self.ab_sets: dict[str, dict[str, tuple[float, float]]] = {}
+        self._ab: str | None = None
+        if settings.gains_a_file is not None:
+            self.ab_sets = {x: self._load_set(x, getattr(settings, f"gains_{x.lower()}_file"))
+                            for x in AB_LABELS}
+            table.update(self.ab_sets[settings.ab_start], AB_PREFIX + settings.ab_start)
+            self._ab = settings.ab_start
+            gains = M.Gains(tuple(table.names), table.k1.copy(), table.k2.copy(), table.source,
+                            time.time_ns())
         self._gains_msg = gains
         self._gains_version = table.version
         d = settings.dim
@@ -287,20 +369,73 @@ class HapticLoop(Node):
             self._cons, self._cons_rx = msg, time.monotonic()
             self.rates["constraints"].tick()
 
+    def _load_set(self, label: str, path: str) -> dict[str, tuple[float, float]]:
+        """Set ``label``: the nominal gains overlaid with the groups of its file."""
+        from lfh_casadi.session.files import load_gains
+
+        where = f"haptic.gains_{label.lower()}_file"
+        try:
+            named = load_gains(Path(path))
+        except OSError as exc:
+            raise ValidationError(where, f"cannot read {path}: {exc}") from exc
+        except ValidationError as exc:
+            raise ValidationError(where, f"{path}: {exc}") from exc
+        table = self.law.gains
+        unknown = sorted(set(named) - set(table.names))
+        if unknown:
+            raise ValidationError(where, f"{path} names groups {unknown} the loop does not "
+                                         f"have ({table.names}); use gains fitted for this world")
+        return {**table.as_dict(), **named}
+
     def _on_gains(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
-        if msg is not None:
+        if msg is None:
+            return
+        if msg.source.startswith(SWITCH_PREFIX):
+            self.switch(msg.source[len(SWITCH_PREFIX):])
+        else:
             self.apply_gains(msg.as_dict(), msg.source or "message")
 
+    def switch(self, target: str) -> bool:
+        """Ramp to the blinded set ``target`` (``"A"``, ``"B"``, ``"toggle"``); whether it did.
+
+        A request without A/B sets, for another label, or for the set
+        already flown is counted (``gains/switch_rejected``,
+        ``gains/switch_same``) and changes nothing.
+        """
+        if not self.ab_sets or target not in (*AB_LABELS, "toggle"):
+            why = ("no A/B sets: set gains_a_file and gains_b_file in [haptic]"
+                   if not self.ab_sets else f"expected switch:A, switch:B or switch:toggle, "
+                                            f"got switch:{target}")
+            self.fault("gains/switch_rejected", why)
+            return False
+        with self._lock:
+            current = self._ab
+            if target == "toggle":
+                target = "B" if current == "A" else "A"
+            if target == current:
+                self.counters.add("gains/switch_same")
+                return False
+            self.law.gains.update(self.ab_sets[target], AB_PREFIX + target,
+                                  self.settings.gains_ramp_s)
+            self._ab = target
+            self._rebuild_gains()
+        self.counters.add("gains/switched")  # the label goes to the samples only
+        return True
+
     def apply_gains(self, gains: dict[str, tuple[float, float]], source: str) -> bool:
-        """Replace the gains of the groups named in ``gains``; whether it was accepted."""
+        """Ramp to ``gains`` for the groups they name; whether they were accepted."""
         with self._lock:
             try:
-                self.law.gains.update(gains, source)
+                self.law.gains.update(gains, source, self.settings.gains_ramp_s)
             except UnknownGroups as exc:
                 self.fault("gains/rejected", f"from {source}: unknown groups {exc.unknown}; "
                                              f"the loop has {exc.known}")
                 return False
+            except ValidationError as exc:
+                self.fault("gains/rejected", f"from {source}: {exc}")
+                return False
+            self._ab = None  # explicit gains: no blinded set is flown
             self._rebuild_gains()
         self.counters.add("gains/applied")
         log.info("%s: gains from %s applied: %s", self.name, source, gains)
@@ -457,7 +592,9 @@ class HapticLoop(Node):
             watchdog = M.WATCHDOG_WARN
             message = f"stale {', '.join(stale)}: force ramping" if stale else "force ramping up"
         else:
-            watchdog, message = M.WATCHDOG_OK, f"running, gains {self.law.gains.source}"
+            source = self.law.gains.source
+            shown = "blinded" if source.startswith(AB_PREFIX) else source
+            watchdog, message = M.WATCHDOG_OK, f"running, gains {shown}"
         return rates, watchdog, message
 
     def status(self) -> M.Status:

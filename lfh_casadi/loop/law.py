@@ -11,6 +11,10 @@ with ``u_cbf`` from the CBF-QP of the rows (the generated C solver,
 :func:`lfh_casadi.qp.binding.load`). Row ``i`` of group ``s_i`` takes the
 gains ``(k1, k2)`` of that group from the :class:`~lfh_casadi.loop.gains.GainsTable`.
 At most ``m_max`` rows enter the QP: the smallest ``h`` (:func:`closest_rows`).
+A ramped gains update (:meth:`GainsTable.update` with ``ramp_s > 0``) moves
+the table to each tick's time before the rows are packed, so the force of
+a gain switch is continuous in time and each tick uses, and reports
+through the table, the gains of that instant.
 
 Safety rules
 ------------
@@ -257,8 +261,11 @@ class ForceLaw:
         used = self.select(rows)
         u_ref = (x_vd - x_v) / s.dt_ref
         # rows change at the constraint rate, x_v and u_ref every tick: pack
-        # the rows into the solver only when they or the gains changed
+        # the rows into the solver only when they or the gains changed (each
+        # tick of a ramped gains update: the table moves to ``now`` first)
         gains = self.gains
+        if gains.ramping:
+            gains.advance(now)
         packed = self._packed
         if packed is None or packed[0] is not used or packed[1] != gains.version:
             k1, k2 = gains.row_gains(used.group)
