@@ -18,6 +18,7 @@ from lfh_casadi.cli.common import run_parsed
 #: sub-command name -> module that registers it
 COMMANDS: dict[str, str] = {
     "fit": "lfh_casadi.cli.fit",
+    "eval": "lfh_casadi.cli.eval",
     "demo": "lfh_casadi.cli.demo",
     "codegen": "lfh_casadi.cli.codegen",
     "annotate": "lfh_casadi.cli.annotate",
