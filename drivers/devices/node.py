@@ -37,6 +37,14 @@ Failsafes
   silence (the haptic loop's device timeout sends the stop command);
   watchdog TRIPPED with the error.
 * **exit**: a zero ``cmd_vel`` and zero force, then the device is released.
+
+Blinded A/B
+-----------
+With ``ab_button`` (``--ab-button``) a press of button 1 publishes
+:func:`bridge.nodes.haptic.switch_request` (``switch:toggle``) on
+``lfh/<robot>/gains``: the haptic loop ramps to the other of its two gain
+sets. The request names neither set, and this node subscribes only to
+``force``, which carries no label: the operator cannot tell A from B.
 """
 
 from __future__ import annotations
@@ -55,7 +63,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from drivers.devices.haptic import HD_DEVICE_BUTTON_2, HapticDevice
+from drivers.devices.haptic import HD_DEVICE_BUTTON_1, HD_DEVICE_BUTTON_2, HapticDevice
 from drivers.errors import HapticDeviceError
 from drivers.node_cli import add_run_arguments, driver_parser, run_driver, to_stderr
 from lfh_casadi.errors import ValidationError
@@ -80,6 +88,8 @@ class DeviceNodeSettings:
     recentre_on_start: bool = False
     #: button 2 held re-centres the neutral point on the stylus
     recentre_button: bool = True
+    #: a press of button 1 asks the haptic loop to switch its blinded A/B gain set
+    ab_button: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz)
@@ -125,6 +135,8 @@ class DeviceNode(Node):
         self._fault: str | None = None
         self._last_force_rx = -math.inf
         self._first = True
+        self._gains_pub: Any = None
+        self._button_1 = False
         self.last_vel_m_s = np.zeros(3)
 
     # -------------------------------------------------------------- lifecycle
@@ -140,6 +152,8 @@ class DeviceNode(Node):
 
     def _declare(self, session: Any) -> None:
         self._cmd_pub = session.declare_publisher(self.keys.cmd_vel.key)
+        if self.settings.ab_button:
+            self._gains_pub = session.declare_publisher(self.keys.gains.key)
         self.subscribe(self.keys.force.key, self._on_force, "force")
         self._next_t = time.monotonic()
 
@@ -182,10 +196,21 @@ class DeviceNode(Node):
             self.mapping = self.mapping.with_neutral(reading.pos_mm)
             self.counters.add("recentre")
         self._first = False
+        pressed = bool(reading.buttons & HD_DEVICE_BUTTON_1)
+        if pressed and not self._button_1 and self._gains_pub is not None:
+            self._request_switch()
+        self._button_1 = pressed
         vel = stylus_to_velocity(reading.pos_mm, self.mapping)
         self.last_vel_m_s = vel
         self._publish(vel)
         self.rates["cmd_vel"].tick()
+
+    def _request_switch(self) -> None:
+        """Ask the haptic loop for its other gain set (a label-free ``switch:toggle``)."""
+        from bridge.nodes.haptic import switch_request
+
+        self._gains_pub.put(M.encode(switch_request("toggle", time.time_ns())))
+        self.counters.add("ab/switch_requests")
 
     # -------------------------------------------------------------- force
 
@@ -272,6 +297,8 @@ def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
                        help="device force per bus force (default 1.0)")
         p.add_argument("--force-timeout", type=float, default=0.05, metavar="S",
                        help="zero force after this long without a force message (default 0.05)")
+        p.add_argument("--ab-button", action="store_true",
+                       help="button 1 switches the haptic loop's blinded A/B gain set")
     p.add_argument("--rate", type=float, default=1000.0 if not keyboard else 200.0,
                    metavar="HZ", help="cmd_vel rate (default 1000; keyboard 200)")
     add_run_arguments(p)  # the stylus mapping group comes before the bus flags
@@ -298,7 +325,8 @@ def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
                                        args.force_timeout)
         settings = DeviceNodeSettings(args.rate, mapping,
                                       1.0 if keyboard else args.force_scale,
-                                      recentre_on_start=args.recentre)
+                                      recentre_on_start=args.recentre,
+                                      ab_button=getattr(args, "ab_button", False))
         return DeviceNode(Keys(args.robot), device, settings, bus)
 
     return run_driver(args, build_node, (HapticDeviceError, ValidationError, OSError),

@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "record": "lfh_casadi.cli.record",
     "up": "lfh_casadi.cli.up",
     "status": "lfh_casadi.cli.status",
+    "study": "lfh_casadi.cli.study",
 }
 
 
