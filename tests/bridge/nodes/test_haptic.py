@@ -307,3 +307,167 @@ def test_the_loops_fast_encoder_gives_the_bytes_of_bridge_messages() -> None:
         assert enc.sample(*args) == bytes(generic(M.Sample(*args)._to_ros(), M.Sample.ros_type))
         force = M.Force(0.1 * v, stamp_ns=5, frame_id="odom")
         assert enc.force(0.1 * v, 5, "odom") == bytes(generic(force._to_ros(), M.Force.ros_type))
+
+
+# ---------------------------------------------------------------- ramped switches and blinded A/B
+
+SET_A = {"person": (0.3, 0.6), "tree": (0.5, 1.5)}
+SET_B = {"person": (3.0, 2.5), "tree": (1.2, 0.9)}
+
+
+def test_a_gains_message_ramps_the_samples_gains_over_gains_ramp_s() -> None:
+    settings = HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 0.1})
+    with Rig(settings) as rig:
+        time.sleep(0.2)
+        rig.put(KEYS.gains.key, M.encode(M.Gains(("person",), [4.0], [3.0], "fit:test")))
+        time.sleep(0.4)
+        with rig.lock:
+            smp = sorted(rig.samples, key=lambda s: s.seq)
+    ramp = [s for s in smp if s.gains.source == "fit:test (ramping)"]
+    after = [s for s in smp if s.gains.source == "fit:test"]
+    assert ramp and after and ramp[-1].seq < after[0].seq
+    assert 0.08 <= after[0].t - ramp[0].t <= 0.15         # the ramp took gains_ramp_s
+    k1 = [s.gains.k1[0] for s in ramp]
+    assert np.all(np.diff(k1) >= -1e-12) and 1.0 <= k1[0] < k1[-1] < 4.0   # 1 -> 4, monotone
+    assert all(s.gains.as_dict()["person"] == (4.0, 3.0) for s in after)    # ends exactly
+    for s in ramp[::20]:                                   # each sample: the force of its gains
+        rows = s.constraints.constraints
+        np.testing.assert_allclose(s.force_n, expected_force(rows, s.gains.k1, s.gains.k2),
+                                   atol=1e-9)
+
+
+class ScriptedStylus:
+    """A stylus held still; ``press()`` holds button 1 for 50 ms. Renders nothing."""
+
+    renders_force = False
+    force_timeout_s = 0.05
+
+    def __init__(self) -> None:
+        self.buttons = 0
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def read(self):
+        from drivers.devices.haptic import StylusReading
+
+        return StylusReading((0.0, 0.0, -40.0), self.buttons, time.monotonic())
+
+    def command_force(self, f):
+        return np.asarray(f, dtype=float)
+
+    def stats(self) -> dict:
+        return {}
+
+    def press(self) -> None:
+        self.buttons = 1
+        time.sleep(0.05)
+        self.buttons = 0
+
+
+def test_blinded_a_b_switches_ramp_are_recorded_and_never_reach_the_device(tmp_path) -> None:
+    from bridge.nodes.haptic import switch_request
+    from bridge.nodes.recorder import Recorder
+    from drivers.devices.node import DeviceNode, DeviceNodeSettings
+    from lfh_casadi.cli.study import unblind
+
+    files = {}
+    for label, gains in (("a", SET_A), ("b", SET_B)):
+        files[label] = tmp_path / f"gains-{label}.toml"
+        save_gains(files[label], list(gains), np.array(list(gains.values())), variant="grouped")
+    settings = HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 0.05,
+                                 "gains_a_file": str(files["a"]),
+                                 "gains_b_file": str(files["b"])})
+    received: list[tuple[str, bytes]] = []   # every payload the device node's callbacks got
+    subscribed: list[str] = []
+
+    class SpyDevice(DeviceNode):
+        def subscribe(self, key, callback, name, **kw):
+            subscribed.append(key)
+
+            def spy(sample):
+                received.append((str(sample.key_expr), sample.payload.to_bytes()))
+                callback(sample)
+            return super().subscribe(key, spy, name, **kw)
+
+    stylus = ScriptedStylus()
+    rig = Rig(settings)
+    rig.send["cmd"] = False                  # the device node drives the loop
+    with rig:
+        ep = [rig.ep]
+        device = SpyDevice(KEYS, stylus, DeviceNodeSettings(ab_button=True),
+                           BusSettings(connect=ep))
+        with Recorder(KEYS, tmp_path / "bag", bus=BusSettings(connect=ep)):
+            device.start()
+            try:
+                time.sleep(0.4)
+                stylus.press()                                          # A -> B (button)
+                time.sleep(0.3)
+                rig.put(KEYS.gains.key, M.encode(switch_request("A")))  # B -> A (bus)
+                time.sleep(0.3)
+                rig.put(KEYS.gains.key, M.encode(switch_request("A")))  # already A
+                rig.put(KEYS.gains.key, M.encode(M.Gains(("switch",), [1.0], [1.0],
+                                                         "switch:C")))
+                st = rig.wait_status(lambda s: s.counters.get("gains/switch_rejected", 0) >= 1
+                                     and s.counters.get("gains/switch_same", 0) >= 1)
+                stylus.press()                                          # A -> B (button)
+                time.sleep(0.3)
+                st = rig.wait_status(lambda s: s.counters.get("gains/switched", 0) >= 3)
+            finally:
+                device.stop()
+            time.sleep(0.3)
+        with rig.lock:
+            smp = sorted(rig.samples, key=lambda s: s.seq)
+            status = list(rig.status)
+    assert st.counters["gains/switched"] == 3
+    assert device.counters.get("ab/switch_requests") == 2
+    # the labels are in the samples, with each set's own gains once its ramp is over
+    labels = [s.gains.source for s in smp]
+    assert {"ab:A", "ab:B", "ab:A (ramping)", "ab:B (ramping)"} <= set(labels)
+    for s in smp:
+        if s.gains.source in ("ab:A", "ab:B"):
+            assert s.gains.as_dict() == (SET_A if s.gains.source == "ab:A" else SET_B)
+    # ... and on nothing the device node receives: it subscribes to the force only
+    assert subscribed == [KEYS.force.key] and len(received) > 500
+    for _key, data in received:
+        assert b"ab:" not in data and b"switch" not in data
+        assert M.decode_force(data).frame_id == "world"
+    assert all("ab:" not in s.message for s in status)
+    assert any("gains blinded" in s.message for s in status)
+    # the recording unblinds to the switches made: A, B, A, B
+    rows = unblind(tmp_path / "bag")
+    assert [r.label for r in rows] == ["A", "B", "A", "B"]
+    for prev, r in zip(rows, rows[1:], strict=False):
+        assert r.first_seq == prev.last_seq + 1               # contiguous, no sample lost
+        assert r.ramp_end_s is not None and 0.04 <= r.ramp_end_s - r.start_s <= 0.1
+
+
+def test_a_b_settings_are_checked_naming_the_field(tmp_path) -> None:
+    from lfh_casadi.errors import ValidationError
+
+    a, b = tmp_path / "gains-a.toml", tmp_path / "gains-b.toml"
+    save_gains(a, ["person"], np.array([[0.3, 0.6]]), variant="grouped")
+    save_gains(b, ["dragon"], np.array([[1.0, 1.0]]), variant="grouped")
+    base = {**SETTINGS.__dict__}
+    cases = [({"gains_a_file": str(a)}, "gains_b_file"),
+             ({"gains_a_file": str(a), "gains_b_file": str(a), "gains_file": str(a)},
+              "gains_file"),
+             ({"gains_a_file": str(a), "gains_b_file": str(a), "ab_start": "C"}, "ab_start"),
+             ({"gains_ramp_s": -0.1}, "gains_ramp_s")]
+    for extra, field in cases:
+        with pytest.raises(ValidationError, match=field):
+            HapticSettings.from_mapping({**base, **extra})
+    ok = HapticSettings(**{**base, "gains_a_file": str(a), "gains_b_file": str(b)})
+    with pytest.raises(ValidationError, match=r"haptic\.gains_b_file.*dragon"):
+        HapticLoop(KEYS, GAINS, ok)
+    missing = HapticSettings(**{**base, "gains_a_file": str(a),
+                                "gains_b_file": str(tmp_path / "nope.toml")})
+    with pytest.raises(ValidationError, match=r"haptic\.gains_b_file"):
+        HapticLoop(KEYS, GAINS, missing)
+    with pytest.raises(ValidationError, match="target"):
+        from bridge.nodes.haptic import switch_request
+
+        switch_request("C")
