@@ -191,6 +191,14 @@ def _from_mapping(cls: type, table: dict[str, Any], where: str) -> Any:
     return cls(**table)
 
 
+def _padded(n: int) -> cdr.Writer:
+    """Return a CDR writer holding ``n`` zero bytes (to align as at body offset ``n``)."""
+    w = cdr.Writer()
+    for _ in range(n):
+        w.u8(0)
+    return w
+
+
 class _Encoder:
     """CDR bytes of the loop's force and sample, without re-validating its own numbers.
 
@@ -205,6 +213,10 @@ class _Encoder:
     def __init__(self) -> None:
         #: (constraints, gains, bytes of the two nested fields)
         self._nested: tuple[Any, Any, bytes] | None = None
+        #: (constraints, bytes of the rows field): kept while a gains ramp changes the gains
+        self._rows: tuple[Any, bytes] | None = None
+        #: ((pad, stamp, names), bytes of the gains' header and names): kept through a ramp
+        self._gains_head: tuple[Any, bytes] | None = None
         #: ((frame_id, d, nested length mod 8), head Struct, tail Struct)
         self._structs: tuple[Any, Any, Any] | None = None
 
@@ -213,11 +225,30 @@ class _Encoder:
         hit = self._nested
         if hit is not None and hit[0] is cons and hit[1] is gains:
             return hit[2]
-        w = cdr.Writer()
-        c = cons.constraints
-        cdr.write_rows(w, cons.stamp_ns, cons.frame_id, c.h, c.grad, c.hess, c.group)
-        cdr.write_gains(w, gains.stamp_ns, gains.group_names, gains.k1, gains.k2, gains.source)
-        data = w.getvalue()[4:]
+        rows = self._rows
+        if rows is None or rows[0] is not cons:
+            w = cdr.Writer()
+            c = cons.constraints
+            cdr.write_rows(w, cons.stamp_ns, cons.frame_id, c.h, c.grad, c.hess, c.group)
+            rows = self._rows = (cons, w.getvalue()[4:])
+        # the gains follow the rows; CDR aligns to at most 8 bytes, so a writer started
+        # with (offset mod 8) zeros aligns as the full message would. A ramp changes only
+        # k1, k2 and the source: the header and the names are written once per ramp.
+        pad = len(rows[1]) % 8
+        key = (pad, gains.stamp_ns, gains.group_names)
+        head = self._gains_head
+        if head is None or head[0] != key:
+            w = _padded(pad)
+            w.header(gains.stamp_ns, "")
+            w.strings(list(gains.group_names))
+            head = self._gains_head = (key, w.getvalue()[4 + pad:])
+        pad2 = (pad + len(head[1])) % 8
+        w = _padded(pad2)
+        k1, k2 = gains.k1, gains.k2
+        w.seq(cdr.f64_bytes(k1), len(k1), 8)
+        w.seq(cdr.f64_bytes(k2), len(k2), 8)
+        w.string(gains.source)
+        data = rows[1] + head[1] + w.getvalue()[4 + pad2:]
         self._nested = (cons, gains, data)
         return data
 
@@ -441,11 +472,25 @@ class HapticLoop(Node):
         log.info("%s: gains from %s applied: %s", self.name, source, gains)
         return True
 
-    def _rebuild_gains(self) -> None:
-        """Make the gains message of the law's table (after a change of it)."""
+    def _rebuild_gains(self, ramp_tick: bool = False) -> None:
+        """Make the gains message of the law's table (after a change of it).
+
+        On a ramp tick (``ramp_tick`` and the table still ramping) the
+        message keeps the stamp of the update that started the ramp.
+        """
         t = self.law.gains
-        self._gains_msg = M.Gains(tuple(t.names), t.k1.copy(), t.k2.copy(), t.source,
-                                  time.time_ns())
+        if ramp_tick and t.ramping:
+            # every tick of a ramp: the gains are convex combinations of checked ones, so
+            # the message is built without re-checking them (about 35 us a tick otherwise)
+            msg = object.__new__(M.Gains)
+            for name, value in (("group_names", tuple(t.names)), ("k1", t.k1.copy()),
+                                ("k2", t.k2.copy()), ("source", t.source),
+                                ("stamp_ns", self._gains_msg.stamp_ns)):
+                object.__setattr__(msg, name, value)
+            self._gains_msg = msg
+        else:
+            self._gains_msg = M.Gains(tuple(t.names), t.k1.copy(), t.k2.copy(), t.source,
+                                      time.time_ns())
         self._gains_version = t.version
 
     def gains(self) -> M.Gains:
@@ -526,8 +571,8 @@ class HapticLoop(Node):
         cons = self._cons
         force, u_ref, status, rows = self.law.step(x_vd, x_v, cons.constraints, now,
                                                    now - self._state_rx, now - self._cons_rx)
-        if self.law.gains.version != self._gains_version:  # the rows named new groups
-            self._rebuild_gains()
+        if self.law.gains.version != self._gains_version:  # a ramp tick, or new groups
+            self._rebuild_gains(ramp_tick=True)
         used = self._used(cons, rows)
         gains = self._gains_msg
         t = now - self.t0
