@@ -65,7 +65,7 @@ def load_flights(paths: list[Path], annotations: Path | None = None,
     if annotations is not None and len(paths) > 1:
         raise ValidationError("--annotations", "applies to one session only; with several "
                               "give --annotations-for SESSION=FILE per session")
-    names = unique_names([p.stem if p.suffix else p.name for p in paths])
+    names = unique_names([p.name if p.is_dir() else p.stem for p in paths])
     edits: dict[int, Path] = {0: annotations} if annotations is not None else {}
     for item in annotations_for:
         key, sep, file = item.partition("=")

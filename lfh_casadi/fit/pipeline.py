@@ -160,8 +160,9 @@ def theta_from_gains(session: Session, gains: Mapping[str, tuple[float, float]],
     """
     unknown = sorted(set(gains) - set(session.group_names))
     if unknown:
-        raise ValidationError("gains", f"unknown groups {unknown}; the flight "
-                              f"{session.source or ''!s} has {list(session.group_names)}", source)
+        where = f"the session {session.source}" if session.source else "the session"
+        raise ValidationError("gains", f"unknown groups {unknown}; {where} has groups "
+                              f"{list(session.group_names)}", source)
     theta = session.theta0.copy()
     for g, (k1, k2) in gains.items():
         theta[session.group_names.index(g)] = (k1, k2)

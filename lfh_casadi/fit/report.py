@@ -77,7 +77,7 @@ def plot_cross_validation(cv: dict, path: Path) -> Path:
         ax.set_xticks(x, flights, rotation=30, ha="right", fontsize=8)
         ax.set_title(LABELS.get(v, v), fontsize=9)
     axes[0][0].set_ylabel("MSE reduction vs nominal [%]")
-    axes[0][0].legend(fontsize=8)
+    axes[0][0].legend(fontsize=8, loc="best", framealpha=0.8)
     fig.suptitle("Leave-one-flight-out: held-out flight's MSE reduction")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
