@@ -471,3 +471,21 @@ def test_a_b_settings_are_checked_naming_the_field(tmp_path) -> None:
         from bridge.nodes.haptic import switch_request
 
         switch_request("C")
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_ramp_ticks_encode_samples_byte_for_byte_as_messages_encode(k) -> None:
+    loop = HapticLoop(KEYS, GAINS, HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 1.0}))
+    now = time.monotonic()
+    loop._cons, loop._cons_rx = M.ConstraintArray(wall(k=k), 7, "world"), now + 1e3
+    loop._state, loop._state_rx = M.State(X_P, X_V), now + 1e3
+    cmd = M.VelocityCommand(X_VD, stamp_ns=11)
+    loop.apply_gains({"person": (4.0, 3.0)}, "fit:long-source-name")
+    seen = set()
+    for i in range(4):
+        _, smp = loop._step(cmd, now + i * 1e-3)
+        data = smp(i)
+        back = M.decode_sample(data)
+        assert M.encode(back) == data and back.gains.source.endswith("(ramping)")
+        seen.add(float(back.gains.k1[0]))
+    assert len(seen) == 4                                  # a new gain on every tick
