@@ -7,6 +7,9 @@ variant with each method in a fresh process (so the peak resident memory is
 that fit's own) and prints a table:
 
 * ``fit s``     - wall time of the fit (bilevel: screening, Ipopt, polish);
+* ``fit_seconds`` - wall time of the problem build and the fit together (what
+  ``metrics.json`` reports as ``fit_seconds``; the QP library is loaded
+  before, process start excluded);
 * ``peak MiB``  - peak resident memory of the process that ran the fit;
 * ``loss``      - the exact objective at the result (weighted MSE + λ‖Θ−Θ0‖²);
 * ``MSE``       - unweighted MSE on the informative samples (the metric);
@@ -15,11 +18,14 @@ that fit's own) and prints a table:
   best three, all in log coordinates);
 * ``vs search`` - (loss − search) / search in percent: ≤ 1 % is the target.
 
-Targets (issue): N ≈ 360, 4 groups, topk: bilevel ≤ 2 s; N ≈ 36 000:
-≤ 60 s and ≤ 4 GiB; bilevel within 1 % of the search and never worse than
-DiffQP.  Sessions are cached in ``--cache`` (default ``.bench-cache/``).
+Targets: bilevel ``fit_seconds`` ≤ 0.25 s for topk at about 360 informative
+samples (N = 800 here: 373 informative) and ≤ 5 s per variant at N = 20 000
+(every variant runs up to ``--all-variants-up-to``); N ≈ 36 000: ≤ 60 s and
+≤ 4 GiB; bilevel within 1 % of the search and never worse than DiffQP.  A
+second table checks these targets.  Sessions are cached in ``--cache``
+(default ``.bench-cache/``).
 
-Run: ``.venv/bin/python scripts/bench_fit.py [--sizes 360 3600 36000]``.
+Run: ``.venv/bin/python scripts/bench_fit.py [--sizes 360 800 3600 20000 36000]``.
 """
 
 from __future__ import annotations
@@ -51,16 +57,20 @@ def _fit_job(args: tuple) -> dict:
     n, seed, cache, variant, method = args
     from lfh_casadi.fit import bilevel as fit_mod
     from lfh_casadi.fit.problem import build_problem, metrics
+    from lfh_casadi.qp import forces
 
     s = _session(n, seed, Path(cache))
+    # compile / load the QP library (forces and sensitivities) before timing
+    forces.solve(s, s.theta0, sensitivities=True, idx=np.arange(min(s.n, 1)))
+    t_build = time.perf_counter()
     prob = build_problem(s, variant)
-    prob.loss(prob.x0())  # compile / load the solver before timing
     t0 = time.perf_counter()
     res = (fit_mod.fit_bilevel if method == "bilevel" else fit_mod.fit_diffqp)(prob)
-    secs = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    secs, fit_seconds = t1 - t0, t1 - t_build
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {"n": s.n, "n_inf": int(prob.idx.size), "variant": variant, "method": method,
-            "seconds": secs, "peak_mib": peak, "loss": res.loss,
+            "seconds": secs, "fit_seconds": fit_seconds, "peak_mib": peak, "loss": res.loss,
             "mse": metrics(prob, res.theta)["mse"], "nominal_loss": prob.loss(prob.x0()),
             "x": res.x.tolist()}
 
@@ -103,10 +113,33 @@ def _search_job(args: tuple) -> dict:
     return {"n": s.n, "variant": variant, "search_loss": best_v, "search_x": best_x.tolist()}
 
 
+def _targets(rows: list[dict]) -> None:
+    """Print the fit-time targets against the measured bilevel ``fit_seconds``."""
+    bil = [r for r in rows if r["method"] == "bilevel"]
+    checks = []
+    topk = [r for r in bil if r["variant"] == "topk" and r["n"] <= 4000]
+    if topk:
+        r = min(topk, key=lambda r: abs(r["n_inf"] - 360))
+        checks.append((f"topk, n_inf={r['n_inf']} (~360)", r, 0.25))
+    for r in bil:
+        if r["n"] == 20000:
+            checks.append((f"{r['variant']}, N=20000", r, 5.0))
+    if not checks:
+        return
+    print()
+    hdr = f"{'target':<30} {'fit_seconds':>11} {'limit s':>8} {'vs search':>9} {'':>4}"
+    print(hdr)
+    print("-" * len(hdr))
+    for name, r, limit in checks:
+        ok = r["fit_seconds"] <= limit and r["vs_search_pct"] <= 1.0
+        print(f"{name:<30} {r['fit_seconds']:>11.3f} {limit:>8.2f} "
+              f"{r['vs_search_pct']:>8.2f}% {'ok' if ok else 'MISS':>4}")
+
+
 def main() -> int:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[360, 3600, 36000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[360, 800, 3600, 20000, 36000])
     ap.add_argument("--variants", nargs="+",
                     default=["global", "topk", "grouped", "topk-semantic", "topk-gp"])
     ap.add_argument("--methods", nargs="+", default=["bilevel", "diffqp"])
@@ -115,7 +148,9 @@ def main() -> int:
     ap.add_argument("--large-search-evals", type=int, default=400,
                     help="the same for larger sessions (each evaluation solves every QP)")
     ap.add_argument("--large-variants", nargs="+", default=["global", "topk"],
-                    help="variants run for N > 4000")
+                    help="variants run for N > --all-variants-up-to")
+    ap.add_argument("--all-variants-up-to", type=int, default=20000,
+                    help="sessions up to this N run every one of --variants")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--cache", type=Path, default=Path(".bench-cache"))
     ap.add_argument("--json", type=Path)
@@ -127,7 +162,7 @@ def main() -> int:
         print(f"[bench_fit] N={n}: generating / loading the session", file=sys.stderr, flush=True)
         with ctx.Pool(1) as pool:
             pool.apply(_session, (n, args.seed, args.cache))
-        variants = args.variants if n <= 4000 else args.large_variants
+        variants = args.variants if n <= args.all_variants_up_to else args.large_variants
         for variant in variants:
             fits = []
             for method in args.methods:
@@ -145,15 +180,18 @@ def main() -> int:
                 f["vs_search_pct"] = (100.0 * (f["loss"] - srch["search_loss"])
                                       / max(srch["search_loss"], 1e-300))
                 rows.append(f)
-    hdr = (f"{'N':>6} {'n_inf':>6} {'variant':<14} {'method':<8} {'fit s':>7} {'peak MiB':>9} "
+    hdr = (f"{'N':>6} {'n_inf':>6} {'variant':<14} {'method':<8} {'fit s':>7} {'fit_seconds':>11} "
+           f"{'peak MiB':>9} "
            f"{'nominal':>10} {'loss':>10} {'MSE':>10} {'search':>10} {'vs search':>9}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['n']:>6} {r['n_inf']:>6} {r['variant']:<14} {r['method']:<8} "
-              f"{r['seconds']:>7.2f} {r['peak_mib']:>9.0f} {r['nominal_loss']:>10.5f} "
+              f"{r['seconds']:>7.2f} {r['fit_seconds']:>11.3f} {r['peak_mib']:>9.0f} "
+              f"{r['nominal_loss']:>10.5f} "
               f"{r['loss']:>10.5f} {r['mse']:>10.5f} {r['search_loss']:>10.5f} "
               f"{r['vs_search_pct']:>8.2f}%")
+    _targets(rows)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows}, indent=1))
     return 0

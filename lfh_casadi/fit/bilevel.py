@@ -65,23 +65,32 @@ class BilevelSettings:
     taus: tuple[float, ...] = (1e-2, 1e-4, 1e-6)
     #: candidate starts screened on the exact loss (besides theta0)
     n_candidates: int = 24
-    #: starts solved with Ipopt
-    n_starts: int = 2
+    #: starts solved with Ipopt (the best screened ones); the other screened
+    #: starts up to ``n_polished`` are polished on the exact loss only
+    n_starts: int = 1
+    #: screened starts polished on the exact loss (the Ipopt ones included)
+    n_polished: int = 1
     #: Ipopt iteration limit per tau
     max_iter: int = 300
     #: Ipopt tolerance of the intermediate tau
     stage_tol: float = 1e-5
     #: Ipopt tolerance of the last tau
     final_tol: float = 1e-8
+    #: Ipopt's push of the start point into the interior (``bound_push`` and
+    #: ``bound_frac``): the exact QP start lies on the bounds
+    bound_push: float = 1e-2
     #: polish the result on the exact loss
     polish: bool = True
-    #: above this many rows only the best screened start is solved with Ipopt;
-    #: the other starts are polished on the exact loss only
+    #: above this many KKT rows only the first start is solved with Ipopt
     large_rows: int = 20000
-    #: the KKT NLP (and the screening) use at most this many informative
-    #: samples, evenly spaced in time; the polish and the reported loss always
-    #: use all of them (keeps N = 10^5 in budget: cost linear in N)
-    max_kkt_samples: int = 4000
+    #: the KKT NLP uses at most this many informative samples, evenly spaced
+    #: in time; it only has to find the basin: the polish and the reported
+    #: loss always use all of them (keeps the Ipopt part a fixed cost; the
+    #: exact evaluations grow linearly in N)
+    max_kkt_samples: int = 60
+    #: the screening of the candidate starts uses at most this many
+    #: informative samples, evenly spaced in time
+    max_screen_samples: int = 120
     seed: int = 0
 
 
@@ -165,14 +174,14 @@ class _BilevelNLP:
                 "print_level": 0, "sb": "yes", "max_iter": settings.max_iter, "tol": tol,
                 "acceptable_tol": 100 * tol, "mu_strategy": "adaptive",
                 "warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
-                "warm_start_mult_bound_push": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9,
+                "warm_start_mult_bound_push": 1e-9, "bound_push": settings.bound_push,
+                "bound_frac": settings.bound_push,
                 "mu_init": 1e-4,
             }}
 
         # intermediate tau only need to move towards the right basin: loose tolerance
-        self.solver_loose = ca.nlpsol("lfh_bilevel_loose", "ipopt", nlp,
-                                      options(settings.stage_tol))
-        self.solver = ca.nlpsol("lfh_bilevel", "ipopt", nlp, options(settings.final_tol))
+        # (one Ipopt instance per tolerance, built on first use)
+        self._nlp, self._options, self._solvers = nlp, options, {}
         lo, hi = problem.bounds
         self.lbx = np.concatenate([np.full(2 * P, lo), np.zeros(2 * R)])
         self.ubx = np.concatenate([np.full(2 * P, hi), np.full(2 * R, np.inf)])
@@ -180,6 +189,13 @@ class _BilevelNLP:
         self.ubg = np.zeros(2 * R)
         ur = np.linalg.norm(s.u_ref[problem.idx], axis=1)
         self.scale2 = float(np.mean(ur) + 1e-3) ** 2 if len(ur) else 1.0
+
+    def solver(self, tol: float) -> ca.Function:
+        """Return the Ipopt instance with tolerance ``tol`` (built once)."""
+        if tol not in self._solvers:
+            self._solvers[tol] = ca.nlpsol(f"lfh_bilevel_{len(self._solvers)}", "ipopt",
+                                           self._nlp, self._options(tol))
+        return self._solvers[tol]
 
     def start_point(self, xt: np.ndarray) -> np.ndarray:
         """Exact QP solution at ``xt`` as a feasible NLP point."""
@@ -196,7 +212,8 @@ class _BilevelNLP:
         lam_g, lam_x = None, None
         stats = []
         for k, tau in enumerate(self.settings.taus):
-            solver = self.solver if k == len(self.settings.taus) - 1 else self.solver_loose
+            last = k == len(self.settings.taus) - 1
+            solver = self.solver(self.settings.final_tol if last else self.settings.stage_tol)
             args = dict(x0=x0, p=tau * self.scale2, lbx=self.lbx, ubx=self.ubx,
                         lbg=self.lbg, ubg=self.ubg)
             if lam_g is not None:
@@ -247,22 +264,24 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         x = problem.x0()
         return FitResult(problem.theta_full(x), x, problem.loss(x), "bilevel",
                          time.perf_counter() - t0, {"note": "nothing to learn"})
-    coarse = problem.restricted(settings.max_kkt_samples)
+    screen = problem.restricted(settings.max_screen_samples)
+    kkt = problem.restricted(settings.max_kkt_samples)
     cands = _candidates(problem, settings.n_candidates, settings.seed)
-    losses = np.array([coarse.loss(c) for c in cands])
+    losses = np.array([screen.loss(c) for c in cands])
     order = np.argsort(losses)
-    starts = [cands[i] for i in order[: settings.n_starts]]
-    nlp = _BilevelNLP(coarse, settings)
+    n_run = max(settings.n_starts, settings.n_polished if settings.polish else 0)
+    starts = [cands[i] for i in order[:n_run]]
+    nlp = _BilevelNLP(kkt, settings)
     best = (np.inf, None, None)
     runs = []
     for k, xs in enumerate(starts):
         if progress:
             progress(f"bilevel start {k + 1}/{len(starts)}")
-        if k == 0 or nlp.R <= settings.large_rows:
+        if k == 0 or (k < settings.n_starts and nlp.R <= settings.large_rows):
             xb, info = nlp.solve(xs)
         else:
             xb = np.asarray(xs, dtype=float)
-            info = {"ipopt": "skipped (large problem): polish only"}
+            info = {"ipopt": "skipped: polish only"}
         lb = problem.loss(xb)
         run = {"start_loss": float(losses[order[k]]), "bilevel_loss": lb, **info}
         if settings.polish:
@@ -273,14 +292,15 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         runs.append(run)
         if lb < best[0]:
             best = (lb, xb, k)
-    screened = problem.loss(cands[order[0]]) if coarse is not problem else float(losses[order[0]])
+    screened = problem.loss(cands[order[0]]) if screen is not problem else float(losses[order[0]])
     if screened < best[0]:  # never return worse than the best screened start
         best = (screened, cands[order[0]].copy(), None)
     x = best[1]
     return FitResult(problem.theta_full(x), x, float(best[0]), "bilevel",
                      time.perf_counter() - t0,
                      {"runs": runs, "best_start": best[2], "n_rows": nlp.R,
-                      "kkt_samples": int(coarse.idx.size)})
+                      "kkt_samples": int(kkt.idx.size),
+                      "screen_samples": int(screen.idx.size)})
 
 
 @dataclass(frozen=True)
