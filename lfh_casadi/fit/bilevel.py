@@ -12,12 +12,14 @@ are linear in ``(theta, lam)`` (``M`` maps the learned gains into the rows,
 force is ``F = k_f N lam``, so the objective is a convex quadratic and the
 only non-convexity is the relaxed complementarity.  Ipopt solves a sequence
 of ``tau`` values, each warm-started from the last; the first start point is
-the exact QP solution at the start ``theta`` (a feasible point).  Several
-starts are screened on the exact loss (cheap batched QPs) and the best ones
-solved (on at most ``max_kkt_samples`` informative samples, evenly spaced in
-time; the polish and the reported loss use all of them) (above ``large_rows``
-rows only the best one goes to Ipopt, the others are polished only); each
-result is re-evaluated with exact QPs and polished on the exact loss by
+the exact QP solution at the start ``theta`` (a feasible point, pushed into
+the interior by Ipopt).  Candidate starts are screened on the exact loss
+(cheap batched QPs on at most ``max_screen_samples`` informative samples) and
+the best ``n_starts`` solved (further ones up to ``n_polished`` are only
+polished); the KKT NLP only has to find the basin, so it
+uses at most ``max_kkt_samples`` informative samples, evenly spaced in time
+(its cost stays fixed as N grows).  Each result is re-evaluated with exact QPs
+on all informative samples and polished on the exact loss by
 bounded least squares with the exact sensitivities.  The reported
 loss is always the exact one.
 
@@ -27,7 +29,10 @@ the gradient from the QP sensitivities, projected onto Ω, 120 epochs.
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -147,28 +152,35 @@ def _dm(a: sp.spmatrix) -> ca.DM:
 
 
 class _BilevelNLP:
-    """The relaxed KKT NLP of a problem, built once and solved for several tau and starts."""
+    """The relaxed KKT NLP of a problem, built once and solved for several tau and starts.
 
-    def __init__(self, problem: Problem, settings: BilevelSettings) -> None:
+    The desired forces and the weights are parameters (with ``tau``), so one
+    instance serves every problem of the same structure (see :func:`_nlp_for`):
+    a refit after an edit reuses the Ipopt instances.
+    """
+
+    def __init__(self, problem: Problem, settings: BilevelSettings, data: dict | None = None,
+                 ) -> None:
         self.p, self.settings = problem, settings
-        data = _kkt_data(problem)
+        data = _kkt_data(problem) if data is None else data
         self.data = data
+        self.lock = threading.Lock()
         s = problem.session
         R, P = data["R"], problem.n_pairs
         self.R, self.P = R, P
         x = ca.MX.sym("x", 2 * P + 2 * R)
         theta, lam, slack = x[: 2 * P], x[2 * P: 2 * P + R], x[2 * P + R:]
         n = max(len(problem.idx), 1)
-        w = np.repeat(problem.weights, s.d)
-        fw = problem.f_wish[problem.idx].reshape(-1)
+        w = ca.MX.sym("w", n * s.d)
+        fw = ca.MX.sym("fw", n * s.d)
         f = s.k_f * ca.mtimes(_dm(data["N"]), lam)
         e = f - fw
-        obj = ca.sum1(ca.DM(w) * e * e) / n + problem.lam * ca.sumsqr(theta - problem.x0())
+        obj = ca.sum1(w * e * e) / n + problem.lam * ca.sumsqr(theta - problem.x0())
         g_eq = slack - (ca.DM(data["c"]) + ca.mtimes(_dm(data["M"]), theta)
                         + ca.mtimes(_dm(data["K"]), lam))
         tau = ca.MX.sym("tau")
         g_cc = lam * slack - tau
-        nlp = {"x": x, "p": tau, "f": obj, "g": ca.vertcat(g_eq, g_cc)}
+        nlp = {"x": x, "p": ca.vertcat(tau, w, fw), "f": obj, "g": ca.vertcat(g_eq, g_cc)}
         def options(tol: float) -> dict:
             return {"print_time": False, "expand": EXPAND, "ipopt": {
                 "print_level": 0, "sb": "yes", "max_iter": settings.max_iter, "tol": tol,
@@ -197,25 +209,33 @@ class _BilevelNLP:
                                            self._nlp, self._options(tol))
         return self._solvers[tol]
 
-    def start_point(self, xt: np.ndarray) -> np.ndarray:
+    def start_point(self, xt: np.ndarray, problem: Problem | None = None) -> np.ndarray:
         """Exact QP solution at ``xt`` as a feasible NLP point."""
-        p, data = self.p, self.data
+        p, data = problem or self.p, self.data
         res = solve(p.session, p.theta_full(xt), idx=p.idx)
         lam = res.mu[data["j_of"], data["i_of"]] * data["gn"]
         lam = np.maximum(lam, 0.0)
         slack = data["c"] + data["M"] @ xt + data["K"] @ lam
         return np.concatenate([xt, lam, np.maximum(slack, 0.0)])
 
-    def solve(self, xt: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Solve the tau sequence from the learned vector ``xt``."""
-        x0 = self.start_point(xt)
+    def solve(self, xt: np.ndarray, problem: Problem | None = None) -> tuple[np.ndarray, dict]:
+        """Solve the tau sequence from the learned vector ``xt`` (for ``problem``'s wishes)."""
+        problem = problem or self.p
+        with self.lock:
+            return self._solve(xt, problem)
+
+    def _solve(self, xt: np.ndarray, problem: Problem) -> tuple[np.ndarray, dict]:
+        x0 = self.start_point(xt, problem)
+        d = problem.session.d
+        values = np.concatenate([np.repeat(problem.weights, d),
+                                 problem.f_wish[problem.idx].reshape(-1)])
         lam_g, lam_x = None, None
         stats = []
         for k, tau in enumerate(self.settings.taus):
             last = k == len(self.settings.taus) - 1
             solver = self.solver(self.settings.final_tol if last else self.settings.stage_tol)
-            args = dict(x0=x0, p=tau * self.scale2, lbx=self.lbx, ubx=self.ubx,
-                        lbg=self.lbg, ubg=self.ubg)
+            args = dict(x0=x0, p=np.concatenate([[tau * self.scale2], values]), lbx=self.lbx,
+                        ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
             sol = solver(**args)
@@ -224,8 +244,46 @@ class _BilevelNLP:
             if not np.all(np.isfinite(np.array(sol["x"]))):
                 break
             x0, lam_g, lam_x = np.array(sol["x"]).reshape(-1), sol["lam_g"], sol["lam_x"]
-        lo, hi = self.p.bounds
+        lo, hi = problem.bounds
         return np.clip(x0[: 2 * self.P], lo, hi), {"ipopt": stats}
+
+
+#: recently built NLPs by structure (see :func:`_nlp_for`)
+_NLP_CACHE: OrderedDict[str, _BilevelNLP] = OrderedDict()
+_NLP_CACHE_SIZE = 4
+_NLP_CACHE_LOCK = threading.Lock()
+
+
+def _nlp_for(problem: Problem, settings: BilevelSettings) -> tuple[_BilevelNLP, bool]:
+    """Return the relaxed KKT NLP of ``problem`` and whether it came from the cache.
+
+    The key is everything the NLP is built from except the desired forces and
+    the weights (its parameters): the KKT matrices, the regularization, Ω,
+    the row scale and the settings.
+    """
+    data = _kkt_data(problem)
+    s = problem.session
+    h = hashlib.sha1(repr((settings, problem.lam, problem.bounds, s.k_f, s.d,
+                           int(problem.idx.size), EXPAND)).encode())
+    for a in (data["c"], data["gn"], data["j_of"], data["i_of"], problem.x0(),
+              s.u_ref[problem.idx]):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for name in ("M", "K", "N"):
+        m = data[name]
+        for a in (m.indptr, m.indices, m.data):
+            h.update(np.ascontiguousarray(a).tobytes())
+    key = h.hexdigest()
+    with _NLP_CACHE_LOCK:
+        nlp = _NLP_CACHE.get(key)
+        if nlp is not None:
+            _NLP_CACHE.move_to_end(key)
+            return nlp, True
+    nlp = _BilevelNLP(problem, settings, data)
+    with _NLP_CACHE_LOCK:
+        _NLP_CACHE[key] = nlp
+        while len(_NLP_CACHE) > _NLP_CACHE_SIZE:
+            _NLP_CACHE.popitem(last=False)
+    return nlp, False
 
 
 def _candidates(problem: Problem, n: int, seed: int) -> np.ndarray:
@@ -271,14 +329,14 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
     order = np.argsort(losses)
     n_run = max(settings.n_starts, settings.n_polished if settings.polish else 0)
     starts = [cands[i] for i in order[:n_run]]
-    nlp = _BilevelNLP(kkt, settings)
+    nlp, cached = _nlp_for(kkt, settings)
     best = (np.inf, None, None)
     runs = []
     for k, xs in enumerate(starts):
         if progress:
             progress(f"bilevel start {k + 1}/{len(starts)}")
         if k == 0 or (k < settings.n_starts and nlp.R <= settings.large_rows):
-            xb, info = nlp.solve(xs)
+            xb, info = nlp.solve(xs, kkt)
         else:
             xb = np.asarray(xs, dtype=float)
             info = {"ipopt": "skipped: polish only"}
@@ -300,7 +358,7 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
                      time.perf_counter() - t0,
                      {"runs": runs, "best_start": best[2], "n_rows": nlp.R,
                       "kkt_samples": int(kkt.idx.size),
-                      "screen_samples": int(screen.idx.size)})
+                      "screen_samples": int(screen.idx.size), "nlp_cached": cached})
 
 
 @dataclass(frozen=True)
