@@ -56,9 +56,14 @@ class Forces:
 
 
 @functools.lru_cache(maxsize=None)
+def _base(d: int, m: int, sens: bool) -> ca.Function:
+    # compiled() serializes its argument to find the library (ms): once per (d, m, sens)
+    return compiled(sensitivity_function(d, m) if sens else force_function(d, m))
+
+
+@functools.lru_cache(maxsize=None)
 def _mapped(d: int, m: int, n: int, sens: bool) -> ca.Function:
-    base = sensitivity_function(d, m) if sens else force_function(d, m)
-    return compiled(base).map(n, "serial")
+    return _base(d, m, sens).map(n, "serial")
 
 
 def row_gains(session: Session, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
