@@ -29,6 +29,7 @@ the gradient from the QP sensitivities, projected onto Ω, 120 epochs.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import threading
 import time
@@ -286,6 +287,30 @@ def _nlp_for(problem: Problem, settings: BilevelSettings) -> tuple[_BilevelNLP, 
     return nlp, False
 
 
+def _kkt_subset(problem: Problem, max_samples: int, per_pair: int = 10) -> Problem:
+    """Return the problem on at most about ``max_samples`` samples for the KKT NLP.
+
+    Evenly spaced in time (:meth:`Problem.restricted`), plus, for a learned
+    pair whose groups carry nominal multiplier mass in fewer than
+    ``per_pair`` of the chosen samples, evenly spaced samples where they do
+    (a group met only in a short stretch of the flight still shapes the NLP).
+    """
+    n = problem.idx.size
+    if n <= max_samples:
+        return problem
+    keep = set(np.unique(np.linspace(0, n - 1, max_samples).round().astype(int)).tolist())
+    share = problem.share[problem.idx]
+    for pair in range(problem.n_pairs):
+        where = np.flatnonzero(share[:, problem.pmap == pair].sum(axis=1) > 0)
+        want = min(per_pair, where.size)
+        if want and np.isin(where, list(keep)).sum() < want:
+            extra = where[np.unique(np.linspace(0, where.size - 1, want).round().astype(int))]
+            keep.update(extra.tolist())
+    keep_a = np.array(sorted(keep))
+    w = problem.weights[keep_a]
+    return dataclasses.replace(problem, idx=problem.idx[keep_a], weights=w / w.mean())
+
+
 def _candidates(problem: Problem, n: int, seed: int) -> np.ndarray:
     """theta0 plus log-uniform random points in Ω (each (2P,))."""
     lo, hi = problem.bounds
@@ -323,7 +348,7 @@ def fit_bilevel(problem: Problem, settings: BilevelSettings = BilevelSettings(),
         return FitResult(problem.theta_full(x), x, problem.loss(x), "bilevel",
                          time.perf_counter() - t0, {"note": "nothing to learn"})
     screen = problem.restricted(settings.max_screen_samples)
-    kkt = problem.restricted(settings.max_kkt_samples)
+    kkt = _kkt_subset(problem, settings.max_kkt_samples)
     cands = _candidates(problem, settings.n_candidates, settings.seed)
     losses = np.array([screen.loss(c) for c in cands])
     order = np.argsort(losses)

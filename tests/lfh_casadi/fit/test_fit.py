@@ -9,10 +9,13 @@ Nelder-Mead search.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.optimize
 
+from lfh_casadi.fit import bilevel
 from lfh_casadi.fit import problem as objective
 from lfh_casadi.fit.bilevel import fit_bilevel, fit_diffqp
 from lfh_casadi.fit.problem import VARIANTS, FitSettings, build_problem
@@ -279,3 +282,40 @@ def test_nominal_variant_has_nothing_to_learn(session600, cache):
     for res in (fit_bilevel(p), fit_diffqp(p)):
         np.testing.assert_array_equal(res.theta, session600.theta0)
         assert res.loss == pytest.approx(p.loss(p.x0()))
+
+
+def test_kkt_subset_keeps_samples_of_every_learned_pair(session600, cache):
+    """The KKT NLP's samples: evenly spaced, plus enough of each learned pair's own samples."""
+    p = build_problem(session600, "grouped", cache=cache)
+    for m in (6, 20, 60):
+        sub = bilevel._kkt_subset(p, m)
+        assert set(sub.idx) <= set(p.idx)
+        assert np.all(np.diff(sub.idx) > 0)
+        assert np.mean(sub.weights) == pytest.approx(1.0, rel=1e-12)
+        assert set(p.restricted(m).idx) <= set(sub.idx)
+        for pair in range(p.n_pairs):
+            def mass(q, pair=pair):
+                return int((q.share[q.idx][:, q.pmap == pair].sum(axis=1) > 0).sum())
+            assert mass(sub) >= min(10, mass(p)), (m, pair)
+    assert bilevel._kkt_subset(p, p.idx.size) is p
+
+
+def test_cached_nlp_gives_the_fresh_nlps_result_for_new_wishes(session600, cache):
+    """A refit after an edit reuses the KKT NLP (wishes and weights are its parameters).
+
+    Its result must be that of an NLP built afresh for the new wishes, and differ
+    from the first fit's (the wishes really reached the NLP).
+    """
+    p = build_problem(session600, "topk", cache=cache)
+    edited = dataclasses.replace(p, f_wish=0.8 * p.f_wish)
+    st = bilevel.BilevelSettings(polish=False)
+    bilevel._NLP_CACHE.clear()
+    first = fit_bilevel(p, st)
+    again = fit_bilevel(edited, st)
+    assert again.info["nlp_cached"] and not first.info["nlp_cached"]
+    bilevel._NLP_CACHE.clear()
+    fresh = fit_bilevel(edited, st)
+    assert not fresh.info["nlp_cached"]
+    np.testing.assert_allclose(again.x, fresh.x, rtol=1e-9, atol=1e-12)
+    assert again.loss == pytest.approx(edited.loss(again.x), rel=1e-12)
+    assert np.max(np.abs(again.x - first.x)) > 1e-3
