@@ -74,7 +74,8 @@ def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None) -> dict[
                 with lock:
                     on_update(dict(latest))
         sub.undeclare()
-    return latest
+    with lock:  # a callback still running may add a node while the caller iterates
+        return dict(latest)
 
 
 def run(args: argparse.Namespace) -> int:

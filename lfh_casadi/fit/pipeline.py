@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -36,6 +37,8 @@ class VariantResult:
     mean_error: float
     mse: float
     mse_reduction_pct: float
+    #: wall time of this variant's problem build and fit [s] (the nominal problem shared
+    #: by all variants, the exact evaluation and the outputs excluded)
     fit_seconds: float
     learned_groups: list[str]
     info: dict = field(default_factory=dict)
@@ -128,6 +131,7 @@ def fit_session(session: Session, variants: list[str] | None = None, method: str
     for name in expand_variants(variants):
         if progress:
             progress(f"variant {name}")
+        t_build = time.perf_counter()  # fit_seconds: this variant's problem build and its fit
         prob = base if name == "nominal" else build_problem(session, name, settings, cache=cache)
         if sample_weights is not None and prob.idx.size and name != "nominal":
             w = prob.weights * np.asarray(sample_weights, dtype=float)[prob.idx]
@@ -137,7 +141,8 @@ def fit_session(session: Session, variants: list[str] | None = None, method: str
         else:
             runner = fit_mod.fit_bilevel if method == "bilevel" else fit_mod.fit_diffqp
             res = runner(prob, progress=progress)
-            theta, secs, meth, info = res.theta, res.seconds, res.method, res.info
+            theta, meth, info = res.theta, res.method, res.info
+            secs = time.perf_counter() - t_build
         met = metrics(base, theta)
         red = 100.0 * (1.0 - met["mse"] / nominal_mse) if nominal_mse > 0 else 0.0
         learned = [session.group_names[g] for g in np.flatnonzero(prob.pmap >= 0)]
