@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -42,10 +43,13 @@ class QueuedPublisher:
         Short name used in the counters and the thread name.
     max_queued
         Items waiting at most; beyond it :meth:`put` drops (and counts).
+    period_s
+        The sender wakes at most once per period and sends what queued up
+        meanwhile (samples reach the bus at most this much later).
     """
 
     def __init__(self, session: Any, key: str, on_event: Callable[[str], None], name: str,
-                 max_queued: int = 10_000) -> None:
+                 max_queued: int = 10_000, period_s: float = 0.005) -> None:
         import zenoh
 
         self._pub = session.declare_publisher(
@@ -53,6 +57,7 @@ class QueuedPublisher:
         self._on_event = on_event
         self._name = name
         self._max = int(max_queued)
+        self._period_s = float(period_s)
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._main, name=f"lfh-send-{name}", daemon=True)
         self._thread.start()
@@ -80,11 +85,20 @@ class QueuedPublisher:
 
     def _main(self) -> None:
         while True:
-            build = self._queue.get()
-            if build is _STOP:
-                return
-            try:
-                self._pub.put(build())
-            except Exception:  # noqa: BLE001 - the sender must outlive one bad item
-                self._on_event(f"fault/publish_{self._name}")
-                log.debug("%s sender: an item failed", self._name, exc_info=True)
+            batch = [self._queue.get()]
+            while True:  # what queued up meanwhile goes out in the same wake-up
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            for build in batch:
+                if build is _STOP:
+                    return
+                try:
+                    self._pub.put(build())
+                except Exception:  # noqa: BLE001 - the sender must outlive one bad item
+                    self._on_event(f"fault/publish_{self._name}")
+                    log.debug("%s sender: an item failed", self._name, exc_info=True)
+            # one wake-up per period, not per item: each wake-up of this thread takes the
+            # GIL from the caller's (the 1 kHz callback's) thread
+            time.sleep(self._period_s)
