@@ -103,13 +103,20 @@ class Listener:
             return len(self.images.get(name, ()))
 
 
-def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float) -> None:
-    """Run ``node`` until ``listener`` has ``frames`` rgb frames (bounded) and its last status."""
+def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float,
+             states: int = 0) -> None:
+    """Run ``node`` until ``listener`` has ``frames`` rgb frames and ``states`` states (bounded).
+
+    Then stop it and wait for its last status. (On a slow software renderer a
+    frame can take longer than the camera period, so frames alone may arrive
+    with as few states.)
+    """
     node.start()
     try:
         with listener:
             t_end = time.monotonic() + timeout_s
-            while listener.count("rgb") < frames and time.monotonic() < t_end:
+            while ((listener.count("rgb") < frames or len(listener.t_state) < states)
+                   and time.monotonic() < t_end):
                 time.sleep(0.05)
             t_stop_ns = time.time_ns()
             node.stop()                     # publishes a last status
@@ -123,7 +130,7 @@ def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float) -
 
 @pytest.fixture(scope="module")
 def mujoco_run():
-    """Run the rig's sim node (MuJoCo FPV simulator) until 20 rgb frames arrive (20 s max)."""
+    """Run the rig's sim node (MuJoCo FPV) until 20 rgb frames and 60 states arrive (20 s max)."""
     rig = load_rig(sim_rig_path())
     rig = dataclasses.replace(rig, robot=ROBOT,
                               sim=dataclasses.replace(rig.sim, simulator="mujoco-fpv"))
@@ -131,7 +138,7 @@ def mujoco_run():
     node = build_node("sim", rig, BusSettings(listen=[ep]))
     node.status_period_s = 0.5
     listener = Listener(ep, node)
-    run_node(node, listener, frames=20, timeout_s=20.0)
+    run_node(node, listener, frames=20, timeout_s=20.0, states=60)
     return {"node": node, "listener": listener}
 
 
