@@ -8,16 +8,17 @@ haptic
     The haptic loop (CBF-QP per ``cmd_vel``, watchdogs, gains hot reload).
 recorder
     Every ``lfh/<robot>/**`` payload into a rosbag2 folder with MCAP storage.
-sim_node
-    A simulator with the DroneSim interface on the bus.
-synthetic_sim
-    The fast analytic simulator (tests, the bundled simulated rig).
 stylus
     The scripted operator's stylus as a device node.
-rig
-    Rig files (``lfh up RIG.toml``).
+queued
+    A publisher that sends from its own thread (the loop's samples).
+serve
+    Run a node until Ctrl-C / SIGTERM (``lfh run``).
+
+The simulator node is :mod:`drivers.sim.node`; rig files are
+:mod:`lfh_casadi.cli.rig`.
 
 Start a node with ``with Node(...) as node:``; ``lfh run NODE`` does the same
-from the command line. The math stays in :mod:`lfh_casadi`; nodes decode,
-call it and encode.
+from the command line. The math stays in :mod:`lfh_casadi` (the control law in
+:mod:`lfh_casadi.loop`); nodes decode, call it and encode.
 """
