@@ -74,7 +74,7 @@ from lfh_casadi.qp.patches import (  # noqa: F401  (part of this module's API)
 )
 
 #: Handwritten files copied verbatim from ``lfh_casadi/qp/c_src``.
-C_SOURCES = ("lfh_force.h", "lfh_force.c", "example_loop.c")
+C_SOURCES = ("lfh_force.h", "lfh_force.c", "lfh_servo.h", "lfh_servo.c", "example_loop.c")
 #: Template of the folder's Makefile (``@NAME@`` placeholders).
 MAKEFILE_TEMPLATE = "Makefile.in"
 #: Language and visibility flags (added to :data:`compiled.CFLAGS`).
@@ -232,7 +232,7 @@ def build_package(pkg: Package) -> Path:
         If there is no compiler or the build fails.
     """
     p = pkg.path
-    sources = [p / "lfh_force.c", p / f"{pkg.fn_name}.c"]
+    sources = [p / "lfh_force.c", p / "lfh_servo.c", p / f"{pkg.fn_name}.c"]
     extra = [*STD_FLAGS, f"-I{p}", f"-I{p / 'daqp' / 'include'}", *WRAP_FLAGS]
     return compiled.compile_library(sources, pkg.library, extra,
                                     link=[str(p / "daqp" / "lib" / "libdaqpstat.a"), "-lm"])
