@@ -7,6 +7,13 @@ nominal force at ``theta0`` and lets the user scale the force at a
 few instants; the edits are written to ``--out`` (TOML, the file
 ``lfh fit --annotations`` reads) after every change.  Key bindings: see
 ``docs/annotate.md`` or :data:`lfh_casadi.editor.view.HELP`.
+
+With ``--refit VARIANT`` (default ``topk``) every change of the edits is
+refitted in a child process (:class:`LiveRefit`, run by
+:class:`lfh_casadi.editor.refit.ProcessRefitter` under a
+:class:`~lfh_casadi.editor.refit.BackgroundRefit`) and the window draws the
+force the fitted gains give; the editor does not import the fit, this
+command injects it.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from lfh_casadi.errors import LfhError, ValidationError
 if TYPE_CHECKING:
     from bridge.recording import RecordedFrames
     from bridge.replay import ForceReplay
+    from lfh_casadi.editor.refit import BackgroundRefit, RefitRequest, RefitResult
+    from lfh_casadi.session.model import Session
 
 #: backends that cannot open a window
 _NON_INTERACTIVE = {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"}
@@ -52,7 +61,17 @@ def register(sub) -> None:
                    help="write --out only when s is pressed (default: after every change)")
     p.add_argument("--at", type=float, default=None, help="start the cursor at this time [s]")
     p.add_argument("--screenshot", type=Path, default=None,
-                   help="render the editor to this image and exit (no window)")
+                   help="render the editor to this image and exit (no window; with --refit, "
+                        "after the refit of the edits it starts from)")
+    f = p.add_argument_group("live refit")
+    f.add_argument("--refit", default="topk", metavar="VARIANT|off",
+                   help="after each change of the edits, refit this variant of lfh fit in the "
+                        "background and draw the force its gains give (default: topk; off: no "
+                        "refit)")
+    f.add_argument("--refit-samples", type=int, default=None, metavar="N",
+                   help="informative samples the live refit fits on at most, evenly spaced in "
+                        "time (default 400; 0: all, which is lfh fit's result); the drawn force "
+                        "is always solved at every sample")
     r = p.add_argument_group("replay through the haptic device (bus extra)")
     r.add_argument("--replay", metavar="ENDPOINT", action="append", default=None,
                    help="connect to the bus here (e.g. tcp/127.0.0.1:7448, repeatable); b then "
@@ -65,6 +84,56 @@ def register(sub) -> None:
     r.add_argument("--speed", type=float, default=1.0,
                    help="replay and playback speed (1: recorded timing)")
     p.set_defaults(func=run)
+
+
+class LiveRefit:
+    """The refitter of ``--refit``: :class:`lfh_casadi.fit.refit.SessionRefit` answering the editor.
+
+    Built in the refit's child process (by :class:`~lfh_casadi.editor.refit.ProcessRefitter`);
+    turns each :class:`~lfh_casadi.editor.refit.RefitRequest` into a
+    :class:`~lfh_casadi.editor.refit.RefitResult`.
+    """
+
+    def __init__(self, session: Session, variant: str, max_samples: int | None = None) -> None:
+        from lfh_casadi.fit.refit import DEFAULT_MAX_SAMPLES, SessionRefit
+
+        self.fit = SessionRefit(session, variant, max_samples=DEFAULT_MAX_SAMPLES
+                                if max_samples is None else max_samples)
+        self.group_names = tuple(session.group_names)
+
+    def __call__(self, request: RefitRequest) -> RefitResult:
+        """Refit ``request``'s edits."""
+        from lfh_casadi.editor.refit import RefitResult
+
+        r = self.fit(request.annotations, request.rho_hat)
+        return RefitResult(request.version, r.variant, self.group_names, r.theta, r.force_n,
+                           r.learned_groups, r.mse, r.nominal_mse, r.seconds,
+                           {**r.info, "n_informative": r.n_informative, "n_fitted": r.n_fitted})
+
+
+def check_refit(args: argparse.Namespace) -> str | None:
+    """Return the variant of ``--refit`` (None: off); an unknown name lists the variants."""
+    from lfh_casadi.fit.problem import VARIANTS
+
+    if args.refit_samples is not None and args.refit_samples < 0:
+        raise ValidationError("refit-samples", f"expected an integer >= 0, got "
+                                               f"{args.refit_samples}")
+    if args.refit == "off":
+        return None
+    if args.refit not in VARIANTS:
+        raise ValidationError("refit", f"unknown variant {args.refit!r}; choose from "
+                                       f"{[*VARIANTS, 'off']}")
+    return args.refit
+
+
+def open_refit(session: Session, variant: str, max_samples: int | None,
+               in_process: bool = False) -> BackgroundRefit:
+    """Start the live refit of ``variant``: in a child process (or here, for a screenshot)."""
+    from lfh_casadi.editor.refit import BackgroundRefit, ProcessRefitter
+
+    if in_process:
+        return BackgroundRefit(LiveRefit(session, variant, max_samples), variant, debounce_s=0.0)
+    return BackgroundRefit(ProcessRefitter(LiveRefit, session, variant, max_samples), variant)
 
 
 def default_out(session_path: Path) -> Path:
@@ -143,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
         raise LfhError(f"no interactive matplotlib backend (got {plt.get_backend()!r}; is DISPLAY "
                        "set and tkinter or Qt installed?); use --screenshot FILE.png to render "
                        "without a window")
+    variant = check_refit(args)
     session = load_any(args.session)
     out = args.out if args.out is not None else default_out(args.session)
     start = args.annotations
@@ -172,8 +242,16 @@ def run(args: argparse.Namespace) -> int:
         replay = None
         if args.replay and args.screenshot is None:
             replay = stack.enter_context(open_replay(args, frames))
-        view = AnnotateView(model, frames=frames, title=title, sink=replay)
+        refit = None
+        if variant is not None:
+            refit = open_refit(session, variant, args.refit_samples,
+                               in_process=args.screenshot is not None)
+            stack.callback(refit.close)
+        view = AnnotateView(model, frames=frames, title=title, sink=replay, refit=refit)
         if args.screenshot is not None:
+            if refit is not None:
+                refit.wait()
+                view.poll_refit()
             view.snapshot(args.screenshot)
             print(f"wrote {args.screenshot}")
             return 0
@@ -182,6 +260,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"lfh annotate: {session.n} samples, {model.m} edits ({where}); "
               f"edits are {'saved to' if model.autosave else 'saved on s to'} {out}\n{HELP}",
               file=sys.stderr)
+        if refit is not None:
+            print(f"lfh annotate: refitting {variant} after each change (a child process; "
+                  "--refit off: no refit)", file=sys.stderr)
         if replay is not None:
             print(f"lfh annotate: b replays the edited force on {replay.key} "
                   f"(bus: {', '.join(args.replay)})", file=sys.stderr)

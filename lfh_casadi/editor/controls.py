@@ -35,7 +35,7 @@ class EditorControls:
     """Event handlers and actions of the editor window (mixed into the view).
 
     Expects of the class it is mixed into: ``model``, ``sink``, ``speed``,
-    ``fig``, ``timer``, the timeline axes ``ax_mag`` and ``ax_rho``, the
+    ``fig``, ``timer``, ``refit_timer`` (or None), the timeline axes ``ax_mag`` and ``ax_rho``, the
     editable ``status`` line, :meth:`refresh`, and the flags set up by the
     view (``playing``, ``_play_t0``, ``_drag``, ``_syncing``).
     """
@@ -44,6 +44,7 @@ class EditorControls:
     sink: ForceSink | None
     speed: float
     timer: TimerBase
+    refit_timer: TimerBase | None
     status: str
     playing: bool
 
@@ -166,6 +167,8 @@ class EditorControls:
     def close(self) -> None:
         """Close the window (edits were autosaved if enabled)."""
         self.timer.stop()
+        if self.refit_timer is not None:
+            self.refit_timer.stop()
         self._stop_replay()
         if self.model.dirty and not self.model.autosave:
             log.warning("quitting with %d unsaved change(s)", self.model.version)

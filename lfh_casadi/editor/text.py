@@ -125,6 +125,11 @@ class MonoText(Artist):
         self._text = str(text)
         self.stale = True
 
+    def set_color(self, color) -> None:
+        """Change the text colour."""
+        self._rgba = to_rgba(color)
+        self.stale = True
+
     def warm(self, dpi: float) -> None:
         """Render the atlas for this size at ``dpi`` now (not at the first redraw)."""
         _atlas(self._size, dpi)

@@ -6,8 +6,15 @@ turns keys, clicks and widgets into calls on it.  The window shows, at
 the cursor instant, the FPV frame (or a placeholder), the force in the xy,
 xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below, same
 scale), and two timelines over the whole flight: force magnitude (nominal,
-edited, edit points, ±2σ band) and the scale ``rho`` itself (GP mean, ±2σ,
-edits).
+edited, edit points, ±2σ band, and with a live refit the force ``|F(Θ̂)|``
+of the refitted gains) and the scale ``rho`` itself (GP mean, ±2σ, edits).
+
+With a :class:`~lfh_casadi.editor.refit.BackgroundRefit` (``refit=``), every
+change of the edits is sent to it (:meth:`AnnotateView.refresh`), a GUI
+timer polls it every :data:`REFIT_POLL_MS` (:meth:`AnnotateView.poll_refit`)
+and draws a result only if it belongs to the edits on screen; until then
+the last curve is drawn faint and the line above the timeline says
+``refitting``.
 
 Every changing artist is *animated*: a change restores the cached static
 background and redraws only those artists (blitting), so an edit on a
@@ -32,6 +39,7 @@ from matplotlib.widgets import Button, Slider
 
 from lfh_casadi.editor.controls import EditorControls
 from lfh_casadi.editor.model import RHO_MAX, AnnotationModel, FrameSource, frame_lookup
+from lfh_casadi.editor.refit import BackgroundRefit, RefitFailure, RefitRequest, RefitResult
 from lfh_casadi.editor.sink import ForceSink
 from lfh_casadi.editor.text import MonoText
 
@@ -45,8 +53,15 @@ HELP = ("←/→ step · shift+←/→ 10 steps · home/end · space play/pause 
 
 #: column headers of the info line (aligned with the values, monospace)
 INFO_HEADER = (f"{'t [s]':>10}{'sample':>15}{'|F0| N':>9}{'|F| N':>9}{'GP ρ':>8}{'±2σ':>6}"
-               f"{'edits':>7}")
+               f"{'edits':>7}{'refit N':>9}")
 C_NOM, C_EDIT, C_EDITPT, C_CURSOR = "0.35", "tab:red", "tab:orange", "tab:blue"
+C_REFIT = "tab:green"
+#: alpha of the refit curve while it belongs to older edits (a refit is pending)
+REFIT_STALE_ALPHA = 0.3
+#: period [ms] of the timer that picks up finished refits
+REFIT_POLL_MS = 40
+#: longest refit line in the window [characters]
+REFIT_TEXT_CHARS = 150
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
 #: the force planes span ± this times the largest nominal force
 PLANE_HEADROOM = 1.5
@@ -106,12 +121,25 @@ class AnnotateView(EditorControls):
         Where ``b`` plays the edited force from the cursor on (a
         :class:`~lfh_casadi.editor.sink.ForceSink`, e.g. the command line's
         bus replay to the haptic device); None: ``b`` says replay is off.
+    refit
+        Live refit after every change of the edits (a
+        :class:`~lfh_casadi.editor.refit.BackgroundRefit`, e.g. the command
+        line's ``--refit VARIANT``); None: no refit curve.  The caller closes it.
     """
 
     def __init__(self, model: AnnotationModel, frames: FrameSource | None = None,
-                 title: str = "", fig=None, sink: ForceSink | None = None) -> None:
+                 title: str = "", fig=None, sink: ForceSink | None = None,
+                 refit: BackgroundRefit | None = None) -> None:
         self.model = model
         self.sink = sink
+        self.refit = refit
+        #: the refit result drawn (it may belong to older edits: see :meth:`refit_stale`)
+        self.refit_result: RefitResult | None = None
+        #: the last refit's error message, if it failed for the edits on screen
+        self.refit_error: str | None = None
+        self._refit_norm = np.zeros(0)
+        self._refit_serial = 0                 # results drawn so far
+        self._refit_asked: int | None = None   # model version last sent to the refit
         #: playback speed (the sink's, so the cursor follows the force on the device)
         self.speed = 1.0 if sink is None else float(sink.speed)
         self.frames: Callable[[float], np.ndarray | None] | None = frame_lookup(frames, model.t_now)
@@ -123,8 +151,8 @@ class AnnotateView(EditorControls):
         self._saving = False
         # _bgs[k]: the canvas under layer k (0: static background of a full
         # draw); _keys[k]: the state layer k was drawn for
-        self._bgs: list = [None, None, None]
-        self._keys: list = [None, None]
+        self._bgs: list = [None, None, None, None]
+        self._keys: list = [None, None, None]
         self._frame_obj = None
         if fig is None:
             with plt.rc_context({"toolbar": "None"}):
@@ -152,17 +180,24 @@ class AnnotateView(EditorControls):
         ]
         self.timer = self.canvas.new_timer(interval=int(1000 / PLAY_FPS))
         self.timer.add_callback(self.tick)
+        self.refit_timer = None
+        if refit is not None:
+            self.refit_timer = self.canvas.new_timer(interval=REFIT_POLL_MS)
+            self.refit_timer.add_callback(self.poll_refit)
+            self.refit_timer.start()
         self.refresh()
 
     # ------------------------------------------------------------- layout
 
     def _build(self) -> None:
         m, fig = self.model, self.fig
-        # animated artists in three layers, bottom to top: the status layer
-        # (status line, play label) changes rarely, the edit layer with the
-        # edits (curves, band, points, rho and r sliders), the cursor layer
-        # with the cursor (arrows, cursor lines, frame, info line)
+        # animated artists in four layers, bottom to top: the status layer
+        # (status line, play label) changes rarely, the refit layer (refit
+        # curve and its line of gains) when a refit arrives or goes stale, the
+        # edit layer with the edits (curves, band, points, rho and r sliders),
+        # the cursor layer with the cursor (arrows, cursor lines, frame, info line)
         self._status_layer: list = []
+        self._refit_layer: list = []
         self._edit_layer: list = []
         self._cursor_layer: list = []
         t = m.t
@@ -223,6 +258,16 @@ class AnnotateView(EditorControls):
         ax.add_patch(self.band_mag)
         (self.line_edit,) = ax.plot(t, m.norm0_n, color=C_EDIT, lw=1.3, animated=True,
                                     label=r"edited $\hat\rho\,|F_0|$")
+        (self.line_refit,) = ax.plot(t, m.norm0_n, color=C_REFIT, lw=1.2, animated=True,
+                                     label=(
+                                         r"refit $|F(\hat\Theta)|$" if self.refit else None))
+        self.line_refit.set_zorder(self.line_edit.get_zorder() - 0.1)
+        # the refit variant, its gains per group and the MSE, above the |F| timeline
+        self.refit_text = MonoText(fig, 0.0, 1.03, "", 8, C_REFIT, va="baseline",
+                                   transform=ax.transAxes)
+        self.refit_text.set_animated(True)
+        ax.add_artist(self.refit_text)
+        self._refit_layer += [self.line_refit, self.refit_text]
         (self.pts_mag,) = ax.plot([], [], "o", color=C_EDITPT, mec="k", mew=0.6, ms=6,
                                   animated=True, label="edits")
         # edit points above the axis: a triangle on its top edge
@@ -230,8 +275,9 @@ class AnnotateView(EditorControls):
                                    animated=True, clip_on=False)
         self.cur_mag = ax.axvline(t[0], color=C_CURSOR, lw=1.0, animated=True)
         ax.set_ylabel("|F| [N]")
-        ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8, ncol=4, frameon=False,
-                  borderaxespad=0.2)
+        ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=8,
+                  ncol=5 if self.refit else 4, frameon=False, borderaxespad=0.2)
+        self.line_refit.set_visible(False)   # after the legend took its look
         ax.tick_params(labelbottom=False)
         ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
         ax = self.ax_rho
@@ -402,19 +448,97 @@ class AnnotateView(EditorControls):
         te = m.edit_time_at_cursor()
         mark = ("" if te is None else "edit" if abs(te - m.t_now) <= m.tolerance
                 else f"edit at {te:.3f} s")
+        r = self.refit_result
+        fit = ("" if r is None else f"{self._refit_norm[i]:9.3f}" if not self.refit_stale
+               else f"{'…':>9}")
         self.info.set_text(f"{m.t_now:10.3f}{i + 1:>7d}/{m.n:<7d}{m.norm0_n[i]:9.3f}"
                            f"{rho_i * m.norm0_n[i]:9.3f}{rho_i:8.2f}"
-                           f"{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}  {mark}")
+                           f"{2 * np.sqrt(m.sigma2_at(i)):6.2f}{m.m:7d}{fit}  {mark}")
         self.s_time.set_val(m.t_now)
+
+    # -------------------------------------------------------------- refit
+
+    @property
+    def refit_stale(self) -> bool:
+        """The refit drawn belongs to older edits (a newer refit is pending)."""
+        r = self.refit_result
+        return r is not None and r.version != self.model.version
+
+    def _refit_summary(self) -> str:
+        r, err = self.refit_result, self.refit_error
+        if self.refit is None:
+            return ""
+        if err is not None:
+            return f"refit {self.refit.variant} failed: {err}"
+        if r is None:
+            return f"refit {self.refit.variant}: fitting …"
+        if not r.learned_groups and "note" in r.info:
+            return f"refit {r.variant}: {r.info['note']} (the nominal gains)"
+        learned = [g for g in r.group_names if g in r.learned_groups]
+        gains = "  ".join(f"{g} k1={r.gains[g][0]:.3g} k2={r.gains[g][1]:.3g}" for g in learned)
+        rest = len(r.group_names) - len(learned)
+        text = (f"refit {r.variant} ({r.seconds:.2f} s): {gains or 'no learned group'}"
+                + (f"  · {rest} other{'s' if rest > 1 else ''} at θ0" if rest and learned else "")
+                + f"  · MSE {-r.mse_reduction_pct:+.0f} %")
+        if self.refit_stale:
+            text = "refitting … (faint: " + text + ")"
+        return text if len(text) <= REFIT_TEXT_CHARS else text[: REFIT_TEXT_CHARS - 1] + "…"
+
+    def _update_refit_layer(self) -> None:
+        r = self.refit_result
+        self.line_refit.set_visible(r is not None)
+        if r is not None:
+            self.line_refit.set_alpha(REFIT_STALE_ALPHA if self.refit_stale else 1.0)
+        err = self.refit_error is not None
+        self.refit_text.set_text(self._refit_summary())
+        self.refit_text.set_color("tab:red" if err else C_REFIT)
+
+    def show_refit(self, result: RefitResult) -> None:
+        """Draw ``result`` (its force ``|F(Θ̂)|`` and gains); it may belong to older edits."""
+        self.refit_result = result
+        self.refit_error = None
+        self._refit_serial += 1
+        self._refit_norm = result.norm_n
+        self.line_refit.set_ydata(self._refit_norm)
+        self.refresh()
+
+    def poll_refit(self) -> bool:
+        """Pick up a finished refit (GUI timer); draw it if it is for the edits on screen.
+
+        Returns True if something new was drawn.  A failure of the current
+        edits is shown as a message; a result for older edits is dropped.
+        """
+        if self.refit is None:
+            return False
+        out = self.refit.take()
+        if out is None or out.version != self.model.version:
+            return False
+        if isinstance(out, RefitFailure):
+            self.refit_error = out.message
+            self.refresh()
+        else:
+            self.show_refit(out)
+        return True
+
+    def _ask_refit(self) -> None:
+        m = self.model
+        if self.refit is None or m.version == self._refit_asked:
+            return
+        self._refit_asked = m.version
+        self.refit_error = None
+        self.refit.request(RefitRequest(m.version, m.annotations(), m.rho_hat().copy()))
+
+    # ------------------------------------------------------------ layers
 
     def _layer_keys(self) -> list:
         m = self.model
         return [(self.status, self.playing, m.dirty and not m.autosave),
+                (self._refit_serial, self.refit_stale, self.refit_error),
                 (m.version, m.rho_pending)]
 
     @property
     def _layers(self) -> list:
-        return [self._status_layer, self._edit_layer, self._cursor_layer]
+        return [self._status_layer, self._refit_layer, self._edit_layer, self._cursor_layer]
 
     def _on_draw(self, event) -> None:
         # a full draw (first show, resize, new limits): cache the static
@@ -425,7 +549,7 @@ class AnnotateView(EditorControls):
             a.warm(self.fig.dpi)
         self._bgs[0] = self.canvas.copy_from_bbox(self.fig.bbox)
         keys = self._layer_keys()
-        for k in (0, 1):
+        for k in range(len(keys)):
             self._draw(self._layers[k])
             self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
             self._keys[k] = keys[k]
@@ -444,16 +568,22 @@ class AnnotateView(EditorControls):
 
         The lowest layer whose state changed is redrawn over the cached
         canvas below it, with every layer above; the cursor layer is redrawn
-        always; then one blit.  New axis limits need a full draw.
+        always; then one blit.  New axis limits need a full draw.  A change of
+        the edits is sent to the live refit, if there is one.
         """
+        self._ask_refit()
         keys = self._layer_keys()
+        n_keyed = len(keys)
         full = self._bgs[0] is None
-        first = 0 if full else next((k for k in (0, 1) if keys[k] != self._keys[k]), 2)
+        first = 0 if full else next((k for k in range(n_keyed) if keys[k] != self._keys[k]),
+                                    n_keyed)
         self._syncing = True  # setting the widgets must not call back
         try:
             if first <= 0:
                 self._update_status_layer()
             if first <= 1:
+                self._update_refit_layer()
+            if first <= 2:
                 self._update_edit_layer()
             self._update_cursor_layer()
         finally:
@@ -462,7 +592,7 @@ class AnnotateView(EditorControls):
             self.canvas.draw()
             return
         self.canvas.restore_region(self._bgs[first])
-        for k in range(first, 2):
+        for k in range(first, n_keyed):
             self._draw(self._layers[k])
             self._bgs[k + 1] = self.canvas.copy_from_bbox(self.fig.bbox)
             self._keys[k] = keys[k]
