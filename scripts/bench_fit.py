@@ -25,7 +25,20 @@ samples (N = 800 here: 373 informative) and ≤ 5 s per variant at N = 20 000
 second table checks these targets.  Sessions are cached in ``--cache``
 (default ``.bench-cache/``).
 
-Run: ``.venv/bin/python scripts/bench_fit.py [--sizes 360 800 3600 20000 36000]``.
+With ``--cross-flight`` it also fits leave-one-flight-out on three seeded
+flights of one hidden preference (600 samples each, top-K and grouped) and
+prints, per held-out flight, its own fit's MSE reduction, the reduction the
+gains fitted on the other two keep on it, ``kept`` = held-out / own (target
+≥ 80 %), and ``theta*``: the reduction of the hidden preference itself on
+that flight (how well the flight's edits express it).  Two preferences:
+``reachable`` (:data:`lfh_casadi.scripted.synthetic.REACHABLE_PREFERENCE`,
+the target's), and ``beyond-edits`` (``BEYOND_EDITS_PREFERENCE``: forces
+up to 7.7x the nominal and in another direction, which no edit of the
+nominal force can ask for; reported, not a target: there each flight's own
+fit follows its edits' spread, not the preference).
+
+Run: ``.venv/bin/python scripts/bench_fit.py [--sizes 360 800 3600 20000 36000] [--cross-flight]``
+(``--sizes`` with no value: the cross-flight table only).
 """
 
 from __future__ import annotations
@@ -136,10 +149,59 @@ def _targets(rows: list[dict]) -> None:
               f"{r['vs_search_pct']:>8.2f}% {'ok' if ok else 'MISS':>4}")
 
 
+def _cross_flight_job(args: tuple) -> list[dict]:
+    """Leave-one-flight-out on three flights of the named hidden preference."""
+    name, seeds, n = args
+    from lfh_casadi.fit import pipeline
+    from lfh_casadi.fit.flights import Flight
+    from lfh_casadi.scripted import synthetic
+
+    theta_star = {"reachable": synthetic.REACHABLE_PREFERENCE,
+                  "beyond-edits": synthetic.BEYOND_EDITS_PREFERENCE}[name]
+    sessions = synthetic.flights_of_one_preference(theta_star, seeds, n)
+    flights = [Flight(f"seed{s}", x) for s, x in zip(seeds, sessions, strict=True)]
+    t0 = time.perf_counter()
+    cv = pipeline.cross_validate(flights, ["grouped", "topk"])
+    secs = time.perf_counter() - t0
+    rows = []
+    for f in flights:
+        star = pipeline.score(f.session, theta_star)["mse_reduction_pct"]
+        for v, r in cv["flights"][f.name].items():
+            rows.append({"preference": name, "held_out": f.name, "variant": v,
+                         "own_pct": r["own_mse_reduction_pct"],
+                         "heldout_pct": r["heldout_mse_reduction_pct"], "kept_pct": r["kept_pct"],
+                         "theta_star_pct": star, "seconds": secs})
+    return rows
+
+
+def _cross_flight(seeds: list[int], n: int) -> list[dict]:
+    """Print the cross-flight table (see the module docstring); its rows."""
+    ctx = mp.get_context("spawn")
+    rows = []
+    for name in ("reachable", "beyond-edits"):
+        with ctx.Pool(1) as pool:
+            rows += pool.apply(_cross_flight_job, ((name, seeds, n),))
+    hdr = (f"{'preference':<13} {'held out':<8} {'variant':<8} {'own':>7} {'held-out':>9} "
+           f"{'kept':>7} {'theta*':>9} {'target':>7}")
+    print()
+    print(f"cross-flight: fitted on two flights of {n} samples, scored on the third")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        kept = r["kept_pct"]
+        target = ("" if r["preference"] != "reachable"
+                  else "ok" if kept is not None and kept >= 80.0 else "MISS")
+        print(f"{r['preference']:<13} {r['held_out']:<8} {r['variant']:<8} {r['own_pct']:>6.1f}% "
+              f"{r['heldout_pct']:>8.1f}% "
+              f"{'n/a' if kept is None else f'{kept:.0f}%':>7} {r['theta_star_pct']:>8.1f}% "
+              f"{target:>7}")
+    return rows
+
+
 def main() -> int:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[360, 800, 3600, 20000, 36000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[360, 800, 3600, 20000, 36000])
     ap.add_argument("--variants", nargs="+",
                     default=["global", "topk", "grouped", "topk-semantic", "topk-gp"])
     ap.add_argument("--methods", nargs="+", default=["bilevel", "diffqp"])
@@ -154,6 +216,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--cache", type=Path, default=Path(".bench-cache"))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--cross-flight", action="store_true",
+                    help="also the leave-one-flight-out table (three flights of one preference)")
+    ap.add_argument("--cross-flight-seeds", type=int, nargs=3, default=[1, 2, 3])
+    ap.add_argument("--cross-flight-samples", type=int, default=600)
     args = ap.parse_args()
 
     ctx = mp.get_context("spawn")
@@ -180,6 +246,12 @@ def main() -> int:
                 f["vs_search_pct"] = (100.0 * (f["loss"] - srch["search_loss"])
                                       / max(srch["search_loss"], 1e-300))
                 rows.append(f)
+    if not rows:
+        cross = (_cross_flight(args.cross_flight_seeds, args.cross_flight_samples)
+                 if args.cross_flight else [])
+        if args.json:
+            args.json.write_text(json.dumps({"rows": rows, "cross_flight": cross}, indent=1))
+        return 0
     hdr = (f"{'N':>6} {'n_inf':>6} {'variant':<14} {'method':<8} {'fit s':>7} {'fit_seconds':>11} "
            f"{'peak MiB':>9} "
            f"{'nominal':>10} {'loss':>10} {'MSE':>10} {'search':>10} {'vs search':>9}")
@@ -192,8 +264,10 @@ def main() -> int:
               f"{r['loss']:>10.5f} {r['mse']:>10.5f} {r['search_loss']:>10.5f} "
               f"{r['vs_search_pct']:>8.2f}%")
     _targets(rows)
+    cross = (_cross_flight(args.cross_flight_seeds, args.cross_flight_samples)
+             if args.cross_flight else [])
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows}, indent=1))
+        args.json.write_text(json.dumps({"rows": rows, "cross_flight": cross}, indent=1))
     return 0
 
 

@@ -203,3 +203,35 @@ def make_session(n_samples: int = 400, seed: int = 0, n_groups: int = 4, d: int 
     gap = max(0.3, session.t[-1] / (3 * edits))
     ann = Annotator(theta_star, n_edits=edits, min_gap=gap).annotate(session)
     return session.with_annotations(ann), theta_star
+
+
+#: a hidden preference that edits can express: on seeded flights the edits'
+#: wish (a rescaled nominal force) is close to its force (``theta*`` alone
+#: reduces the MSE by 68-93 % on seeds 1-8 at 600 samples). Person rows
+#: earlier and stronger, car rows later, trees nominal, buildings a little later.
+REACHABLE_PREFERENCE = np.array([[0.6, 1.2], [1.6, 3.2], [1.0, 2.0], [1.3, 2.6]])
+
+#: a preference beyond what edits express: ``theta*`` gives forces up to 7.7
+#: times the nominal and in another direction (another row active; cosine
+#: 0.37 on seed 1 near t = 2.9 s), past the 5x an edit can ask for, so the
+#: wish is not its force (``theta*`` alone scores -107 % on seed 1).
+BEYOND_EDITS_PREFERENCE = np.array([[0.35, 0.7], [2.6, 5.2], [1.0, 2.0], [1.8, 3.6]])
+
+
+def flights_of_one_preference(theta_star: np.ndarray, seeds=(1, 2, 3), n_samples: int = 600,
+                              n_edits: int = 16, min_gap: float = 0.25) -> list[Session]:
+    """Flights in worlds of the given seeds, each annotated by the same hidden ``theta_star``.
+
+    Each flight flies its own seeded world (:func:`make_world`, 12 obstacles)
+    with the nominal gains ``(1, 2)`` per group, and the :class:`Annotator`
+    of ``theta_star`` edits it (``n_edits`` at most, ``min_gap`` [s] apart):
+    the data of a lab's several flights of one operator.
+    """
+    theta0 = np.tile([[1.0, 2.0]], (len(GROUPS), 1))
+    out = []
+    for seed in seeds:
+        s = fly(make_world(seed, n_obstacles=12), theta0, n_samples, seed=seed)
+        ann = Annotator(np.asarray(theta_star, dtype=float), n_edits=n_edits,
+                        min_gap=min_gap).annotate(s)
+        out.append(s.with_annotations(ann))
+    return out

@@ -173,6 +173,28 @@ def test_gains_fitted_on_two_flights_reduce_the_mse_on_the_third(flights, joint)
               f"{own.variants[v].mse_reduction_pct:.1f} %, kept {100 * kept:.0f} %")
 
 
+def test_gains_fitted_on_two_flights_of_a_reachable_preference_keep_the_thirds_reduction():
+    # a preference edits can express (its own force scores > 60 % on each flight's
+    # edits): the third flight keeps >= 80 % of its own fit's reduction (the
+    # benchmark's target), scored here by exact QPs and the flight's GP alone
+    theta_star = synthetic.REACHABLE_PREFERENCE
+    sessions = synthetic.flights_of_one_preference(theta_star, (1, 2, 3), n_samples=300)
+    fl = [Flight(f"seed{i}", s) for i, s in enumerate(sessions, start=1)]
+    for f in fl:
+        assert exact_eval(f.session, theta_star)["mse_reduction_pct"] > 60, f.name
+    trained = pipeline.fit_flights(fl[:2], ["grouped"]).variants["grouped"]
+    own = pipeline.fit_flights(fl[2:], ["grouped"]).variants["grouped"]
+    held = exact_eval(fl[2].session, trained.theta)
+    own_red = exact_eval(fl[2].session, own.theta)["mse_reduction_pct"]
+    assert own_red > 50
+    assert held["mse_reduction_pct"] >= 0.8 * own_red
+    # and the learned gains moved towards the preference for the groups it changes
+    names = fl[0].session.group_names
+    for g in ("person", "car"):
+        k = names.index(g)
+        assert np.sign(np.log(trained.theta[k, 0])) == np.sign(np.log(theta_star[k, 0])), g
+
+
 def test_folds_are_disjoint_and_cover_every_flight():
     for n in (2, 3, 5):
         fs = pipeline.folds(n)
