@@ -21,12 +21,13 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 #: nodes ``lfh run`` knows
-NODES = ("haptic", "sim", "stylus")
+NODES = ("haptic", "sim", "stylus", "foxglove")
 
 
 def register(sub) -> None:
     """Add the ``run`` parser."""
-    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus) or a drone driver "
+    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus, foxglove) or a drone "
+                                   "driver "
                                    "(tello, mavlink, ...)",
                        description=__doc__.splitlines()[0])
     add_arguments(p)
@@ -53,6 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_node_arguments(p)
     p.add_argument("--gains", type=Path, metavar="FILE",
                    help="haptic: gains-*.toml to start from and hot-reload")
+    add_foxglove_arguments(p)
     add_bus_arguments(p)
     p.set_defaults(func=run)
 
@@ -109,6 +111,80 @@ def add_node_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after this many seconds (default: run until Ctrl-C)")
 
 
+def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the live view's flags (``lfh run foxglove``; see ``docs/foxglove.md``)."""
+    g = p.add_argument_group("foxglove (the live view; extra [viz])")
+    g.add_argument("--host", help="address the WebSocket server binds (127.0.0.1)")
+    g.add_argument("--port", type=int, help="WebSocket port (8765; 0: a free one)")
+    g.add_argument("--rate-hz", type=float, help="display rate [Hz] (30)")
+    g.add_argument("--scene-from", type=Path, metavar="RECORDING",
+                   help="no live view: write the scene topics of a recording to --out and exit")
+    g.add_argument("--out", type=Path, metavar="FILE.mcap", help="with --scene-from: the file")
+
+
+def foxglove_node(rig: Any, bus: Any, args: argparse.Namespace | None = None) -> Any:
+    """Return the live-view node of a rig, its simulated world drawn.
+
+    With ``args.scene_from`` set, return the keyword arguments of
+    :func:`bridge.nodes.foxglove_scene.write_scene_mcap` instead.
+    """
+    import dataclasses
+
+    from bridge.nodes.foxglove_scene import FoxgloveSettings, SceneObstacle, obstacles_of_world
+    from drivers.sim.world import GROUP_RGBA
+
+    over = {k: v for k, v in (("host", getattr(args, "host", None)),
+                              ("port", getattr(args, "port", None)),
+                              ("rate_hz", getattr(args, "rate_hz", None))) if v is not None}
+    settings = dataclasses.replace(FoxgloveSettings(), **over)
+    if "sim" not in rig.nodes:
+        obstacles: list[Any] = []
+    elif rig.sim.simulator == "synthetic":
+        from lfh_casadi.scripted.synthetic import make_world
+
+        obstacles = obstacles_of_world(make_world(rig.sim.seed))
+    else:
+        from drivers.frames import matrix_to_quat_xyzw
+        from drivers.sim.world import default_world
+
+        world = default_world()
+        obstacles = [SceneObstacle.from_shape(o.name, world.group_of(o), o.shape,
+                                              o.pose.translation,
+                                              matrix_to_quat_xyzw(o.pose.rotation))
+                     for o in world.obstacles]
+    kw = {"settings": settings, "obstacles": obstacles, "palette": GROUP_RGBA,
+          "group_names": rig.gains.group_names}
+    if args is not None and args.scene_from is not None:
+        return kw
+    from bridge.nodes.foxglove import FoxgloveNode
+
+    return FoxgloveNode(rig.keys, bus=bus, **kw)
+
+
+def run_foxglove(args: argparse.Namespace, rig: Any, bus: Any) -> int:
+    """``lfh run foxglove``: the live view, or with ``--scene-from`` the recording converter."""
+    from bridge.nodes.serve import serve
+    from lfh_casadi.errors import ValidationError
+
+    try:
+        made = foxglove_node(rig, bus, args)
+    except ModuleNotFoundError as exc:
+        if exc.name != "foxglove":
+            raise
+        print(f"lfh run foxglove: error: {exc}", file=sys.stderr)
+        return 2
+    if args.scene_from is None:
+        return serve(made, args.seconds)
+    from bridge.nodes.foxglove_scene import write_scene_mcap
+
+    if args.out is None:
+        raise ValidationError("out", "--scene-from needs --out FILE.mcap (a new file)")
+    info = write_scene_mcap(args.scene_from, args.out, rig.keys if args.robot else None, **made)
+    print(f"lfh run foxglove: {info['frames']} frames, {info['messages_written']} messages "
+          f"in {args.out}", file=sys.stderr)
+    return 0
+
+
 def load_rig_args(args: argparse.Namespace) -> Any:
     """Return the rig of ``--rig`` (or the bundled one) with ``--robot`` applied."""
     import dataclasses
@@ -145,6 +221,8 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
         from drivers.sim.node import simulator_waypoints
 
         return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus)
+    if name == "foxglove":
+        return foxglove_node(rig, bus)
     raise ValueError(name)
 
 
@@ -160,6 +238,8 @@ def run(args: argparse.Namespace) -> int:
     if args.node == "haptic":
         sys.setswitchinterval(2e-4)  # the cmd_vel callback waits less for the GIL
     rig = load_rig_args(args)
+    if args.node == "foxglove":
+        return run_foxglove(args, rig, settings_from_args(args))
     node = build_node(args.node, rig, settings_from_args(args), args.gains)
     return serve(node, args.seconds)
 
