@@ -193,18 +193,21 @@ def _flight(participant: str, folder: Path, skip: set[Path],
     recordings = [folder] if own else []
     edits: list[Path] = []
     for e in _entries(folder, skip):
+        if own and (e.name == "metadata.yaml" or e.suffix.lower() == ".mcap"):
+            continue          # the folder's own recording
         if is_edits(e):
             edits.append(e)
-        elif is_rosbag(e) or (is_session_file(e) and not (own and e.suffix.lower() == ".mcap")):
+        elif is_rosbag(e) or is_session_file(e):
             recordings.append(e)
-        elif not (own and e.name == "metadata.yaml"):
+        else:
             notes.append((str(e), "ignored (not a recording or an edits file)"))
     if not recordings:
         raise ValidationError("layout", "no recording in this flight folder; put the rosbag2 "
                               "folder of lfh record, or a .mcap, .lfhs or .npz file, in it "
                               "(or remove the folder)", str(folder))
     if len(recordings) > 1:
-        raise ValidationError("layout", f"several recordings {[e.name for e in recordings]}; "
+        names = [e.name if e != folder else "its own .mcap files" for e in recordings]
+        raise ValidationError("layout", f"several recordings {names}; "
                               "keep one per flight folder (one folder per flight)", str(folder))
     if len(edits) > 1:
         raise ValidationError("layout", f"several edits files {[e.name for e in edits]}; "
