@@ -149,9 +149,11 @@ def main(argv: list[str] | None = None) -> int:
                 now = time.monotonic()
                 if now - t0 > args.timeout:
                     g = seen.get()
+                    flown = {n: (float(a), float(b))
+                             for n, a, b in zip(g.group_names, g.k1, g.k2, strict=True)}
                     raise common.ExampleError(
                         f"the loop did not apply the gains within {args.timeout:g} s (its "
-                        f"samples show {dict(zip(g.group_names, zip(g.k1, g.k2)))}, source "
+                        f"samples show {flown}, source "
                         f"{g.source!r}); see `lfh status --robot {args.robot}` for gains/* "
                         f"faults")
                 if now >= t_next:

@@ -33,7 +33,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -304,7 +303,8 @@ def test_push_gains_is_applied_by_the_loop_and_an_unknown_group_is_refused(rig) 
     assert wait_until(lambda: len(w.between(t0)) > 50, 5, 0.05)
     names = list(w.latest().gains.group_names)
     for s in w.between(t0):
-        gains = dict(zip(s.gains.group_names, zip(s.gains.k1, s.gains.k2)))
+        gains = {n: (a, b) for n, a, b in zip(s.gains.group_names, s.gains.k1, s.gains.k2,
+                                              strict=True)}
         assert gains["person"] == (2.75, 3.25) and gains["tree"] == (0.6, 1.1), gains
         assert s.gains.source == "test-push"
     bad = example("push_gains", *rig["bus"], "--set", "lamppost=1,1")
