@@ -494,6 +494,10 @@ def run_report(args: argparse.Namespace) -> int:
     progress = progress_printer(args.quiet)
     variants = [v for v in expand_variants(args.variant or ["topk"]) if v != "nominal"]
     settings = FitSettings(k=args.k, lam=args.lam)
+    if args.out.resolve() == args.dir.resolve():
+        raise ValidationError("--out", "is the study folder itself; give another folder "
+                              f"(e.g. {args.dir / 'report'}, which the scan skips)",
+                              str(args.out))
     layout = scan(args.dir, skip=(args.out,))
     flights = load_layout(layout, progress)
     if not any(flights.values()):
@@ -521,6 +525,10 @@ def run_report(args: argparse.Namespace) -> int:
                          else str(folders[f.name].edits)} for f in fl}
         pd = participant_doc(res, info)
         pd["metrics_file"] = f"{p}/metrics.json"
+        layout.notes += [(str(folders[n].path), "no informative samples (no nominal force to "
+                          "match): it adds nothing to the fit and is left out of the "
+                          "participant's means") for n, f in pd["flights"].items()
+                         if f["n_informative"] == 0]
         for v, r in pd["variants"].items():
             r["gains_file"] = files[v]["gains_file"]
             for n, f in r["flights"].items():

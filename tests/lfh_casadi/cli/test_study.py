@@ -239,6 +239,7 @@ def touch(path: Path, text: str = "") -> Path:
     ("two-recordings", "several recordings ['a.lfhs', 'b.npz']"),
     ("two-edits", "several edits files ['a.annotations.toml', 'edits.toml']"),
     ("nothing-annotated", "no annotated flight in the study"),
+    ("out-is-dir", "--out: is the study folder itself"),
 ])
 def test_report_refuses_a_bad_folder_naming_the_path_and_the_fix(report, tmp_path, case,
                                                                  needle):
@@ -266,8 +267,9 @@ def test_report_refuses_a_bad_folder_naming_the_path_and_the_fix(report, tmp_pat
         src = report["root"] / "dan" / "flight1" / "f.lfhs"
         touch(root / "dan" / "flight1" / "f.lfhs")
         (root / "dan" / "flight1" / "f.lfhs").write_bytes(src.read_bytes())
+    out = root if case == "out-is-dir" else tmp_path / "o"
     code, _, err = run_lfh(["study", "report", str(where if case in ("missing", "file")
-                                                   else root), "--out", str(tmp_path / "o")])
+                                                   else root), "--out", str(out)])
     assert code == 2
     assert needle in err and str(where) in err, err
     assert "Traceback" not in err

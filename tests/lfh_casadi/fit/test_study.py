@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from lfh_casadi.fit.flights import Flight
-from lfh_casadi.fit.study import ONE_FLIGHT, fit_participant, participant_doc, study_doc, table
 from lfh_casadi.fit.problem import FitSettings
+from lfh_casadi.fit.study import ONE_FLIGHT, fit_participant, participant_doc, study_doc, table
+from lfh_casadi.qp import forces
 from lfh_casadi.scripted import synthetic
+from lfh_casadi.session.model import Annotations
 from tests.lfh_casadi.fit.test_flights import THETA0, exact_eval
 
 #: hidden preferences: "ana" wants the person force weaker (and the car's stronger),
@@ -135,3 +137,19 @@ def test_the_table_has_a_row_per_participant_and_group_and_marks_groups_kept_at_
             assert cells[3] == g + ("" if g in r["learned_groups"] else " (θ0)")
             assert float(cells[4]) == pytest.approx(r["gains"][g][0], abs=5e-3)
             assert float(cells[5]) == pytest.approx(r["gains"][g][1], abs=5e-3)
+
+
+def test_a_flight_without_informative_samples_is_left_out_of_the_means():
+    good = participant_flights(PREFERENCES["ana"], (1,))[0]
+    s = good.session
+    quiet = np.flatnonzero(np.linalg.norm(forces.solve(s, s.theta0).force, axis=1) <= 1e-4)
+    assert quiet.size > 10
+    empty = s.subset(quiet).with_annotations(Annotations(s.t[quiet[3:4]], np.array([2.0]), 0.3))
+    pd = participant_doc(fit_participant("x", [good, Flight("empty", empty)], ["topk"]))
+    r = pd["variants"]["topk"]
+    assert pd["flights"]["empty"]["n_informative"] == 0
+    mean = r["in_sample_mse_reduction_pct"]
+    assert mean == r["flights"]["flight1"]["in_sample_mse_reduction_pct"]
+    # fitted on a flight with nothing to match, the held-out gains are the nominal ones
+    assert r["flights"]["flight1"]["heldout_gains"] == pd["theta0"]
+    assert r["heldout_mse_reduction_pct"] == pytest.approx(0.0, abs=1e-9)
