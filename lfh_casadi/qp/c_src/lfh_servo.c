@@ -98,7 +98,7 @@ struct lfh_servo {
   int ref_state;     /* 0: no x_p(t_r) yet, 1: extrapolated past the newest state, 2: final */
   double x_p_ref[D]; /* x_p(t_r) of the current rows */
   double k0_1[G], k0_2[G]; /* gains at the start of the running ramp */
-  double kn_1[G], kn_2[G]; /* gains the last tick used */
+  double a_last;           /* the ramp fraction of the last tick */
   double ramp_t0;
   int ramp_started;
   /* scratch of one tick */
@@ -484,7 +484,7 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
   lfh_servo_record *rec;
   double x_vd[3] = {0, 0, 0}, p[3], xhat[D], delta[D], x_v[D], u_ref[D];
   double F[D], u_cbf[D], F3[3], Fd[3], a, nf;
-  int status = 0, bad = 0, have_state, j, i, n_used, st_bad;
+  int status = 0, bad_t = 0, bad_sty = 0, have_state, j, i, n_used, st_bad;
   uint64_t head, tail;
 
   if (force_device) force_device[0] = force_device[1] = force_device[2] = 0.0;
@@ -514,10 +514,9 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
   gn = &sv->gains[sv->tb_gains.front];
   if (atomic_load_explicit(&sv->tb_gains.mid, memory_order_relaxed) & NEW) {
     /* a new set ramps from the gains used now (the last tick's, mid-ramp too) */
-    if (sv->first_tick_done) {
-      memcpy(sv->k0_1, sv->kn_1, sizeof sv->k0_1);
-      memcpy(sv->k0_2, sv->kn_2, sizeof sv->k0_2);
-    }
+    if (sv->first_tick_done)
+      for (i = 0; i < G; ++i)
+        gains_at(sv, gn, st, i, sv->a_last, &sv->k0_1[i], &sv->k0_2[i]);
     tb_take(&sv->tb_gains);
     gn = &sv->gains[sv->tb_gains.front];
     sv->ramp_started = 0;
@@ -526,7 +525,7 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
   /* the tick time and the stale-input ramp */
   have_state = sx->id != 0;
   if (!(fabs(t) <= 1e300)) {
-    bad = 1;
+    bad_t = 1;
   } else {
     double state_age = have_state ? t - sx->stamp : INFINITY;
     double rows_age = rw->id != 0 ? t - rw->stamp : INFINITY;
@@ -550,7 +549,7 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
 
   /* 1. stylus -> x_vd */
   if (!stylus || !finite_all(stylus, 3)) {
-    bad = 1;
+    bad_sty = 1;
     p[0] = p[1] = p[2] = NAN;
   } else {
     double e[3], r;
@@ -571,7 +570,6 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
         for (j = 0; j < 3; ++j) x_vd[j] *= st->max_speed_m_s / speed;
     }
   }
-  if (bad) x_vd[0] = x_vd[1] = x_vd[2] = 0.0;
 
   /* 2-3. state, u_ref, propagation */
   st_bad = have_state && !(finite_all(sx->x_p, D) && finite_all(sx->x_v, D) &&
@@ -581,7 +579,7 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
     delta[j] = 0.0;
     xhat[j] = NAN;
   }
-  if (have_state && !st_bad && !bad) {
+  if (have_state && !st_bad && !bad_t) {
     double dt = clip(t - sx->stamp, 0.0, st->propagate_max_s);
     for (j = 0; j < D; ++j) xhat[j] = sx->x_p[j] + sx->x_v[j] * dt;
     if (st->propagate && sv->ref_state > 0)
@@ -627,15 +625,14 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
 
   /* 5. per-row gains from the groups' (ramped) gains */
   a = ramp_fraction(sv, gn, fabs(t) <= 1e300 ? t : sv->last_t);
-  for (i = 0; i < G; ++i) gains_at(sv, gn, st, i, a, &sv->kn_1[i], &sv->kn_2[i]);
+  sv->a_last = a;
   for (i = 0; i < n_used; ++i) {
     int r = sv->sel[i], grp = rw->group[r];
     sv->qh[i] = sv->hp[r];
     memcpy(sv->qg + i * D, rw->g + r * D, sizeof(double) * D);
     if (rw->has_H) memcpy(sv->qH + i * D * D, rw->H + r * D * D, sizeof(double) * D * D);
     if (grp < G) {
-      sv->qk1[i] = sv->kn_1[grp];
-      sv->qk2[i] = sv->kn_2[grp];
+      gains_at(sv, gn, st, grp, a, &sv->qk1[i], &sv->qk2[i]);
     } else {
       sv->qk1[i] = st->default_k1;
       sv->qk2[i] = st->default_k2;
@@ -646,7 +643,7 @@ int lfh_servo_tick(lfh_servo *sv, double t, const double *stylus,
   status = lfh_force_eval(sv->work, x_v, u_ref, n_used, sv->qh, sv->qg,
                           rw->has_H ? sv->qH : NULL, sv->qk1, sv->qk2, NULL,
                           st->k_f, st->f_max, F, u_cbf, sv->qmu);
-  if (bad || st_bad) {
+  if (bad_t || bad_sty || st_bad) {
     status |= LFH_BAD_INPUT;
     for (j = 0; j < D; ++j) F[j] = 0.0;
   }
@@ -795,7 +792,7 @@ int lfh_servo_current_gains(const lfh_servo *sv, double *k1, double *k2,
                             double *k1_now, double *k2_now, int max,
                             uint64_t *id, double *ramp_s) {
   const struct gains_set *gs;
-  int n;
+  int n, i;
   if (!OK(sv)) return 0;
   gs = &sv->gains[sv->tb_gains.front];
   n = gs->n < max ? gs->n : max;
@@ -803,8 +800,12 @@ int lfh_servo_current_gains(const lfh_servo *sv, double *k1, double *k2,
   if (k1) memcpy(k1, gs->k1, sizeof(double) * (size_t)n);
   if (k2) memcpy(k2, gs->k2, sizeof(double) * (size_t)n);
   if (max > G) max = G;
-  if (k1_now && max > 0) memcpy(k1_now, sv->kn_1, sizeof(double) * (size_t)max);
-  if (k2_now && max > 0) memcpy(k2_now, sv->kn_2, sizeof(double) * (size_t)max);
+  for (i = 0; i < max; ++i) {
+    double a1, a2;
+    gains_at(sv, gs, &sv->settings[sv->tb_settings.front].s, i, sv->a_last, &a1, &a2);
+    if (k1_now) k1_now[i] = a1;
+    if (k2_now) k2_now[i] = a2;
+  }
   if (id) *id = gs->id;
   if (ramp_s) *ramp_s = gs->ramp_s;
   return gs->n;
