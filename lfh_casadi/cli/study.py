@@ -199,6 +199,9 @@ def _flight(participant: str, folder: Path, skip: set[Path],
             edits.append(e)
         elif is_rosbag(e) or is_session_file(e):
             recordings.append(e)
+        elif e.suffix == ".toml" and e.name.startswith("gains"):
+            notes.append((str(e), "not used (a gains file; the recording holds the gains "
+                          "the flight was flown with)"))
         else:
             notes.append((str(e), "ignored (not a recording or an edits file)"))
     if not recordings:

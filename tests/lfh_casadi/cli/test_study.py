@@ -289,6 +289,7 @@ def test_scan_finds_rosbag2_recordings_in_or_as_the_flight_folder(tmp_path):
     touch(root / "p1" / "f3" / "cut_1.mcap")
     touch(root / "p2" / "f1" / "flight.mcap")                          # one .mcap file
     touch(root / "p2" / "f1" / ".flight.lfhs.tmp")                      # hidden: skipped
+    touch(root / "p2" / "f1" / "gains-topk.toml")                      # noted, not used
     touch(root / "out" / "report.md")                                   # the output folder
     layout = scan(root, skip=(root / "out",))
     got = {(f.participant, f.name): (f.recording, f.edits)
@@ -297,7 +298,9 @@ def test_scan_finds_rosbag2_recordings_in_or_as_the_flight_folder(tmp_path):
                    ("p1", "f2"): (root / "p1" / "f2", root / "p1" / "f2" / "edits.toml"),
                    ("p1", "f3"): (root / "p1" / "f3", None),
                    ("p2", "f1"): (root / "p2" / "f1", None)}   # its .mcap, read as a folder
-    assert layout.notes == []
+    assert layout.notes == [(str(root / "p2" / "f1" / "gains-topk.toml"),
+                             "not used (a gains file; the recording holds the gains the flight "
+                             "was flown with)")]
 
 
 def write_bag(session, path: Path) -> Path:
