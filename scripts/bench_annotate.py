@@ -9,6 +9,17 @@ axes) and times each event end to end: model update (incremental GP),
 autosave, artist updates and the blitted redraw.  The table gives the
 median, p95 and the worst event; an event that needed a full redraw
 (``canvas.draw()``, timed separately for comparison) is counted.
+
+Then the live refit (``lfh annotate --refit VARIANT``), on the session's own
+edits: a GUI-like loop sends, at a human pace, a click on the timeline and
+an edit (↑/↓ on an edit), then for 0.8 s cursor keys and a mouse drag every
+50 ms, and polls the refit every 40 ms as the window's timer does.  It
+reports, with the refit off, in a child process (what ``lfh annotate``
+does) and in a thread of the editor's process, the refit latency (the edit
+event's scheduled time to the end of the poll that drew the refit curve)
+and the latency of the key and mouse events (scheduled time to handled:
+waiting for the GIL included).  Last, the live refit's MSE reduction
+against a refit on every informative sample.
 """
 
 from __future__ import annotations
@@ -25,6 +36,9 @@ import numpy as np
 from lfh_casadi.session import model as session_mod
 from lfh_casadi.session.model import Annotations
 
+#: refit modes of the paced part: off, child process, thread
+MODES = ("off", "process", "thread")
+
 
 def load_session(path: Path | None, n: int) -> session_mod.Session:
     """Return the session at ``path``, or a seeded synthetic one cached in the temp folder."""
@@ -40,6 +54,99 @@ def load_session(path: Path | None, n: int) -> session_mod.Session:
     return session_mod.load(cache)
 
 
+def stats(a) -> str:
+    """``median p95 max`` [ms] of seconds ``a``."""
+    a = np.asarray(a, dtype=float) * 1e3
+    if a.size == 0:
+        return f"{'-':>7} {'-':>7} {'-':>7}"
+    return f"{np.median(a):7.1f} {np.percentile(a, 95):7.1f} {a.max():7.1f}"
+
+
+def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int | None) -> dict:
+    """Run the live-refit part for one mode (see the module docstring); return its timings."""
+    import matplotlib.pyplot as plt
+    from matplotlib.backend_bases import KeyEvent, MouseEvent
+
+    from lfh_casadi.cli.annotate import open_refit
+    from lfh_casadi.editor.model import AnnotationModel
+    from lfh_casadi.editor.view import REFIT_POLL_MS, AnnotateView
+
+    model = AnnotationModel.from_session(session, out=Path(tempfile.mkdtemp()) / "bench.toml")
+    refit = None
+    t_open = time.perf_counter()
+    if mode == "process":
+        refit = open_refit(session, variant, samples)
+    elif mode == "thread":
+        from lfh_casadi.cli.annotate import LiveRefit
+        from lfh_casadi.editor.refit import BackgroundRefit
+        refit = BackgroundRefit(LiveRefit(session, variant, samples), variant)
+    view = AnnotateView(model, title="bench", refit=refit)
+    out: dict = {"refit": [], "events": [], "edits": [], "compute": [], "missed": 0}
+    if refit is not None:   # the first refit: process start, imports, NLP build
+        if not refit.wait(120):
+            raise RuntimeError("the first refit did not finish in 120 s")
+        view.poll_refit()
+        out["first"] = time.perf_counter() - t_open
+        if view.refit_error:
+            raise RuntimeError(view.refit_error)
+    canvas = view.canvas
+    rng = np.random.default_rng(seed)
+    edits_t = np.array([t for t, _ in model.edits])
+    poll_s = REFIT_POLL_MS / 1e3
+
+    def mouse(kind: str, t: float, button: int = 1) -> None:
+        px, py = view.ax_mag.transData.transform((t, 0.1))
+        canvas.callbacks.process(kind, MouseEvent(kind, canvas, px, py, button=button))
+
+    def key(k: str) -> None:
+        canvas.callbacks.process("key_press_event", KeyEvent("key_press_event", canvas, k))
+
+    for _ in range(trials):
+        te = float(rng.choice(edits_t))
+        nudge = str(rng.choice(["up", "down"]))
+        t0 = time.perf_counter() + 0.2
+        sched = [(t0 - 0.15, "event", lambda te=te: mouse("button_press_event", te)),
+                 (t0 - 0.12, "untimed", lambda: mouse("button_release_event", 0.0)),
+                 (t0, "edit", lambda nudge=nudge: key(nudge)),
+                 (t0 + 0.05, "event", lambda te=te: mouse("button_press_event", te + 0.2))]
+        for k in range(2, 16):
+            at = t0 + 0.05 * k
+            if k % 2:
+                arrow = str(rng.choice(["right", "left"]))
+                sched.append((at, "event", lambda arrow=arrow: key(arrow)))
+            else:
+                sched.append((at, "event", lambda t=te + 0.2 + 0.01 * k:
+                              mouse("motion_notify_event", t)))
+        sched.append((t0 + 0.79, "untimed", lambda: mouse("button_release_event", 0.0)))
+        sched += [(t0 + poll_s * j, "poll", None) for j in range(1, int(1.0 / poll_s) + 1)]
+        sched.sort(key=lambda e: e[0])
+        seen = refit is None
+        for at, kind, fn in sched:
+            wait = at - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            if kind == "poll":
+                if not seen and view.poll_refit():
+                    out["refit"].append(time.perf_counter() - t0)
+                    out["compute"].append(view.refit_result.seconds)
+                    seen = True
+                continue
+            fn()
+            if kind != "untimed":
+                out["events" if kind == "event" else "edits"].append(time.perf_counter() - at)
+        if not seen:   # not within the trial's second: wait for it (counted, not timed)
+            out["missed"] += 1
+            refit.wait(30)
+            view.poll_refit()
+    if refit is not None:
+        out["dropped"] = refit.dropped
+        out["annotations"] = model.annotations()
+        out["result"] = view.refit_result
+        refit.close()
+    plt.close(view.fig)
+    return out
+
+
 def main() -> None:
     """Run the benchmark and print median and max per kind of event."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -48,6 +155,13 @@ def main() -> None:
     ap.add_argument("--edits", type=int, default=100, help="edits to create")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", default="Agg", help="matplotlib backend (TkAgg needs a display)")
+    ap.add_argument("--refit", default="topk", metavar="VARIANT|off",
+                    help="variant of the live-refit part (off: skip it)")
+    ap.add_argument("--refit-samples", type=int, default=None,
+                    help="lfh annotate --refit-samples (default: its default)")
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
+                    help="refit modes of the paced part")
+    ap.add_argument("--trials", type=int, default=12, help="edits of the paced part per mode")
     args = ap.parse_args()
     matplotlib.use(args.backend)
     import matplotlib.pyplot as plt
@@ -126,6 +240,44 @@ def main() -> None:
     print(f"full canvas.draw() for comparison: median {np.median(f):.1f} ms, max {f.max():.1f} ms")
     worst = max(max(times[k]) for k in edit_kinds) * 1e3
     print(f"worst edit event: {worst:.1f} ms ({'under' if worst < 100 else 'OVER'} 100 ms)")
+    if args.refit != "off":
+        live_refit(args, session)
+
+
+def live_refit(args: argparse.Namespace, session: session_mod.Session) -> None:
+    """Run the paced live-refit part: a table per refit mode, then the refit's quality."""
+    from lfh_casadi.editor.refit import DEBOUNCE_S
+    from lfh_casadi.fit.refit import DEFAULT_MAX_SAMPLES, SessionRefit
+
+    load0 = os.getloadavg()[0]
+    res = {mode: paced(session, mode, args.refit, args.trials, args.seed, args.refit_samples)
+           for mode in args.modes}
+    samples = DEFAULT_MAX_SAMPLES if args.refit_samples is None else args.refit_samples
+    print(f"\nlive refit of {args.refit} on the session's own {session.annotations.m} edits "
+          f"(fit on at most {samples or 'all'} informative samples, debounce {DEBOUNCE_S} s), "
+          f"{args.trials} paced edits per mode, key/mouse event every 50 ms after each; load "
+          f"average {load0:.2f} (start) / {os.getloadavg()[0]:.2f} (end)")
+    print(f"{'mode':<9} {'edit -> curve drawn (ms)':>24} {'refit compute (ms)':>24} "
+          f"{'key+mouse events (ms)':>24} {'edit events (ms)':>24} {'late':>5} {'first (s)':>9}")
+    print(f"{'':<9} " + " ".join(f"{'median     p95     max':>24}" for _ in range(4)))
+    for mode, r in res.items():
+        first = f"{r['first']:9.2f}" if "first" in r else f"{'-':>9}"
+        late = str(r["missed"]) if mode != "off" else "-"
+        print(f"{mode:<9} {stats(r['refit']):>24} {stats(r['compute']):>24} "
+              f"{stats(r['events']):>24} {stats(r['edits']):>24} {late:>5} {first}")
+    print("late: refits not drawn within 1 s of their edit; first: opening the editor to the "
+          "first refit drawn (process start, imports, NLP build)")
+    for mode, r in res.items():
+        if mode == "off" or r.get("result") is None:
+            continue
+        full = SessionRefit(session, args.refit, max_samples=0)(r["annotations"])
+        live = r["result"]
+        print(f"{mode}: last live refit: MSE reduction {live.mse_reduction_pct:.1f} % "
+              f"(fitted on {live.info.get('n_fitted')} of {live.info.get('n_informative')} "
+              f"informative samples); refit on all of them: {full.mse_reduction_pct:.1f} % in "
+              f"{full.seconds:.2f} s; gains differ by at most "
+              f"{np.max(np.abs(live.theta - full.theta)):.3g}")
+        break
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 #: quiet time [s] after the last edit before a refit starts: longer than a key
 #: repeat (30-50 ms) or a slider drag's steps, and short enough that a refit of
 #: about 0.25 s on a 10^4-sample flight is drawn within 0.5 s of the last edit
-DEBOUNCE_S = 0.15
+DEBOUNCE_S = 0.1
 
 
 @dataclass(frozen=True)

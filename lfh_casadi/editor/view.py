@@ -4,8 +4,8 @@
 its controller half (:class:`~lfh_casadi.editor.controls.EditorControls`)
 turns keys, clicks and widgets into calls on it.  The window shows, at
 the cursor instant, the FPV frame (or a placeholder), the force in the xy,
-xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below, same
-scale), and two timelines over the whole flight: force magnitude (nominal,
+xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below with,
+given a live refit, the refitted force ``F(Θ̂)``; same scale), and two timelines over the whole flight: force magnitude (nominal,
 edited, edit points, ±2σ band, and with a live refit the force ``|F(Θ̂)|``
 of the refitted gains) and the scale ``rho`` itself (GP mean, ±2σ, edits).
 
@@ -221,6 +221,7 @@ class AnnotateView(EditorControls):
         self.ax_plane: list[list] = [[], []]
         self.arrows: list[list] = [[], []]   # [row][plane] Arrow or None (2-D session)
         self.ghost = []
+        self.refit_arrows: list[Arrow] = []   # F(Θ̂) at the cursor in the edited row
         x0, y0, w, h, gap = 0.385, 0.555, 0.175, 0.17, 0.025
         for row, label in enumerate((r"original $F_0$", r"edited $\hat\rho\,F_0$")):
             for col, (name, _, j) in enumerate(PLANES):
@@ -245,6 +246,10 @@ class AnnotateView(EditorControls):
                     g = Arrow(ax, C_NOM, alpha=0.3)
                     self.ghost.append(g)
                     self._cursor_layer.append(g.line)
+                if row == 1 and self.refit is not None:   # the refit's force, under the wish
+                    f = Arrow(ax, C_REFIT, alpha=0.8)
+                    self.refit_arrows.append(f)
+                    self._cursor_layer.append(f.line)
                 q = Arrow(ax, C_NOM if row == 0 else C_EDIT)
                 self.arrows[row].append(q)
                 self._cursor_layer.append(q.line)
@@ -440,6 +445,10 @@ class AnnotateView(EditorControls):
                     q.set(f[a], f[b], self.plane_lim)
         for g, (_, a, b) in zip(self.ghost, PLANES, strict=False):   # a 2-D session: xy only
             g.set(f0[a], f0[b])
+        fr = (self.refit_result.force_n[i] if self.refit_result is not None
+              and not self.refit_stale else np.zeros_like(f0))
+        for q, (_, a, b) in zip(self.refit_arrows, PLANES, strict=False):
+            q.set(fr[a], fr[b], self.plane_lim)
         if self.fpv_image is not None:
             img = self.frames(m.t_now)
             if img is not None and img is not self._frame_obj:

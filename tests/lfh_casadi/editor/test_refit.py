@@ -108,6 +108,13 @@ def test_the_refit_curve_equals_forces_solve_of_the_fitted_gains(session, tmp_pa
             assert f"{g} k1={k1:.3g} k2={k2:.3g}" in text
         i = model.index
         assert f"{want[i]:9.3f}" in view.info.get_text()
+        key(view, "shift+right")            # the refit's force at the cursor, in the planes
+        i = model.index
+        f = forces.solve(session, r.theta, idx=np.array([i])).force[0]
+        for q, (a, b) in zip(view.refit_arrows, [(0, 1), (0, 2), (1, 2)], strict=True):
+            scale = 1.0 if not q.clipped else np.abs(q.line.get_xydata()[1]).max() / max(
+                abs(f[a]), abs(f[b]))
+            np.testing.assert_allclose(q.line.get_xydata()[1], scale * f[[a, b]], atol=1e-12)
     finally:
         refit.close()
         plt.close(view.fig)
