@@ -332,9 +332,14 @@ def test_report_reads_rosbag2_recordings_in_and_as_the_flight_folder(tmp_path):
     for f in fl:
         save_annotations(f.session.annotations, root / "eve" / f.name / "edits.toml")
     out = tmp_path / "o"
-    code, _, err = run_lfh(["study", "report", str(root), "--out", str(out), "--quiet"])
+    code, stdout, err = run_lfh(["study", "report", str(root), "--out", str(out), "--quiet",
+                                 "--variant", "topk", "--variant", "global"])
     assert code == 0, err
-    pd = json.loads((out / "study.json").read_text())["participants"]["eve"]
+    doc = json.loads((out / "study.json").read_text())
+    assert doc["variants"] == ["global", "topk"] == list(doc["participants"]["eve"]["variants"])
+    rows = [line for line in stdout.splitlines() if line.startswith("| eve |")]
+    assert [line.split("|")[3].strip() for line in rows] == ["global", "topk"]
+    pd = doc["participants"]["eve"]
     assert pd["flights"]["flight1"]["recording"] == str(root / "eve" / "flight1" / "rec")
     assert pd["flights"]["flight2"]["recording"] == str(root / "eve" / "flight2")
     r = pd["variants"]["topk"]
