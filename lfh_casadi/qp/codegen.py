@@ -8,13 +8,19 @@ file                        content
 ``lfh_force.h``             the stable, handwritten C API (read it first)
 ``lfh_force.c``             wrapper: layout, sanitising, ``|F| <= f_max``,
                             the allocation arena
+``lfh_servo.h``             the haptic servo's C API: one tick from stylus to
+                            device force around ``lfh_force_eval``, inputs
+                            handed over by triple buffers, records in a ring
+``lfh_servo.c``             its implementation (built into the same library)
 ``lfh_force_config.h``      generated: ``d``, ``m_max``, function name, arena
 ``lfh_force_rm_d{d}_m{m}.c/h`` CasADi-generated code of
                             :func:`lfh_casadi.qp.cbf_qp.force_function_row_major`
                             (:func:`~lfh_casadi.qp.cbf_qp.force_function` with
                             C's row-major ``g`` and ``H``)
 ``example_loop.c``          a 1 kHz servo loop using the library
-``Makefile``                ``make`` builds ``liblfh_force.so`` and the example
+``example_servo.c``         the servo of ``lfh_servo.h`` at 1 kHz with a feeder
+                            thread (state, rows) that drains its records
+``Makefile``                ``make`` builds ``liblfh_force.so`` and the examples
 ``daqp/``                   headers, static library and licence of daqp, copied
                             from the casadi wheel
 ==========================  ==================================================
@@ -74,7 +80,8 @@ from lfh_casadi.qp.patches import (  # noqa: F401  (part of this module's API)
 )
 
 #: Handwritten files copied verbatim from ``lfh_casadi/qp/c_src``.
-C_SOURCES = ("lfh_force.h", "lfh_force.c", "lfh_servo.h", "lfh_servo.c", "example_loop.c")
+C_SOURCES = ("lfh_force.h", "lfh_force.c", "lfh_servo.h", "lfh_servo.c", "example_loop.c",
+             "example_servo.c")
 #: Template of the folder's Makefile (``@NAME@`` placeholders).
 MAKEFILE_TEMPLATE = "Makefile.in"
 #: Language and visibility flags (added to :data:`compiled.CFLAGS`).

@@ -512,3 +512,27 @@ def test_cache_key_depends_on_size_and_casadi_version(monkeypatch):
     assert k != codegen.package_key(3, 8)
     monkeypatch.setattr(compiled.ca, "__version__", "0.0.0")
     assert k != codegen.package_key(3, 16)
+
+
+def test_the_folder_ships_the_servo_built_into_the_library_and_its_example_runs(package,
+                                                                                 tmp_path):
+    """``lfh_servo.h``/``.c`` come with the generated solver: one library, one ``make``."""
+    for name in ("lfh_servo.h", "lfh_servo.c", "example_servo.c"):
+        assert (package.path / name).is_file(), name
+    if shutil.which("nm"):
+        syms = subprocess.run(["nm", "-D", "--defined-only", str(package.library)],
+                              capture_output=True, text=True).stdout
+        for sym in ("lfh_servo_create", "lfh_servo_tick", "lfh_servo_set_rows",
+                    "lfh_servo_drain", "lfh_force_eval"):
+            assert sym in syms, sym
+    if not shutil.which("make"):
+        pytest.skip("make is not installed")
+    dest = tmp_path / "servo_folder"
+    shutil.copytree(package.path, dest, ignore=shutil.ignore_patterns("*.so"))
+    build = subprocess.run(["make", "example_servo"], cwd=dest, capture_output=True, text=True,
+                           env={"PATH": "/usr/bin:/bin"})
+    assert build.returncode == 0, build.stderr
+    run_ = subprocess.run(["./example_servo", "300"], cwd=dest, capture_output=True, text=True,
+                          timeout=60)
+    assert run_.returncode == 0, run_.stdout + run_.stderr
+    assert "dropped 0" in run_.stdout and run_.stdout.rstrip().endswith("OK")
