@@ -265,3 +265,25 @@ def test_annotate_on_a_recording_without_images_shows_the_placeholder(tmp_path):
     code, img = fpv_array(["annotate", str(bag), "--out", str(tmp_path / "e.toml"),
                            "--screenshot", str(tmp_path / "s.png")])
     assert code == 0 and img is None
+
+
+def test_the_refit_child_process_refits_a_recordings_session_as_this_process_does(bag):
+    from lfh_casadi.cli.annotate import LiveRefit
+    from lfh_casadi.cli.inputs import load_any
+    from lfh_casadi.editor.refit import ProcessRefitter, RefitRequest
+    from lfh_casadi.qp import forces
+    from lfh_casadi.session.model import Annotations
+
+    session = load_any(bag)
+    req = RefitRequest(3, Annotations([LOOP_T0 + 0.5, LOOP_T0 + 1.5], [1.8, 0.5],
+                                      length_scale=0.3))
+    here = LiveRefit(session, "grouped")(req)
+    child = ProcessRefitter(LiveRefit, session, "grouped")   # the session is sent to the child
+    try:
+        there = child(req)
+    finally:
+        child.close()
+    assert there.version == 3 and there.learned_groups == here.learned_groups != []
+    np.testing.assert_allclose(there.theta, here.theta, rtol=1e-12)
+    np.testing.assert_allclose(there.force_n, forces.solve(session, there.theta).force,
+                               atol=1e-12)
