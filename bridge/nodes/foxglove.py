@@ -16,8 +16,9 @@ Every subscription uses a Zenoh ring channel (the newest few payloads are
 kept, older ones are overwritten): the Zenoh network thread never waits for
 this process's Python, and nothing is decoded as it arrives. The node's
 thread wakes at the display rate (``rate_hz``, 30 Hz), drains the rings,
-decodes only what it draws (the newest sample and force, the states since
-the last frame) and hands one frame to the SDK, whose server sends it from
+decodes only what it draws (the newest force and state, the newest sample
+at most ``sample_hz`` times a second, the state the rows were computed at)
+and hands one frame to the SDK, whose server sends it from
 its own threads (a slow client loses its oldest messages, never slows the
 node). The haptic loop's only extra work is Zenoh sending ``force`` and
 ``sample`` to one more peer; ``scripts/bench_foxglove.py`` measures it.
@@ -26,7 +27,9 @@ node). The haptic loop's only extra work is Zenoh sending ``force`` and
 from __future__ import annotations
 
 import logging
+import struct
 import time
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -103,6 +106,9 @@ class FoxgloveNode(Node):
         self.publisher: ScenePublisher | None = None
         self.listener = _Subscriptions()
         self._rings: list[tuple[str, Any]] = []
+        self._states: deque[Any] = deque(maxlen=_RINGS["state"])
+        self._pending_sample: Any = None
+        self._next_sample = 0.0
         self.rates = {"frames": RateMeter(), "messages_in": RateMeter(),
                       "messages_out": RateMeter()}
         self.port = 0
@@ -124,7 +130,9 @@ class FoxgloveNode(Node):
         try:
             self.port = int(self.server.port)
             self.publisher = ScenePublisher(context, self.settings, self.obstacles, self.palette)
-            keys = {"state": k.state.key, "constraints": k.constraints.key,
+            # rows before states: a row's state is published before it, so it is in the
+            # state ring by the time the rows are drained
+            keys = {"constraints": k.constraints.key, "state": k.state.key,
                     "force": k.force.key, "sample": k.sample.key, "gains": k.gains.key,
                     "image": k.family("image"), "pose": k.family("pose"),
                     "status": k.family("status")}
@@ -143,9 +151,17 @@ class FoxgloveNode(Node):
         """The WebSocket address clients connect to."""
         return f"ws://{self.settings.host}:{self.port}"
 
-    def _drain(self) -> int:
-        """Take everything the rings hold; decode the newest of the 1 kHz keys only."""
+    def _drain(self, now: float) -> int:
+        """Take everything the rings hold; decode only what the frame draws.
+
+        The newest force, the newest sample (at most ``sample_hz``: a sample
+        decodes in milliseconds), the newest state and, when new rows came,
+        the state with the rows' stamp (read from the payload's header
+        without decoding the others); every message of the slow keys.
+        """
         n = 0
+        states: list[Any] = []
+        new_rows = False
         for name, sub in self._rings:
             latest = None
             while True:
@@ -157,12 +173,41 @@ class FoxgloveNode(Node):
                     break
                 n += 1
                 if name in ("force", "sample"):
-                    latest = s  # a ring of one: at most one anyway
-                    continue
-                self._ingest(s)
+                    latest = s
+                elif name == "state":
+                    states.append(s)
+                    self._states.append(s)
+                else:
+                    new_rows |= name == "constraints"
+                    self._ingest(s)
             if latest is not None:
-                self._ingest(latest)
+                if name == "sample":
+                    self._pending_sample = latest
+                else:
+                    self._ingest(latest)
+        if self._pending_sample is not None and now >= self._next_sample:
+            self._next_sample = now + 1.0 / self.settings.sample_hz
+            self._ingest(self._pending_sample)
+            self._pending_sample = None
+        if new_rows and self.scene.constraints is not None:
+            at = self._state_at(self.scene.constraints.stamp_ns)
+            if at is not None:  # the rows were computed there: ingest it, then the rows again
+                self._ingest(at)
+                self.scene.ingest(self.keys.constraints.key, self.scene.constraints)
+        if states:
+            self._ingest(states[-1])
         return n
+
+    def _state_at(self, stamp_ns: int) -> Any:
+        """Return the newest kept state payload stamped at or before ``stamp_ns`` (header only)."""
+        for s in reversed(self._states):
+            try:
+                sec, nsec = struct.unpack_from("<iI", s.payload.to_bytes(), 4)
+            except struct.error:
+                continue
+            if sec * 1_000_000_000 + nsec <= stamp_ns:
+                return s
+        return None
 
     def _ingest(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
@@ -178,7 +223,7 @@ class FoxgloveNode(Node):
     def _periodic(self, now: float) -> None:
         if self.publisher is None:
             return
-        n = self._drain()
+        n = self._drain(now)
         self.rates["messages_in"].tick(n)
         sent = self.publisher.publish(self.scene, time.time_ns())
         self.rates["messages_out"].tick(sent)

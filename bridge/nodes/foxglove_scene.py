@@ -113,6 +113,9 @@ class FoxgloveSettings:
     rate_hz: float = 30.0
     #: camera frames are sent at most this often [Hz] (each is a full raw image)
     image_hz: float = 10.0
+    #: the loop's sample (u_ref, u_cbf) is decoded and drawn at most this often [Hz]
+    #: (a sample decodes in milliseconds; the force arrow follows ``force`` at ``rate_hz``)
+    sample_hz: float = 10.0
     #: obstacles are re-sent this often [Hz] (a client that connects later gets them)
     obstacles_hz: float = 1.0
     #: arrow length per newton of force [m/N]
@@ -140,6 +143,9 @@ class FoxgloveSettings:
         if not (isinstance(self.rate_hz, (int, float)) and 0.5 <= self.rate_hz <= 240):
             raise ValidationError("rate_hz", f"expected a display rate in [0.5, 240] Hz, "
                                              f"got {self.rate_hz!r}")
+        if not (isinstance(self.sample_hz, (int, float)) and 0.5 <= self.sample_hz <= 240):
+            raise ValidationError("sample_hz", f"expected a rate in [0.5, 240] Hz, "
+                                               f"got {self.sample_hz!r}")
         for name in ("image_hz", "obstacles_hz"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 240):
@@ -258,26 +264,26 @@ def group_colors(group_names: Sequence[str],
 
 def arrow_quat_xyzw(direction: np.ndarray) -> tuple[float, float, float, float]:
     """Return the unit quaternion (x, y, z, w) turning +x onto ``direction`` (non-zero)."""
-    v = np.asarray(direction, dtype=float)
-    v = v / np.linalg.norm(v)
-    if v[0] < -1.0 + 1e-9:  # opposite to +x: half a turn about z
+    x, y, z = (float(v) for v in direction)
+    n = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / n, y / n, z / n
+    if x < -1.0 + 1e-9:  # opposite to +x: half a turn about z
         return (0.0, 0.0, 1.0, 0.0)
-    q = np.array([0.0, -v[2], v[1], 1.0 + v[0]])
-    q /= np.linalg.norm(q)
-    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    qy, qz, qw = -z, y, 1.0 + x
+    m = math.sqrt(qy * qy + qz * qz + qw * qw)
+    return (0.0, qy / m, qz / m, qw / m)
 
 
 def boundary_points(rows: Any, x_p: np.ndarray) -> np.ndarray:
-    """(m, 3) boundary point ``x_p - h g / |g|²`` of each row (NaN where ``g = 0``)."""
+    """Return the (m, 3) boundary point ``x_p - h g / |g|²`` of each row (NaN where ``g = 0``)."""
     d = rows.d
     g = np.asarray(rows.grad, dtype=float).reshape(-1, d)
     h = np.asarray(rows.h, dtype=float).reshape(-1)
-    n2 = np.einsum("ij,ij->i", g, g)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        b = np.asarray(x_p, dtype=float)[:d][None, :] - (h / n2)[:, None] * g
-    b[n2 <= 1e-18] = np.nan
-    out = np.zeros((len(h), 3))
-    out[:, :d] = b
+    n2 = (g * g).sum(axis=1)
+    ok = n2 > 1e-18
+    out = np.full((len(h), 3), np.nan)
+    out[:, :d][ok] = np.asarray(x_p, dtype=float)[:d] - (h[ok] / n2[ok])[:, None] * g[ok]
+    out[ok, d:] = 0.0
     return out
 
 
@@ -413,12 +419,11 @@ class ScenePublisher:
               rgba: Sequence[float]) -> Any | None:
         """Arrow from ``origin`` along ``vector``, length ``scale * |vector|`` (None if zero)."""
         v = _vec3(vector)
-        n = float(np.linalg.norm(v))
-        length = n * scale
+        length = math.sqrt(float(v @ v)) * scale
         if not math.isfinite(length) or length < 1e-6:
             return None
         head = min(0.3 * length, 0.12)
-        return self.fm.ArrowPrimitive(pose=self._pose(_vec3(origin), arrow_quat_xyzw(v)),
+        return self.fm.ArrowPrimitive(pose=self._pose(origin, arrow_quat_xyzw(v)),
                                       shaft_length=length - head, shaft_diameter=0.03,
                                       head_length=head, head_diameter=0.08,
                                       color=self._color(rgba))

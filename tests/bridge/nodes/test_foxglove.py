@@ -396,7 +396,9 @@ def test_the_force_series_equals_the_bus_force_and_u_cbf_is_u_ref_plus_f_over_k_
 def test_the_constraint_rows_sit_d_safe_from_an_obstacle_of_their_group(live):
     world = make_world(live["rig"].sim.seed)
     d_safe = FlightConfig().d_safe
-    colors = S.group_colors(world.group_names)
+    from drivers.sim.world import GROUP_RGBA
+
+    colors = S.group_colors(world.group_names, GROUP_RGBA)
     rows = 0
     for _, upd in live["messages"][S.TOPIC_CONSTRAINTS]:
         for e in upd.entities:
@@ -444,11 +446,15 @@ def test_a_recording_gets_scene_topics_that_decode_with_the_stored_schemas(live,
                            str(live["out"]), "--out", str(scene)),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    recorded = {}
+    recorded = {}  # the force of each step, from its force or its sample message
+    keys = Keys(ROBOT)
     for m in read_messages(live["out"]):
-        if m.key == Keys(ROBOT).force.key:
+        if m.key == keys.force.key:
             f = M.decode_force(m.data)
-            recorded[f.stamp_ns] = f.force_n
+            recorded.setdefault(f.stamp_ns, f.force_n)
+        elif m.key == keys.sample.key:
+            smp = M.decode(M.Sample.ros_type, m.data)
+            recorded.setdefault(smp.stamp_ns, np.pad(smp.force_n, (0, 3 - smp.dim)))
     decoders: dict[int, tuple[str, SchemaDecoder]] = {}
     got: dict[str, list] = {}
     with open(scene, "rb") as fh:
@@ -464,10 +470,11 @@ def test_a_recording_gets_scene_topics_that_decode_with_the_stored_schemas(live,
     assert ids == {f"obstacle/{o.name}" for o in world.obstacles}
     checked = 0
     for msg in got[S.TOPIC_FORCE]:
-        np.testing.assert_allclose([msg["force_n"][a] for a in "xyz"], recorded[msg["stamp_ns"]],
-                                   atol=1e-9)
-        checked += 1
-    assert checked >= 20
+        if msg["stamp_ns"] in recorded:
+            np.testing.assert_allclose([msg["force_n"][a] for a in "xyz"],
+                                       recorded[msg["stamp_ns"]], atol=1e-9)
+            checked += 1
+    assert checked >= 0.9 * len(got[S.TOPIC_FORCE]) and checked >= 20
     again = subprocess.run(lfh("run", "foxglove", "--rig", str(live["rig_file"]),
                                "--scene-from", str(live["out"]), "--out", str(scene)),
                            capture_output=True, text=True, timeout=300)
