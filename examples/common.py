@@ -168,12 +168,27 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float, period_s: float = 0
     return True
 
 
-def nothing_heard(what: str, robot: str, endpoint: str, timeout_s: float) -> ExampleError:
-    """Return the error of a key that stayed silent (wrong robot id, or the node is not running)."""
+def nothing_heard(what: str, robot: str, endpoint: str, timeout_s: float,
+                  undecodable: int = 0, error: Exception | None = None) -> ExampleError:
+    """Return the error of a key that stayed silent (wrong robot id, or the node is not running).
+
+    With ``undecodable`` payloads that arrived but did not decode, say so instead:
+    the rig's message definitions differ from the ``.msg`` files read.
+    """
+    if undecodable:
+        return not_decodable(what, robot, undecodable, error)
     return ExampleError(f"nothing on {key(robot, what)} within {timeout_s:g} s (connected to "
                         f"{endpoint}); check --robot (the rig file's `robot`) and that the "
                         f"node publishing {what} runs (`lfh status --robot {robot} --connect "
                         f"{endpoint}`)")
+
+
+def not_decodable(what: str, robot: str, count: int, error: Exception | None) -> ExampleError:
+    """Return the error of payloads that arrived but did not decode as the key's type."""
+    return ExampleError(f"{count} payloads on {key(robot, what)} did not decode as "
+                        f"{KEYS[what]} (last: {error!r}); the rig's message definitions "
+                        f"differ from the .msg files read: pass --msg-dir with the rig's "
+                        f"bridge/msg/lfh_msgs/msg (the same version of the repository)")
 
 
 def run(body: Callable[[], int]) -> int:

@@ -70,6 +70,7 @@ class Collector:
         self._raw: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=200_000)
         self.rows: list[dict[str, Any]] = []
         self.errors = 0
+        self.last_error: Exception | None = None
         #: force messages decoded so far
         self.n_force = 0
 
@@ -86,8 +87,9 @@ class Collector:
         for k, data in raw:
             try:
                 row = self._decode(k, data)
-            except Exception:  # noqa: BLE001 - a bad payload is counted, not fatal
+            except Exception as exc:  # noqa: BLE001 - a bad payload is counted, not fatal
                 self.errors += 1
+                self.last_error = exc
                 continue
             self.rows.append(row)
             self.n_force += row["key"] == "force"
@@ -245,6 +247,11 @@ def main(argv: list[str] | None = None) -> int:
         n_sample = sum(r["key"] == "sample" for r in col.rows)
         print(f"{col.n_force} force and {n_sample} sample messages decoded "
               f"({col.errors} undecodable)", file=sys.stderr)
+        if col.errors:
+            problem = common.not_decodable("sample", args.robot, col.errors, col.last_error)
+            if not n_sample:
+                raise problem
+            print(f"warning: {problem}", file=sys.stderr)
         if args.out is not None:
             write_csv(args.out, col.rows)
         if plot is not None and args.png is not None:

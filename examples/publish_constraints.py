@@ -104,14 +104,16 @@ class Latest:
         self.store, self.msgtype = store, msgtype
         self.msg: Any = None
         self.errors = 0
+        self.last_error: Exception | None = None
         self._lock = threading.Lock()
 
     def on_sample(self, sample: Any) -> None:
         """Zenoh callback: decode and keep the message."""
         try:
             msg = self.store.deserialize_cdr(sample.payload.to_bytes(), self.msgtype)
-        except Exception:  # noqa: BLE001 - a bad payload is counted, not fatal
+        except Exception as exc:  # noqa: BLE001 - a bad payload is counted, not fatal
             self.errors += 1
+            self.last_error = exc
             return
         with self._lock:
             self.msg = msg
@@ -143,7 +145,8 @@ def group_index(group: str, session: Any, store: Any, robot: str, endpoint: str,
     sub = session.declare_subscriber(common.key(robot, "sample"), latest.on_sample)
     try:
         if not common.wait_for(lambda: latest.get() is not None, wait_s):
-            raise common.nothing_heard("sample", robot, endpoint, wait_s)
+            raise common.nothing_heard("sample", robot, endpoint, wait_s, latest.errors,
+                                       latest.last_error)
     finally:
         sub.undeclare()
     names = list(latest.get().gains.group_names)
@@ -179,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
             sub = session.declare_subscriber(common.key(args.robot, "state"), state.on_sample)
             pub = session.declare_publisher(common.key(args.robot, "constraints"))
             if not common.wait_for(lambda: state.get() is not None, args.wait):
-                raise common.nothing_heard("state", args.robot, args.connect, args.wait)
+                raise common.nothing_heard("state", args.robot, args.connect, args.wait,
+                                           state.errors, state.last_error)
             print(f"publishing {len(args.wall) + len(args.sphere)} rows of group {group} on "
                   f"{common.key(args.robot, 'constraints')} at {args.rate:g} Hz",
                   file=sys.stderr, flush=True)

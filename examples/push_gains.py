@@ -72,13 +72,17 @@ class SampleGains:
     def __init__(self, store: Any) -> None:
         self.store = store
         self._gains: Any = None
+        self.errors = 0
+        self.last_error: Exception | None = None
         self._lock = threading.Lock()
 
     def on_sample(self, sample: Any) -> None:
         """Zenoh callback: keep the sample's gains."""
         try:
             msg = self.store.deserialize_cdr(sample.payload.to_bytes(), "lfh_msgs/msg/Sample")
-        except Exception:  # noqa: BLE001 - a bad payload is skipped
+        except Exception as exc:  # noqa: BLE001 - a bad payload is counted and skipped
+            self.errors += 1
+            self.last_error = exc
             return
         with self._lock:
             self._gains = msg.gains
@@ -138,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             sub = session.declare_subscriber(common.key(args.robot, "sample"), seen.on_sample)
             t0 = time.monotonic()
             if not common.wait_for(lambda: seen.get() is not None, args.timeout):
-                raise common.nothing_heard("sample", args.robot, args.connect, args.timeout)
+                raise common.nothing_heard("sample", args.robot, args.connect, args.timeout,
+                                           seen.errors, seen.last_error)
             known = list(seen.get().group_names)
             unknown = [g[0] for g in wanted if g[0] not in known]
             if unknown:

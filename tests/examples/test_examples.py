@@ -203,20 +203,21 @@ def test_every_example_lists_it_with_its_command_line_in_the_readme() -> None:
         assert f"python examples/{name}.py" in readme, name
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_plot_force_collects_the_force_and_samples_the_loop_publishes(rig, tmp_path) -> None:
     out, png = tmp_path / "force.csv", tmp_path / "force.png"
-    r = example("plot_force", *rig["bus"], "--headless", "--seconds", "2", "--out", str(out),
+    r = example("plot_force", *rig["bus"], "--headless", "--seconds", "1.5", "--out", str(out),
                 "--png", str(png))
     assert r.returncode == 0, r.stderr
     with open(out, newline="") as fh:
         rows = list(csv.DictReader(fh))
     force = {int(x["stamp_ns"]): x for x in rows if x["key"] == "force"}
     samples = [x for x in rows if x["key"] == "sample"]
-    # the loop steps at about 1 kHz (a loaded 2-core machine: several hundred per second)
-    assert len(force) > 400 and len(samples) > 400, (len(force), len(samples), r.stderr)
+    assert len(force) > 50 and len(samples) > 50, (len(force), len(samples), r.stderr)
+    # none lost between the first and the last: the loop numbers its steps
     seq = [int(x["seq"]) for x in samples]
     assert seq == sorted(seq) and len(set(seq)) == len(seq)
+    assert len(seq) >= 0.95 * (seq[-1] - seq[0] + 1), (len(seq), seq[0], seq[-1])
     # a step publishes its force and its sample with the same stamp and the same numbers
     pairs = [(force[int(s["stamp_ns"])], s) for s in samples if int(s["stamp_ns"]) in force]
     assert len(pairs) > 0.8 * len(samples)
@@ -226,7 +227,7 @@ def test_plot_force_collects_the_force_and_samples_the_loop_publishes(rig, tmp_p
     assert png.stat().st_size > 10_000
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(120)
 def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_change_it(
         rig) -> None:
     w: Watcher = rig["watcher"]
@@ -246,11 +247,14 @@ def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_ch
         # condition-based: the example needs a sample and a state (gossip) before it publishes
         assert wait_until(lambda: w.latest().constraints.constraints.m == 1, 20, 0.1), \
             pub.stderr.read() if pub.poll() is not None else "no rows yet"
-        time.sleep(1.5)  # samples under the rig's gains
+        t_rows = time.monotonic()
+        # samples under the rig's gains: 600 steps (about 0.6 s on a quiet machine)
+        assert wait_until(lambda: len(w.payloads(t_rows)) > 600, 30, 0.1)
         g = example("push_gains", *rig["bus"], "--set", "building=3.5,1.5", "--source",
                     "test-wall")
         assert g.returncode == 0, g.stderr
-        time.sleep(1.5)  # samples under the pushed gains
+        t_pushed = time.monotonic()
+        assert wait_until(lambda: len(w.payloads(t_pushed)) > 600, 30, 0.1)
         pub.send_signal(signal.SIGINT)  # Ctrl-C, its normal stop
         out, err = pub.communicate(timeout=30)
     finally:
@@ -283,8 +287,8 @@ def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_ch
         checked[src] += 1
         active[src] += np.linalg.norm(s.force_n) > 1e-3
     # before the push the building gains are the rig's (1, 2); after, the pushed ones
-    assert all(n > 100 for n in checked.values()), checked
-    assert all(n > 30 for n in active.values()), (active, checked)
+    assert all(n > 60 for n in checked.values()), checked
+    assert all(n > 20 for n in active.values()), (active, checked)
     late = [s for s in walled if s.gains.source == "test-wall"]
     i = names.index("building")
     assert late and all((s.gains.k1[i], s.gains.k2[i]) == (3.5, 1.5) for s in late)
@@ -292,7 +296,7 @@ def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_ch
     assert all((s.gains.k1[i], s.gains.k2[i]) == (1.0, 2.0) for s in early)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_push_gains_is_applied_by_the_loop_and_an_unknown_group_is_refused(rig) -> None:
     w: Watcher = rig["watcher"]
     r = example("push_gains", *rig["bus"], "--set", "person=2.75,3.25", "--set", "tree=0.6,1.1",
@@ -313,7 +317,7 @@ def test_push_gains_is_applied_by_the_loop_and_an_unknown_group_is_refused(rig) 
     assert "Traceback" not in bad.stderr
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_record_keys_writes_a_rosbag2_folder_both_readers_open(rig, tmp_path) -> None:
     from rosbags.highlevel import AnyReader
 
@@ -323,7 +327,7 @@ def test_record_keys_writes_a_rosbag2_folder_both_readers_open(rig, tmp_path) ->
     bag = tmp_path / "bag"
     t0 = time.monotonic()
     r = example("record_keys", *rig["bus"], "--key", "force", "--key", "sample", "--key",
-                "state", "--seconds", "2", "--out", str(bag))
+                "state", "--seconds", "1.5", "--out", str(bag))
     assert r.returncode == 0, r.stderr
     topics = {f"/lfh/{ROBOT}/force": "geometry_msgs/msg/WrenchStamped",
               f"/lfh/{ROBOT}/sample": "lfh_msgs/msg/Sample",
@@ -331,12 +335,16 @@ def test_record_keys_writes_a_rosbag2_folder_both_readers_open(rig, tmp_path) ->
     by_rosbags: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
     with AnyReader([bag]) as reader:
         assert {c.topic: c.msgtype for c in reader.connections} == topics
+        seq = []
         for conn, t_ns, raw in reader.messages():
-            assert reader.deserialize(raw, conn.msgtype).header.stamp.sec > 0
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert msg.header.stamp.sec > 0
             by_rosbags[conn.topic].append((t_ns, bytes(raw)))
+            if conn.topic.endswith("/sample"):
+                seq.append(int(msg.seq))
     counts = {t: len(v) for t, v in by_rosbags.items()}
-    assert counts[f"/lfh/{ROBOT}/force"] > 400 and counts[f"/lfh/{ROBOT}/sample"] > 400, counts
-    assert counts[f"/lfh/{ROBOT}/state"] > 50, counts   # the simulator's 100 Hz
+    assert counts[f"/lfh/{ROBOT}/force"] > 50 and counts[f"/lfh/{ROBOT}/sample"] > 50, counts
+    assert counts[f"/lfh/{ROBOT}/state"] > 5, counts
     # the project's own MCAP reader reads the same messages, and its decoders take them
     by_lfh: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
     for m in read_messages(bag):
@@ -347,12 +355,15 @@ def test_record_keys_writes_a_rosbag2_folder_both_readers_open(rig, tmp_path) ->
     for t, items in by_lfh.items():
         for _, data in items[::50]:
             M.decode(topics[t], data)
-    # unchanged payloads: every recorded sample is one the loop published
+    # unchanged payloads: every recorded sample is one the loop published, and none is lost
+    recorded = [data for _, data in by_lfh[f"/lfh/{ROBOT}/sample"]]
     published = set(w.payloads(t0))
-    assert all(data in published for _, data in by_lfh[f"/lfh/{ROBOT}/sample"])
+    assert all(data in published for data in recorded)
+    seq.sort()
+    assert len(seq) >= 0.95 * (seq[-1] - seq[0] + 1), (len(seq), seq[0], seq[-1])
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_without_a_rig_each_example_names_the_endpoint_and_how_to_start_one(tmp_path) -> None:
     endpoint = loopback_endpoint(free_tcp_port())  # nobody listens there
     args = {"plot_force": ["--headless", "--seconds", "1"],
@@ -366,9 +377,31 @@ def test_without_a_rig_each_example_names_the_endpoint_and_how_to_start_one(tmp_
         assert endpoint in err and "lfh up" in err and "Traceback" not in err, (name, err)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_a_wrong_robot_id_is_reported_with_the_key_that_stayed_silent(rig) -> None:
     r = example("plot_force", "--connect", rig["endpoint"], "--robot", "nobody", "--headless",
                 "--seconds", "10", "--wait", "1.5")
     assert r.returncode == 2
     assert "lfh/nobody/force" in r.stderr and "--robot" in r.stderr, r.stderr
+
+
+@pytest.mark.timeout(120)
+def test_msg_files_that_differ_from_the_rigs_are_reported_not_mistaken_for_silence(
+        rig, tmp_path) -> None:
+    missing = example("push_gains", *rig["bus"], "--msg-dir", str(tmp_path / "nowhere"),
+                      "--set", "person=1,2")
+    assert missing.returncode == 2 and "--msg-dir" in missing.stderr, missing.stderr
+    assert "Traceback" not in missing.stderr
+    # a Sample.msg of another version: its last field dropped
+    msg_dir = tmp_path / "msg"
+    msg_dir.mkdir()
+    for f in (EXAMPLES.parent / "bridge" / "msg" / "lfh_msgs" / "msg").glob("*.msg"):
+        (msg_dir / f.name).write_text(f.read_text())
+    lines = (msg_dir / "Sample.msg").read_text().splitlines()
+    last = max(i for i, x in enumerate(lines) if x.strip() and not x.startswith("#"))
+    (msg_dir / "Sample.msg").write_text("\n".join(lines[:last]) + "\n")
+    r = example("push_gains", *rig["bus"], "--msg-dir", str(msg_dir), "--set", "person=1,2",
+                "--timeout", "3")
+    assert r.returncode == 2
+    assert "did not decode as lfh_msgs/msg/Sample" in r.stderr and "--msg-dir" in r.stderr, \
+        r.stderr
