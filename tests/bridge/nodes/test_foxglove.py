@@ -479,3 +479,116 @@ def test_a_recording_gets_scene_topics_that_decode_with_the_stored_schemas(live,
                                "--scene-from", str(live["out"]), "--out", str(scene)),
                            capture_output=True, text=True, timeout=300)
     assert again.returncode == 2 and "out" in again.stderr
+
+
+# ------------------------------------------------------------------ the MuJoCo rig: FPV frames
+
+
+@pytest.fixture(scope="module")
+def live_mujoco(tmp_path_factory):
+    """The bundled rig with the MuJoCo FPV simulator (no recorder) and the viewer attached."""
+    from drivers.sim import render as render_mod
+
+    render_mod.use_egl()
+    pytest.importorskip("mujoco")
+    if render_mod.missing_egl_packages():
+        pytest.skip(f"EGL rendering needs {render_mod.missing_egl_packages()}")
+    tmp = tmp_path_factory.mktemp("foxmj")
+    robot = "fxmujoco"
+    text = sim_rig_path().read_text()
+    text = text.replace('robot = "sim1"', f'robot = "{robot}"')
+    text = text.replace('endpoint = "tcp/127.0.0.1:7448"',
+                        f'endpoint = "{loopback_endpoint(free_tcp_port())}"')
+    text = text.replace("[sim]\n", '[sim]\nsimulator = "mujoco-fpv"\n')
+    rig_file = tmp / "rig.toml"
+    rig_file.write_text(text)
+    rig = load_rig(rig_file)
+    assert rig.sim.simulator == "mujoco-fpv"
+    ws_port = free_tcp_port()
+    up = subprocess.Popen(lfh("up", str(rig_file), "--no-record"), cwd=tmp,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    viewer = subprocess.Popen(lfh("run", "foxglove", "--rig", str(rig_file), "--connect",
+                                  rig.endpoint, "--port", str(ws_port)), cwd=tmp,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    logs: dict[str, list[str]] = {"up": [], "viewer": []}
+    for name, p in (("up", up), ("viewer", viewer)):
+        threading.Thread(target=lambda p=p, n=name: logs[n].extend(p.stdout),
+                         daemon=True).start()
+    images: dict[tuple[str, int], M.Image] = {}
+    lock = threading.Lock()
+    keys = Keys(robot)
+
+    def on_image(s):
+        msg = M.decode(M.Image.ros_type, s.payload.to_bytes())
+        with lock:
+            images[(str(s.key_expr).rsplit("/", 1)[-1], msg.stamp_ns)] = msg
+
+    try:
+        with open_session(BusSettings(connect=(rig.endpoint,)).to_zenoh()) as session:
+            sub = session.declare_subscriber(keys.family("image"), on_image)
+            import socket
+
+            def ws_up():
+                try:
+                    with socket.create_connection(("127.0.0.1", ws_port), timeout=0.2):
+                        return True
+                except OSError:
+                    return False
+
+            assert wait_until(ws_up, 90, 0.2), "".join(logs["viewer"])
+            assert wait_until(lambda: len(images) > 10, 90, 0.2), "".join(logs["up"])
+            topics = {S.IMAGE_TOPIC_PREFIX + "rgb", S.IMAGE_TOPIC_PREFIX + "depth",
+                      S.TOPIC_OBSTACLES}
+            got = asyncio.run(collect(ws_port, topics, 5.0))
+            time.sleep(0.3)
+            sub.undeclare()
+            with lock:
+                got["bus_images"] = dict(images)
+    finally:
+        for p in (viewer, up):
+            if p.poll() is None:
+                p.send_signal(2)
+        for p in (viewer, up):
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+    got.update(logs=logs, codes=(viewer.returncode, up.returncode))
+    return got
+
+
+def test_the_fpv_frames_are_the_bus_images(live_mujoco):
+    bus = live_mujoco["bus_images"]
+    for camera, encoding in (("rgb", "rgb8"), ("depth", "32FC1")):
+        msgs = live_mujoco["messages"][S.IMAGE_TOPIC_PREFIX + camera]
+        assert msgs, camera
+        matched = 0
+        for _, img in msgs:
+            stamp = img.timestamp.seconds * 1_000_000_000 + img.timestamp.nanos
+            ref = bus.get((camera, stamp))
+            if ref is None:
+                continue
+            assert (img.width, img.height, img.encoding, img.step) == (
+                ref.width, ref.height, encoding, ref.step)
+            assert img.data == np.asarray(ref.data).tobytes()
+            matched += 1
+        assert matched >= 1, camera
+    assert live_mujoco["codes"] == (0, 0), live_mujoco["logs"]
+
+
+def test_the_mujoco_worlds_obstacles_are_drawn_where_they_stand(live_mujoco):
+    from drivers.sim.world import default_world
+
+    world = default_world()
+    _, upd = live_mujoco["messages"][S.TOPIC_OBSTACLES][-1]
+    by_id = {e.id: e for e in upd.entities}
+    assert set(by_id) == {f"obstacle/{o.name}" for o in world.obstacles}
+    for o in world.obstacles:
+        e = by_id[f"obstacle/{o.name}"]
+        (prim,) = list(e.cubes) + list(e.cylinders) + list(e.spheres)
+        p, q = prim.pose.position, prim.pose.orientation
+        np.testing.assert_allclose([p.x, p.y, p.z],
+                                   o.pose.to_world(np.array(o.shape.center)), atol=1e-9)
+        r = quaternion_to_matrix(np.array([q.x, q.y, q.z, q.w]), "xyzw")
+        np.testing.assert_allclose(r, o.pose.rotation, atol=1e-9)
