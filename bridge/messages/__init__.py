@@ -51,7 +51,14 @@ import numpy as np
 from bridge import cdr
 
 # the types and the typestore are defined in these modules and used from here
-from bridge.messages.base import LFH_TYPES, MSG_PACKAGE_DIR, ROS_STORE, msg_definitions, typestore
+from bridge.messages.base import (
+    LFH_TYPES,
+    MSG_PACKAGE_DIR,
+    ROS_STORE,
+    SAMPLE_V1,
+    msg_definitions,
+    typestore,
+)
 from bridge.messages.lfh import (
     WATCHDOG_OK,
     WATCHDOG_TRIPPED,
@@ -73,7 +80,7 @@ __all__ = [
     "decode_pose", "decode_sample", "decode_state", "decode_status", "encode",
     "encode_cmd_vel", "encode_constraints", "encode_force", "encode_gains", "encode_image",
     "encode_pose", "encode_sample", "encode_state", "encode_status", "examples",
-    "msg_definitions", "typestore", "warm_up",
+    "msg_definitions", "typestore", "warm_up", "SAMPLE_V1",
 ]
 
 # ---------------------------------------------------------------- encode / decode
@@ -154,9 +161,21 @@ def decode(ros_type: str, payload: bytes | bytearray | memoryview) -> Message:
     try:
         raw = typestore().deserialize_cdr(payload, ros_type)
     except Exception as exc:  # noqa: BLE001 - any failure of the parser means bad bytes
-        raise ValidationError("payload", f"not a CDR {ros_type} ({len(payload)} bytes): "
-                                         f"{type(exc).__name__}: {exc}") from exc
+        raw = _legacy(ros_type, payload)
+        if raw is None:
+            raise ValidationError("payload", f"not a CDR {ros_type} ({len(payload)} bytes): "
+                                             f"{type(exc).__name__}: {exc}") from exc
     return cls._from_ros(raw)
+
+
+def _legacy(ros_type: str, payload: bytes | bytearray | memoryview) -> Any:
+    """Return a ``Sample`` recorded before ``f_max`` (``f_max`` unknown), else None."""
+    if ros_type != Sample.ros_type:
+        return None
+    try:
+        return typestore().deserialize_cdr(payload, SAMPLE_V1)
+    except Exception:  # noqa: BLE001
+        return None
 
 
 def _pair(cls: type) -> tuple[Callable[[Any], bytes], Callable[[Any], Any]]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,8 @@ from lfh_casadi.errors import ValidationError
 MSG_PACKAGE_DIR = Path(__file__).resolve().parents[1] / "msg" / "lfh_msgs"
 #: ROS 2 distribution whose standard message definitions we use.
 ROS_STORE = Stores.ROS2_JAZZY
+#: ``Sample`` as recorded before its last field ``f_max`` (decoding only).
+SAMPLE_V1 = "lfh_msgs/msg/SampleV1"
 #: The project's own message types, in dependency order.
 LFH_TYPES = (
     "lfh_msgs/msg/ConstraintArray",
@@ -55,11 +58,19 @@ def msg_definitions() -> dict[str, str]:
 
 @functools.lru_cache(maxsize=1)
 def typestore() -> Typestore:
-    """Return the bus typestore: ROS 2 standard types plus ``lfh_msgs`` (built once)."""
+    """Return the bus typestore: ROS 2 standard types plus ``lfh_msgs`` (built once).
+
+    It also holds :data:`SAMPLE_V1`, the ``Sample`` of recordings made
+    before its last field ``f_max`` (the same definition without that line),
+    so those recordings still decode.
+    """
     store = get_typestore(ROS_STORE)
     types: dict[str, Any] = {}
-    for name, text in msg_definitions().items():
+    defs = msg_definitions()
+    for name, text in defs.items():
         types.update(get_types_from_msg(text, name))
+    v1 = re.sub(r"^float64 f_max\b.*$", "", defs["lfh_msgs/msg/Sample"], flags=re.M)
+    types.update(get_types_from_msg(v1, SAMPLE_V1))
     store.register(types)
     return store
 

@@ -6,6 +6,7 @@ Their ``.msg`` files ship in ``bridge/msg/lfh_msgs/msg``. Use them through
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -177,6 +178,12 @@ class Gains:
         return cls(tuple(m.group_names), m.k1, m.k2, m.source, stamp_ns)
 
 
+def _known(value: float) -> float | None:
+    """Return a wire float that means "unknown" when NaN: None then."""
+    v = float(value)
+    return None if math.isnan(v) else v
+
+
 @dataclass(frozen=True, eq=False)
 class Sample:
     """One haptic-loop step with every QP input (``sample``).
@@ -213,6 +220,9 @@ class Sample:
         Step counter of the loop.
     frame_id
         Frame of the vectors.
+    f_max
+        Force limit ``|F| <= f_max`` [N] of the loop (> 0), or None: unknown
+        (NaN on the wire; a sample recorded before the field existed).
     """
 
     ros_type: ClassVar[str] = "lfh_msgs/msg/Sample"
@@ -231,6 +241,7 @@ class Sample:
     status: int = 0
     seq: int = 0
     frame_id: str = "world"
+    f_max: float | None = None
 
     def __post_init__(self) -> None:
         x_p = _vec("x_p", self.x_p, (2, 3), finite=False)
@@ -259,6 +270,9 @@ class Sample:
         object.__setattr__(self, "status", _int("status", self.status, 0, _UINT32))
         object.__setattr__(self, "seq", _int("seq", self.seq, 0, _UINT64))
         _str("frame_id", self.frame_id)
+        if self.f_max is not None:
+            object.__setattr__(self, "f_max",
+                               finite_number("f_max", self.f_max, lo=0.0, lo_open=True))
 
     @property
     def dim(self) -> int:
@@ -270,14 +284,16 @@ class Sample:
             header=_header(self.stamp_ns, self.frame_id), t=self.t, x_p=self.x_p, x_v=self.x_v,
             x_vd=self.x_vd, u_ref=self.u_ref, constraints=self.constraints._to_ros(),
             gains=self.gains._to_ros(), k_f=self.k_f, dt_ref=self.dt_ref, force_n=self.force_n,
-            status=self.status, seq=self.seq)
+            status=self.status, seq=self.seq,
+            f_max=math.nan if self.f_max is None else self.f_max)
 
     @classmethod
     def _from_ros(cls, m: Any) -> Sample:
         stamp_ns, frame_id = _from_header(m.header)
         return cls(stamp_ns, m.t, m.x_p, m.x_v, m.x_vd, m.u_ref,
                    ConstraintArray._from_ros(m.constraints), Gains._from_ros(m.gains),
-                   m.k_f, m.dt_ref, m.force_n, int(m.status), int(m.seq), frame_id)
+                   m.k_f, m.dt_ref, m.force_n, int(m.status), int(m.seq), frame_id,
+                   _known(getattr(m, "f_max", math.nan)))
 
 
 #: Watchdog states of :class:`Status` (``WATCHDOG_*`` in Status.msg).

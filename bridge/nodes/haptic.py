@@ -264,7 +264,8 @@ class _Encoder:
 
         With the frame and ``d`` fixed every field sits at a fixed offset: the
         header, ``t`` and the four d-vectors (each a count, 4 pad bytes, d
-        doubles) before; ``k_f``, ``dt_ref``, the force, status and seq after.
+        doubles) before; ``k_f``, ``dt_ref``, the force, status, seq and
+        ``f_max`` after.
         """
         key = (frame_id, d, nested_len % 8)
         if self._structs is None or self._structs[0] != key:
@@ -273,14 +274,14 @@ class _Encoder:
             vec = f"I4x{d}d"
             head = struct.Struct(f"<4siII{n1}s{p1}xd" + vec * 4)
             end = head.size - 4 + nested_len  # body offset after the nested fields
-            tail = struct.Struct(f"<{-end % 8}x2d{vec}I4xQ")
+            tail = struct.Struct(f"<{-end % 8}x2d{vec}I4xQd")
             self._structs = (key, head, tail)
         return self._structs[1], self._structs[2]
 
     def sample(self, stamp_ns: int, t: float, x_p: np.ndarray, x_v: np.ndarray,
                x_vd: np.ndarray, u_ref: np.ndarray, cons: M.ConstraintArray, gains: M.Gains,
                k_f: float, dt_ref: float, force: np.ndarray, status: int, seq: int,
-               frame_id: str) -> bytes:
+               frame_id: str, f_max: float | None = None) -> bytes:
         """CDR of the corresponding :class:`~bridge.messages.Sample`."""
         d = force.shape[0]
         nested = self.nested(cons, gains)  # after the head's doubles: 8-aligned
@@ -289,7 +290,8 @@ class _Encoder:
         raw = frame_id.encode("utf-8") + b"\x00"
         return (head.pack(cdr.CDR_LE, sec, nanosec, len(raw), raw, t, d, *x_p.tolist(), d,
                           *x_v.tolist(), d, *x_vd.tolist(), d, *u_ref.tolist())
-                + nested + tail.pack(k_f, dt_ref, d, *force.tolist(), status, seq))
+                + nested + tail.pack(k_f, dt_ref, d, *force.tolist(), status, seq,
+                                     math.nan if f_max is None else f_max))
 
 
 class HapticLoop(Node):
@@ -579,7 +581,7 @@ class HapticLoop(Node):
 
         def sample(seq: int) -> bytes:
             return self._enc.sample(cmd.stamp_ns, t, x_p, x_v, x_vd, u_ref, used, gains, s.k_f,
-                                    s.dt_ref, force, status, seq, s.frame_id)
+                                    s.dt_ref, force, status, seq, s.frame_id, s.f_max)
 
         return force, sample
 

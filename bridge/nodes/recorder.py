@@ -178,8 +178,9 @@ class Recorder(Node):
         self.writer.write(key, route[0], t_ns, data)
         self.written += 1
         self.per_key[key] = self.per_key.get(key, 0) + 1
-        if key == self.keys.sample.key and len(data) >= 12:
-            self._check_seq(int.from_bytes(data[-8:], "little"))
+        if key == self.keys.sample.key and len(data) >= 20:
+            # seq is the uint64 before the last field (f_max, a float64): both 8-aligned
+            self._check_seq(int.from_bytes(data[-16:-8], "little"))
 
     def _check_seq(self, seq: int) -> None:
         """Count the samples missing before ``seq`` (a smaller seq: the loop restarted)."""

@@ -65,8 +65,9 @@ def session_from_samples(items: Iterable[M.Sample], source: str | None = None,
     not the QP's), with non-finite inputs, and with a loop time ``t`` that does
     not increase. Group names are the longest gains list seen (groups are only
     ever appended); ``theta0`` holds the gains of each group's first sample
-    (a warning says when gains changed during the flight); ``k_f`` and
-    ``dt_ref`` are those of the first sample. Rows are padded to the largest
+    (a warning says when gains changed during the flight); ``k_f``,
+    ``dt_ref`` and ``f_max`` (the loop's force limit; None in recordings made
+    before samples carried it) are those of the first sample. Rows are padded to the largest
     row count (``group = -1`` in unused slots).
     """
     kept: list[M.Sample] = []
@@ -125,7 +126,7 @@ def session_from_samples(items: Iterable[M.Sample], source: str | None = None,
     theta0 = np.array([theta[g] for g in names], dtype=float).reshape(len(names), 2)
     return Session(t=t, h=h, grad_h=grad, hess_h=hess, group=group, group_names=names,
                    theta0=theta0, k_f=first.k_f, theta_bounds=theta_bounds,
-                   dt_ref=first.dt_ref, source=source, **arr)
+                   dt_ref=first.dt_ref, f_max=first.f_max, source=source, **arr)
 
 
 def load_session(path: str | Path, robot: str | None = None) -> Session:

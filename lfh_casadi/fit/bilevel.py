@@ -294,7 +294,14 @@ def _kkt_subset(problem: Problem, max_samples: int, per_pair: int = 10) -> Probl
     pair whose groups carry nominal multiplier mass in fewer than
     ``per_pair`` of the chosen samples, evenly spaced samples where they do
     (a group met only in a short stretch of the flight still shapes the NLP).
+    Samples whose nominal force was clipped at ``f_max`` are left out when
+    others remain (the KKT conditions model the unclipped force).
     """
+    sat = problem.saturated
+    if sat is not None and sat[problem.idx].any() and not sat[problem.idx].all():
+        keep_u = ~sat[problem.idx]
+        w = problem.weights[keep_u]
+        problem = dataclasses.replace(problem, idx=problem.idx[keep_u], weights=w / w.mean())
     n = problem.idx.size
     if n <= max_samples:
         return problem

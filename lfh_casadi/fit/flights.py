@@ -16,9 +16,10 @@ flights are joined into one :class:`~lfh_casadi.session.model.Session`:
   ``exp(-1250)``, so even the joined edits act on their own flight only;
 * slots are padded to the largest ``m`` (unused slots, group ``-1``);
 * the flights must agree on the group names (the same set; another order is
-  mapped to the first flight's), the dimension ``d``, ``theta0``, ``k_f`` and
-  the bounds ``theta_bounds``: these define the problem (the regularization
-  centre, the force scale and Ω) and no single value is right for flights
+  mapped to the first flight's), the dimension ``d``, ``theta0``, ``k_f``, the
+  force limit ``f_max`` and the bounds ``theta_bounds``: these define the
+  problem (the regularization centre, the force scale, the clip and Ω) and
+  no single value is right for flights
   that differ, so a mismatch is a :class:`~lfh_casadi.errors.ValidationError`
   naming the flight and the field.
 
@@ -125,6 +126,11 @@ def _check(first: Flight, other: Flight) -> Session:
         raise ValidationError("theta_bounds", f"{where} has bounds {list(b.theta_bounds)} but "
                               f"flight {first.name!r} has {list(a.theta_bounds)}; give every "
                               "flight the same admissible range", b.source)
+    if (a.f_max is None) != (b.f_max is None) or (
+            a.f_max is not None and not np.isclose(b.f_max, a.f_max, rtol=1e-9, atol=0.0)):
+        raise ValidationError("f_max", f"{where} has f_max={b.f_max} but flight {first.name!r} "
+                              f"has f_max={a.f_max} (None: not recorded); fit flights flown "
+                              "with the same force limit together", b.source)
     return b
 
 
@@ -144,7 +150,7 @@ def join(flights: list[Flight]) -> Joined:
     ------
     ValidationError
         No flight, a flight without edits, or flights that disagree on the
-        groups, ``d``, ``theta0``, ``k_f`` or ``theta_bounds``.
+        groups, ``d``, ``theta0``, ``k_f``, ``theta_bounds`` or ``f_max``.
     """
     if not flights:
         raise ValidationError("sessions", "give at least one session")
@@ -178,7 +184,7 @@ def join(flights: list[Flight]) -> Joined:
     dts = {s.dt_ref for s in sessions}
     first = sessions[0]
     joined = Session(t=t, group_names=first.group_names, theta0=first.theta0.copy(),
-                     k_f=first.k_f, theta_bounds=first.theta_bounds,
+                     k_f=first.k_f, theta_bounds=first.theta_bounds, f_max=first.f_max,
                      dt_ref=dts.pop() if len(dts) == 1 else None, annotations=ann,
                      source=" + ".join(str(s.source or f.name)
                                        for s, f in zip(sessions, flights, strict=True)),

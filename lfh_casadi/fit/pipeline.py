@@ -74,6 +74,8 @@ class FitReport:
             "n_samples": self.session.n,
             "n_informative": int(self.problem.idx.size),
             "n_excluded_infeasible": int(self.problem.n_excluded),
+            "n_saturated": self.problem.n_saturated,
+            "f_max": self.session.f_max,
             "variants": {
                 k: {"mean_error": v.mean_error, "mse": v.mse,
                     "mse_reduction_pct": v.mse_reduction_pct, "fit_seconds": v.fit_seconds,

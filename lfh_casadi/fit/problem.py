@@ -24,6 +24,15 @@ Rules that are not in the paper:
   are left out of the fit and of the metrics and counted in ``n_excluded``.
   When another ``Theta`` makes an informative sample infeasible, its force is
   the runtime's relaxed answer (what the operator would feel).
+* Saturation: when the session records the loop's ``f_max``, every force
+  here (``F0``, the wish built on it, ``F(Θ)`` in the loss and its
+  sensitivities) is the clipped force the operator felt
+  (:func:`lfh_casadi.qp.forces.solve`). Samples whose nominal force was
+  clipped stay in the loss and the metrics (an edit there asks for a
+  force relative to the ``f_max`` felt, which gains can give when it is
+  smaller) and are counted in ``n_saturated``; the KKT NLP, which has no
+  clip, leaves them out of its start-point search
+  (:mod:`lfh_casadi.fit.bilevel`).
 """
 
 from __future__ import annotations
@@ -94,6 +103,13 @@ class Problem:
     n_excluded: int
     share: np.ndarray          # (N, G) nominal multiplier share per group
     informativeness: np.ndarray  # (G,)
+    #: (N,) the nominal force was clipped at the session's f_max (None: all False)
+    saturated: np.ndarray | None = None
+
+    @property
+    def n_saturated(self) -> int:
+        """Informative samples whose nominal force was clipped at ``f_max``."""
+        return 0 if self.saturated is None else int(self.saturated[self.idx].sum())
 
     @property
     def n_pairs(self) -> int:
@@ -222,7 +238,8 @@ def build_problem(session: Session, variant: str, settings: FitSettings = FitSet
         w = w / w.mean()
     return Problem(session=session, idx=idx, f0=res.force, f_wish=f_wish, rho_hat=rho_hat,
                    sigma2=sigma2, weights=w, pmap=pmap, theta0_pairs=theta0_pairs,
-                   lam=settings.lam, n_excluded=n_excl, share=share, informativeness=info)
+                   lam=settings.lam, n_excluded=n_excl, share=share, informativeness=info,
+                   saturated=(res.status & Status.SATURATED) != 0)
 
 
 def metrics(problem: Problem, theta: np.ndarray) -> dict[str, float]:

@@ -169,6 +169,8 @@ def write_outputs(report: FitReport, out: Path) -> dict[str, Path]:
           f"{report.problem.idx.size} informative"
           + (f", {report.problem.n_excluded} excluded (infeasible nominal QP)"
              if report.problem.n_excluded else "")
+          + (f", {report.problem.n_saturated} with the nominal force clipped at "
+             f"f_max = {report.session.f_max:g} N" if report.problem.n_saturated else "")
           + ".", "", table(report), "", "![forces](forces.png)", ""]
     if report.joined is not None and len(report.joined.flights) > 1:
         md[4:4] = [f"Joint fit of {len(report.joined.flights)} flights "

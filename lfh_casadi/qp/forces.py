@@ -5,6 +5,14 @@ Every sample's QP is solved by the compiled CasADi force function
 over the samples in chunks, so a session of 10^5 samples costs a fraction of
 a second.  This is the one place the project turns a session and gains into
 forces: the fit's exact re-evaluation, the metrics and the reports use it.
+
+Saturation: when the session records the loop's force limit
+(``session.f_max``), a force above it is scaled to it, direction kept, and
+the sample carries :attr:`~lfh_casadi.qp.status.Status.SATURATED`, as the
+generated C solver does in the loop (``|F| = f_max (1 - 2e-15)``); its
+sensitivities are those of the clipped force,
+``dF_sat/dk = f_max/|F| (I - F̂F̂ᵀ) dF/dk``. So offline forces are the
+forces the operator felt. ``u_cbf`` and ``mu`` stay those of the QP.
 """
 
 from __future__ import annotations
@@ -121,5 +129,30 @@ def solve(session: Session, theta: np.ndarray, sensitivities: bool = False,
     mu = cat["mu"][:, : session.m] if session.m else np.zeros((n, 0))
     d1 = cat["d1"][:, :, : session.m] if sensitivities and cat["d1"] is not None else None
     d2 = cat["d2"][:, :, : session.m] if sensitivities and cat["d2"] is not None else None
-    return Forces(u_cbf=cat["u"], force=cat["F"], mu=mu, status=cat["st"].astype(np.int64),
-                  dF_dk1=d1, dF_dk2=d2)
+    force, status = cat["F"], cat["st"].astype(np.int64)
+    if session.f_max is not None and n:
+        force, status, d1, d2 = _saturate(force, status, d1, d2, session.f_max)
+    return Forces(u_cbf=cat["u"], force=force, mu=mu, status=status, dF_dk1=d1, dF_dk2=d2)
+
+
+def _saturate(force: np.ndarray, status: np.ndarray, d1: np.ndarray | None,
+              d2: np.ndarray | None, f_max: float):
+    """Clip ``|F| <= f_max`` like the loop (see the module docstring); new arrays."""
+    norm = np.linalg.norm(force, axis=1)
+    sat = norm > f_max
+    if not sat.any():
+        return force, status, d1, d2
+    limit = f_max * (1.0 - 2e-15)   # the generated solver's clip, so |F| <= f_max holds
+    scale = limit / norm[sat]
+    force, status = force.copy(), status.copy()
+    unit = force[sat] / norm[sat, None]
+    force[sat] = unit * limit
+    status[sat] |= int(Status.SATURATED)
+    if d1 is not None and d2 is not None:
+        # d(limit F/|F|) = limit/|F| (I - u u^T) dF
+        proj = scale[:, None, None] * (np.eye(force.shape[1])[None] - unit[:, :, None]
+                                       * unit[:, None, :])
+        d1, d2 = d1.copy(), d2.copy()
+        d1[sat] = proj @ d1[sat]
+        d2[sat] = proj @ d2[sat]
+    return force, status, d1, d2

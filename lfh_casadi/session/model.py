@@ -117,6 +117,12 @@ class Session:
         admissible ``(k_min, k_max)`` of every gain (Ω).
     dt_ref
         the time constant ``Δt`` of ``u_ref`` [s], if known.
+    f_max
+        the force limit ``|F| <= f_max`` [N] the loop applied, if known
+        (``None``: files written before it was recorded; then the offline
+        forces are not clipped). :func:`lfh_casadi.qp.forces.solve` clips
+        like the loop did, so replays, the editor and the fit see the force
+        the operator felt.
     annotations
         the user's edits, if any.
     """
@@ -136,6 +142,7 @@ class Session:
     theta_bounds: tuple[float, float] = DEFAULT_THETA_BOUNDS
     dt_ref: float | None = None
     annotations: Annotations | None = None
+    f_max: float | None = None
     source: str | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -272,11 +279,15 @@ def _validate(s: Session) -> None:
     dt_ref = None if s.dt_ref is None else float(s.dt_ref)
     if dt_ref is not None and not (np.isfinite(dt_ref) and dt_ref > 0):
         raise ValidationError("dt_ref", f"must be > 0 [s], got {dt_ref!r}", src)
+    f_max = None if s.f_max is None else float(s.f_max)
+    if f_max is not None and not (np.isfinite(f_max) and f_max > 0):
+        raise ValidationError("f_max", f"the force limit must be finite and > 0 [N] (or absent: "
+                                       f"not clipped), got {f_max!r}", src)
     for k, v in vecs.items():
         object.__setattr__(s, k, v)
     for k, v in (("t", t), ("h", h), ("grad_h", grad), ("hess_h", hess), ("group", group),
                  ("group_names", names), ("theta0", theta0), ("k_f", k_f),
-                 ("theta_bounds", (lo, hi)), ("dt_ref", dt_ref)):
+                 ("theta_bounds", (lo, hi)), ("dt_ref", dt_ref), ("f_max", f_max)):
         object.__setattr__(s, k, v)
 
 
@@ -312,6 +323,7 @@ def from_arrays(arrays: dict, source: str | None = None) -> Session:
         raise ValidationError("theta_bounds",
                               f"expected shape (2,) [k_min, k_max], got {bounds.shape}", source)
     dt_ref = arrays.get("dt_ref")
+    f_max = arrays.get("f_max")
     return Session(
         t=arrays["t"], x_p=arrays["x_p"], x_v=arrays["x_v"], x_vd=arrays["x_vd"],
         u_ref=arrays["u_ref"], h=arrays["h"], grad_h=arrays["grad_h"], hess_h=arrays["hess_h"],
@@ -322,6 +334,7 @@ def from_arrays(arrays: dict, source: str | None = None) -> Session:
         else arrays["k_f"],
         theta_bounds=(bounds[0], bounds[1]),
         dt_ref=None if dt_ref is None else float(np.asarray(dt_ref).reshape(-1)[0]),
+        f_max=None if f_max is None else float(np.asarray(f_max).reshape(-1)[0]),
         annotations=annotations, source=source)
 
 
@@ -348,6 +361,8 @@ def to_arrays(s: Session) -> dict[str, np.ndarray]:
     }
     if s.dt_ref is not None:
         out["dt_ref"] = np.asarray(s.dt_ref)
+    if s.f_max is not None:
+        out["f_max"] = np.asarray(s.f_max)
     if s.annotations is not None:
         a = s.annotations
         out.update(annot_t=a.t, annot_rho=a.rho, gp_length_scale=np.asarray(a.length_scale),
@@ -377,10 +392,10 @@ def save(s: Session, path: str | Path) -> Path:
     meta = {
         "format": FORMAT_NAME, "version": FORMAT_VERSION,
         "units": {"t": "s", "x_p": "m", "x_v": "m/s", "x_vd": "m/s", "u_ref": "m/s^2",
-                  "h": "m", "k_f": "N/(m/s^2)"},
+                  "h": "m", "k_f": "N/(m/s^2)", "f_max": "N"},
         "n_samples": s.n, "dim": s.d, "group_names": list(s.group_names),
         "theta0": s.theta0.tolist(), "k_f": s.k_f, "theta_bounds": list(s.theta_bounds),
-        "dt_ref": s.dt_ref, "annotations": None,
+        "dt_ref": s.dt_ref, "f_max": s.f_max, "annotations": None,
     }
     if s.annotations is not None:
         a = s.annotations
@@ -474,4 +489,5 @@ def _from_lfhs(meta: dict, arrays: dict, source: str) -> Session:
         u_ref=arrays["u_ref"], h=h, grad_h=grad, hess_h=hess, group=group,
         group_names=tuple(meta.get("group_names", [])), theta0=np.asarray(meta.get("theta0")),
         k_f=meta.get("k_f"), theta_bounds=tuple(meta.get("theta_bounds", DEFAULT_THETA_BOUNDS)),
-        dt_ref=meta.get("dt_ref"), annotations=annotations, source=source)
+        dt_ref=meta.get("dt_ref"), f_max=meta.get("f_max"), annotations=annotations,
+        source=source)

@@ -108,7 +108,8 @@ def test_the_loops_sample_encoder_writes_the_bytes_rosbags_writes(
     v = [rng.normal(size=d) for _ in range(5)]
     v[0][0] = np.nan  # QP inputs may be non-finite
     args = (stamp, float(rng.uniform(0, 100)), v[0], v[1], v[2], v[3], cons, gains,
-            float(rng.uniform(0, 5)), float(rng.uniform(0.01, 1)), v[4], status, seq, frame)
+            float(rng.uniform(0, 5)), float(rng.uniform(0.01, 1)), v[4], status, seq, frame,
+            None if seed % 3 == 0 else float(rng.uniform(0.1, 20)))   # f_max (None: unknown)
     enc = _Encoder()
     want = rosbags_bytes(M.Sample(*args))
     assert enc.sample(*args) == want

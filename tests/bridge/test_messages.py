@@ -42,7 +42,7 @@ def sample(d: int = 3, m: int = 4, seq: int = 42) -> M.Sample:
         x_v=rng.normal(size=d), x_vd=rng.normal(size=d), u_ref=rng.normal(size=d),
         constraints=M.ConstraintArray(rows(m, d), 1_700_000_000_100_000_000, "world"),
         gains=gains(), k_f=2.0, dt_ref=0.25, force_n=rng.normal(size=d), status=1 | 2,
-        seq=seq)
+        seq=seq, f_max=5.0)
 
 
 def examples() -> list:
@@ -275,11 +275,32 @@ def test_inconsistent_wire_messages_fail_decoding_naming_the_field(payload, fiel
 # ------------------------------------------------------------------ safe decoding
 
 
+def test_a_sample_recorded_before_f_max_decodes_with_f_max_unknown() -> None:
+    new = sample()
+    assert new.f_max == 5.0
+    data = M.encode(new)
+    # the same sample in the old layout: rosbags serializes it with the old definition
+    store = M.typestore()
+    ros = new._to_ros()
+    old_type = store.types[M.SAMPLE_V1]
+    fields = {k: getattr(ros, k) for k in old_type.__dataclass_fields__ if k != "__msgtype__"}
+    old = bytes(store.serialize_cdr(old_type(**fields), M.SAMPLE_V1))
+    assert len(old) == len(data) - 8 and old == data[:-8]
+    got = M.decode_sample(old)
+    assert got.f_max is None
+    same(dataclasses.replace(new, f_max=None), got)
+    assert M.decode_sample(data).f_max == 5.0
+    with pytest.raises(ValidationError, match="f_max"):
+        dataclasses.replace(new, f_max=0.0)
+
+
 def test_decoder_counts_truncated_payloads_instead_of_raising() -> None:
     keys = K.Keys("r1")
     dec = D.Decoder(keys)
     data = M.encode(sample())
-    cuts = list(range(0, len(data) - 3, 7))  # the last 3 bytes may be CDR padding
+    # the last 3 bytes may be CDR padding; the cut just before f_max, the last field,
+    # is a whole sample as recorded before f_max existed (tested on its own below)
+    cuts = [n for n in range(0, len(data) - 3, 7) if n != len(data) - 8]
     for n in cuts:
         assert dec.decode(keys.sample.key, data[:n]) is None
     assert dec.decode(keys.sample.key, data + b"\x00" * 16) is None  # trailing garbage

@@ -40,7 +40,8 @@ def sample(j: int, status: int = 0, k: int = 2, t: float | None = None) -> M.Sam
     t = j * 1e-3 if t is None else t
     x = np.array([0.1 * j, 0.0, 1.0])
     return M.Sample(1_000_000 + j, t, x, [1.0, 0, 0], [1.5, 0, 0], [1.0, 0, 0],
-                    M.ConstraintArray(rows(k)), GAINS, 1.0, 0.5, [0.0, 0.0, 0.0], status, j)
+                    M.ConstraintArray(rows(k)), GAINS, 1.0, 0.5, [0.0, 0.0, 0.0], status, j,
+                    f_max=8.0)
 
 
 def test_written_recording_reads_the_same_with_rosbags_and_with_our_reader(tmp_path) -> None:
@@ -84,7 +85,7 @@ def test_session_from_samples_leaves_out_bad_input_watchdog_and_repeated_times()
     assert s.n == 7
     assert s.group_names == ("person", "tree")
     np.testing.assert_allclose(s.theta0, [[1.0, 2.0], [0.5, 1.5]])
-    assert (s.k_f, s.dt_ref, s.m, s.d) == (1.0, 0.5, 2, 3)
+    assert (s.k_f, s.dt_ref, s.f_max, s.m, s.d) == (1.0, 0.5, 8.0, 2, 3)
     np.testing.assert_array_equal(s.group[0], [0, 1])
 
 

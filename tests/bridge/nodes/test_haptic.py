@@ -308,7 +308,7 @@ def test_the_loops_fast_encoder_gives_the_bytes_of_bridge_messages() -> None:
         cons = rows if d == 3 else M.ConstraintArray(ConstraintSet(
             [0.2], [[-1.0, 0.0]], np.zeros((1, 2, 2)), [1]), 9, "world")
         args = (123_456_789, 0.25, v, -v, 2 * v, 0.5 * v, cons, GAINS, 2.0, 0.5, 0.1 * v,
-                64 | 16, 42, "world")
+                64 | 16, 42, "world", 7.5)
         generic = M.typestore().serialize_cdr  # rosbags, not the fast path under test
         assert enc.sample(*args) == bytes(generic(M.Sample(*args)._to_ros(), M.Sample.ros_type))
         force = M.Force(0.1 * v, stamp_ns=5, frame_id="odom")

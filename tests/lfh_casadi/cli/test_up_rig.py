@@ -177,6 +177,7 @@ def test_the_recording_holds_every_step_and_lfh_fit_reads_it(rig_run, tmp_path) 
     assert np.all(np.diff(seqs) == 1), np.flatnonzero(np.diff(seqs) != 1)
     session = R.load_session(out)
     assert session.group_names == rig_run["rig"].gains.group_names
+    assert session.f_max == rig_run["rig"].haptic.f_max      # the loop's clip is recorded
     # stronger at the three largest forces: reachable with one global (k1, k2) (on a safe
     # flight h > 0, so a smaller k1 lowers every bound B = x_vᵀHx_v + k2 ḣ + k1 h and the
     # projection pushes harder), so the fit on the recording must match the edits better

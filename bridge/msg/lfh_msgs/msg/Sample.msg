@@ -32,3 +32,6 @@ float64 dt_ref
 float64[] force_n
 uint32 status
 uint64 seq
+# force limit |F| <= f_max [N] the loop clipped the force to (NaN: unknown).
+# Added last: a sample recorded before it has no such field and reads as unknown.
+float64 f_max
