@@ -297,6 +297,14 @@ lfh_servo *lfh_servo_create(const lfh_servo_settings *s, long ring_capacity) {
     free(sv);
     return NULL;
   }
+  /* touch every page of the ring now: calloc's fresh pages would otherwise
+   * fault in one by one inside the ticks */
+  {
+    volatile unsigned char *pg = sv->slots;
+    size_t off, bytes = (size_t)cap * sv->rec_size;
+    for (off = 0; off < bytes; off += 4096) pg[off] = 0;
+    pg[bytes - 1] = 0;
+  }
   tb_init(&sv->tb_state);
   tb_init(&sv->tb_rows);
   tb_init(&sv->tb_gains);

@@ -17,6 +17,7 @@ import re
 import shutil
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -74,8 +75,9 @@ class Reference:
     CasADi Function on all of them at once and finishes the ticks.
     """
 
-    def __init__(self, settings: ServoSettings, mapping: StylusMapping) -> None:
+    def __init__(self, settings: ServoSettings, mapping: StylusMapping, slots: int) -> None:
         self.s, self.mapping = settings, mapping
+        self.d, self.m = settings.dim, slots
         self.hist: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.state = None            # (x_p, x_v, stamp)
         self.rows = None             # (ConstraintSet, stamp, x_p or None)
@@ -105,7 +107,7 @@ class Reference:
         if before and after:
             a = max(before, key=lambda e: e[2])
             b = min(after, key=lambda e: e[2])
-            x = np.array([np.interp(t_r, [a[2], b[2]], [a[0][j], b[0][j]]) for j in range(D)])
+            x = np.array([np.interp(t_r, [a[2], b[2]], [a[0][j], b[0][j]]) for j in range(self.d)])
             return x, True
         if before:
             a = max(before, key=lambda e: e[2])
@@ -154,14 +156,14 @@ class Reference:
         p = np.asarray(stylus, dtype=float)
         bad = not np.all(np.abs(p) <= 1e8)
         x_vd = np.zeros(3) if bad else stylus_to_velocity(p, self.mapping)
-        x_v = self.state[1] if self.state else np.full(D, np.nan)
-        delta = np.zeros(D)
+        x_v = self.state[1] if self.state else np.full(self.d, np.nan)
+        delta = np.zeros(self.d)
         if self.state:
             x_hat = self.state[0] + self.state[1] * np.clip(t - self.state[2], 0.0,
                                                             s.propagate_max_s)
             if s.propagate and self.ref is not None:
                 delta = x_hat - self.ref
-        rows = self.rows[0] if self.rows else ConstraintSet.empty(D)
+        rows = self.rows[0] if self.rows else ConstraintSet.empty(self.d)
         index = np.arange(rows.m)
         hp = rows.h + rows.grad @ delta
         moved = ConstraintSet(hp, rows.grad, rows.hess, index)  # the group field carries the index
@@ -174,13 +176,13 @@ class Reference:
                        else s.default_gains[0] for g in groups])
         k2 = np.array([self.table.k2[g] if self.table is not None and g < len(self.table)
                        else s.default_gains[1] for g in groups])
-        self.ticks.append(dict(t=t, x_vd=x_vd, x_v=x_v, u_ref=(x_vd[:D] - x_v) / s.dt_ref,
+        self.ticks.append(dict(t=t, x_vd=x_vd, x_v=x_v, u_ref=(x_vd[:self.d] - x_v) / s.dt_ref,
                                h=used.h, g=used.grad, H=used.hess, k1=k1, k2=k2, index=idx,
                                groups=groups, delta=delta, scale=self.scale, bad=bad))
 
     def solve(self) -> list[dict]:
         """Finish every tick: the interpreted QP, f_max, the ramp, the device frame."""
-        s, N = self.s, len(self.ticks)
+        s, N, D, M = self.s, len(self.ticks), self.d, self.m
         xv = np.zeros((N, D))
         ur = np.zeros((N, D))
         h, k1, k2, mask = (np.zeros((N, M)) for _ in range(4))
@@ -219,7 +221,7 @@ class Reference:
         return self.ticks
 
 
-def random_script(rng: np.random.Generator, n_ticks: int):
+def random_script(rng: np.random.Generator, n_ticks: int, D: int, mapping: StylusMapping):
     """Events and ticks of a flight: states, rows, gains, stale stretches, odd styli."""
     t, x_p, x_v = 1.0, rng.normal(size=D), rng.normal(size=D)
     blackout_state = blackout_rows = 0
@@ -249,7 +251,7 @@ def random_script(rng: np.random.Generator, n_ticks: int):
         if k > 0 and rng.random() < 0.004:
             ramp = 0.0 if rng.random() < 0.3 else float(rng.uniform(0.01, 0.2))
             events.append(("gains", rng.uniform(0.5, 5, NG), rng.uniform(0.5, 5, NG), ramp))
-        stylus = np.asarray(MAPPING.neutral_mm) + rng.normal(size=3) * 30
+        stylus = np.asarray(mapping.neutral_mm) + rng.normal(size=3) * 30
         if rng.random() < 0.01:
             stylus[int(rng.integers(3))] = [np.nan, np.inf, -np.inf, 1e12][int(rng.integers(4))]
         yield t, events, stylus
@@ -267,12 +269,22 @@ def feed(target, events) -> None:
 
 # ------------------------------------------------------------------- tests
 
-def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library):
-    rng = np.random.default_rng(20261217)
-    servo = make_servo(library)
-    ref = Reference(SETTINGS, MAPPING)
+@pytest.mark.parametrize("d, n_ticks", [(3, 10_000), (2, 2_000)])
+def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library, d, n_ticks):
+    """10^4 random ticks at d = 3 (and 2000 on a planar rig, d = 2)."""
+    if d == D:
+        settings, mapping = SETTINGS, MAPPING
+    else:
+        from lfh_casadi.qp import backend_c
+
+        library = backend_c.build_cached(d, M)
+        settings = replace(SETTINGS, dim=d)
+        mapping = replace(MAPPING, dim=d)
+    rng = np.random.default_rng(20261217 + d)
+    servo = make_servo(library, settings, mapping)
+    ref = Reference(settings, mapping, M)
     recs = []
-    for t, events, stylus in random_script(rng, 10_000):
+    for t, events, stylus in random_script(rng, n_ticks, d, mapping):
         feed(servo, events)
         feed(ref, events)
         servo.tick(t, stylus)
@@ -281,8 +293,8 @@ def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library):
             recs.append(servo.drain())
     recs.append(servo.drain())
     rec = np.concatenate(recs)
-    assert servo.overflows == 0 and len(rec) == 10_000
-    assert np.array_equal(rec["tick"], np.arange(10_000))
+    assert servo.overflows == 0 and len(rec) == n_ticks
+    assert np.array_equal(rec["tick"], np.arange(n_ticks))
     ticks = ref.solve()
     status = np.array([tk["status"] for tk in ticks])
     np.testing.assert_array_equal(rec["status"], status)
@@ -291,7 +303,7 @@ def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library):
                                    np.array([tk[key] for tk in ticks]), rtol=0, atol=1e-12)
     u_ref = np.array([tk["u_ref"] for tk in ticks])
     fin = np.isfinite(u_ref).all(axis=1)
-    np.testing.assert_allclose(rec["u_ref"][fin], u_ref[fin], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rec["u_ref"][fin, :d], u_ref[fin], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(rec["scale"], [tk["scale"] for tk in ticks], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(rec["n_rows"], [len(tk["h"]) for tk in ticks])
     for r, tk in zip(rec, ticks, strict=True):
@@ -302,20 +314,24 @@ def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library):
         np.testing.assert_allclose(rows["h"], tk["h"], rtol=0, atol=1e-12)
         np.testing.assert_allclose(rows["k1"], tk["k1"], rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(rows["k2"], tk["k2"], rtol=1e-13, atol=1e-13)
-    F = np.array([tk["F"] for tk in ticks])
+    F = np.zeros((n_ticks, 3))
+    F[:, :d] = [tk["F"] for tk in ticks]
     F_dev = np.array([tk["F_dev"] for tk in ticks])
     np.testing.assert_allclose(rec["force"], F, rtol=0, atol=1e-7)
     np.testing.assert_allclose(rec["force_device"], F_dev, rtol=0, atol=1e-7)
     # every path of the tick was taken, often enough to mean something
+    c = n_ticks / 10_000
     counts = {b.name: int(np.sum((status & b) != 0)) for b in Status if b}
-    assert counts["SATURATED"] > 500 and counts["WATCHDOG"] > 500, counts
-    assert counts["BAD_INPUT"] > 50 and counts["RELAXED"] > 50, counts
-    assert np.sum(rec["n_rows"] == M) > 1000  # the cut
-    assert np.sum(np.linalg.norm(rec["delta_p"], axis=1) > 0) > 5000  # propagation
+    assert counts["SATURATED"] > 500 * c and counts["WATCHDOG"] > 500 * c, counts
+    assert counts["BAD_INPUT"] > 50 * c and counts["RELAXED"] > 50 * c, counts
+    assert np.sum(rec["n_rows"] == M) > 1000 * c  # the cut
+    assert np.sum(np.linalg.norm(rec["delta_p"], axis=1) > 0) > 5000 * c  # propagation
     ramping = [tk for tk in ticks if tk["scale"] not in (0.0, 1.0)]
-    assert len(ramping) > 200
-    assert np.all(np.linalg.norm(rec["force"], axis=1) <= SETTINGS.f_max)
-    assert np.all(np.linalg.norm(rec["force_device"], axis=1) <= SETTINGS.device_max_force_n)
+    assert len(ramping) > 200 * c
+    if d == 2:
+        assert np.all(rec["x_vd"][:, 2] == 0) and np.all(rec["force"][:, 2] == 0)
+    assert np.all(np.linalg.norm(rec["force"], axis=1) <= settings.f_max)
+    assert np.all(np.linalg.norm(rec["force_device"], axis=1) <= settings.device_max_force_n)
 
 
 def test_rows_are_propagated_to_the_tick_as_the_header_states(library):
