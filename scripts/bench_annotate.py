@@ -81,7 +81,7 @@ def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int
         from lfh_casadi.editor.refit import BackgroundRefit
         refit = BackgroundRefit(LiveRefit(session, variant, samples), variant)
     view = AnnotateView(model, title="bench", refit=refit)
-    out: dict = {"refit": [], "events": [], "edits": [], "compute": [], "missed": 0}
+    out: dict = {"refit": [], "key": [], "mouse": [], "edit": [], "compute": [], "missed": 0}
     if refit is not None:   # the first refit: process start, imports, NLP build
         if not refit.wait(120):
             raise RuntimeError("the first refit did not finish in 120 s")
@@ -105,17 +105,17 @@ def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int
         te = float(rng.choice(edits_t))
         nudge = str(rng.choice(["up", "down"]))
         t0 = time.perf_counter() + 0.2
-        sched = [(t0 - 0.15, "event", lambda te=te: mouse("button_press_event", te)),
+        sched = [(t0 - 0.15, "mouse", lambda te=te: mouse("button_press_event", te)),
                  (t0 - 0.12, "untimed", lambda: mouse("button_release_event", 0.0)),
                  (t0, "edit", lambda nudge=nudge: key(nudge)),
-                 (t0 + 0.05, "event", lambda te=te: mouse("button_press_event", te + 0.2))]
+                 (t0 + 0.05, "mouse", lambda te=te: mouse("button_press_event", te + 0.2))]
         for k in range(2, 16):
             at = t0 + 0.05 * k
             if k % 2:
                 arrow = str(rng.choice(["right", "left"]))
-                sched.append((at, "event", lambda arrow=arrow: key(arrow)))
+                sched.append((at, "key", lambda arrow=arrow: key(arrow)))
             else:
-                sched.append((at, "event", lambda t=te + 0.2 + 0.01 * k:
+                sched.append((at, "mouse", lambda t=te + 0.2 + 0.01 * k:
                               mouse("motion_notify_event", t)))
         sched.append((t0 + 0.79, "untimed", lambda: mouse("button_release_event", 0.0)))
         sched += [(t0 + poll_s * j, "poll", None) for j in range(1, int(1.0 / poll_s) + 1)]
@@ -133,7 +133,7 @@ def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int
                 continue
             fn()
             if kind != "untimed":
-                out["events" if kind == "event" else "edits"].append(time.perf_counter() - at)
+                out[kind].append(time.perf_counter() - at)
         if not seen:   # not within the trial's second: wait for it (counted, not timed)
             out["missed"] += 1
             refit.wait(30)
@@ -257,16 +257,21 @@ def live_refit(args: argparse.Namespace, session: session_mod.Session) -> None:
           f"(fit on at most {samples or 'all'} informative samples, debounce {DEBOUNCE_S} s), "
           f"{args.trials} paced edits per mode, key/mouse event every 50 ms after each; load "
           f"average {load0:.2f} (start) / {os.getloadavg()[0]:.2f} (end)")
-    print(f"{'mode':<9} {'edit -> curve drawn (ms)':>24} {'refit compute (ms)':>24} "
-          f"{'key+mouse events (ms)':>24} {'edit events (ms)':>24} {'late':>5} {'first (s)':>9}")
-    print(f"{'':<9} " + " ".join(f"{'median     p95     max':>24}" for _ in range(4)))
+    print(f"{'mode':<8} {'ms from the scheduled time':<34} {'count':>5} {'median':>7} "
+          f"{'p95':>7} {'max':>7}")
+    rows = (("refit", "edit -> refit curve drawn"), ("compute", "refit compute (in the refitter)"),
+            ("key", "key event (← →) after the edit"), ("mouse", "mouse event (click, drag)"),
+            ("edit", "edit event (↑ ↓ on an edit)"))
     for mode, r in res.items():
-        first = f"{r['first']:9.2f}" if "first" in r else f"{'-':>9}"
-        late = str(r["missed"]) if mode != "off" else "-"
-        print(f"{mode:<9} {stats(r['refit']):>24} {stats(r['compute']):>24} "
-              f"{stats(r['events']):>24} {stats(r['edits']):>24} {late:>5} {first}")
-    print("late: refits not drawn within 1 s of their edit; first: opening the editor to the "
-          "first refit drawn (process start, imports, NLP build)")
+        for k, label in rows:
+            if r[k]:
+                print(f"{mode:<8} {label:<34} {len(r[k]):5d} {stats(r[k])}")
+        if mode != "off":
+            print(f"{mode:<8} {'late (> 1 s), stale dropped':<34} {r['missed']:5d} "
+                  f"{r.get('dropped', 0):7d}")
+            print(f"{mode:<8} {'open -> first refit drawn [s]':<34} {1:5d} {r['first']:7.2f}")
+    print("late: refits not drawn within 1 s of their edit; first refit: process start, "
+          "imports, NLP build")
     for mode, r in res.items():
         if mode == "off" or r.get("result") is None:
             continue

@@ -1,1 +1,1 @@
-"""The replay editor (``lfh annotate``): model, view, text renderer, replay sink interface."""
+"""The replay editor (``lfh annotate``): model, view, text renderer, replay sink, live refit."""
