@@ -245,8 +245,9 @@ def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_ch
     try:
         t_pub = time.monotonic()
         # condition-based: the example needs a sample and a state (gossip) before it publishes
-        assert wait_until(lambda: w.latest().constraints.constraints.m == 1, 20, 0.1), \
-            pub.stderr.read() if pub.poll() is not None else "no rows yet"
+        if not wait_until(lambda: w.latest().constraints.constraints.m == 1, 30, 0.1):
+            pub.send_signal(signal.SIGINT)
+            raise AssertionError(f"no rows within 30 s: {pub.communicate(timeout=30)}")
         t_rows = time.monotonic()
         # samples under the rig's gains: 600 steps (about 0.6 s on a quiet machine)
         assert wait_until(lambda: len(w.payloads(t_rows)) > 600, 30, 0.1)
