@@ -239,6 +239,8 @@ class Servo:
             "lfh_servo_pending": (ctypes.c_long, [_PTR]),
             "lfh_servo_ring_capacity": (ctypes.c_long, [_PTR]),
             "lfh_servo_ticks": (ctypes.c_uint64, [_PTR]),
+            "lfh_servo_work": (_PTR, [_PTR]),
+            "lfh_force_arena_stats": (ctypes.c_long, [_PTR, _PTR, _PTR]),
         }
         for name, (res, args) in sigs.items():
             fn = getattr(lib, name)
@@ -457,6 +459,16 @@ class Servo:
     def ticks(self) -> int:
         """Ticks run so far."""
         return int(self._lib.lfh_servo_ticks(self._ok()))
+
+    def arena_stats(self) -> tuple[int, int, int]:
+        """(heap fallbacks, peak arena bytes of one QP, arena capacity) of the ticks so far.
+
+        Heap fallbacks 0: no tick's QP reached the system allocator.
+        """
+        peak, cap = ctypes.c_size_t(), ctypes.c_size_t()
+        fb = self._lib.lfh_force_arena_stats(self._lib.lfh_servo_work(self._ok()),
+                                             ctypes.byref(peak), ctypes.byref(cap))
+        return int(fb), int(peak.value), int(cap.value)
 
     @property
     def handle(self) -> int:

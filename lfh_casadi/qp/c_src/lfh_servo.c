@@ -778,6 +778,8 @@ uint64_t lfh_servo_ticks(const lfh_servo *sv) {
   return OK(sv) ? atomic_load_explicit(&((lfh_servo *)sv)->ticks, memory_order_relaxed) : 0;
 }
 
+const lfh_force_work *lfh_servo_work(const lfh_servo *sv) { return OK(sv) ? sv->work : NULL; }
+
 /* ----------------------------------------------------------- inspection */
 
 int lfh_servo_current_rows(const lfh_servo *sv, double *h, double *g,

@@ -275,6 +275,9 @@ LFH_API long lfh_servo_pending(const lfh_servo *servo);
 LFH_API long lfh_servo_ring_capacity(const lfh_servo *servo);
 /** Ticks run so far. */
 LFH_API uint64_t lfh_servo_ticks(const lfh_servo *servo);
+/** The force work block the ticks use, for lfh_force_arena_stats() (which
+ *  tells whether any tick's QP reached the system allocator). */
+LFH_API const lfh_force_work *lfh_servo_work(const lfh_servo *servo);
 
 /*
  * Inspection, for tests and diagnostics: the sets the last tick used.

@@ -294,6 +294,7 @@ def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library, d, 
     recs.append(servo.drain())
     rec = np.concatenate(recs)
     assert servo.overflows == 0 and len(rec) == n_ticks
+    assert servo.arena_stats()[0] == 0  # no tick's QP reached the system allocator
     assert np.array_equal(rec["tick"], np.arange(n_ticks))
     ticks = ref.solve()
     status = np.array([tk["status"] for tk in ticks])
