@@ -56,8 +56,10 @@
  * used at that moment (mid-ramp values too) to the new ones:
  *     k(t) = k0 + a (k_new - k0),  a = min(1, (t - t0) / T)
  * (T = 0: at once; a = 1 sets the new gains exactly).  The rule of
- * lfh_casadi.loop.gains.GainsTable.  Groups >= n_groups (and >=
- * LFH_SERVO_MAX_GROUPS) take settings.default_k1/k2.
+ * lfh_casadi.loop.gains.GainsTable.  A set taken by the very first tick
+ * applies at once.  Groups >= n_groups take settings.default_k1/k2 (as
+ * their target, ramped like the others); groups >= LFH_SERVO_MAX_GROUPS
+ * take them always.
  *
  * Status (bits of lfh_force.h, plus LFH_WATCHDOG)
  * -----------------------------------------------
