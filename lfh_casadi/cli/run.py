@@ -130,9 +130,15 @@ def foxglove_node(rig: Any, bus: Any, args: argparse.Namespace | None = None) ->
     """
     import dataclasses
 
-    from bridge.nodes.foxglove_scene import FoxgloveSettings, SceneObstacle, obstacles_of_world
+    from bridge.nodes.foxglove_scene import (
+        FoxgloveSettings,
+        SceneObstacle,
+        foxglove_module,
+        obstacles_of_world,
+    )
     from drivers.sim.world import GROUP_RGBA
 
+    foxglove_module()  # fails here, naming the extra, when foxglove-sdk is missing
     over = {k: v for k, v in (("host", getattr(args, "host", None)),
                               ("port", getattr(args, "port", None)),
                               ("rate_hz", getattr(args, "rate_hz", None))) if v is not None}

@@ -592,3 +592,83 @@ def test_the_mujoco_worlds_obstacles_are_drawn_where_they_stand(live_mujoco):
                                    o.pose.to_world(np.array(o.shape.center)), atol=1e-9)
         r = quaternion_to_matrix(np.array([q.x, q.y, q.z, q.w]), "xyzw")
         np.testing.assert_allclose(r, o.pose.rotation, atol=1e-9)
+
+
+# ------------------------------------------------------------------ a rig without a world
+
+
+def test_without_a_world_the_view_draws_what_the_bus_says(tmp_path):
+    """The MAVLink rig's case: no simulator, so no obstacles; a driver's state, mocap, rows."""
+    from bridge.nodes.foxglove import FoxgloveNode
+    from lfh_casadi.constraints.rows import ConstraintSet
+
+    keys = Keys("fxbare")
+    ep = loopback_endpoint()
+    ws_port = free_tcp_port()
+    node = FoxgloveNode(keys, S.FoxgloveSettings(port=ws_port), BusSettings(listen=(ep,)),
+                        group_names=("wall", "post"))
+    x_p = np.array([1.0, 2.0, 1.5])
+    d_safe = 0.3
+    # a wall x = 5 (h = 5 - x - d_safe, g = -e_x) and a post on the y axis line
+    # x = 1, y = 4 (h = 4 - y - d_safe, g = -e_y): boundaries at x = 4.7 and y = 3.7
+    rows = ConstraintSet(np.array([5 - x_p[0] - d_safe, 4 - x_p[1] - d_safe]),
+                         np.array([[-1.0, 0, 0], [0, -1.0, 0]]), np.zeros((2, 3, 3)),
+                         np.array([0, 1]))
+    force = np.array([-0.6, -0.2, 0.0])
+    with node, open_session(BusSettings(connect=(ep,)).to_zenoh()) as session:
+        pubs = {}
+
+        def put(key, msg):
+            if key not in pubs:
+                pubs[key] = session.declare_publisher(key)
+            pubs[key].put(M.encode(msg))
+
+        def publish():
+            t = time.time_ns()
+            put(keys.state.key, M.State(x_p, [0.5, 0, 0], stamp_ns=t))
+            put(keys.constraints.key, M.ConstraintArray(rows, t, "world"))
+            put(keys.force.key, M.Force(force, stamp_ns=t))
+            put(keys.force.key, M.Force([9.0, 9.0, 9.0], stamp_ns=t + 1, frame_id="odom"))
+            put(keys.pose("tree_3").key, M.Pose([7.0, 1.0, 0.0], [0, 0, 0, 1], stamp_ns=t))
+
+        stop = threading.Event()
+
+        def loop():
+            while not stop.is_set():
+                publish()
+                time.sleep(0.01)
+
+        th = threading.Thread(target=loop, daemon=True)
+        th.start()
+        try:
+            got = asyncio.run(collect(ws_port, {S.TOPIC_DRONE, S.TOPIC_CONSTRAINTS,
+                                                S.TOPIC_OBSTACLES, S.TOPIC_TF}, 2.5))
+        finally:
+            stop.set()
+            th.join(2)
+        assert node.counters.get("dropped/frame") > 0
+    assert got["messages"][S.TOPIC_OBSTACLES] == []
+    frames = {t.child_frame_id: t for _, m in got["messages"][S.TOPIC_TF] for t in m.transforms}
+    assert {"base_link", "tree_3"} <= set(frames)
+    tr = frames["tree_3"].translation
+    assert (tr.x, tr.y, tr.z) == (7.0, 1.0, 0.0)
+    _, upd = got["messages"][S.TOPIC_DRONE][-1]
+    (e,) = upd.entities
+    names = {kv.key: kv.value for kv in e.metadata}["arrows"].split(",")
+    np.testing.assert_allclose(_arrow_vector(e.arrows[names.index("force")]), 0.5 * force,
+                               atol=1e-9)  # never the 'odom' force
+    _, upd = got["messages"][S.TOPIC_CONSTRAINTS][-1]
+    (e,) = upd.entities
+    heads = sorted((a.pose.position.x, a.pose.position.y, a.pose.position.z) for a in e.arrows)
+    np.testing.assert_allclose(heads, [(1.0, 3.7, 1.5), (4.7, 2.0, 1.5)], atol=1e-12)
+    dirs = sorted(tuple(np.round(_arrow_vector(a) / 0.4, 12)) for a in e.arrows)
+    assert dirs == [(-1.0, 0.0, 0.0), (0.0, -1.0, 0.0)]
+
+
+def test_without_the_sdk_the_command_names_the_extra(monkeypatch, capsys):
+    import lfh_casadi.cli.main as cli
+
+    monkeypatch.setitem(sys.modules, "foxglove", None)
+    assert cli.main(["run", "foxglove", "--seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "foxglove-sdk" in err and ".[viz]" in err
