@@ -44,13 +44,19 @@ from bridge.recording.reader import (
 )
 from bridge.recording.sessions import load_session, samples, session_from_samples
 from bridge.recording.writer import (
+    COMPRESSIONS,
+    DEFAULT_COMPRESSION,
     DEFAULT_FLUSH_S,
     ROSBAG2_VERSION,
     RecordingWriter,
+    bus_qos,
+    decodes_as,
     ros_topic,
 )
 
 __all__ = [
+    "COMPRESSIONS",
+    "DEFAULT_COMPRESSION",
     "DEFAULT_FLUSH_S",
     "FRAME_CACHE",
     "MCAP_MAGIC",
@@ -62,6 +68,8 @@ __all__ = [
     "RecordingWriter",
     "frame_pixels",
     "load_frames",
+    "bus_qos",
+    "decodes_as",
     "load_session",
     "mcap_files",
     "read_messages",

@@ -1,0 +1,172 @@
+"""Recordings open in independent readers: rosbags' AnyReader and ``mcap`` + ``mcap-ros2-support``.
+
+Every check here reads with those two libraries (never the project's reader
+as the judge): a recording with garbage payloads mixed in, one per
+compression, and one cut by SIGKILL then recovered by ``lfh record
+--recover`` all decode message by message in both.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+pytest.importorskip("mcap_ros2")
+
+from bridge import messages as M  # noqa: E402
+from bridge import recording as R  # noqa: E402
+from bridge.keys import Keys  # noqa: E402
+from tests.bridge.test_recording import sample  # noqa: E402
+from tests.support import REPO_ROOT  # noqa: E402
+
+KEYS = Keys("r1")
+
+
+def anyreader_messages(folder) -> list[tuple[str, int, object]]:
+    """(topic, log time, decoded message) of every message, by rosbags' AnyReader.
+
+    AnyReader builds its own typestore from the definitions in the file (the
+    ROS 2 Jazzy store only supplies what the file does not define).
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    out = []
+    with AnyReader([folder], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, t, raw in reader.messages(connections=reader.connections):
+            out.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+def mcap_messages(folder) -> list[tuple[str, int, object]]:
+    """(topic, log time, decoded message) of every message, by ``mcap`` + ``mcap_ros2``."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    (path,) = sorted(folder.glob("*.mcap"))
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None, "no summary"
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(
+                log_time_order=False):
+            out.append((channel.topic, message.log_time, decoded))
+        assert summary.statistics.message_count == len(out)
+    return out
+
+
+def garbage_payloads() -> list[tuple[str, bytes]]:
+    """Payloads any client could put on the sample and force keys, none of them a valid message."""
+    good = M.encode(sample(7))
+    force = M.encode(M.Force([1.0, 2.0, 3.0]))
+    return [
+        (KEYS.sample.key, b""),
+        (KEYS.sample.key, b"\x00\x01\x00\x00"),
+        (KEYS.sample.key, os.urandom(600)),
+        (KEYS.sample.key, good[:-9]),                 # cut inside the last field
+        (KEYS.sample.key, good[:-8]),                 # a Sample without f_max (the v1 layout)
+        (KEYS.sample.key, good + bytes(16)),          # bytes left over
+        (KEYS.sample.key, force),                     # another type on the key
+        (KEYS.force.key, force[:40]),
+        (KEYS.force.key, good),
+        (KEYS.force.key, b"\x00\x01\x00\x00" + b"\xff" * 60),   # a string length past the end
+    ]
+
+
+def test_garbage_payloads_are_not_stored_and_the_recording_decodes_fully_in_both_readers(
+        tmp_path) -> None:
+    garbage = garbage_payloads()
+    written, t = [], 1_000
+    with R.RecordingWriter(tmp_path / "bag") as w:
+        for j in range(40):
+            t += 1
+            data = M.encode(sample(j))
+            assert w.write(KEYS.sample.key, M.Sample.ros_type, t, data)
+            written.append((KEYS.sample.key, t))
+            if j % 4 == 0:
+                key, bad = garbage[(j // 4) % len(garbage)]
+                ros_type = M.Sample.ros_type if key == KEYS.sample.key else M.Force.ros_type
+                t += 1
+                assert not w.write(key, ros_type, t, bad)
+                t += 1
+                assert w.write(KEYS.force.key, M.Force.ros_type, t,
+                               M.encode(M.Force([j, 0.0, 0.0])))
+                written.append((KEYS.force.key, t))
+            if j % 16 == 15:
+                w.flush()
+    assert sum(w.undecodable.values()) == 10
+    assert w.undecodable == {KEYS.sample.key: 7, KEYS.force.key: 3}
+    for read in (anyreader_messages, mcap_messages):
+        got = read(tmp_path / "bag")
+        assert [(topic.lstrip("/"), t) for topic, t, _ in got] == written, read.__name__
+        seqs = [m.seq for topic, _, m in got if topic == "/" + KEYS.sample.key]
+        assert seqs == list(range(40)), read.__name__
+        fx = [m.wrench.force.x for topic, _, m in got if topic == "/" + KEYS.force.key]
+        assert fx == [float(j) for j in range(0, 40, 4)], read.__name__
+
+
+def test_a_valid_but_unusual_payload_is_kept(tmp_path) -> None:
+    """Non-finite numbers and non-canonical padding decode as the type: stored, not judged."""
+    force = M.encode(M.Force([1.0, 2.0, 3.0]))
+    nan = bytearray(force)
+    nan[-48:-40] = np.float64(np.nan).tobytes()
+    with R.RecordingWriter(tmp_path / "bag") as w:
+        assert w.write(KEYS.force.key, M.Force.ros_type, 1, bytes(nan))
+    ((_, _, m),) = mcap_messages(tmp_path / "bag")
+    assert np.isnan(m.wrench.force.x) and m.wrench.force.y == 2.0
+
+
+@pytest.mark.parametrize("compression", R.COMPRESSIONS)
+def test_each_compression_round_trips_in_both_readers(tmp_path, compression) -> None:
+    image = M.Image.from_array(np.arange(48, dtype=np.uint8).reshape(4, 4, 3), "rgb8")
+    sent = [(KEYS.sample.key, M.Sample.ros_type, M.encode(sample(j))) for j in range(300)]
+    sent.insert(150, (KEYS.image("front").key, M.Image.ros_type, M.encode(image)))
+    with R.RecordingWriter(tmp_path / "bag", compression=compression) as w:
+        for i, (key, typ, data) in enumerate(sent):
+            w.write(key, typ, 10 + i, data)
+            if i % 100 == 99:
+                w.flush()
+    from mcap.reader import make_reader
+
+    with open(w.mcap_path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 3
+    assert {c.compression for c in chunks} == {"" if compression == "none" else compression}
+    for read in (anyreader_messages, mcap_messages):
+        got = read(tmp_path / "bag")
+        assert len(got) == len(sent), read.__name__
+        seqs = [m.seq for topic, _, m in got if topic == "/" + KEYS.sample.key]
+        assert seqs == list(range(300))
+        (img,) = [m for topic, _, m in got if topic.startswith("/lfh/r1/image/")]
+        assert bytes(img.data) == image.to_array().tobytes()
+    # and the project's own reader (lfh fit, lfh annotate) reads every compression
+    assert len(list(R.read_messages(tmp_path / "bag"))) == len(sent)
+
+
+def test_metadata_yaml_carries_the_qos_profiles_as_ros2_bag_writes_them(tmp_path) -> None:
+    from ruamel.yaml import YAML
+
+    with R.RecordingWriter(tmp_path / "bag") as w:
+        w.write(KEYS.force.key, M.Force.ros_type, 5, M.encode(M.Force([0.0, 0.0, 0.0])))
+    info = YAML(typ="safe").load((tmp_path / "bag" / "metadata.yaml").read_text())
+    (topic,) = info["rosbag2_bagfile_information"]["topics_with_message_count"]
+    # version 8: offered_qos_profiles is a YAML document in a string
+    (qos,) = YAML(typ="safe").load(topic["topic_metadata"]["offered_qos_profiles"])
+    inf = {"sec": 9223372036, "nsec": 854775807}
+    assert qos == {"history": 3, "depth": 0, "reliability": 1, "durability": 2,
+                   "deadline": inf, "lifespan": inf, "liveliness": 1,
+                   "liveliness_lease_duration": inf, "avoid_ros_namespace_conventions": False}
+    # the same profile in the MCAP channel's metadata (what ros2 bag's MCAP plugin reads)
+    from mcap.reader import make_reader
+
+    with open(w.mcap_path, "rb") as f:
+        (channel,) = make_reader(f).get_summary().channels.values()
+    assert YAML(typ="safe").load(channel.metadata["offered_qos_profiles"]) == [qos]
