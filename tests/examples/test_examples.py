@@ -8,9 +8,9 @@ this interpreter, as a user would run it; the test watches the bus with the
 project's own decoders (``bridge.messages``), which the examples never
 import:
 
-* ``plot_force``: its CSV holds the force and the samples the loop
-  published at about the loop's rate, and each sample's force equals the
-  force message of the same stamp;
+* ``plot_force`` (its live loop, on matplotlib's file backend): its CSV
+  holds the force and every sample the loop published meanwhile, and each
+  sample's force equals the force message of the same stamp;
 * ``publish_constraints``: with no rows the force is zero; with its wall the
   samples carry the wall's row at the drone's position and the force equals
   the closed-form single-row CBF-QP force for the sample's inputs (along the
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import ast
 import csv
+import os
 import signal
 import subprocess
 import sys
@@ -54,10 +55,12 @@ ROBOT = "extest"
 ALLOWED_IMPORTS = {"zenoh", "rosbags", "numpy", "matplotlib", "common"}
 
 
-def example(name: str, *args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
+def example(name: str, *args: str, timeout_s: float = 60,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """Run ``examples/<name>.py args`` with this interpreter, outside the repository root."""
     return subprocess.run([sys.executable, str(EXAMPLES / f"{name}.py"), *args],
-                          cwd=EXAMPLES, capture_output=True, text=True, timeout=timeout_s)
+                          cwd=EXAMPLES, capture_output=True, text=True, timeout=timeout_s,
+                          env=None if env is None else {**os.environ, **env})
 
 
 def start_example(name: str, *args: str) -> subprocess.Popen:
@@ -147,6 +150,9 @@ def rig(tmp_path_factory):
                 time.sleep(0.3)
         watcher = Watcher(session, ROBOT)
         assert wait_until(lambda: watcher.count() > 200, 30, 0.05), "".join(log)
+        # the drone flies: the simulator hears the stylus (their Zenoh link comes by gossip)
+        assert wait_until(lambda: np.linalg.norm(watcher.latest().x_v) > 0.2, 30, 0.1), \
+            "".join(log)
         yield {"endpoint": endpoint, "watcher": watcher, "tmp": tmp, "log": log,
                "bus": ["--connect", endpoint, "--robot", ROBOT]}
         cm.__exit__(None, None, None)
@@ -206,8 +212,9 @@ def test_every_example_lists_it_with_its_command_line_in_the_readme() -> None:
 @pytest.mark.timeout(120)
 def test_plot_force_collects_the_force_and_samples_the_loop_publishes(rig, tmp_path) -> None:
     out, png = tmp_path / "force.csv", tmp_path / "force.png"
-    r = example("plot_force", *rig["bus"], "--headless", "--seconds", "1.5", "--out", str(out),
-                "--png", str(png))
+    # the live loop (redraws at --fps) on matplotlib's file backend: no window here
+    r = example("plot_force", *rig["bus"], "--seconds", "1.5", "--out", str(out), "--png",
+                str(png), env={"MPLBACKEND": "Agg"})
     assert r.returncode == 0, r.stderr
     with open(out, newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -372,10 +379,16 @@ def test_without_a_rig_each_example_names_the_endpoint_and_how_to_start_one(tmp_
             "push_gains": ["--set", "person=1,1"],
             "record_keys": ["--key", "force", "--out", str(tmp_path / "bag")]}
     procs = {n: start_example(n, "--connect", endpoint, *a) for n, a in args.items()}
+    # no .msg files there: said before any connection is tried
+    no_msgs = start_example("push_gains", "--connect", endpoint, "--msg-dir",
+                            str(tmp_path / "nowhere"), "--set", "person=1,2")
     for name, p in procs.items():
         out, err = p.communicate(timeout=30)
         assert p.returncode == 2, (name, err)
         assert endpoint in err and "lfh up" in err and "Traceback" not in err, (name, err)
+    _, err = no_msgs.communicate(timeout=30)
+    assert no_msgs.returncode == 2 and "--msg-dir" in err, err
+    assert "nowhere" in err and "Traceback" not in err, err
 
 
 @pytest.mark.timeout(120)
@@ -389,10 +402,6 @@ def test_a_wrong_robot_id_is_reported_with_the_key_that_stayed_silent(rig) -> No
 @pytest.mark.timeout(120)
 def test_msg_files_that_differ_from_the_rigs_are_reported_not_mistaken_for_silence(
         rig, tmp_path) -> None:
-    missing = example("push_gains", *rig["bus"], "--msg-dir", str(tmp_path / "nowhere"),
-                      "--set", "person=1,2")
-    assert missing.returncode == 2 and "--msg-dir" in missing.stderr, missing.stderr
-    assert "Traceback" not in missing.stderr
     # a Sample.msg of another version: its last field dropped
     msg_dir = tmp_path / "msg"
     msg_dir.mkdir()
