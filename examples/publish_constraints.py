@@ -17,7 +17,8 @@ Every row belongs to ``--group`` (a group name of the loop, looked up in the
 gains of one ``sample``, or an index). The haptic loop uses the latest
 constraints message it received, whoever sent it: on a rig whose simulator
 also publishes constraints (the bundled rig's ``[sim] constraints_hz``),
-set that to 0 so this source is the only one.
+set that to 0 so this source is the only one (a warning says when another
+source publishes on the key).
 
 Run (a rig running, e.g. ``lfh up``)::
 
@@ -27,6 +28,7 @@ Run (a rig running, e.g. ``lfh up``)::
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import threading
 import time
@@ -156,6 +158,27 @@ def group_index(group: str, session: Any, store: Any, robot: str, endpoint: str,
     return names.index(group)
 
 
+class ForeignRows:
+    """Notices constraints on the key that this source did not send (another perception)."""
+
+    def __init__(self) -> None:
+        self._sent: collections.deque[bytes] = collections.deque(maxlen=64)
+        self._lock = threading.Lock()
+        self.count = 0
+
+    def sent(self, data: bytes) -> None:
+        """Remember a payload this source published."""
+        with self._lock:
+            self._sent.append(data)
+
+    def on_sample(self, sample: Any) -> None:
+        """Zenoh callback (the key's subscriber also hears this session's own puts)."""
+        data = sample.payload.to_bytes()
+        with self._lock:
+            if data not in self._sent:
+                self.count += 1
+
+
 def constraint_message(store: Any, h: np.ndarray, grad: np.ndarray, hess: np.ndarray,
                        group: int, stamp: Any, frame: str) -> Any:
     """Return the ``lfh_msgs/msg/ConstraintArray`` of the rows (flat, row-major)."""
@@ -180,7 +203,11 @@ def main(argv: list[str] | None = None) -> int:
                                 args.wait)
             state = Latest(store, "nav_msgs/msg/Odometry")
             sub = session.declare_subscriber(common.key(args.robot, "state"), state.on_sample)
-            pub = session.declare_publisher(common.key(args.robot, "constraints"))
+            cons_key = common.key(args.robot, "constraints")
+            pub = session.declare_publisher(cons_key)
+            foreign = ForeignRows()
+            watch = session.declare_subscriber(cons_key, foreign.on_sample)
+            warned = False
             if not common.wait_for(lambda: state.get() is not None, args.wait):
                 raise common.nothing_heard("state", args.robot, args.connect, args.wait,
                                            state.errors, state.last_error)
@@ -198,16 +225,24 @@ def main(argv: list[str] | None = None) -> int:
                     h, grad, hess = rows_at(x_p, args.wall, args.sphere, args.d_safe)
                     msg = constraint_message(store, h, grad, hess, group, odom.header.stamp,
                                              args.frame)
-                    pub.put(bytes(store.serialize_cdr(msg, "lfh_msgs/msg/ConstraintArray")))
+                    data = bytes(store.serialize_cdr(msg, "lfh_msgs/msg/ConstraintArray"))
+                    foreign.sent(data)
+                    pub.put(data)
                     n += 1
+                    if foreign.count and not warned:
+                        warned = True
+                        print(f"warning: another source publishes on {cons_key} too; the "
+                              f"loop uses whichever rows came last. On the bundled rig, set "
+                              f"[sim] constraints_hz = 0.0 in a copy of the rig file",
+                              file=sys.stderr, flush=True)
                     t_next += 1.0 / args.rate
                     time.sleep(max(0.0, t_next - time.monotonic()))
             except KeyboardInterrupt:  # Ctrl-C: the normal way to stop
                 pass
-            sub.undeclare()
-            pub.undeclare()
-        print(f"published {n} constraint messages (last h: {np.round(h, 3).tolist()})",
-              file=sys.stderr)
+            for x in (sub, watch, pub):
+                x.undeclare()
+        print(f"published {n} constraint messages (last h: {np.round(h, 3).tolist()}); "
+              f"{foreign.count} from another source", file=sys.stderr)
         return 0
 
     return common.run(body)

@@ -270,6 +270,7 @@ def test_publish_constraints_rows_give_the_closed_form_force_and_pushed_gains_ch
             pub.kill()
             pub.wait(5)
     assert pub.returncode == 0, err
+    assert "warning: another source" not in err and "; 0 from another source" in err, err
     during = w.between(t_pub, every=3)  # decoding all of them takes seconds here
     walled = [s for s in during if s.constraints.constraints.m == 1]
     positions = w.positions()
