@@ -3,10 +3,17 @@
 Wire format
 -----------
 Subscribes ``lfh/<robot>/**`` and writes every payload of a known key, as
-received (raw CDR, no decode), into a rosbag2 folder with MCAP storage
-(:class:`bridge.recording.RecordingWriter`), camera frames included. The
-log time of a message is its receive time (``time.time_ns()``). Publishes
-``status/recorder``.
+received (raw CDR, no re-encode), into a rosbag2 folder with MCAP storage
+(:class:`bridge.recording.RecordingWriter`, chunks compressed with
+``compression``), camera frames included. The log time of a message is its
+receive time (``time.time_ns()``). Publishes ``status/recorder``.
+
+Only payloads that decode as their key's type are written (any client can
+put bytes on the bus, and a standard reader's decode loop stops at the
+first one that does not decode): the others are dropped and counted,
+``dropped/<key>/undecodable`` in the status. The check is the CDR parser
+of the type's schema (:func:`bridge.recording.decodes_as`, about 10 % of a
+core at 1 kHz of samples; ``scripts/bench_record.py``).
 
 Payloads wait in a Zenoh FIFO channel (no Python on the network thread, so
 a busy writer never stalls the link); one writer thread blocks on it, writes
@@ -25,7 +32,9 @@ congestion control drops what does not fit) show as gaps in their ``seq``
 (the last 8 bytes of a ``lfh_msgs/Sample``): the status counts the gaps
 (``samples/gaps``) and the samples missing in them (``samples/missing``);
 every payload the recorder receives is written (``received == written``
-unless something was dropped and counted above).
+unless something was dropped and counted above). A recording cut by a kill
+is made whole again by ``lfh record --recover DIR``
+(:func:`bridge.recording.recover`).
 """
 
 from __future__ import annotations
@@ -42,7 +51,7 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from bridge.recording import DEFAULT_FLUSH_S, RecordingWriter
+from bridge.recording import COMPRESSIONS, DEFAULT_COMPRESSION, DEFAULT_FLUSH_S, RecordingWriter
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
@@ -59,8 +68,13 @@ class RecorderSettings:
     #: payloads the Zenoh channel holds for the writer (when full, the sender's
     #: congestion control applies)
     channel_capacity: int = 16384
+    #: chunk compression: ``"zstd"``, ``"lz4"`` or ``"none"``
+    compression: str = DEFAULT_COMPRESSION
 
     def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise ValidationError("compression", f"expected one of {', '.join(COMPRESSIONS)}, "
+                                                 f"got {self.compression!r}")
         if not isinstance(self.out, str) or not self.out:
             raise ValidationError("out", f"expected a folder name, got {self.out!r}")
         if not (isinstance(self.channel_capacity, int) and self.channel_capacity > 0):
@@ -89,7 +103,7 @@ class Recorder(Node):
     path
         The rosbag2 folder to create.
     settings
-        Flush age and queue limit (``out`` is not used: ``path`` is).
+        Flush age, queue limit and compression (``out`` is not used: ``path`` is).
     bus
         Session settings.
     """
@@ -99,7 +113,7 @@ class Recorder(Node):
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
         super().__init__("recorder", keys, bus, period_s=0.025, status_period_s=status_period_s)
         self.settings = settings
-        self.writer = RecordingWriter(path, settings.flush_s)
+        self.writer = RecordingWriter(path, settings.flush_s, settings.compression)
         self.path = self.writer.path
         self._sub: Any = None
         self._writer_thread: threading.Thread | None = None
@@ -175,7 +189,10 @@ class Recorder(Node):
         if limit is not None and len(data) > limit:
             self.fault(f"dropped/{key}/oversized", f"{len(data)} bytes > {limit}")
             return
-        self.writer.write(key, route[0], t_ns, data)
+        if not self.writer.write(key, route[0], t_ns, data):
+            self.fault(f"dropped/{key}/undecodable", f"{len(data)} bytes that are not a "
+                                                     f"CDR {route[0]}")
+            return
         self.written += 1
         self.per_key[key] = self.per_key.get(key, 0) + 1
         if key == self.keys.sample.key and len(data) >= 20:

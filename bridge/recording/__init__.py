@@ -9,6 +9,9 @@ recording as R``):
 * :mod:`~bridge.recording.reader`: :func:`read_messages`, the tolerant
   non-seeking reader (intact and truncated recordings read the same way,
   up to the cut), :func:`mcap_files`, :class:`ReadReport`;
+* :mod:`~bridge.recording.recover`: :func:`recover` (``lfh record
+  --recover``), the summary, footer and ``metadata.yaml`` of a cut
+  recording rebuilt so any reader opens it; :func:`needs_recovery`;
 * :mod:`~bridge.recording.sessions`: :func:`load_session`, the haptic-loop
   samples as a :class:`~lfh_casadi.session.model.Session` (``lfh fit
   RECORDING`` through :data:`lfh_casadi.cli.inputs.READERS`);
@@ -42,6 +45,7 @@ from bridge.recording.reader import (
     mcap_files,
     read_messages,
 )
+from bridge.recording.recover import RecoveryReport, is_complete, needs_recovery, recover
 from bridge.recording.sessions import load_session, samples, session_from_samples
 from bridge.recording.writer import (
     COMPRESSIONS,
@@ -66,13 +70,17 @@ __all__ = [
     "RecordedFrames",
     "RecordedMessage",
     "RecordingWriter",
+    "RecoveryReport",
     "frame_pixels",
+    "is_complete",
     "load_frames",
     "bus_qos",
     "decodes_as",
     "load_session",
     "mcap_files",
+    "needs_recovery",
     "read_messages",
+    "recover",
     "ros_topic",
     "samples",
     "session_from_samples",

@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -25,6 +26,7 @@ from bridge import recording as R  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
 from tests.bridge.test_recording import sample  # noqa: E402
 from tests.support import REPO_ROOT  # noqa: E402
+from tests.support.net import loopback_endpoint, wait_until  # noqa: E402
 
 KEYS = Keys("r1")
 
@@ -170,3 +172,94 @@ def test_metadata_yaml_carries_the_qos_profiles_as_ros2_bag_writes_them(tmp_path
     with open(w.mcap_path, "rb") as f:
         (channel,) = make_reader(f).get_summary().channels.values()
     assert YAML(typ="safe").load(channel.metadata["offered_qos_profiles"]) == [qos]
+
+
+def _lfh_record(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lfh_casadi.cli.record", *args],
+                            cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.mark.timeout(120)
+def test_a_recorder_killed_mid_write_then_recovered_decodes_fully_in_both_readers(
+        tmp_path) -> None:
+    """``lfh record`` SIGKILLed under 1 kHz of samples; ``lfh record --recover``; both readers.
+
+    Every message decodes; the count is at least what the recorder's status
+    said it had written 0.5 s before the kill (the flush window is 0.1 s)
+    and the samples lost are only the last ones sent (no gap).
+    """
+    pytest.importorskip("zenoh")
+    import zenoh
+
+    from bridge.config import BusSettings, open_session
+
+    path = tmp_path / "flight"
+    ep = loopback_endpoint()
+    statuses: list[tuple[float, M.Status]] = []
+    sent_at: list[int] = []          # wall time [ns] each sample was put, by seq
+    stop = threading.Event()
+    with open_session(BusSettings(listen=[ep])) as s:
+        s.declare_subscriber(KEYS.status("recorder").key, lambda smp: statuses.append(
+            (time.monotonic(), M.decode_status(smp.payload.to_bytes()))))
+        pub = s.declare_publisher(KEYS.sample.key,
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        garbage = s.declare_publisher(KEYS.sample.key,
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def send() -> None:      # 1 kHz of samples, a garbage payload every 100
+            t_next = time.monotonic()
+            while not stop.is_set():
+                j = len(sent_at)
+                sent_at.append(time.time_ns())
+                pub.put(M.encode(sample(j)))
+                if j % 100 == 50:
+                    garbage.put(os.urandom(300))
+                t_next += 1e-3
+                time.sleep(max(0.0, t_next - time.monotonic()))
+
+        proc = _lfh_record(str(path), "--robot", "r1", "--connect", ep, "--flush", "0.1")
+        sender = threading.Thread(target=send, daemon=True)
+        try:
+            assert wait_until(lambda: any(st.counters.get("written", 0) > 0
+                                          for _, st in statuses), 60.0, 0.05), \
+                proc.stderr.read1().decode() if proc.poll() is not None else "no status"
+            sender.start()
+            n0 = len(statuses)
+            assert wait_until(lambda: len(statuses) >= n0 + 3, 30.0, 0.05)   # 2-3 s recorded
+            t_status, last = statuses[-1]
+            time.sleep(max(0.0, t_status + 0.5 - time.monotonic()))
+            t_kill = time.time_ns()
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            stop.set()
+            if proc.poll() is None:
+                proc.kill()
+            if sender.is_alive():
+                sender.join(5)
+    written_before = last.counters["written"]
+    assert last.counters["dropped/lfh/r1/sample/undecodable"] >= 1, last.counters
+    assert not (path / "metadata.yaml").exists()
+
+    done = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.record", "--recover", str(path)],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "recovered" in done.stderr, done.stderr
+    assert sorted(p.name for p in path.iterdir()) == ["flight.mcap", "flight.mcap.cut",
+                                                       "metadata.yaml"]
+    counts = []
+    for read in (anyreader_messages, mcap_messages):
+        got = read(path)
+        counts.append(len(got))
+        seqs = [m.seq for topic, _, m in got if topic == "/" + KEYS.sample.key]
+        assert seqs == list(range(len(seqs))), f"{read.__name__}: a gap in the samples"
+        lost_s = (t_kill - sent_at[seqs[-1]]) * 1e-9
+        assert lost_s <= 0.5, f"{read.__name__}: lost the last {lost_s:.3f} s"
+    assert counts[0] == counts[1]
+    # what the status said was written is there; besides the samples sent, only the statuses
+    assert written_before <= counts[0] <= len(sent_at) + len(statuses) + 2
+
+    again = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.record", "--recover",
+                            str(path)], cwd=REPO_ROOT, capture_output=True, text=True,
+                           timeout=60)
+    assert again.returncode == 0 and "nothing to do" in again.stderr, again.stderr
+    assert len(anyreader_messages(path)) == counts[0]
