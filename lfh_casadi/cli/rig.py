@@ -18,6 +18,10 @@ simulated rig)::
     [sim]                             # drivers.sim.node.SimSettings
     [stylus]                          # bridge.nodes.stylus.StylusSettings
     [record]                          # bridge.nodes.recorder.RecorderSettings
+    [foxglove]                        # bridge.nodes.foxglove_scene.FoxgloveSettings
+
+The live view (``lfh run foxglove``, docs/foxglove.md) is started only when
+``nodes`` names it (``"foxglove"``, after the others).
 
 A rig may also start drone drivers (``drivers.registry.DRIVERS``): list
 the driver's name in ``nodes`` and give its own arguments (``lfh run NAME
@@ -46,6 +50,7 @@ from typing import Any
 from bridge import messages as M
 from bridge.config import _endpoint
 from bridge.keys import Keys
+from bridge.nodes.foxglove_scene import FoxgloveSettings
 from bridge.nodes.haptic import HapticSettings
 from bridge.nodes.recorder import RecorderSettings
 from bridge.nodes.stylus import StylusSettings
@@ -59,6 +64,8 @@ else:  # pragma: no cover
 
 #: Nodes a rig can run, in the order ``lfh up`` starts them by default.
 NODE_NAMES = ("haptic", "sim", "stylus", "record")
+#: Nodes a rig runs only when its ``nodes`` names them.
+OPTIONAL_NODE_NAMES = ("foxglove",)
 
 #: Driver arguments ``lfh up`` sets itself (from the rig's robot and endpoint).
 DRIVER_FLAGS_SET_BY_UP = ("--robot", "--listen", "--connect")
@@ -96,6 +103,7 @@ class Rig:
     sim: SimSettings = field(default_factory=SimSettings)
     stylus: StylusSettings = field(default_factory=StylusSettings)
     record: RecorderSettings = field(default_factory=RecorderSettings)
+    foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
     #: the drivers among ``nodes``, with their arguments
     drivers: dict[str, DriverSettings] = field(default_factory=dict)
     #: file the rig was read from
@@ -165,7 +173,7 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
         from drivers.registry import DRIVERS
 
         known = {"format", "version", "robot", "endpoint", "nodes", "gains", "drivers",
-                 *NODE_NAMES}
+                 *NODE_NAMES, *OPTIONAL_NODE_NAMES}
         unknown = sorted(set(doc) - known)
         if unknown:
             raise ValidationError(unknown[0], f"unknown key; expected one of {sorted(known)}")
@@ -173,15 +181,17 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
         Keys(robot)
         endpoint = _endpoint("endpoint", doc.get("endpoint", "tcp/127.0.0.1:7448"))
         nodes = tuple(doc.get("nodes", NODE_NAMES))
-        bad = [n for n in nodes if n not in NODE_NAMES and n not in DRIVERS]
+        rig_nodes = NODE_NAMES + OPTIONAL_NODE_NAMES
+        bad = [n for n in nodes if n not in rig_nodes and n not in DRIVERS]
         if bad or len(set(nodes)) != len(nodes):
-            raise ValidationError("nodes", f"expected distinct names of rig nodes {NODE_NAMES} "
+            raise ValidationError("nodes", f"expected distinct names of rig nodes {rig_nodes} "
                                            f"or drivers {tuple(DRIVERS)}, got {list(nodes)}")
         return Rig(robot, endpoint, nodes, gains_from_table(doc.get("gains")),
                    HapticSettings.from_mapping(doc.get("haptic", {})),
                    SimSettings.from_mapping(doc.get("sim", {})),
                    StylusSettings.from_mapping(doc.get("stylus", {})),
                    RecorderSettings.from_mapping(doc.get("record", {})),
+                   FoxgloveSettings.from_mapping(doc.get("foxglove", {})),
                    drivers_from_table(doc.get("drivers", {}), nodes), path)
     except ValidationError as exc:
         if exc.source or not src:

@@ -142,7 +142,7 @@ def foxglove_node(rig: Any, bus: Any, args: argparse.Namespace | None = None) ->
     over = {k: v for k, v in (("host", getattr(args, "host", None)),
                               ("port", getattr(args, "port", None)),
                               ("rate_hz", getattr(args, "rate_hz", None))) if v is not None}
-    settings = dataclasses.replace(FoxgloveSettings(), **over)
+    settings = dataclasses.replace(getattr(rig, "foxglove", FoxgloveSettings()), **over)
     if "sim" not in rig.nodes:
         obstacles: list[Any] = []
     elif rig.sim.simulator == "synthetic":

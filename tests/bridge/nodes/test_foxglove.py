@@ -672,3 +672,19 @@ def test_without_the_sdk_the_command_names_the_extra(monkeypatch, capsys):
     assert cli.main(["run", "foxglove", "--seconds", "1"]) == 2
     err = capsys.readouterr().err
     assert "foxglove-sdk" in err and ".[viz]" in err
+
+
+def test_a_rig_file_can_name_the_viewer_and_its_settings(tmp_path):
+    from lfh_casadi.cli.rig import parse_rig
+    from lfh_casadi.cli.up import node_command
+
+    doc = {"robot": "r1", "nodes": ["haptic", "sim", "stylus", "foxglove"],
+           "gains": {"person": {"k1": 1.0, "k2": 2.0}},
+           "foxglove": {"port": 0, "rate_hz": 15.0}}
+    rig = parse_rig(doc, tmp_path / "rig.toml")
+    assert rig.foxglove == S.FoxgloveSettings(port=0, rate_hz=15.0)
+    cmd = node_command("foxglove", rig, None, "tcp/127.0.0.1:7448")
+    assert cmd[2:4] == ["lfh_casadi.cli.run", "foxglove"] and "--rig" in cmd
+    assert "foxglove" not in parse_rig({k: v for k, v in doc.items() if k != "nodes"}).nodes
+    with pytest.raises(ValidationError, match="colour"):
+        parse_rig({**doc, "foxglove": {"colour": 1}})
