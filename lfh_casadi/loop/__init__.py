@@ -10,7 +10,12 @@ bus, no threads, no clock reads (time comes in as arguments), no logging:
   default gains for groups it does not know);
 * :mod:`lfh_casadi.loop.law`: the force law of one tick (row cut to
   ``m_max``, per-row gains, the generated solver, the ``|F| <= f_max`` guard,
-  the stale-input ramp, the status bits).
+  the stale-input ramp, the status bits);
+* :mod:`lfh_casadi.loop.servo`: the same tick in C (``lfh_servo.h``, shipped
+  with the generated solver) for a device's servo thread, with rows
+  propagated to the tick, lock-free inputs and a ring of per-tick records;
+  the ctypes wrapper configures, feeds, ticks and drains it (the bus node
+  does not use it yet).
 
 The bus node :class:`bridge.nodes.haptic.HapticLoop` and the device driver
 :mod:`drivers.devices.node` are thin shells around these.
