@@ -62,65 +62,70 @@ def stats(a) -> str:
     return f"{np.median(a):7.1f} {np.percentile(a, 95):7.1f} {a.max():7.1f}"
 
 
-def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int | None) -> dict:
-    """Run the live-refit part for one mode (see the module docstring); return its timings."""
-    import matplotlib.pyplot as plt
-    from matplotlib.backend_bases import KeyEvent, MouseEvent
+class Paced:
+    """One editor window of the live-refit part, in one refit mode (see the module docstring)."""
 
-    from lfh_casadi.cli.annotate import open_refit
-    from lfh_casadi.editor.model import AnnotationModel
-    from lfh_casadi.editor.view import REFIT_POLL_MS, AnnotateView
-
-    model = AnnotationModel.from_session(session, out=Path(tempfile.mkdtemp()) / "bench.toml")
-    refit = None
-    t_open = time.perf_counter()
-    if mode == "process":
-        refit = open_refit(session, variant, samples)
-    elif mode == "thread":
-        from lfh_casadi.cli.annotate import LiveRefit
+    def __init__(self, session, mode: str, variant: str, samples: int | None) -> None:
+        from lfh_casadi.cli.annotate import LiveRefit, open_refit
+        from lfh_casadi.editor.model import AnnotationModel
         from lfh_casadi.editor.refit import BackgroundRefit
-        refit = BackgroundRefit(LiveRefit(session, variant, samples), variant)
-    view = AnnotateView(model, title="bench", refit=refit)
-    out: dict = {"refit": [], "key": [], "mouse": [], "edit": [], "compute": [], "missed": 0}
-    if refit is not None:   # the first refit: process start, imports, NLP build
-        if not refit.wait(120):
-            raise RuntimeError("the first refit did not finish in 120 s")
-        view.poll_refit()
-        out["first"] = time.perf_counter() - t_open
-        if view.refit_error:
-            raise RuntimeError(view.refit_error)
-    canvas = view.canvas
-    rng = np.random.default_rng(seed)
-    edits_t = np.array([t for t, _ in model.edits])
-    poll_s = REFIT_POLL_MS / 1e3
+        from lfh_casadi.editor.view import AnnotateView
 
-    def mouse(kind: str, t: float, button: int = 1) -> None:
-        px, py = view.ax_mag.transData.transform((t, 0.1))
-        canvas.callbacks.process(kind, MouseEvent(kind, canvas, px, py, button=button))
+        self.mode = mode
+        self.model = AnnotationModel.from_session(session,
+                                                  out=Path(tempfile.mkdtemp()) / "bench.toml")
+        self.refit = None
+        t_open = time.perf_counter()
+        if mode == "process":
+            self.refit = open_refit(session, variant, samples)
+        elif mode == "thread":
+            self.refit = BackgroundRefit(LiveRefit(session, variant, samples), variant)
+        self.view = AnnotateView(self.model, title=f"bench {mode}", refit=self.refit)
+        self.out: dict = {"refit": [], "key": [], "mouse": [], "edit": [], "compute": [],
+                          "missed": 0}
+        if self.refit is not None:   # the first refit: process start, imports, NLP build
+            if not self.refit.wait(120):
+                raise RuntimeError("the first refit did not finish in 120 s")
+            self.view.poll_refit()
+            self.out["first"] = time.perf_counter() - t_open
+            if self.view.refit_error:
+                raise RuntimeError(self.view.refit_error)
 
-    def key(k: str) -> None:
-        canvas.callbacks.process("key_press_event", KeyEvent("key_press_event", canvas, k))
+    def _mouse(self, kind: str, t: float) -> None:
+        from matplotlib.backend_bases import MouseEvent
 
-    for _ in range(trials):
-        te = float(rng.choice(edits_t))
-        nudge = str(rng.choice(["up", "down"]))
+        px, py = self.view.ax_mag.transData.transform((t, 0.1))
+        c = self.view.canvas
+        c.callbacks.process(kind, MouseEvent(kind, c, px, py, button=1))
+
+    def _key(self, k: str) -> None:
+        from matplotlib.backend_bases import KeyEvent
+
+        c = self.view.canvas
+        c.callbacks.process("key_press_event", KeyEvent("key_press_event", c, k))
+
+    def trial(self, te: float, nudge: str, arrows: list[str]) -> None:
+        """Click at ``te``, ``nudge`` the edit there, then keys and a drag for 0.8 s; poll."""
+        from lfh_casadi.editor.view import REFIT_POLL_MS
+
+        out, view, poll_s = self.out, self.view, REFIT_POLL_MS / 1e3
         t0 = time.perf_counter() + 0.2
-        sched = [(t0 - 0.15, "mouse", lambda te=te: mouse("button_press_event", te)),
-                 (t0 - 0.12, "untimed", lambda: mouse("button_release_event", 0.0)),
-                 (t0, "edit", lambda nudge=nudge: key(nudge)),
-                 (t0 + 0.05, "mouse", lambda te=te: mouse("button_press_event", te + 0.2))]
+        sched = [(t0 - 0.15, "mouse", lambda: self._mouse("button_press_event", te)),
+                 (t0 - 0.12, "untimed", lambda: self._mouse("button_release_event", 0.0)),
+                 (t0, "edit", lambda: self._key(nudge)),
+                 (t0 + 0.05, "mouse", lambda: self._mouse("button_press_event", te + 0.2))]
         for k in range(2, 16):
             at = t0 + 0.05 * k
             if k % 2:
-                arrow = str(rng.choice(["right", "left"]))
-                sched.append((at, "key", lambda arrow=arrow: key(arrow)))
+                arrow = arrows[(k // 2) % len(arrows)]
+                sched.append((at, "key", lambda a=arrow: self._key(a)))
             else:
                 sched.append((at, "mouse", lambda t=te + 0.2 + 0.01 * k:
-                              mouse("motion_notify_event", t)))
-        sched.append((t0 + 0.79, "untimed", lambda: mouse("button_release_event", 0.0)))
+                              self._mouse("motion_notify_event", t)))
+        sched.append((t0 + 0.79, "untimed", lambda: self._mouse("button_release_event", 0.0)))
         sched += [(t0 + poll_s * j, "poll", None) for j in range(1, int(1.0 / poll_s) + 1)]
         sched.sort(key=lambda e: e[0])
-        seen = refit is None
+        seen = self.refit is None
         for at, kind, fn in sched:
             wait = at - time.perf_counter()
             if wait > 0:
@@ -136,15 +141,20 @@ def paced(session, mode: str, variant: str, trials: int, seed: int, samples: int
                 out[kind].append(time.perf_counter() - at)
         if not seen:   # not within the trial's second: wait for it (counted, not timed)
             out["missed"] += 1
-            refit.wait(30)
+            self.refit.wait(30)
             view.poll_refit()
-    if refit is not None:
-        out["dropped"] = refit.dropped
-        out["annotations"] = model.annotations()
-        out["result"] = view.refit_result
-        refit.close()
-    plt.close(view.fig)
-    return out
+
+    def close(self) -> dict:
+        """Close the window and the refit; return the timings."""
+        import matplotlib.pyplot as plt
+
+        if self.refit is not None:
+            self.out["dropped"] = self.refit.dropped
+            self.out["annotations"] = self.model.annotations()
+            self.out["result"] = self.view.refit_result
+            self.refit.close()
+        plt.close(self.view.fig)
+        return self.out
 
 
 def main() -> None:
@@ -250,13 +260,21 @@ def live_refit(args: argparse.Namespace, session: session_mod.Session) -> None:
     from lfh_casadi.fit.refit import DEFAULT_MAX_SAMPLES, SessionRefit
 
     load0 = os.getloadavg()[0]
-    res = {mode: paced(session, mode, args.refit, args.trials, args.seed, args.refit_samples)
-           for mode in args.modes}
+    runs = [Paced(session, mode, args.refit, args.refit_samples) for mode in args.modes]
+    rng = np.random.default_rng(args.seed)
+    edits_t = np.array(session.annotations.t)
+    for k in range(args.trials):   # the modes take turns, so the machine's load hits them alike
+        te, nudge = float(rng.choice(edits_t)), str(rng.choice(["up", "down"]))
+        arrows = [str(a) for a in rng.choice(["right", "left"], size=7)]
+        for run in runs[k % len(runs):] + runs[: k % len(runs)]:
+            run.trial(te, nudge, arrows)
+    res = {run.mode: run.close() for run in runs}
     samples = DEFAULT_MAX_SAMPLES if args.refit_samples is None else args.refit_samples
     print(f"\nlive refit of {args.refit} on the session's own {session.annotations.m} edits "
           f"(fit on at most {samples or 'all'} informative samples, debounce {DEBOUNCE_S} s), "
-          f"{args.trials} paced edits per mode, key/mouse event every 50 ms after each; load "
-          f"average {load0:.2f} (start) / {os.getloadavg()[0]:.2f} (end)")
+          f"{args.trials} paced edits per mode (the modes take turns), a key or mouse event "
+          f"every 50 ms after each; load average {load0:.2f} (start) / "
+          f"{os.getloadavg()[0]:.2f} (end)")
     print(f"{'mode':<8} {'ms from the scheduled time':<34} {'count':>5} {'median':>7} "
           f"{'p95':>7} {'max':>7}")
     rows = (("refit", "edit -> refit curve drawn"), ("compute", "refit compute (in the refitter)"),
