@@ -475,10 +475,8 @@ def test_a_recording_gets_scene_topics_that_decode_with_the_stored_schemas(live,
                                        recorded[msg["stamp_ns"]], atol=1e-9)
             checked += 1
     assert checked >= 0.9 * len(got[S.TOPIC_FORCE]) and checked >= 20
-    again = subprocess.run(lfh("run", "foxglove", "--rig", str(live["rig_file"]),
-                               "--scene-from", str(live["out"]), "--out", str(scene)),
-                           capture_output=True, text=True, timeout=300)
-    assert again.returncode == 2 and "out" in again.stderr
+    with pytest.raises(ValidationError, match="out"):  # never overwrites
+        S.write_scene_mcap(live["out"], scene)
 
 
 # ------------------------------------------------------------------ the MuJoCo rig: FPV frames
