@@ -14,6 +14,12 @@ queued
     A publisher that sends from its own thread (the loop's samples).
 serve
     Run a node until Ctrl-C / SIGTERM (``lfh run``).
+foxglove
+    The live view: the rig over the Foxglove WebSocket protocol (``lfh run foxglove``).
+foxglove_scene
+    The Foxglove scene of bus messages (shared with the recording converter).
+foxglove_layout
+    The Foxglove layout file of the live view.
 
 The simulator node is :mod:`drivers.sim.node`; rig files are
 :mod:`lfh_casadi.cli.rig`.
