@@ -17,8 +17,8 @@ kept, older ones are overwritten): the Zenoh network thread never waits for
 this process's Python, and nothing is decoded as it arrives. The node's
 thread wakes at the display rate (``rate_hz``, 30 Hz), drains the rings,
 decodes only what it draws (the newest force and state, the newest sample
-at most ``sample_hz`` times a second, the state the rows were computed at)
-and hands one frame to the SDK, whose server sends it from
+at most ``sample_hz`` times a second, the state the rows were computed at,
+the newest frame of each camera at most ``image_hz`` times a second) and hands one frame to the SDK, whose server sends it from
 its own threads (a slow client loses its oldest messages, never slows the
 node). The haptic loop's only extra work is Zenoh sending ``force`` and
 ``sample`` to one more peer; ``scripts/bench_foxglove.py`` measures it.
@@ -108,6 +108,7 @@ class FoxgloveNode(Node):
         self._rings: list[tuple[str, Any]] = []
         self._states: deque[Any] = deque(maxlen=_RINGS["state"])
         self._pending_sample: Any = None
+        self._images: dict[str, Any] = {}
         self._next_sample = 0.0
         self.rates = {"frames": RateMeter(), "messages_in": RateMeter(),
                       "messages_out": RateMeter()}
@@ -151,13 +152,14 @@ class FoxgloveNode(Node):
         """The WebSocket address clients connect to."""
         return f"ws://{self.settings.host}:{self.port}"
 
-    def _drain(self, now: float) -> int:
+    def _drain(self, now: float, stamp_ns: int) -> int:
         """Take everything the rings hold; decode only what the frame draws.
 
         The newest force, the newest sample (at most ``sample_hz``: a sample
         decodes in milliseconds), the newest state and, when new rows came,
         the state with the rows' stamp (read from the payload's header
-        without decoding the others); every message of the slow keys.
+        without decoding the others), the newest frame of each camera when
+        images are due; every message of the slow keys.
         """
         n = 0
         states: list[Any] = []
@@ -177,6 +179,8 @@ class FoxgloveNode(Node):
                 elif name == "state":
                     states.append(s)
                     self._states.append(s)
+                elif name == "image":
+                    self._images[str(s.key_expr)] = s
                 else:
                     new_rows |= name == "constraints"
                     self._ingest(s)
@@ -196,6 +200,10 @@ class FoxgloveNode(Node):
                 self.scene.ingest(self.keys.constraints.key, self.scene.constraints)
         if states:
             self._ingest(states[-1])
+        if self._images and self.publisher is not None and self.publisher.images_due(stamp_ns):
+            for s in self._images.values():
+                self._ingest(s)
+            self._images.clear()
         return n
 
     def _state_at(self, stamp_ns: int) -> Any:
@@ -223,9 +231,10 @@ class FoxgloveNode(Node):
     def _periodic(self, now: float) -> None:
         if self.publisher is None:
             return
-        n = self._drain(now)
+        stamp_ns = time.time_ns()
+        n = self._drain(now, stamp_ns)
         self.rates["messages_in"].tick(n)
-        sent = self.publisher.publish(self.scene, time.time_ns())
+        sent = self.publisher.publish(self.scene, stamp_ns)
         self.rates["messages_out"].tick(sent)
         self.rates["frames"].tick()
 

@@ -584,6 +584,10 @@ class ScenePublisher:
 
     # ----------------------------------------------------------- one frame
 
+    def images_due(self, stamp_ns: int) -> bool:
+        """Whether a frame at ``stamp_ns`` sends camera images (at most ``image_hz``)."""
+        return self.settings.image_hz > 0 and stamp_ns >= self._next_image_ns
+
     def publish(self, state: SceneState, stamp_ns: int, force_all: bool = False) -> int:
         """Send one frame of what changed since the last one; the number of messages sent.
 
@@ -617,7 +621,7 @@ class ScenePublisher:
         if self.obstacles and s.obstacles_hz > 0 and stamp_ns >= self._next_obstacles_ns:
             self._next_obstacles_ns = stamp_ns + int(1e9 / s.obstacles_hz)
             log(self.obstacle_channel, self.obstacles_update(stamp_ns))
-        if state.new_images and s.image_hz > 0 and stamp_ns >= self._next_image_ns:
+        if state.new_images and self.images_due(stamp_ns):
             self._next_image_ns = stamp_ns + int(1e9 / s.image_hz)
             for camera in sorted(state.new_images):
                 ch = self.images.get(camera)
