@@ -18,10 +18,11 @@ this process's Python, and nothing is decoded as it arrives. The node's
 thread wakes at the display rate (``rate_hz``, 30 Hz), drains the rings,
 decodes only what it draws (the newest force and state, the newest sample
 at most ``sample_hz`` times a second, the state the rows were computed at,
-the newest frame of each camera at most ``image_hz`` times a second) and hands one frame to the SDK, whose server sends it from
-its own threads (a slow client loses its oldest messages, never slows the
-node). The haptic loop's only extra work is Zenoh sending ``force`` and
-``sample`` to one more peer; ``scripts/bench_foxglove.py`` measures it.
+the newest frame of each camera at most ``image_hz`` times a second) and
+hands one frame to the SDK, whose server sends it from its own threads (a
+slow client loses its oldest messages, never slows the node). The haptic
+loop's only extra work is Zenoh sending ``force`` and ``sample`` to one
+more peer; ``scripts/bench_foxglove.py`` measures it.
 """
 
 from __future__ import annotations
