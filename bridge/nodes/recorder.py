@@ -68,7 +68,7 @@ class RecorderSettings:
     #: payloads the Zenoh channel holds for the writer (when full, the sender's
     #: congestion control applies)
     channel_capacity: int = 16384
-    #: chunk compression: ``"zstd"``, ``"lz4"`` or ``"none"``
+    #: chunk compression: ``"lz4"``, ``"zstd"`` or ``"none"``
     compression: str = DEFAULT_COMPRESSION
 
     def __post_init__(self) -> None:

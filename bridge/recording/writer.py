@@ -14,7 +14,7 @@ standard reader's decode loop stops at the first payload that does not
 decode. The others are counted per key (:attr:`RecordingWriter.undecodable`).
 Every channel offers the QoS profile of the bus (:data:`BUS_QOS`, written as
 ``ros2 bag`` writes ``offered_qos_profiles``). Chunks are compressed with
-``zstd`` (default), ``lz4`` or not at all (:data:`COMPRESSIONS`).
+``lz4`` (default), ``zstd`` or not at all (:data:`COMPRESSIONS`).
 
 rosbags' MCAP writer keeps the open chunk in memory and closes it at 1 MiB,
 which at 1 kHz is about 0.5 s of data: a killed recorder (SIGKILL, power
@@ -44,9 +44,13 @@ DEFAULT_FLUSH_S = 0.1
 ROSBAG2_VERSION = 8
 #: Chunk compressions offered (MCAP compression names; ``"none"`` stores chunks as they are).
 COMPRESSIONS = ("none", "zstd", "lz4")
-#: Default chunk compression: zstd (``scripts/bench_record.py``: a third of the
-#: file for a few µs per 1 kHz message; every MCAP reader decompresses it).
-DEFAULT_COMPRESSION = "zstd"
+#: Default chunk compression: lz4. ``scripts/bench_record.py``: on 1 kHz samples
+#: lz4 and zstd both cut the file to a third (0.35, 0.31) for a few µs per
+#: message, but with 30 Hz camera frames zstd takes a quarter of a core and
+#: leaves the writer thread little margin over the traffic; lz4 costs about
+#: what no compression does. Every MCAP reader (Foxglove, ros2 bag, rosbags,
+#: ``mcap``) decompresses both.
+DEFAULT_COMPRESSION = "lz4"
 #: ``rmw_time`` "infinite" as ``ros2 bag`` writes it (``INT64_MAX`` ns).
 _INFINITE = (9223372036, 854775807)
 #: The types whose canonical bytes :mod:`bridge.cdr` reads at fixed offsets.

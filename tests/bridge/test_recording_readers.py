@@ -263,3 +263,123 @@ def test_a_recorder_killed_mid_write_then_recovered_decodes_fully_in_both_reader
                            timeout=60)
     assert again.returncode == 0 and "nothing to do" in again.stderr, again.stderr
     assert len(anyreader_messages(path)) == counts[0]
+
+
+def _recording(folder, n: int = 50, per_chunk: int = 10, check: bool = True,
+               extra: list[tuple[int, str, bytes]] = ()) -> R.RecordingWriter:
+    """Return a closed recording of ``n`` samples (a chunk every ``per_chunk``), ``extra`` in."""
+    with R.RecordingWriter(folder, flush_s=60.0, check=check) as w:
+        for j in range(n):
+            w.write(KEYS.sample.key, M.Sample.ros_type, 100 + j, M.encode(sample(j)))
+            for i, key, data in extra:
+                if i == j:
+                    w.write(key, M.Sample.ros_type, 100 + j, data)
+            if j % per_chunk == per_chunk - 1:
+                w.flush()
+    return w
+
+
+def _cut_copy(src: R.RecordingWriter, folder, size: int):
+    """A folder holding the first ``size`` bytes of ``src``'s MCAP file (no metadata.yaml)."""
+    folder.mkdir()
+    (folder / f"{folder.name}.mcap").write_bytes(src.mcap_path.read_bytes()[:size])
+    return folder
+
+
+def test_recover_leaves_a_clean_recording_as_it_is(tmp_path) -> None:
+    w = _recording(tmp_path / "bag")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "bag").iterdir()}
+    assert not R.needs_recovery(tmp_path / "bag")
+    report = R.recover(tmp_path / "bag")
+    assert not report.needed and "nothing to do" in report.summary()
+    assert {p.name: p.read_bytes() for p in (tmp_path / "bag").iterdir()} == before
+    assert R.is_complete(w.mcap_path)
+
+
+@pytest.mark.parametrize("where", ["in a chunk", "in a message index", "in the summary",
+                                   "in the footer", "after the header"])
+def test_a_cut_recording_recovers_every_whole_chunk_before_the_cut(tmp_path, where) -> None:
+    from mcap.reader import make_reader
+
+    w = _recording(tmp_path / "bag")
+    with open(w.mcap_path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) == 5
+    size = w.mcap_path.stat().st_size
+    c = chunks[2]
+    cut = {"in a chunk": c.chunk_start_offset + c.chunk_length // 2,
+           "in a message index": c.chunk_start_offset + c.chunk_length + 5,
+           "in the summary": (chunks[-1].chunk_start_offset + chunks[-1].chunk_length
+                              + chunks[-1].message_index_length + 40),
+           "in the footer": size - 20,
+           "after the header": 30}[where]
+    # the oracle, from the intact file's chunk index: the chunks that end before the cut
+    # (their message indexes are not needed: they are rebuilt)
+    whole = sum(1 for ch in chunks if ch.chunk_start_offset + ch.chunk_length <= cut)
+    folder = _cut_copy(w, tmp_path / "cut", cut)
+    assert R.needs_recovery(folder)
+    report = R.recover(folder)
+    assert report.needed and report.messages == 10 * whole, report
+    assert whole == {"in a chunk": 2, "in a message index": 3, "after the header": 0}.get(
+        where, 5)
+    for read in (anyreader_messages, mcap_messages):
+        assert [m.seq for _, _, m in read(folder)] == list(range(10 * whole)), read.__name__
+    assert (folder / "cut.mcap.cut").read_bytes() == w.mcap_path.read_bytes()[:cut]
+    assert not R.needs_recovery(folder)
+    assert not R.recover(folder).needed         # idempotent
+
+
+def test_recover_leaves_out_payloads_that_do_not_decode_and_says_how_many(tmp_path) -> None:
+    bad = [(3, KEYS.sample.key, os.urandom(200)), (12, KEYS.sample.key, b"\x00\x01\x00\x00")]
+    w = _recording(tmp_path / "old", check=False, extra=bad)   # as an older recorder wrote
+    folder = _cut_copy(w, tmp_path / "cut", w.mcap_path.stat().st_size - 30)
+    report = R.recover(folder)
+    assert report.undecodable == {"/" + KEYS.sample.key: 2}
+    assert "2 payloads that do not decode" in report.summary()
+    for read in (anyreader_messages, mcap_messages):
+        assert [m.seq for _, _, m in read(folder)] == list(range(50)), read.__name__
+
+
+def test_recover_after_an_interrupted_run_and_into_another_compression(tmp_path) -> None:
+    from mcap.reader import make_reader
+
+    w = _recording(tmp_path / "bag")
+    folder = _cut_copy(w, tmp_path / "cut", w.mcap_path.stat().st_size - 30)
+    (folder / ".recover" / "cut").mkdir(parents=True)         # what a killed recovery left
+    (folder / ".recover" / "cut" / "cut.mcap").write_bytes(b"partial")
+    report = R.recover(folder, "lz4")
+    assert report.compression == "lz4" and not (folder / ".recover").exists()
+    with open(folder / "cut.mcap", "rb") as f:
+        assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {"lz4"}
+    assert len(anyreader_messages(folder)) == 50
+
+
+def test_recover_keeps_the_file_name_of_a_renamed_folder(tmp_path) -> None:
+    w = _recording(tmp_path / "bag")
+    folder = tmp_path / "renamed"
+    folder.mkdir()
+    (folder / "bag.mcap").write_bytes(w.mcap_path.read_bytes()[:-30])
+    R.recover(folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["bag.mcap", "bag.mcap.cut",
+                                                         "metadata.yaml"]
+    assert len(anyreader_messages(folder)) == 50 == len(mcap_messages(folder))
+
+
+def test_recover_refuses_what_is_not_a_recording_folder(tmp_path) -> None:
+    from bridge.errors import RecordingError
+
+    w = _recording(tmp_path / "bag")
+    with pytest.raises(RecordingError, match="rosbag2 folder") as err:
+        R.recover(w.mcap_path)
+    assert err.value.field == "path"
+    (tmp_path / "bag" / "second.mcap").write_bytes(w.mcap_path.read_bytes())
+    (tmp_path / "bag" / "metadata.yaml").unlink()     # else it names the one file
+    with pytest.raises(RecordingError, match="2 .mcap files"):
+        R.recover(tmp_path / "bag")
+    with pytest.raises(RecordingError, match="expected one of none, zstd, lz4"):
+        R.recover(tmp_path / "bag", "gzip")
+    done = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.record", "out", "--recover",
+                           str(tmp_path / "bag")], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "takes no output folder" in done.stderr
