@@ -12,6 +12,9 @@ file                        content
                             device force around ``lfh_force_eval``, inputs
                             handed over by triple buffers, records in a ring
 ``lfh_servo.c``             its implementation (built into the same library)
+``lfh_servo_hd.h/.c``       the servo on a device thread: inside the OpenHaptics
+                            scheduler (libHD loaded with ``dlopen``) or on a
+                            timer thread (built into the same library)
 ``lfh_force_config.h``      generated: ``d``, ``m_max``, function name, arena
 ``lfh_force_rm_d{d}_m{m}.c/h`` CasADi-generated code of
                             :func:`lfh_casadi.qp.cbf_qp.force_function_row_major`
@@ -80,8 +83,8 @@ from lfh_casadi.qp.patches import (  # noqa: F401  (part of this module's API)
 )
 
 #: Handwritten files copied verbatim from ``lfh_casadi/qp/c_src``.
-C_SOURCES = ("lfh_force.h", "lfh_force.c", "lfh_servo.h", "lfh_servo.c", "example_loop.c",
-             "example_servo.c")
+C_SOURCES = ("lfh_force.h", "lfh_force.c", "lfh_servo.h", "lfh_servo.c", "lfh_servo_hd.h",
+             "lfh_servo_hd.c", "example_loop.c", "example_servo.c")
 #: Template of the folder's Makefile (``@NAME@`` placeholders).
 MAKEFILE_TEMPLATE = "Makefile.in"
 #: Language and visibility flags (added to :data:`compiled.CFLAGS`).
@@ -239,10 +242,11 @@ def build_package(pkg: Package) -> Path:
         If there is no compiler or the build fails.
     """
     p = pkg.path
-    sources = [p / "lfh_force.c", p / "lfh_servo.c", p / f"{pkg.fn_name}.c"]
+    sources = [p / "lfh_force.c", p / "lfh_servo.c", p / "lfh_servo_hd.c", p / f"{pkg.fn_name}.c"]
     extra = [*STD_FLAGS, f"-I{p}", f"-I{p / 'daqp' / 'include'}", *WRAP_FLAGS]
     return compiled.compile_library(sources, pkg.library, extra,
-                                    link=[str(p / "daqp" / "lib" / "libdaqpstat.a"), "-lm"])
+                                    link=[str(p / "daqp" / "lib" / "libdaqpstat.a"), "-lm", "-ldl",
+                                          "-lpthread"])
 
 
 def package_key(dim: int, m_max: int) -> str:

@@ -20,13 +20,29 @@
  * fake_hd_inject_error makes the next hdEndFrame report an error.
  *
  * Test-only calls: fake_hd_script, fake_hd_set_position, fake_hd_set_buttons,
- * fake_hd_force, fake_hd_stats, fake_hd_inject_error, fake_hd_fail_init.
+ * fake_hd_force, fake_hd_stats, fake_hd_inject_error, fake_hd_fail_init,
+ * fake_hd_square, fake_hd_set_realtime, fake_hd_realtime, fake_hd_log_start,
+ * fake_hd_log_read, fake_hd_log_stop.
+ *
+ * fake_hd_square(a, b, half_period_s): the stylus jumps between a and b every
+ * half period (by this library's clock; for step-response latencies).
+ * fake_hd_set_realtime(prio): the next hdStartScheduler runs its thread
+ * SCHED_FIFO at prio (as the real scheduler runs) when the process may;
+ * fake_hd_realtime() says whether it does (1), does not (0), or has not
+ * started (-1).  fake_hd_log_start(capacity): every scheduler tick from now
+ * on (up to capacity) is logged by the scheduler thread as FAKE_HD_LOG_FIELDS
+ * doubles: tick start, tick end (after the callbacks), the last position
+ * read's time and value (3), the last force set's time and value (3), the
+ * number of force sets in the tick; fake_hd_log_read copies them out.
  *
  * Build: cc -shared -fPIC -O2 -pthread -o libfakehd.so fake_hd.c -lm
  */
 #include <math.h>
 #include <pthread.h>
+#include <sched.h>
+#include <stdatomic.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
@@ -86,6 +102,22 @@ static void *g_cb_data[MAX_CALLBACKS];
 static double g_p0[3], g_amp[3], g_freq_hz[3];
 static int g_buttons = 0;
 static double g_t0 = 0.0;
+
+/* square-wave stylus (fake_hd_square) */
+static int g_square = 0;
+static double g_sq_a[3], g_sq_b[3], g_sq_half_s = 1.0;
+
+/* real-time scheduler thread (fake_hd_set_realtime) */
+static int g_rt_prio = 0;
+static volatile int g_rt_state = -1;
+
+/* per-tick log (fake_hd_log_start), written by the scheduler thread */
+#define FAKE_HD_LOG_FIELDS 12
+static double *g_log = NULL;
+static long g_log_cap = 0;
+static atomic_long g_log_n = 0;
+static double g_tick_pos_t, g_tick_pos[3], g_tick_force_t, g_tick_force[3];
+static int g_tick_force_sets = 0;
 
 /* recorded forces */
 static double g_force[3];
@@ -163,9 +195,16 @@ void hdGetDoublev(HDenum what, HDdouble *v) {
     if (!g_in_frame) { set_error(HD_ILLEGAL_BEGIN); return; }
     if (what == HD_CURRENT_POSITION) {
         pthread_mutex_lock(&g_mu);
-        double t = now_s() - g_t0;
-        for (int i = 0; i < 3; i++)
-            v[i] = g_p0[i] + g_amp[i] * sin(2.0 * M_PI * g_freq_hz[i] * t);
+        double now = now_s(), t = now - g_t0;
+        if (g_square) {
+            const double *p = ((long)floor(t / g_sq_half_s)) % 2 ? g_sq_b : g_sq_a;
+            for (int i = 0; i < 3; i++) v[i] = p[i];
+        } else {
+            for (int i = 0; i < 3; i++)
+                v[i] = g_p0[i] + g_amp[i] * sin(2.0 * M_PI * g_freq_hz[i] * t);
+        }
+        g_tick_pos_t = now;
+        memcpy(g_tick_pos, v, sizeof g_tick_pos);
         pthread_mutex_unlock(&g_mu);
     } else {
         set_error(HD_INVALID_ENUM);
@@ -183,6 +222,9 @@ void hdSetDoublev(HDenum what, const HDdouble *v) {
     pthread_mutex_lock(&g_mu);
     int finite = isfinite(v[0]) && isfinite(v[1]) && isfinite(v[2]);
     if (!finite) g_nonfinite++;
+    g_tick_force_t = now_s();
+    memcpy(g_tick_force, v, sizeof g_tick_force);
+    g_tick_force_sets++;
     if (g_force_enabled && finite) {
         double n = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
         memcpy(g_force, v, sizeof g_force);
@@ -214,13 +256,45 @@ HDstring hdGetErrorString(HDerror code) {
 
 /* ------------------------------------------------------------ scheduler */
 
+static void log_tick(double t_start) {
+    long n = atomic_load_explicit(&g_log_n, memory_order_relaxed);
+    if (g_log == NULL || n >= g_log_cap) return;
+    double *e = g_log + n * FAKE_HD_LOG_FIELDS;
+    pthread_mutex_lock(&g_mu);
+    e[0] = t_start;
+    e[1] = now_s();
+    e[2] = g_tick_pos_t;
+    memcpy(e + 3, g_tick_pos, sizeof g_tick_pos);
+    e[6] = g_tick_force_t;
+    memcpy(e + 7, g_tick_force, sizeof g_tick_force);
+    e[10] = (double)g_tick_force_sets;
+    e[11] = 0.0;
+    pthread_mutex_unlock(&g_mu);
+    atomic_store_explicit(&g_log_n, n + 1, memory_order_release);
+}
+
 static void *scheduler_main(void *arg) {
     (void)arg;
+    if (g_rt_prio > 0) {
+        struct sched_param sp = {.sched_priority = g_rt_prio};
+        (void)pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);  /* may be refused */
+    }
+    {
+        int policy;
+        struct sched_param sp;
+        g_rt_state = pthread_getschedparam(pthread_self(), &policy, &sp) == 0
+                     && policy == SCHED_FIFO;
+    }
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
     while (!g_stop) {
         next.tv_nsec += 1000000L;            /* 1 kHz */
         if (next.tv_nsec >= 1000000000L) { next.tv_sec++; next.tv_nsec -= 1000000000L; }
+        double t_start = now_s();
+        pthread_mutex_lock(&g_mu);
+        g_tick_pos_t = g_tick_force_t = NAN;
+        g_tick_force_sets = 0;
+        pthread_mutex_unlock(&g_mu);
         for (int i = 0; i < MAX_CALLBACKS; i++) {
             HDSchedulerCallback cb;
             void *data;
@@ -235,6 +309,7 @@ static void *scheduler_main(void *arg) {
                 pthread_mutex_unlock(&g_mu);
             }
         }
+        log_tick(t_start);
         g_ticks++;
         g_in_frame = 0;   /* a callback that forgot hdEndFrame does not poison the next tick */
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL);
@@ -288,6 +363,7 @@ void fake_hd_script(const double p0[3], const double amp[3], const double freq_h
     memcpy(g_p0, p0, sizeof g_p0);
     memcpy(g_amp, amp, sizeof g_amp);
     memcpy(g_freq_hz, freq_hz, sizeof g_freq_hz);
+    g_square = 0;
     g_t0 = now_s();
     pthread_mutex_unlock(&g_mu);
 }
@@ -295,6 +371,44 @@ void fake_hd_script(const double p0[3], const double amp[3], const double freq_h
 void fake_hd_set_position(double x, double y, double z) {
     double p0[3] = {x, y, z}, zero[3] = {0, 0, 0};
     fake_hd_script(p0, zero, zero);
+}
+
+void fake_hd_square(const double a[3], const double b[3], double half_period_s) {
+    pthread_mutex_lock(&g_mu);
+    memcpy(g_sq_a, a, sizeof g_sq_a);
+    memcpy(g_sq_b, b, sizeof g_sq_b);
+    g_sq_half_s = half_period_s > 0 ? half_period_s : 1.0;
+    g_square = 1;
+    g_t0 = now_s();
+    pthread_mutex_unlock(&g_mu);
+}
+
+void fake_hd_set_realtime(int prio) { g_rt_prio = prio; }
+
+int fake_hd_realtime(void) { return g_rt_state; }
+
+int fake_hd_log_start(long capacity) {
+    if (g_thread_running || capacity < 1) return -1;   /* call before hdStartScheduler */
+    free(g_log);
+    g_log = malloc((size_t)capacity * FAKE_HD_LOG_FIELDS * sizeof(double));
+    g_log_cap = g_log ? capacity : 0;
+    atomic_store(&g_log_n, 0);
+    return g_log ? 0 : -1;
+}
+
+long fake_hd_log_read(double *out, long max) {
+    long n = atomic_load_explicit(&g_log_n, memory_order_acquire);
+    if (n > max) n = max;
+    if (n > 0) memcpy(out, g_log, (size_t)n * FAKE_HD_LOG_FIELDS * sizeof(double));
+    return n;
+}
+
+void fake_hd_log_stop(void) {
+    if (g_thread_running) return;
+    free(g_log);
+    g_log = NULL;
+    g_log_cap = 0;
+    atomic_store(&g_log_n, 0);
 }
 
 void fake_hd_set_buttons(int buttons) { g_buttons = buttons; }
