@@ -45,7 +45,7 @@ Gains hot reload: a ``Gains`` message, or a change of ``gains_file`` (a
 of the groups it names; an update naming an unknown group is rejected whole
 (:class:`lfh_casadi.loop.gains.GainsTable`). With ``gains_ramp_s > 0`` the
 new gains are reached by a linear ramp over that time, so the force has no
-step (default 0: at once, as before); each sample carries the gains of its tick (source
+step (default 0.2 s; 0: at once); each sample carries the gains of its tick (source
 ``"<source> (ramping)"`` during the ramp).
 
 Blinded A/B
@@ -108,7 +108,7 @@ class HapticSettings(LawSettings):
     #: gains-*.toml to watch and hot-reload (None: none)
     gains_file: str | None = None
     #: time a gains update ramps from the old gains to the new [s] (0: at once)
-    gains_ramp_s: float = 0.0
+    gains_ramp_s: float = 0.2
     #: gains-*.toml of the blinded set A (with gains_b_file; None: no A/B)
     gains_a_file: str | None = None
     #: gains-*.toml of the blinded set B

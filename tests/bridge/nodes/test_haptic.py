@@ -25,8 +25,10 @@ pytestmark = pytest.mark.timeout(60)
 
 KEYS = Keys("hl_test")
 GAINS = M.Gains(("person", "tree"), [1.0, 0.5], [2.0, 1.5], "nominal")
+# gains updates at once: the hot-reload tests check the new gains' force; the ramp
+# (default 0.2 s) has its own tests below and in tests/lfh_casadi/loop/test_gain_ramp.py
 SETTINGS = HapticSettings(dim=3, m_max=4, k_f=2.0, f_max=5.0, dt_ref=0.5, stale_s=0.1,
-                          ramp_s=0.1, device_timeout_s=0.05)
+                          ramp_s=0.1, device_timeout_s=0.05, gains_ramp_s=0.0)
 X_P, X_V, X_VD = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([1.5, 0.3, 0.0])
 
 
@@ -166,8 +168,9 @@ def test_stale_state_ramps_the_force_to_zero_and_back() -> None:
     with Rig() as rig:
         time.sleep(0.3)
         rig.send["state"] = False
-        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_TRIPPED)
-        assert "stale state" in st.message
+        # (on a loaded machine the rows may go stale for a moment too: wait for the state's trip)
+        st = rig.wait_status(lambda s: s.watchdog == M.WATCHDOG_TRIPPED
+                             and "stale state" in s.message)
         assert st.counters.get("watchdog/state_stale", 0) >= 1
         rig.clear()
         time.sleep(0.2)
