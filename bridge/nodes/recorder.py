@@ -12,8 +12,8 @@ Only payloads that decode as their key's type are written (any client can
 put bytes on the bus, and a standard reader's decode loop stops at the
 first one that does not decode): the others are dropped and counted,
 ``dropped/<key>/undecodable`` in the status. The check is the CDR parser
-of the type's schema (:func:`bridge.recording.decodes_as`, about 10 % of a
-core at 1 kHz of samples; ``scripts/bench_record.py``).
+of the type's schema (:func:`bridge.recording.decodes_as`: about 40 µs per
+sample, 4 % of a core at 1 kHz; ``scripts/bench_record.py``).
 
 Payloads wait in a Zenoh FIFO channel (no Python on the network thread, so
 a busy writer never stalls the link); one writer thread blocks on it, writes

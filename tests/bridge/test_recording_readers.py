@@ -153,6 +153,30 @@ def test_each_compression_round_trips_in_both_readers(tmp_path, compression) -> 
     assert len(list(R.read_messages(tmp_path / "bag"))) == len(sent)
 
 
+def test_frames_and_samples_load_the_same_from_every_compression(tmp_path) -> None:
+    """The frame index (lfh annotate) and the session (lfh fit) read compressed chunks."""
+    loaded = {}
+    for compression in R.COMPRESSIONS:
+        folder = tmp_path / compression
+        with R.RecordingWriter(folder, compression=compression) as w:
+            for j in range(200):
+                w.write(KEYS.sample.key, M.Sample.ros_type, 10_000 + j * 1_000_000,
+                        M.encode(sample(j)))
+                if j % 20 == 5:
+                    img = np.full((6, 8, 3), j, dtype=np.uint8)
+                    w.write(KEYS.image("rgb").key, M.Image.ros_type, 10_000 + j * 1_000_000,
+                            M.encode(M.Image.from_array(img, "rgb8")))
+                if j % 50 == 49:
+                    w.flush()
+        frames = R.load_frames(folder)
+        loaded[compression] = (R.load_session(folder).t, frames.t,
+                               [frames(t)[0, 0, 0] for t in frames.t])
+    assert loaded["none"][2] == list(range(5, 200, 20))
+    for compression in ("zstd", "lz4"):
+        for a, b in zip(loaded[compression], loaded["none"], strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
 def test_metadata_yaml_carries_the_qos_profiles_as_ros2_bag_writes_them(tmp_path) -> None:
     from ruamel.yaml import YAML
 

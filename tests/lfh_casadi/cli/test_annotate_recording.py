@@ -80,7 +80,7 @@ def write_recording(path: Path, images: bool = True) -> Path:
             items.append((ns, KEYS.image("depth").key,
                           M.encode(M.Image.from_array(depth(k), "32FC1", ns))))
     items.sort(key=lambda it: it[0])
-    with R.RecordingWriter(path, flush_s=1.0) as w:
+    with R.RecordingWriter(path, flush_s=1.0, compression="none") as w:   # cuts land in frames
         for i, (ns, key, data) in enumerate(items):
             w.write(key, KEYS.spec_for(key).ros_type, ns, data)   # as the recorder does
             if i % 37 == 36:
