@@ -230,11 +230,14 @@ def test_the_recorder_counts_samples_lost_before_it_by_their_seq(tmp_path) -> No
             sent = [*range(10, 20), *range(25, 30), *range(3, 6)]   # 5 lost; then a restart
             for j in sent:
                 s.put(KEYS.sample.key, M.encode(sample(j)))
+                if j == 12:   # bytes that are no Sample: dropped, counted, not a seq
+                    s.put(KEYS.sample.key, M.encode(sample(99))[:-8])
             assert wait_until(lambda: rec.per_key.get(KEYS.sample.key, 0) == len(sent), 10.0)
             counters = rec.status().counters
     assert rec.samples_missing == 5
     assert counters["samples/missing"] == 5 and counters["samples/gaps"] == 1, counters
-    assert counters["received"] == counters["written"]
+    assert counters[f"dropped/{KEYS.sample.key}/undecodable"] == 1, counters
+    assert counters["received"] == counters["written"] + 1
     got = [M.decode_sample(m.data).seq for m in R.read_messages(tmp_path / "bag")
            if m.key == KEYS.sample.key]
     assert got == sent
