@@ -16,7 +16,10 @@ Columns:
 * ``core_pct_1khz``: that CPU at the flight's rates (1 kHz of samples plus the
   frames), in percent of one core: what the recorder takes from the rig;
 * ``mb_per_min``: file size per minute of flight [MB];
-* ``ratio``: file size relative to ``none``.
+* ``ratio``: file size relative to ``none``;
+* ``recover_s_min``: ``lfh record --recover`` of that file cut 100 bytes
+  before its end, seconds per minute of flight (it reads, checks and
+  rewrites every message).
 
 Usage::
 
@@ -89,9 +92,17 @@ def run(folder: Path, compression: str, check: bool, payloads: list[bytes],
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     size = w.mcap_path.stat().st_size
     msgs = w.messages
+    with open(w.mcap_path, "r+b") as f:       # as a kill leaves it: no summary, no footer
+        f.truncate(size - 100)
+    (folder / "metadata.yaml").unlink()
+    t_rec = time.perf_counter()
+    report = R.recover(folder)
+    t_rec = time.perf_counter() - t_rec
+    assert report.needed and report.messages > 0
     return {"write_msgs_s": msgs / wall, "cpu_us_msg": cpu / msgs * 1e6,
             "core_pct_1khz": cpu / seconds * 100.0,
-            "mb_per_min": size / seconds * 60 / 1e6, "size": size}
+            "mb_per_min": size / seconds * 60 / 1e6, "size": size,
+            "recover_s_min": t_rec / seconds * 60}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,14 +134,15 @@ def main(argv: list[str] | None = None) -> int:
           + (f" + {args.frames_hz:g} Hz 640x480 rgb8 frames" if args.frames_hz else "")
           + f", best of {args.repeat}")
     head = ("compression", "check", "write_msgs_s", "cpu_us_msg", "core_pct_1khz",
-            "mb_per_min", "ratio")
+            "mb_per_min", "ratio", "recover_s_min")
     print("  ".join(f"{h:>13}" for h in head))
     base = best[("none", True)]["size"]
     for comp, check in rows:
         r = best[(comp, check)]
         cells = (comp, "on" if check else "off", f"{r['write_msgs_s']:.0f}",
                  f"{r['cpu_us_msg']:.1f}", f"{r['core_pct_1khz']:.1f}",
-                 f"{r['mb_per_min']:.1f}", f"{r['size'] / base:.2f}")
+                 f"{r['mb_per_min']:.1f}", f"{r['size'] / base:.2f}",
+                 f"{r['recover_s_min']:.1f}")
         print("  ".join(f"{c:>13}" for c in cells))
     return 0
 
