@@ -392,6 +392,7 @@ int fake_hd_log_start(long capacity) {
     free(g_log);
     g_log = malloc((size_t)capacity * FAKE_HD_LOG_FIELDS * sizeof(double));
     g_log_cap = g_log ? capacity : 0;
+    if (g_log) memset(g_log, 0, (size_t)capacity * FAKE_HD_LOG_FIELDS * sizeof(double));  /* no page faults later */
     atomic_store(&g_log_n, 0);
     return g_log ? 0 : -1;
 }
