@@ -5,7 +5,9 @@ recording as R``):
 
 * :mod:`~bridge.recording.writer`: :class:`RecordingWriter`, the flushing
   MCAP writer the recorder node uses (raw CDR payloads on the ROS 2 topic of
-  each key, rosbag2 metadata; a killed recorder loses at most ``flush_s``);
+  each key, only those that decode as their type (:func:`decodes_as`),
+  chunks compressed (:data:`COMPRESSIONS`), the bus QoS (:func:`bus_qos`),
+  rosbag2 metadata; a killed recorder loses at most ``flush_s``);
 * :mod:`~bridge.recording.reader`: :func:`read_messages`, the tolerant
   non-seeking reader (intact and truncated recordings read the same way,
   up to the cut), :func:`mcap_files`, :class:`ReadReport`;
