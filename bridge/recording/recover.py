@@ -48,7 +48,7 @@ from bridge.recording.reader import (
     take,
     walk_file,
 )
-from bridge.recording.writer import COMPRESSIONS, DEFAULT_FLUSH_S, RecordingWriter
+from bridge.recording.writer import COMPRESSIONS, DEFAULT_FLUSH_S, RecordingWriter, lock_file
 
 log = logging.getLogger(__name__)
 
@@ -180,8 +180,8 @@ def recover(path: str | Path, compression: str | None = None) -> RecoveryReport:
     Raises
     ------
     RecordingError
-        ``path`` is not a rosbag2 folder with one MCAP file, or the file is
-        not MCAP.
+        ``path`` is not a rosbag2 folder with one MCAP file, the file is
+        not MCAP, or its recorder still writes it.
     """
     path = Path(path)
     if not path.is_dir():
@@ -199,6 +199,17 @@ def recover(path: str | Path, compression: str | None = None) -> RecoveryReport:
     if not needs_recovery(path):
         return report
     report.needed = True
+    with open(src, "rb") as held:   # the writer's lock: no recorder writes it, no other recovery
+        if not lock_file(held):
+            raise RecordingError("path", "is being written (its recorder still runs, or another "
+                                         "recovery): stop it, then recover", str(src))
+        _rebuild(src, report, compression)
+    return report
+
+
+def _rebuild(src: Path, report: RecoveryReport, compression: str | None) -> None:
+    """Rebuild the one MCAP file ``src`` (steps 2 and 3 of the module docstring)."""
+    path = report.path
     if compression is None:
         report.compression = _chunk_compression(src)
     else:
@@ -231,4 +242,3 @@ def recover(path: str | Path, compression: str | None = None) -> RecoveryReport:
         os.replace(tmp, path / "metadata.yaml")
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return report

@@ -103,6 +103,25 @@ def ros_topic(key: str) -> str:
     return "/" + str(key).lstrip("/")
 
 
+def lock_file(fh: Any) -> bool:
+    """Take the exclusive advisory lock (``flock``) of an open file, without waiting.
+
+    The writer holds it while the file is open; the kernel drops it when the
+    process ends, SIGKILL included, so :func:`bridge.recording.recover`
+    knows a recording whose writer still runs. Returns whether the lock was
+    taken (``True`` where ``flock`` does not exist).
+    """
+    try:
+        import fcntl
+    except ImportError:   # no flock (Windows): no protection
+        return True
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
 def _flushing_writer_classes() -> tuple[type, Any]:
     """Rosbags' Writer with an MCAP storage that closes chunks by age (built once)."""
     global _CLASSES
@@ -222,9 +241,10 @@ class RecordingWriter:
         return self.path / f"{self.path.name}.mcap"
 
     def open(self) -> RecordingWriter:
-        """Create the folder and the MCAP file."""
+        """Create the folder and the MCAP file (locked while open: see :func:`lock_file`)."""
         self._writer.open()
         self._writer.storage.set_compression(self.compression)
+        lock_file(self._writer.storage.bio)
         self._open = True
         return self
 

@@ -407,3 +407,17 @@ def test_recover_refuses_what_is_not_a_recording_folder(tmp_path) -> None:
                            str(tmp_path / "bag")], cwd=REPO_ROOT, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 2 and "takes no output folder" in done.stderr
+
+
+def test_recover_refuses_a_recording_whose_writer_still_runs(tmp_path) -> None:
+    from bridge.errors import RecordingError
+
+    w = R.RecordingWriter(tmp_path / "bag").open()
+    w.write(KEYS.sample.key, M.Sample.ros_type, 1, M.encode(sample(0)))
+    w.flush()
+    size = w.mcap_path.stat().st_size
+    with pytest.raises(RecordingError, match="is being written"):
+        R.recover(tmp_path / "bag")
+    assert w.mcap_path.stat().st_size == size and not (tmp_path / "bag" / "bag.mcap.cut").exists()
+    w.close()                                   # the lock goes with the writer
+    assert not R.recover(tmp_path / "bag").needed
