@@ -12,9 +12,9 @@ Only payloads that decode as their channel's type are stored
 one independent readers use); any client can put bytes on the bus, and a
 standard reader's decode loop stops at the first payload that does not
 decode. The others are counted per key (:attr:`RecordingWriter.undecodable`).
-Every channel offers the QoS profile of the bus (:data:`BUS_QOS`, written as
-``ros2 bag`` writes ``offered_qos_profiles``). Chunks are compressed with
-``lz4`` (default), ``zstd`` or not at all (:data:`COMPRESSIONS`).
+Every channel offers the QoS profile of the bus (:func:`bus_qos`, written
+as ``ros2 bag`` writes ``offered_qos_profiles``). Chunks are compressed
+with ``lz4`` (default), ``zstd`` or not at all (:data:`COMPRESSIONS`).
 
 rosbags' MCAP writer keeps the open chunk in memory and closes it at 1 MiB,
 which at 1 kHz is about 0.5 s of data: a killed recorder (SIGKILL, power
@@ -87,7 +87,7 @@ def decodes_as(ros_type: str, data: bytes | memoryview) -> bool:
     type's definition (the schema :class:`RecordingWriter` writes), which
     refuses bytes it cannot parse and bytes left over. Canonical
     ``TwistStamped`` / ``WrenchStamped`` bytes pass by the fixed-offset
-    reader of :mod:`bridge.cdr` (1 µs instead of 6). Never raises.
+    reader of :mod:`bridge.cdr` (a third of the parser's time). Never raises.
     """
     if ros_type in _PAIR_TYPES and cdr.unpack_stamped_pair(data) is not None:
         return True
