@@ -36,10 +36,11 @@ Measured from the fake scheduler's log:
 * ``period_jitter_us``: ``|period - 1 ms|`` of the scheduler's ticks;
 * ``missed_ticks``: ticks the scheduler could not start on time
   (``round(period / 1 ms) - 1`` for each period > 1.5 ms); ``ticks``;
-* ``stylus_to_force_ms``: from the first tick that read a new stylus
-  position to the first force set that answers it (``|F|`` past half of
-  0.95 N, or back below); ``unanswered`` steps got no answer before the
-  next step.
+* ``stylus_to_force_ms``: from the first tick that read the stylus past
+  the band (a step towards the wall) to the first force set that answers it
+  (``|F|`` past half of its 0.95 N; steps back are not used, since a
+  watchdog's zero force would answer them too); ``unanswered`` steps got no
+  answer before the next step towards the wall.
 
 Usage::
 
@@ -238,14 +239,13 @@ def analyse(log: np.ndarray, window: tuple[float, float],
     f_norm = np.linalg.norm(w[:, 7:10], axis=1)
     read = np.isfinite(pos_t)
     idx = np.flatnonzero(read)
-    steps = [i for a, i in zip(idx[:-1], idx[1:], strict=True) if pos_z[i] != pos_z[a]]
+    # only the steps towards the wall: a zero force can also come from a watchdog
+    steps = [i for a, i in zip(idx[:-1], idx[1:], strict=True)
+             if pos_z[i] != pos_z[a] and pos_z[i] == STYLUS_B[2]]
     lat, unanswered = [], 0
     for k, i in enumerate(steps):
         stop = steps[k + 1] if k + 1 < len(steps) else len(w)
-        towards = pos_z[i] == STYLUS_B[2]
-        ok = np.isfinite(f_t[i:stop]) & ((f_norm[i:stop] > FORCE_B_N / 2) if towards
-                                         else (f_norm[i:stop] < FORCE_B_N / 2))
-        j = np.flatnonzero(ok)
+        j = np.flatnonzero(np.isfinite(f_t[i:stop]) & (f_norm[i:stop] > FORCE_B_N / 2))
         if j.size:
             lat.append((f_t[i + j[0]] - pos_t[i]) * 1e3)
         else:
@@ -387,8 +387,9 @@ def _fmt(v: float | None, nd: int = 1) -> str:
 
 def table(result: dict[str, Any]) -> str:
     """Return the side-by-side table with the targets."""
-    rows = [f"{'path':9} {'condition':9} {'tick p50/p99/max us':>22} {'jitter p99 us':>13} "
-            f"{'missed/ticks':>13} {'stylus->force p50/p99 ms':>25}  targets"]
+    rows = [f"{'path':14} {'condition':9} {'tick p50/p99/max us':>26} {'compute p99':>11} "
+            f"{'jitter p99 us':>13} {'missed/ticks':>13} {'stylus->force p50/p99 ms':>25}  "
+            "targets"]
     for path in (*PATHS, BASELINE):
         for cond in CONDITIONS:
             r = result[path].get(cond)
@@ -403,8 +404,10 @@ def table(result: dict[str, Any]) -> str:
                 checks = (("missed", ok_miss),)
             marks = " ".join(f"{n}:{'ok' if ok else 'MISS'}" for n, ok in checks)
             un = f" ({s['unanswered']} unanswered)" if s["unanswered"] else ""
-            rows.append(f"{path:9} {cond:9} {_fmt(t['p50']):>6}/{_fmt(t['p99']):>6}/"
-                        f"{_fmt(t['max'], 0):>8} {_fmt(r['period_jitter_us']['p99']):>13} "
+            comp = r.get("servo_compute_us", {}).get("p99")
+            rows.append(f"{path:14} {cond:9} {_fmt(t['p50']):>8}/{_fmt(t['p99']):>9}/"
+                        f"{_fmt(t['max'], 0):>7} {_fmt(comp):>11} "
+                        f"{_fmt(r['period_jitter_us']['p99']):>13} "
                         f"{r['missed_ticks']:>6}/{r['ticks']:<6} "
                         f"{_fmt(s['p50'], 3):>12}/{_fmt(s['p99'], 3):<12}  {marks}{un}")
     return "\n".join(rows)
@@ -475,7 +478,8 @@ def main(argv: list[str] | None = None) -> int:
           f"scheduler SCHED_FIFO: "
           f"{all(r.get('scheduler_realtime') for p_ in PATHS for r in result[p_].values())}; "
           f"{BASELINE}: the fake scheduler with no callback (the machine's timer wake-ups); "
-          "tick = the servo callback's duration (incl. the GIL wait on today's path)")
+          "tick = the servo callback's duration (incl. the GIL wait on today's path); "
+          "compute = the C servo's own tick_ns")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
     return 0
