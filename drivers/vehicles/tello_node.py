@@ -20,7 +20,8 @@ Frames and units
 World frame = the Tello's takeoff frame: x forward at yaw 0, y left, z up
 (ENU-like, as on the rest of the bus). The command is rotated into the body
 frame with the current heading and scaled so that ``full_scale_m_s`` is stick
-100 (clamped to ±100), see :func:`drivers.vehicles.tello_wire.world_to_rc`. The published
+100 (a faster command is scaled down as a vector, keeping its direction),
+see :func:`drivers.vehicles.tello_wire.world_to_rc`. The published
 position is dead-reckoned in x and y from the Tello's velocity (it drifts;
 the Tello has no position sensor) and is the height ``h`` in z.
 
@@ -179,7 +180,7 @@ class TelloVehicle(Vehicle):
 
     def send_velocity(self, vel_world_m_s: np.ndarray, yaw_rate_rad_s: float,
                       stamp_ns: int) -> None:
-        """Send the ``rc`` sticks of a world-frame velocity (scaled, clamped)."""
+        """Send the ``rc`` sticks of a world-frame velocity (scaled, direction kept)."""
         s = self.settings
         with self._lock:
             yaw = self._yaw_rad

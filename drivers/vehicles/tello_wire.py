@@ -146,7 +146,7 @@ def parse_state(packet: bytes | str) -> TelloState:
 
 def world_to_rc(vel_world_m_s: np.ndarray, yaw_rate_rad_s: float, yaw_rad: float,
                 full_scale_m_s: float, full_scale_yaw_rad_s: float) -> tuple[int, int, int, int]:
-    """Return the ``rc a b c d`` sticks of a world-frame velocity command (scaled, clamped).
+    """Return the ``rc a b c d`` sticks of a world-frame velocity command (direction kept).
 
     Parameters
     ----------
@@ -165,19 +165,34 @@ def world_to_rc(vel_world_m_s: np.ndarray, yaw_rate_rad_s: float, yaw_rad: float
     tuple of int
         ``(a, b, c, d)``: right, forward, up, clockwise yaw, each in
         ``-100..100``; non-finite inputs give 0.
+
+    Notes
+    -----
+    A velocity beyond full scale is scaled down as a vector (all three
+    translation sticks by one factor, so that the largest is ±100), as the
+    MAVLink node scales a command above ``max_speed_m_s``: the direction is
+    kept. Clamping each stick on its own would turn it (world ``(3, -1)``
+    at heading 90° would fly 45° off the body axis instead of 18.4°). The
+    yaw stick is clamped on its own (it is a separate axis).
     """
     vx, vy, vz = (float(v) for v in vel_world_m_s)
+    if not all(math.isfinite(v) for v in (vx, vy, vz)):
+        vx = vy = vz = 0.0
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     forward = c * vx + s * vy
     left = -s * vx + c * vy
+    sticks = [100.0 * v / full_scale_m_s for v in (-left, forward, vz)]
+    peak = max(abs(v) for v in sticks)
+    if peak > 100.0:
+        sticks = [v * (100.0 / peak) for v in sticks]
 
-    def stick(value: float, full: float) -> int:
+    def stick(value: float) -> int:
         if not math.isfinite(value):
             return 0
-        return int(max(-100, min(100, round(100.0 * value / full))))
+        return int(max(-100, min(100, round(value))))
 
-    return (stick(-left, full_scale_m_s), stick(forward, full_scale_m_s),
-            stick(vz, full_scale_m_s), stick(-yaw_rate_rad_s, full_scale_yaw_rad_s))
+    yaw = 100.0 * -yaw_rate_rad_s / full_scale_yaw_rad_s
+    return (stick(sticks[0]), stick(sticks[1]), stick(sticks[2]), stick(yaw))
 
 
 def tello_to_world(state: TelloState, vel_unit_m_s: float = 0.1) -> tuple[np.ndarray, float]:

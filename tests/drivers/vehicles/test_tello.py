@@ -67,9 +67,28 @@ def test_world_velocity_maps_to_body_sticks_through_the_heading_and_clamps() -> 
     # heading +90 deg (nose along world y): world y is forward, world x is right
     assert world_to_rc([0, 0.5, 0], 0.0, math.pi / 2, fs, fy) == (0, 50, 0, 0)
     assert world_to_rc([0.5, 0, 0], 0.0, math.pi / 2, fs, fy) == (50, 0, 0, 0)
-    # clamped to +-100, non-finite -> 0
+    # scaled to +-100 as a vector, yaw clamped on its own, non-finite -> 0
     assert world_to_rc([9, -9, 9], 99.0, 0.0, fs, fy) == (100, 100, 100, -100)
     assert world_to_rc([math.nan, 0, 0], math.inf, 0.0, fs, fy) == (0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("vel, yaw_deg", [([3, -1, 0], 90), ([0.4, 2.5, -1.0], 30),
+                                          ([-5, 1, 2], -135), ([0.2, 0.1, 0.0], 10)])
+def test_a_command_beyond_full_scale_keeps_its_direction(vel, yaw_deg) -> None:
+    fs = 0.8
+    a, b, c, _ = world_to_rc(vel, 0.0, math.radians(yaw_deg), fs, 1.0)
+    # back to the world frame by hand: right = -left, rotate (forward, left) by the heading
+    y = math.radians(yaw_deg)
+    fwd, left = b, -a
+    back = np.array([math.cos(y) * fwd - math.sin(y) * left,
+                     math.sin(y) * fwd + math.cos(y) * left, c], float)
+    v = np.asarray(vel, float)
+    cos = back @ v / (np.linalg.norm(back) * np.linalg.norm(v))
+    assert math.degrees(math.acos(min(cos, 1.0))) < 0.7     # stick rounding only
+    if np.linalg.norm(v) / fs > 1:
+        assert max(abs(a), abs(b), abs(c)) == 100
+    else:
+        np.testing.assert_allclose(back / 100 * fs, v, atol=fs / 100)   # half a stick
 
 
 def test_tello_state_maps_to_world_velocity_and_counter_clockwise_heading() -> None:
@@ -184,6 +203,24 @@ def test_bus_velocity_reaches_the_drone_as_rc_and_its_state_comes_back(bus) -> N
     np.testing.assert_allclose(last.vel_m_s, [0.5, 0.0, 0.2], atol=0.11)
     assert last.pos_m[2] > 0.8                     # takeoff height 0.8 m plus the climb
     assert peer.words()[:2] == ["command", "takeoff"] and peer.words()[-1] == "land"
+
+
+def test_a_fast_diagonal_command_flies_its_heading_on_the_peer(bus) -> None:
+    # world (3, -1) at heading 90 deg: clamping each stick gave rc (100, -100), 45 deg off
+    # the body axis; the direction is atan(1/3) = 18.4 deg, measured on the peer's motion
+    session, bus_settings = bus
+    keys = Keys("t1")
+    peer = TelloPeer(state_port=free_port())
+    peer.yaw_deg = -90.0                       # clockwise: nose along world +y
+    with peer, node_for(peer, bus_settings, takeoff=True, full_scale_m_s=1.0):
+        with Publisher(session, keys.cmd_vel.key, lambda: cmd([3.0, -1.0, 0.0])):
+            assert wait_until(lambda: peer.rc == (100, -33, 0, 0), 3.0), peer.rc
+            time.sleep(0.1)
+            vx, vy, _ = peer.vel_m_s           # takeoff frame: x forward, y right
+    world = np.array([vx, -vy])
+    off_deg = math.degrees(math.acos(world @ [3, -1] / (np.linalg.norm(world) * math.sqrt(10))))
+    assert off_deg < 0.5, (world, off_deg)      # stick rounding (33 for 33.3) only
+    assert np.linalg.norm(world) == pytest.approx(math.hypot(1.0, 0.33), rel=0.01)
 
 
 def test_commands_stop_the_drone_hovers_within_the_timeout(bus) -> None:
