@@ -19,6 +19,8 @@ thread at the device rate:
   :meth:`TimedServo.set_stylus`; the force of the last tick is in
   :meth:`TimedServo.output`.
 
+While a runner runs, it is the servo's one ticking thread: do not call
+``Servo.tick`` meanwhile, and close the servo only after stopping the runner.
 The Python side feeds the servo (``Servo.set_state`` / ``set_rows`` /
 ``set_gains``, from any thread) and drains its records (``Servo.drain``).
 If that side stalls, the servo's stale-input ramp takes the force to zero on

@@ -196,7 +196,7 @@ def test_the_scheduler_thread_keeps_its_rate_while_a_python_thread_holds_the_gil
     with OpenHapticsDevice(ctrl_path):
         c0, c1 = _busy_with_the_gil(1.2)
     cticks = _ticks_in(_log(ctrl), c0, c1)
-    assert len(cticks) < 0.5 * 1000 * (c1 - c0)
+    assert np.diff(np.r_[c0, cticks]).max() > 0.3     # a tick waited a switch interval
 
 
 def test_stale_inputs_ramp_the_force_to_zero_on_the_device_when_the_feeder_stops(
@@ -223,10 +223,13 @@ def test_stale_inputs_ramp_the_force_to_zero_on_the_device_when_the_feeder_stops
     t, fz = log[:, 6], log[:, 9]
     stale_from = last + SETTINGS.stale_s
     after = t > stale_from
-    # scale(t) = 1 - (t - first stale tick) / ramp_s, to within a tick or two
-    expected = f_fresh[2] * np.clip(1.0 - (t[after] - stale_from) / SETTINGS.ramp_s, 0.0, 1.0)
+    # scale(t) = 1 - (t - t_fresh) / ramp_s from the last fresh tick t_fresh on (lfh_servo.h
+    # step 7: each tick takes dt / ramp_s off); the log's times are the device's, µs later
+    t_fresh = t[t <= stale_from].max()
+    expected = f_fresh[2] * np.clip(1.0 - (t[after] - t_fresh) / SETTINGS.ramp_s, 0.0, 1.0)
     slope = f_fresh[2] / SETTINGS.ramp_s
-    assert np.all(np.abs(fz[after] - expected) <= slope * 0.004 + 1e-9)
+    assert after.sum() > 100
+    assert np.all(np.abs(fz[after] - expected) <= slope * 0.001 + 1e-9)
     assert np.all(np.diff(fz[after]) <= 1e-12)           # it only falls
     assert np.allclose(fz[(t > last) & (t < stale_from - 0.002)], f_fresh[2])
 
