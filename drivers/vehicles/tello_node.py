@@ -45,6 +45,15 @@ The generic vehicle node (:mod:`drivers.vehicles.node`) runs them around a
 
 Status: rates ``cmd_vel_hz``, ``rc_hz``, ``state_hz``; the link's packet
 counters as ``tello/<key>`` (:attr:`drivers.vehicles.tello.TelloClient.counts`).
+
+Video
+-----
+With ``--video`` (``TelloSettings.video``, extra ``tello``: PyAV) the node
+sends ``streamon``, decodes the H.264 stream arriving at ``--video-address``
+(default ``0.0.0.0:11111``) and publishes each frame as ``Image`` ``rgb8`` on
+``lfh/<robot>/image/<--video-camera>`` (default ``rgb``), rate ``video_hz``.
+A lost stream is counted as ``fault/video_lost``, the status goes WARN and
+``streamon`` is retried; flying goes on. See :mod:`drivers.vehicles.tello_video`.
 """
 
 from __future__ import annotations
@@ -53,8 +62,10 @@ import argparse
 import logging
 import math
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -66,6 +77,7 @@ from drivers.node_cli import driver_parser, finish_parser, host_port, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from drivers.vehicles.tello import COMMAND_PORT, STATE_PORT, TELLO_IP, TelloClient
+from drivers.vehicles.tello_video import VIDEO_PORT, TelloVideoFeed, TelloVideoSettings
 from drivers.vehicles.tello_wire import TelloState, tello_to_world, world_to_rc
 from lfh_casadi.checks import require_positive
 from lfh_casadi.errors import ValidationError
@@ -109,6 +121,8 @@ class TelloSettings:
     max_send_faults: int = 5
     #: frame name of commands and state
     frame_id: str = "world"
+    #: the video (streamon, decode, image/<camera>); None: no video
+    video: TelloVideoSettings | None = None
 
     def __post_init__(self) -> None:
         require_positive(self, "full_scale_m_s", "full_scale_yaw_rad_s", "vel_unit_m_s",
@@ -247,6 +261,31 @@ class TelloNode(VehicleNode):
         vehicle = TelloVehicle(settings)
         self.settings, self.client = settings, vehicle.client
         super().__init__(keys, vehicle, settings.node_settings(), bus, status_period_s)
+        #: the video part (None without ``settings.video``)
+        self.video = (TelloVideoFeed(self, self.client, settings.video)
+                      if settings.video is not None else None)
+
+    # -- video hooks (drivers.vehicles.tello_video); without video these do nothing more
+
+    def _declare(self, session: Any) -> None:
+        super()._declare(session)
+        if self.video is not None:
+            self.video.start(session)
+
+    def _periodic(self, now: float) -> None:
+        super()._periodic(now)
+        if self.video is not None:
+            self.video.watch(now)
+
+    def _finish(self) -> None:
+        try:
+            if self.video is not None:
+                self.video.stop()
+        finally:
+            super()._finish()
+
+    def _warning(self) -> str | None:
+        return self.video.problem(time.monotonic()) if self.video is not None else None
 
 
 # ---------------------------------------------------------------- command line
@@ -271,6 +310,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takeoff", action="store_true", help="take off when started")
     p.add_argument("--no-land", action="store_true",
                    help="do not send land on exit unless this node took off")
+    v = TelloVideoSettings()
+    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=False,
+                   help="streamon, decode the H.264 video (PyAV: extra 'tello') and publish it "
+                        "as image/<camera> (default: no video)")
+    p.add_argument("--video-address", type=host_port, default=v.address, metavar="HOST:PORT",
+                   help=f"where the video datagrams arrive (default 0.0.0.0:{VIDEO_PORT})")
+    p.add_argument("--video-camera", default=v.camera, metavar="NAME",
+                   help="camera name of the frames, key image/NAME (default rgb)")
+    p.add_argument("--video-scale", type=float, default=v.scale, metavar="S",
+                   help="publish frames scaled by S in (0, 1] (default 1: 960x720)")
     return finish_parser(p)
 
 
@@ -278,10 +327,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the Tello driver until Ctrl-C / SIGTERM; 0 on a clean stop."""
     args = build_parser().parse_args(argv)
     # a bad setting raises here, outside run_driver's startup-error handling
+    video = (TelloVideoSettings(address=args.video_address, camera=args.video_camera,
+                                scale=args.video_scale) if args.video else None)
     settings = TelloSettings(remote=args.tello, local=args.local, state=args.state,
                              full_scale_m_s=args.full_scale, rc_rate_hz=args.rc_rate,
                              cmd_timeout_s=args.cmd_timeout, takeoff=args.takeoff,
-                             land_on_exit=not args.no_land)
+                             land_on_exit=not args.no_land, video=video)
     return run_driver(args, lambda a, bus: TelloNode(Keys(a.robot), settings, bus),
                       (DriverTimeout, CommandRejected, ValidationError, OSError),
                       lambda exc: log.error("tello: %s", exc))
