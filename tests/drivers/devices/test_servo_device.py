@@ -7,12 +7,14 @@ against the servo's own record of that tick; the scheduler's rate is held
 while a Python thread holds the GIL (with the Python ctypes callback of
 :class:`drivers.devices.haptic.OpenHapticsDevice` as the control that
 shows the GIL is really held); the stale ramp is held against its closed
-form when the Python feeder stops.
+form when the Python feeder stops; the runners' hand-offs run under
+ThreadSanitizer (``servo_hd_tsan.c``).
 """
 
 from __future__ import annotations
 
 import ctypes
+import re
 import shutil
 import subprocess
 import sys
@@ -289,3 +291,40 @@ def test_the_timer_thread_ticks_at_its_rate_with_the_stylus_python_hands_it(
     assert not tm.running
     with pytest.raises(ValidationError, match="start"):
         tm.set_stylus([0.0, 0.0, 0.0])
+
+
+def test_the_runners_hand_offs_are_race_free_under_tsan(library: Path, tmp_path: Path) -> None:
+    from lfh_casadi.qp import codegen
+
+    pkg = library.parent
+    probe = tmp_path / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    ok = subprocess.run([CC, "-fsanitize=thread", str(probe), "-o", str(tmp_path / "probe")],
+                        capture_output=True, text=True)
+    if ok.returncode != 0 or subprocess.run([str(tmp_path / "probe")]).returncode != 0:
+        pytest.skip(f"{CC} cannot build with -fsanitize=thread: {ok.stderr.strip()[:200]}")
+    inc = [f"-I{pkg}", f"-I{pkg / 'daqp' / 'include'}"]
+    qp_obj = tmp_path / "qp.o"      # number crunching of one thread: not instrumented
+    subprocess.run([CC, "-std=gnu11", "-O2", "-c", *inc, str(next(pkg.glob("lfh_force_rm_*.c"))),
+                    "-o", str(qp_obj)], check=True, capture_output=True)
+    # the stand-in HD library is not instrumented (its own globals are its business;
+    # its mutexes still order the hand-over of the callback, ThreadSanitizer intercepts them)
+    fake = tmp_path / "libfakehd.so"
+    subprocess.run([CC, "-shared", "-fPIC", "-O1", "-pthread", "-o", str(fake), str(FAKE_HD_C),
+                    "-lm"], check=True, capture_output=True)
+    exe = tmp_path / "servo_hd_tsan"
+    build = subprocess.run(
+        [CC, "-std=gnu11", "-O1", "-g", "-fsanitize=thread", "-Wall", *inc,
+         str(Path(__file__).parent / "servo_hd_tsan.c"), str(pkg / "lfh_servo_hd.c"),
+         str(pkg / "lfh_servo.c"), str(pkg / "lfh_force.c"), str(qp_obj), "-o", str(exe),
+         *codegen.WRAP_FLAGS[:3], str(pkg / "daqp" / "lib" / "libdaqpstat.a"), "-lm", "-ldl",
+         "-pthread"], capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    run = subprocess.run([str(exe), str(fake), "2"], capture_output=True, text=True, timeout=120,
+                         env={"TSAN_OPTIONS": "halt_on_error=1 exitcode=66"})
+    out = run.stdout + run.stderr
+    assert "ThreadSanitizer" not in out, out[-4000:]
+    assert run.returncode == 0, out[-4000:]
+    counts = {k: float(v) for k, v in re.findall(r"(\w+) ([\d.]+)", run.stdout.splitlines()[0])}
+    assert counts["hd_ticks"] > 1000 and counts["timer_ticks"] > 1000 and counts["reads"] > 1000
+    assert counts["torn"] == 0 and counts["back"] == 0 and counts["fault"] == 0
