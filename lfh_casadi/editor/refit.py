@@ -28,11 +28,13 @@ may be drawn from its own thread only).
 from __future__ import annotations
 
 import logging
-import multiprocessing
+import os
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -240,34 +242,46 @@ class BackgroundRefit:
 
 # ------------------------------------------------------------ child process
 
-def _serve(conn, factory: Callable[..., Any], args: tuple, kwargs: dict) -> None:
-    """Child process: build the refitter, then answer requests until ``None`` or EOF."""
+def _serve(fd_in: int, fd_out: int) -> None:
+    """Child process: read ``sys.path`` and the refitter's spec, build it, answer requests.
+
+    Requests end with ``None`` or the end of the pipe.
+    """
+    import signal
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # ctrl+c in the terminal is the editor's
+    conn_in, conn_out = Connection(fd_in, writable=False), Connection(fd_out, readable=False)
     try:
+        sys.path[:0] = [p for p in conn_in.recv() if p not in sys.path]
+        factory, args, kwargs = conn_in.recv()
         refit = factory(*args, **kwargs)
-        conn.send(("ready", None))
+        conn_out.send(("ready", None))
     except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn_out.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     while True:
         try:
-            req = conn.recv()
+            req = conn_in.recv()
         except (EOFError, OSError):
             return
         if req is None:
             return
         try:
-            conn.send(("ok", refit(req)))
+            conn_out.send(("ok", refit(req)))
         except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+            conn_out.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
 class ProcessRefitter:
     """A refitter run in a child process, built there by ``factory(*args, **kwargs)``.
 
-    The child is started at once (spawned: no state of the GUI process is
-    inherited) so its set-up runs while the user looks at the window; each
-    call sends the request and waits for the answer, releasing the GIL.  A
-    child that died is started again on the next call.
+    The child is a fresh interpreter (``sys.executable``, this process's
+    ``sys.path``; nothing of the GUI process is inherited and the caller's
+    ``__main__`` is not imported again), started at once; the first call
+    sends it the spec, and it builds the refitter.  Each call sends the
+    request and waits for the answer, releasing the GIL.  A child that died
+    is started again on the next call.
 
     Parameters
     ----------
@@ -279,47 +293,70 @@ class ProcessRefitter:
 
     def __init__(self, factory: Callable[..., Refitter], *args, **kwargs) -> None:
         self._spec = (factory, args, kwargs)
-        self._ctx = multiprocessing.get_context("spawn")
-        self._proc = None
-        self._conn = None
+        self._proc: subprocess.Popen | None = None
+        self._send = None   # Connection to the child's requests
+        self._recv_conn = None
         self._ready = False
         self._lock = threading.Lock()
         self._start()
 
+    @property
+    def pid(self) -> int | None:
+        """Process id of the child (None: not running)."""
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        """The child runs."""
+        return self._proc is not None and self._proc.poll() is None
+
     def _start(self) -> None:
-        parent, child = self._ctx.Pipe()
-        self._proc = self._ctx.Process(target=_serve, args=(child, *self._spec),
-                                       name="lfh-refit", daemon=True)
-        self._proc.start()
-        child.close()
-        self._conn = parent
-        self._ready = False
+        from multiprocessing.connection import Connection
+
+        req_r, req_w = os.pipe()    # parent -> child
+        ans_r, ans_w = os.pipe()    # child -> parent
+        code = f"from lfh_casadi.editor.refit import _serve; _serve({req_r}, {ans_w})"
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(req_r, ans_w),
+                                          stdin=subprocess.DEVNULL, close_fds=True)
+        finally:
+            os.close(req_r)
+            os.close(ans_w)
+        self._send = Connection(req_w, readable=False)
+        self._recv_conn = Connection(ans_r, writable=False)
+        self._ready = False   # the spec is sent by the first call (not by the GUI thread)
 
     def _recv(self):
         try:
-            return self._conn.recv()
+            return self._recv_conn.recv()
         except (EOFError, OSError):
-            code = self._proc.exitcode if self._proc is not None else None
-            self._conn = None
+            code = self._proc.poll() if self._proc is not None else None
+            self._stop()
             raise RefitError(f"the refit process ended (exit code {code}); it is started "
                              "again on the next edit") from None
 
     def __call__(self, request: RefitRequest) -> RefitResult:
         """Send ``request`` to the child and return its answer."""
         with self._lock:
-            if self._conn is None or self._proc is None or not self._proc.is_alive():
+            if not self.alive or self._send is None:
                 self._stop()
                 self._start()
             if not self._ready:
+                try:
+                    self._send.send(list(sys.path))
+                    self._send.send(self._spec)
+                except (BrokenPipeError, OSError):
+                    self._stop()
+                    raise RefitError("the refit process ended at its start") from None
                 kind, msg = self._recv()
                 if kind != "ready":
                     self._stop()
                     raise RefitError(f"the refit could not start: {msg}")
                 self._ready = True
             try:
-                self._conn.send(request)
+                self._send.send(request)
             except (BrokenPipeError, OSError):
-                self._conn = None
+                self._stop()
                 raise RefitError("the refit process ended; it is started again on the next "
                                  "edit") from None
             kind, out = self._recv()
@@ -328,18 +365,26 @@ class ProcessRefitter:
             return out
 
     def _stop(self, timeout: float = 1.0) -> None:
-        if self._conn is not None:
+        if self._send is not None:
             try:
-                self._conn.send(None)
+                self._send.send(None)
             except (BrokenPipeError, OSError):
                 pass
-            self._conn.close()
-            self._conn = None
+            self._send.close()
+            self._send = None
+        if self._recv_conn is not None:
+            self._recv_conn.close()
+            self._recv_conn = None
         if self._proc is not None:
-            self._proc.join(timeout)
-            if self._proc.is_alive():
+            try:
+                self._proc.wait(timeout)
+            except subprocess.TimeoutExpired:
                 self._proc.terminate()
-                self._proc.join(timeout)
+                try:
+                    self._proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self._proc.kill()
+                    self._proc.wait()
             self._proc = None
 
     def close(self, timeout: float = 2.0) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 
@@ -270,15 +272,16 @@ def test_the_child_process_gives_the_in_process_result_and_restarts_after_dying(
         assert there.version == 7
         np.testing.assert_allclose(there.theta, here.theta, rtol=1e-12)
         np.testing.assert_allclose(there.force_n, here.force_n, rtol=1e-12)
-        pid = child._proc.pid
-        child._proc.kill()                  # the child we started, by its handle
-        child._proc.join(5)
+        pid = child.pid
+        os.kill(pid, signal.SIGKILL)        # the child this test started, by its id
+        while child.alive:
+            time.sleep(0.01)
         again = child(req)                  # started again
-        assert child._proc.pid != pid
+        assert child.pid != pid
         np.testing.assert_allclose(again.theta, here.theta, rtol=1e-12)
     finally:
         child.close()
-    assert child._proc is None
+    assert child.pid is None and not child.alive
 
 
 def test_a_child_that_cannot_start_says_why(session):
@@ -309,3 +312,22 @@ def test_lfh_annotate_screenshot_draws_the_refit_and_refit_off_does_not(tmp_path
     assert lfh_main(["annotate", str(EXAMPLE), "--screenshot", str(png),
                      "--refit", "bogus"]) == 2
     assert "unknown variant 'bogus'" in capsys.readouterr().err
+
+
+def test_a_script_without_a_main_guard_can_run_the_refit_in_a_child(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from lfh_casadi.cli.annotate import LiveRefit\n"
+        "from lfh_casadi.cli.inputs import EXAMPLE, load_any\n"
+        "from lfh_casadi.editor.refit import ProcessRefitter, RefitRequest\n"
+        "s = load_any(EXAMPLE)\n"
+        "child = ProcessRefitter(LiveRefit, s, 'global')\n"
+        "print('learned', child(RefitRequest(1, s.annotations)).learned_groups)\n"
+        "child.close()\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("learned") == 1 and "person" in done.stdout
