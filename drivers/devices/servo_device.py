@@ -306,6 +306,10 @@ class ServoHapticsDevice(_Runner):
                 raise HdError("hdStartScheduler", 0, 0,
                               f"(no servo tick within {self.start_timeout_s:.1f} s)")
             time.sleep(0.001)
+        fault = int(self._c_stats().fault)
+        if fault:
+            self.stop()
+            raise HdError("servo frame", fault, 0, HD_ERROR_NAMES.get(fault, ""))
 
     def stop(self) -> None:
         """Render zero for a few ticks, stop the scheduler, release the device (idempotent)."""
