@@ -15,7 +15,25 @@ SHA-256 keyed, one 32-byte secret key). Sent:
   :data:`VELOCITY_YAW_RATE_MASK` (use vx, vy, vz and yaw rate; ignore
   position, acceleration and yaw);
 * ``COMMAND_LONG`` only when asked (arm/disarm, ``MAV_CMD_DO_SET_MODE``,
-  ``MAV_CMD_NAV_LAND``), waiting for its ``COMMAND_ACK``.
+  ``MAV_CMD_NAV_LAND``, ``MAV_CMD_SET_MESSAGE_INTERVAL``), waiting for its
+  ``COMMAND_ACK``. :meth:`MavlinkClient.request_message_rates` asks for the
+  telemetry rates the loop needs (an autopilot streams ``LOCAL_POSITION_NED``
+  at whatever its stream settings say, e.g. 10 Hz on ArduPilot, which a
+  haptic loop calls stale); a refusal or a missing ack is returned, not raised.
+
+Ids and signing
+---------------
+Our ``source_system`` / ``source_component`` default to 1 / 191
+(``MAV_COMP_ID_ONBOARD_COMPUTER``): a companion computer of vehicle 1, as
+MAVLink recommends (same system id as its autopilot) and as mavros and
+MAVSDK do. Not 255: that is the usual ground station's id, and ArduPilot's
+GCS failsafe watches the heartbeats of ``SYSID_MYGCS`` (255 by default),
+so a driver beating as 255 keeps that failsafe from seeing a lost ground
+station. With a signing key, frames that fail verification are counted
+(``bad_signature``: signed with another key; ``unsigned_rejected``: not
+signed); no heartbeat within the wait then raises :class:`SigningFailed`
+naming the signature instead of the addresses. Without a key, a vehicle
+whose frames are signed is noted (``signed_rx``): it likely drops ours.
 
 Read: ``HEARTBEAT`` (autopilot, type, armed, mode; its age is the link
 watchdog), ``LOCAL_POSITION_NED`` (position and velocity, NED),
@@ -52,7 +70,7 @@ import queue
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -75,6 +93,47 @@ MIN_SETPOINT_RATE_HZ = 20.0
 
 _ADDRESS_RE = re.compile(r"(udpin|udpout|udp|tcp|tcpin):[^:\s]+:\d{1,5}")
 
+#: telemetry the loop needs and the rates asked for by default [Hz]
+DEFAULT_MESSAGE_RATES_HZ: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 50.0),
+                                                           ("ATTITUDE", 50.0))
+#: the usual ground station's system id (not a good id for this driver)
+GCS_SYSTEM_ID = 255
+
+
+class SigningFailed(DriverTimeout):
+    """No heartbeat came through because the vehicle's frames failed MAVLink 2 signing.
+
+    Parameters
+    ----------
+    timeout_s
+        How long was waited [s].
+    peer
+        The connection string.
+    bad_signature
+        Frames signed with another key.
+    unsigned
+        Unsigned frames rejected (the vehicle does not sign).
+    """
+
+    def __init__(self, timeout_s: float, peer: str, bad_signature: int, unsigned: int) -> None:
+        super().__init__("HEARTBEAT", timeout_s, peer)
+        self.bad_signature = bad_signature
+        self.unsigned = unsigned
+        if bad_signature:
+            why = (f"{bad_signature} frames from {peer} were signed with another key: the "
+                   "signing key does not match the vehicle's; check --signing-key")
+        else:
+            why = (f"{unsigned} unsigned frames from {peer} were rejected: the vehicle does "
+                   "not sign its messages; set up signing on it or drop --signing-key")
+        self.args = (f"no valid HEARTBEAT within {timeout_s:.2f} s: MAVLink 2 signing failed; "
+                     f"{why}",)
+
+
+def _check_id(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
+        raise ValidationError(name, f"expected an int in 1..255, got {value!r}")
+    return value
+
 
 # ---------------------------------------------------------------- client
 
@@ -96,7 +155,9 @@ class MavlinkClient:
     heartbeat_timeout_s
         Vehicle heartbeat age after which :attr:`link_ok` is false.
     source_system, source_component
-        Our ids (255 and 191 = ``MAV_COMP_ID_ONBOARD_COMPUTER`` by default).
+        Our ids, 1..255 (1 and 191 = ``MAV_COMP_ID_ONBOARD_COMPUTER`` by
+        default: a companion computer of vehicle 1; see the module docstring
+        for why not 255).
     target_system, target_component
         The vehicle's ids; ``None``: taken from its first heartbeat.
     signing_key
@@ -114,7 +175,7 @@ class MavlinkClient:
     def __init__(self, address: str = "udpin:127.0.0.1:14540",
                  setpoint_rate_hz: float = 50.0, heartbeat_rate_hz: float = 1.0,
                  command_timeout_s: float | None = 0.5, heartbeat_timeout_s: float = 3.0,
-                 source_system: int = 255, source_component: int = 191,
+                 source_system: int = 1, source_component: int = 191,
                  target_system: int | None = None, target_component: int | None = None,
                  signing_key: bytes | None = None, link_id: int = 0, baud: int = 57600,
                  on_state: Callable[[MavlinkState], None] | None = None) -> None:
@@ -143,8 +204,12 @@ class MavlinkClient:
         self.heartbeat_period_s = 1.0 / float(heartbeat_rate_hz)
         self.command_timeout_s = command_timeout_s
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
-        self.source_system = source_system
-        self.source_component = source_component
+        self.source_system = _check_id("source_system", source_system)
+        self.source_component = _check_id("source_component", source_component)
+        if source_system == GCS_SYSTEM_ID:
+            log.warning("mavlink: source system %d is the usual ground station's id; on "
+                        "ArduPilot our heartbeats can hide a lost ground station from its "
+                        "GCS failsafe", GCS_SYSTEM_ID)
         self.target_system = target_system
         self.target_component = target_component
         self.signing_key = signing_key
@@ -153,7 +218,9 @@ class MavlinkClient:
         self.on_state = on_state
         #: counters: messages sent / received by kind, bad data
         self.counts: dict[str, int] = {"setpoints": 0, "heartbeats_sent": 0, "heartbeats": 0,
-                                       "bad_data": 0, "state": 0, "holds": 0}
+                                       "bad_data": 0, "state": 0, "holds": 0,
+                                       "bad_signature": 0, "unsigned_rejected": 0,
+                                       "signed_rx": 0}
         self._conn: Any = None
         self._mav2: Any = None
         self._send_lock = threading.Lock()
@@ -193,7 +260,7 @@ class MavlinkClient:
         conn.first_byte = False
         if self.signing_key is not None:
             conn.setup_signing(self.signing_key, sign_outgoing=True,
-                               allow_unsigned_callback=None, link_id=self.link_id)
+                               allow_unsigned_callback=_reject_unsigned, link_id=self.link_id)
         self._conn = conn
         self._stop.clear()
         self._t0 = time.monotonic()
@@ -292,10 +359,17 @@ class MavlinkClient:
 
         Raises
         ------
+        SigningFailed
+            If none arrives within ``timeout_s`` and the vehicle's frames
+            failed signature verification (a wrong key, or an unsigned vehicle).
         DriverTimeout
-            If none arrives within ``timeout_s``.
+            If none arrives within ``timeout_s`` otherwise.
         """
         if not self._heartbeat_event.wait(timeout_s):
+            self._count_signing()
+            bad, unsigned = self.counts["bad_signature"], self.counts["unsigned_rejected"]
+            if bad or unsigned:
+                raise SigningFailed(timeout_s, self.address, bad, unsigned)
             raise DriverTimeout("HEARTBEAT", timeout_s, self.address)
         hb = self.heartbeat
         assert hb is not None  # the event is set only after the heartbeat is stored
@@ -340,6 +414,47 @@ class MavlinkClient:
                 return int(ack.result)
         raise DriverTimeout(f"COMMAND_ACK for {name}", timeout_s * (retries + 1),
                             self.address, retries + 1)
+
+    def request_message_rates(self, rates_hz: Sequence[tuple[str, float]],
+                              timeout_s: float = 1.0, retries: int = 1) -> list[str]:
+        """Ask the vehicle to stream messages at these rates (``MAV_CMD_SET_MESSAGE_INTERVAL``).
+
+        Parameters
+        ----------
+        rates_hz
+            ``(message name, rate [Hz])`` pairs, e.g. ``("LOCAL_POSITION_NED", 50.0)``;
+            rate 0 leaves that message at the autopilot's own rate.
+        timeout_s, retries
+            Wait per attempt for the ``COMMAND_ACK`` and extra attempts.
+
+        Returns
+        -------
+        list of str
+            One line per refused or unanswered request, e.g.
+            ``"ODOMETRY at 100 Hz: MAV_RESULT_DENIED"`` (empty: all accepted).
+
+        Raises
+        ------
+        ValidationError
+            If a name is not a MAVLink message or a rate is negative.
+        """
+        mav2 = self._mav2 if self._mav2 is not None else load_pymavlink()[1]
+        problems = []
+        for name, rate in _message_rates(rates_hz, mav2):
+            if rate == 0:
+                continue
+            msg_id = getattr(mav2, f"MAVLINK_MSG_ID_{name}")
+            try:
+                self.command_long(mav2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                  (float(msg_id), 1e6 / rate), timeout_s, retries)
+                log.info("mavlink: %s at %g Hz requested and accepted", name, rate)
+            except CommandRejected as exc:
+                problems.append(f"{name} at {rate:g} Hz: {exc.reply}")
+            except DriverTimeout:
+                problems.append(f"{name} at {rate:g} Hz: no COMMAND_ACK")
+        for line in problems:
+            log.warning("mavlink: telemetry rate not set: %s", line)
+        return problems
 
     def arm(self, timeout_s: float = 3.0) -> None:
         """Arm the motors (``MAV_CMD_COMPONENT_ARM_DISARM``, param1 = 1)."""
@@ -465,7 +580,13 @@ class MavlinkClient:
         kind = msg.get_type()
         if kind == "BAD_DATA":
             self.counts["bad_data"] += 1
+            if "signature" in str(getattr(msg, "reason", "")):
+                self._count_signing()
             return
+        conn = self._conn
+        if self.signing_key is None and conn is not None and \
+                conn.mav.signing.sig_count > self.counts["signed_rx"]:
+            self._note_signed_rx(conn.mav.signing.sig_count)
         src = msg.get_srcSystem()
         if self.target_system is not None and src != self.target_system:
             return
@@ -476,6 +597,23 @@ class MavlinkClient:
             self._acks.put(msg)
         elif kind in ("LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY"):
             self._on_state_message(kind, msg, now)
+
+    def _count_signing(self) -> None:
+        conn = self._conn
+        if conn is None or self.signing_key is None:
+            return
+        sig = conn.mav.signing
+        # a bad signature is counted in badsig_count and, through the callback, reject_count
+        self.counts["bad_signature"] = sig.badsig_count
+        self.counts["unsigned_rejected"] = max(0, sig.reject_count - sig.badsig_count)
+
+    def _note_signed_rx(self, count: int) -> None:
+        first = self.counts["signed_rx"] == 0
+        self.counts["signed_rx"] = count
+        if first:
+            log.warning("mavlink: the vehicle signs its messages (MAVLink 2 signing) but no "
+                        "signing key is set: it will likely drop our unsigned setpoints; "
+                        "pass its key (--signing-key)")
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
         hb = decode_heartbeat(msg, now)
@@ -502,3 +640,29 @@ class MavlinkClient:
                 self.on_state(state)
             except Exception:  # noqa: BLE001 - the callback must not end the receive thread
                 log.exception("mavlink: on_state callback failed")
+
+
+def _reject_unsigned(mav: Any, msg_id: int) -> bool:
+    """Accept no unsigned frame (a pymavlink callback; so the rejections are counted)."""
+    return False
+
+
+def _message_rates(rates_hz: Sequence[tuple[str, float]], mav2: Any) -> list[tuple[str, float]]:
+    out = []
+    for item in rates_hz:
+        try:
+            name, rate = item
+        except (TypeError, ValueError):
+            raise ValidationError("message_rates_hz", f"expected (message name, Hz) pairs, "
+                                                      f"got {item!r}") from None
+        name = str(name).upper()
+        if not hasattr(mav2, f"MAVLINK_MSG_ID_{name}"):
+            raise ValidationError("message_rates_hz", f"unknown MAVLink message {name!r}; "
+                                                      "e.g. LOCAL_POSITION_NED, ATTITUDE, "
+                                                      "ODOMETRY")
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (
+                math.isfinite(rate) and 0 <= rate <= 1000):
+            raise ValidationError("message_rates_hz", f"expected a rate in 0..1000 Hz for "
+                                                      f"{name}, got {rate!r}")
+        out.append((name, float(rate)))
+    return out

@@ -15,6 +15,20 @@ Address form
 (default; PX4 SITL's offboard port), ``udpout:HOST:PORT``, ``tcp:HOST:PORT``
 or a serial device; plus the bus flags of :func:`bridge.config.add_bus_arguments`.
 
+Telemetry rates and ids
+-----------------------
+At start the node asks for the telemetry the loop needs with
+``MAV_CMD_SET_MESSAGE_INTERVAL`` (``--state-rate``, default 50 Hz for
+``LOCAL_POSITION_NED`` and ``ATTITUDE``; ``--message-rate NAME=HZ`` adds or
+overrides one, e.g. ``ODOMETRY=100``; ``--state-rate 0`` leaves the
+autopilot's rates). Each request waits for its ``COMMAND_ACK``; a refusal or
+no ack is counted (``fault/message_rate``) and the status is WARN
+``"telemetry rate refused: ..."``; a state rate below half the one asked for
+(an autopilot that acks but does not stream, e.g. ArduPilot capped by its
+``SRn_*`` parameters) is WARN ``"state at X Hz, asked for Y Hz"``.
+``--source-system`` / ``--source-component`` set our ids (default 1 / 191, a
+companion computer of vehicle 1; 255 would pose as the ground station).
+
 Frames
 ------
 World (bus) = ENU-like, x east, y north, z up; vehicle = local NED.
@@ -55,6 +69,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -65,7 +81,7 @@ from bridge.keys import Keys
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
 from drivers.node_cli import driver_parser, finish_parser, run_driver
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
-from drivers.vehicles.mavlink import MavlinkClient
+from drivers.vehicles.mavlink import DEFAULT_MESSAGE_RATES_HZ, MavlinkClient
 from drivers.vehicles.mavlink_wire import (
     MavlinkState,
     load_signing_key,
@@ -105,12 +121,29 @@ class MavlinkSettings:
     max_speed_m_s: float = 2.0
     #: MAVLink 2 signing key (32 bytes), None for unsigned
     signing_key: bytes | None = None
+    #: telemetry asked for at start with SET_MESSAGE_INTERVAL: (message, Hz); 0 Hz: not asked
+    message_rates_hz: tuple[tuple[str, float], ...] = DEFAULT_MESSAGE_RATES_HZ
+    #: our MAVLink system id (1..255; 255 is the usual ground station's)
+    source_system: int = 1
+    #: our MAVLink component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)
+    source_component: int = 191
     #: frame name of commands and state
     frame_id: str = "world"
 
     def __post_init__(self) -> None:
         require_positive(self, "cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
                          "max_speed_m_s")
+        for name in ("source_system", "source_component"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ValidationError(name, f"expected an int in 1..255, got {v!r}")
+        for item in self.message_rates_hz:
+            ok = isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)
+            rate = item[1] if ok else None
+            if not ok or isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (
+                    0 <= rate <= 1000):
+                raise ValidationError("message_rates_hz", f"expected (message name, 0..1000 "
+                                                          f"Hz) pairs, got {item!r}")
         if not (isinstance(self.hold_on_exit_s, (int, float)) and 0 <= self.hold_on_exit_s < 10):
             raise ValidationError("hold_on_exit_s",
                                   f"expected 0..10 s, got {self.hold_on_exit_s!r}")
@@ -146,8 +179,17 @@ class MavlinkVehicle(Vehicle):
         self.client = MavlinkClient(settings.address, settings.setpoint_rate_hz,
                                     command_timeout_s=settings.cmd_timeout_s,
                                     heartbeat_timeout_s=settings.heartbeat_timeout_s,
+                                    source_system=settings.source_system,
+                                    source_component=settings.source_component,
                                     signing_key=settings.signing_key,
                                     on_state=self._on_mavlink_state)
+        #: telemetry rate requests the vehicle refused or left unanswered
+        self.rate_problems: list[str] = []
+        #: the state rate asked for [Hz] (the slowest state message; 0: none asked)
+        self.state_rate_asked_hz = 0.0
+        #: when the connect finished (``time.monotonic``)
+        self.connected_t = 0.0
+        self._state_times: deque[float] = deque(maxlen=2000)
 
     def connect(self) -> None:
         """Open the link, wait for the vehicle's heartbeat, set the mode and arm if asked."""
@@ -156,6 +198,19 @@ class MavlinkVehicle(Vehicle):
         hb = self.client.wait_heartbeat(s.wait_heartbeat_s)
         log.info("mavlink: vehicle %d (autopilot %d, type %d) in %s, %s", hb.system,
                  hb.autopilot, hb.vehicle_type, hb.mode, "armed" if hb.armed else "disarmed")
+        if (hb.system, hb.component) == (s.source_system, s.source_component):
+            raise ValidationError("source_component",
+                                  f"the vehicle uses our ids {hb.system}/{hb.component}; pick "
+                                  "another --source-component (191 for an onboard computer)")
+        if hb.system != s.source_system:
+            log.warning("mavlink: vehicle is system %d, we are %d; a companion computer "
+                        "usually shares its vehicle's id (--source-system %d)", hb.system,
+                        s.source_system, hb.system)
+        self.rate_problems = self.client.request_message_rates(s.message_rates_hz)
+        state_rates = [r for name, r in s.message_rates_hz
+                       if name.upper() in ("LOCAL_POSITION_NED", "ODOMETRY") and r > 0]
+        self.state_rate_asked_hz = max(state_rates, default=0.0)
+        self.connected_t = time.monotonic()
         if s.set_mode:
             self.client.set_mode(s.set_mode)
         if s.arm:
@@ -202,7 +257,13 @@ class MavlinkVehicle(Vehicle):
         hb = self.client.heartbeat
         return f"{hb.mode}, {'armed' if hb.armed else 'disarmed'}" if hb else "?"
 
+    def state_rate_hz(self, now: float, window_s: float = 1.0) -> float:
+        """States received per second over the last ``window_s``."""
+        times = list(self._state_times)
+        return sum(1 for t in times if now - t <= window_s) / window_s
+
     def _on_mavlink_state(self, st: MavlinkState) -> None:
+        self._state_times.append(st.t_monotonic)
         p, q, r = st.ang_vel_frd_rad_s
         state = VehicleState(world_to_ned(st.pos_ned_m), world_to_ned(st.vel_ned_m_s),
                              ned_frd_to_world_flu(st.quat_ned_frd_wxyz), np.array([p, -q, -r]),
@@ -218,11 +279,36 @@ class MavlinkNode(VehicleNode):
     :class:`~drivers.vehicles.mavlink.MavlinkClient` (see the module docstring).
     """
 
+    #: seconds after the connect before a low state rate is reported
+    RATE_GRACE_S = 2.0
+
     def __init__(self, keys: Keys, settings: MavlinkSettings = MavlinkSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
         vehicle = MavlinkVehicle(settings)
-        self.settings, self.client = settings, vehicle.client
+        self.settings, self.client, self.mavlink = settings, vehicle.client, vehicle
         super().__init__(keys, vehicle, settings.node_settings(), bus, status_period_s)
+
+    def start(self) -> None:
+        """Connect (heartbeat, mode, arming, telemetry rates), count refused rates, start."""
+        super().start()
+        for line in self.mavlink.rate_problems:
+            self.fault("fault/message_rate", line)
+
+    def _warning(self) -> str | None:
+        v = self.mavlink
+        if v.rate_problems:
+            return "telemetry rate refused: " + "; ".join(v.rate_problems)
+        if self.client.counts["signed_rx"] and self.settings.signing_key is None:
+            return "the vehicle signs its messages and we do not: it likely drops ours " \
+                   "(set --signing-key)"
+        now = time.monotonic()
+        asked = v.state_rate_asked_hz
+        if asked > 0 and now - v.connected_t > self.RATE_GRACE_S:
+            got = v.state_rate_hz(now)
+            if got < 0.5 * asked:
+                return f"state at {got:.0f} Hz, asked for {asked:g} Hz (the autopilot " \
+                       "acked but does not stream that fast)"
+        return None
 
 
 # ---------------------------------------------------------------- command line
@@ -248,6 +334,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--land-on-exit", action="store_true", help="send MAV_CMD_NAV_LAND on exit")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 bytes, 64 hex digits or a passphrase)")
+    p.add_argument("--state-rate", type=float, default=DEFAULT_MESSAGE_RATES_HZ[0][1],
+                   metavar="HZ", help="ask for LOCAL_POSITION_NED and ATTITUDE at this rate "
+                                      "(SET_MESSAGE_INTERVAL; 0: leave the autopilot's rates; "
+                                      "default 50)")
+    p.add_argument("--message-rate", action="append", default=[], metavar="NAME=HZ",
+                   help="also ask for this message at this rate, e.g. ODOMETRY=100 "
+                        "(repeatable; overrides --state-rate for that message)")
+    p.add_argument("--source-system", type=int, default=d.source_system, metavar="ID",
+                   help="our MAVLink system id (default 1: a companion computer of vehicle 1; "
+                        "255 is the ground station's and can mask its loss on ArduPilot)")
+    p.add_argument("--source-component", type=int, default=d.source_component, metavar="ID",
+                   help="our MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER)")
     return finish_parser(p)
 
 
@@ -259,6 +357,28 @@ def main(argv: Sequence[str] | None = None) -> int:
                       lambda exc: log.error("mavlink: %s", exc))
 
 
+def message_rates(state_rate_hz: float, extra: Sequence[str]) -> tuple[tuple[str, float], ...]:
+    """Return the ``(message, Hz)`` requests of ``--state-rate`` and ``--message-rate``.
+
+    Raises
+    ------
+    ValidationError
+        If a ``--message-rate`` value is not ``NAME=HZ``.
+    """
+    rates = {name: float(state_rate_hz) for name, _ in DEFAULT_MESSAGE_RATES_HZ}
+    for item in extra:
+        name, sep, raw = item.partition("=")
+        try:
+            hz = float(raw)
+        except ValueError:
+            hz = None
+        if not sep or not name.strip() or hz is None:
+            raise ValidationError("--message-rate", f"expected NAME=HZ (e.g. ODOMETRY=100), "
+                                                    f"got {item!r}")
+        rates[name.strip().upper()] = hz
+    return tuple(rates.items())
+
+
 def _build_node(args: argparse.Namespace, bus: BusSettings) -> MavlinkNode:
     key = load_signing_key(args.signing_key) if args.signing_key else None
     settings = MavlinkSettings(address=args.address, setpoint_rate_hz=args.setpoint_rate,
@@ -266,7 +386,11 @@ def _build_node(args: argparse.Namespace, bus: BusSettings) -> MavlinkNode:
                                wait_heartbeat_s=args.wait_heartbeat,
                                set_mode=args.set_mode, arm=args.arm,
                                land_on_exit=args.land_on_exit,
-                               max_speed_m_s=args.max_speed, signing_key=key)
+                               max_speed_m_s=args.max_speed, signing_key=key,
+                               message_rates_hz=message_rates(args.state_rate,
+                                                              args.message_rate),
+                               source_system=args.source_system,
+                               source_component=args.source_component)
     return MavlinkNode(Keys(args.robot), settings, bus)
 
 

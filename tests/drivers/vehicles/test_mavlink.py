@@ -12,7 +12,7 @@ import pytest
 
 from drivers import registry
 from drivers.errors import CommandRejected, DriverTimeout, MissingExtra
-from drivers.vehicles.mavlink import MavlinkClient
+from drivers.vehicles.mavlink import MavlinkClient, SigningFailed
 from drivers.vehicles.mavlink_wire import (
     VELOCITY_YAW_RATE_MASK,
     load_signing_key,
@@ -29,7 +29,12 @@ zenoh = pytest.importorskip("zenoh")
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from drivers.vehicles.mavlink_node import MavlinkNode, MavlinkSettings  # noqa: E402
+from drivers.vehicles.mavlink_node import (  # noqa: E402
+    MavlinkNode,
+    MavlinkSettings,
+    build_parser,
+    message_rates,
+)
 from tests.support.peers.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
@@ -228,6 +233,11 @@ def last_vel(vehicle: MavlinkVehicle):
     return sps[-1].vel_ned_m_s if sps else None
 
 
+def flight_commands(vehicle: MavlinkVehicle) -> list:
+    """The vehicle's commands other than telemetry-rate requests."""
+    return [c for c in vehicle.commands if c[1] != 511]   # MAV_CMD_SET_MESSAGE_INTERVAL
+
+
 def node_for(address: str, bus_settings: BusSettings, **kw) -> MavlinkNode:
     return MavlinkNode(Keys("m1"), MavlinkSettings(address=address, **kw), bus_settings,
                        status_period_s=0.2)
@@ -261,7 +271,7 @@ def test_no_arming_or_mode_change_without_the_flags(bus) -> None:
     with MavlinkVehicle(f"udpout:127.0.0.1:{port}") as vehicle:
         with node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0):
             assert wait_until(lambda: len(vehicle.setpoints) > 5, 2.0)
-        assert vehicle.commands == [] and not vehicle.armed and vehicle.mode == "POSCTL"
+        assert flight_commands(vehicle) == [] and not vehicle.armed and vehicle.mode == "POSCTL"
 
 
 def test_commands_stop_the_vehicle_gets_a_zero_velocity_hold_within_the_timeout(bus) -> None:
@@ -339,6 +349,147 @@ def test_a_node_without_a_vehicle_fails_to_start_in_bounded_time(bus) -> None:
     assert time.monotonic() - t0 < 1.0 and not node.running
 
 
+# ------------------------------------------------------------------ rates, ids, signing
+
+
+def test_the_node_asks_for_fifty_hertz_state_from_a_ten_hertz_autopilot(bus) -> None:
+    session, bus_settings = bus
+    keys = Keys("m1")
+    states = Collector(session, keys.state.key, M.decode_state)
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", rate_hz=10) as vehicle:
+        with node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0) as node:
+            t0 = time.monotonic()
+            time.sleep(1.0)
+            n_bus = len(states.since(t0))
+            status = node.status()
+        sent = {name: vehicle.rate_of(name, t0) for name in ("LOCAL_POSITION_NED", "ATTITUDE")}
+    asked = [c for c in vehicle.commands if c[1] == 511]
+    assert sorted((int(p[0]), p[1]) for _, _, p in asked) == [(30, 20000.0), (32, 20000.0)]
+    assert all(45 <= r <= 55 for r in sent.values()), sent
+    assert 40 <= n_bus <= 60, n_bus           # the bus state follows LOCAL_POSITION_NED
+    assert status.watchdog != M.WATCHDOG_TRIPPED and "refused" not in status.message
+
+
+def test_without_a_rate_request_state_stays_at_the_autopilot_rate(bus) -> None:
+    session, bus_settings = bus
+    keys = Keys("m1")
+    states = Collector(session, keys.state.key, M.decode_state)
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", rate_hz=10) as vehicle, \
+            node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0,
+                     message_rates_hz=message_rates(0.0, [])):
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        n_bus = len(states.since(t0))
+    assert 8 <= n_bus <= 12 and vehicle.commands == []
+
+
+@pytest.mark.parametrize("peer_kw, expected", [
+    ({"refuse_intervals": ("ATTITUDE",)}, "ATTITUDE at 50 Hz: MAV_RESULT_DENIED"),
+    ({"silent_intervals": ("LOCAL_POSITION_NED",)}, "LOCAL_POSITION_NED at 50 Hz: no COMMAND_ACK"),
+])
+def test_a_refused_rate_is_a_counted_fault_and_a_warn_status(bus, peer_kw, expected) -> None:
+    _, bus_settings = bus
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", **peer_kw), \
+            node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0) as node:
+        status = node.status()
+    assert status.watchdog == M.WATCHDOG_WARN
+    assert status.message == f"telemetry rate refused: {expected}"
+    assert status.counters["fault/message_rate"] == 1
+
+
+def test_an_acked_rate_that_is_not_streamed_is_a_warn_status(bus, monkeypatch) -> None:
+    _, bus_settings = bus
+    monkeypatch.setattr(MavlinkNode, "RATE_GRACE_S", 0.6)
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", rate_hz=10,
+                        ignore_intervals=("LOCAL_POSITION_NED", "ATTITUDE")), \
+            node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0) as node:
+        assert wait_until(lambda: "asked for 50 Hz" in node.status().message, 3.0), \
+            node.status().message
+        got = float(node.status().message.split()[2])
+    assert 5 <= got <= 12, got                    # the peer's own 10 Hz (1 s window)
+
+
+def test_message_rate_flags_add_and_override_messages() -> None:
+    assert message_rates(50, []) == (("LOCAL_POSITION_NED", 50.0), ("ATTITUDE", 50.0))
+    assert message_rates(20, ["odometry=100", "ATTITUDE=0"]) == (
+        ("LOCAL_POSITION_NED", 20.0), ("ATTITUDE", 0.0), ("ODOMETRY", 100.0))
+    with pytest.raises(ValidationError, match="NAME=HZ"):
+        message_rates(50, ["ODOMETRY:100"])
+    with pytest.raises(ValidationError) as err:
+        MavlinkClient("udpin:127.0.0.1:1").request_message_rates([("NO_SUCH_MESSAGE", 5)])
+    assert "unknown MAVLink message 'NO_SUCH_MESSAGE'" in str(err.value)
+    with pytest.raises(ValidationError):
+        MavlinkSettings(message_rates_hz=(("ATTITUDE", -1.0),))
+
+
+def test_our_ids_default_to_a_companion_computer_not_the_ground_station(bus) -> None:
+    _, bus_settings = bus
+    args = build_parser().parse_args(["--source-system", "7", "--source-component", "195"])
+    assert (args.source_system, args.source_component) == (7, 195)
+    for sysid, comp in ((1, 191), (7, 195)):
+        port = free_port()
+        with MavlinkVehicle(f"udpout:127.0.0.1:{port}") as vehicle:
+            with node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0,
+                          source_system=sysid, source_component=comp):
+                assert wait_until(lambda: vehicle.heartbeat_ids, 2.0)
+        assert vehicle.heartbeat_ids == {(sysid, comp)}
+        assert 255 not in {s for s, _ in vehicle.heartbeat_ids}
+    for bad in (0, 256, True):
+        with pytest.raises(ValidationError) as err:
+            MavlinkSettings(source_system=bad)
+        assert err.value.field == "source_system"
+
+
+def test_ids_that_clash_with_the_vehicle_are_refused_at_start(bus) -> None:
+    _, bus_settings = bus
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}"):
+        node = node_for(f"udpin:127.0.0.1:{port}", bus_settings, source_system=1,
+                        source_component=1)
+        with pytest.raises(ValidationError, match="the vehicle uses our ids 1/1"):
+            node.start()
+
+
+def test_a_wrong_signing_key_is_named_as_such_not_as_the_addresses() -> None:
+    key, wrong = bytes(range(32)), bytes(range(1, 33))
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", signing_key=key), \
+            MavlinkClient(f"udpin:127.0.0.1:{port}", signing_key=wrong) as c:
+        with pytest.raises(SigningFailed) as err:
+            c.wait_heartbeat(1.2)
+    assert isinstance(err.value, DriverTimeout) and err.value.bad_signature >= 2
+    assert "signed with another key" in str(err.value) and "addresses" not in str(err.value)
+
+
+def test_a_signing_driver_and_an_unsigned_vehicle_are_named_as_such() -> None:
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}"), \
+            MavlinkClient(f"udpin:127.0.0.1:{port}", signing_key=bytes(32)) as c:
+        with pytest.raises(SigningFailed) as err:
+            c.wait_heartbeat(1.2)
+    assert err.value.unsigned >= 2 and err.value.bad_signature == 0
+    assert "does not sign" in str(err.value)
+
+
+def test_a_signing_vehicle_and_an_unsigned_driver_is_a_warn_status(bus) -> None:
+    _, bus_settings = bus
+    port = free_port()
+    with MavlinkVehicle(f"udpout:127.0.0.1:{port}", signing_key=bytes(range(32)),
+                        silent_intervals=("LOCAL_POSITION_NED", "ATTITUDE")) as vehicle:
+        # our unsigned rate requests are dropped by the vehicle: keep them short
+        node = node_for(f"udpin:127.0.0.1:{port}", bus_settings, hold_on_exit_s=0.0,
+                        message_rates_hz=message_rates(0.0, []))
+        with node:
+            assert wait_until(lambda: node.client.counts["signed_rx"] > 0, 2.0)
+            status = node.status()
+        assert vehicle.setpoints == []
+    assert status.watchdog == M.WATCHDOG_WARN and "vehicle signs its messages" in status.message
+
+
 # ------------------------------------------------------------------ command line
 
 
@@ -356,7 +507,8 @@ def test_the_driver_process_holds_on_sigterm_and_exits_cleanly() -> None:
         time.sleep(1.5)   # past the first vehicle heartbeat: the node is up
         out = sigterm(proc)
     assert proc.returncode == 0, out
-    assert vehicle.setpoints[-1].vel_ned_m_s == (0.0, 0.0, 0.0) and vehicle.commands == []
+    assert vehicle.setpoints[-1].vel_ned_m_s == (0.0, 0.0, 0.0)
+    assert flight_commands(vehicle) == []
 
 
 # ------------------------------------------------------------------ end to end

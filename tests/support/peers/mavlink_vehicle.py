@@ -4,8 +4,15 @@ It plays a PX4 (or ArduPilot copter) autopilot on loopback with the real
 wire format: MAVLink 2 frames, ``HEARTBEAT`` at 1 Hz (armed flag and mode in
 ``base_mode`` / ``custom_mode`` as the autopilot encodes them),
 ``LOCAL_POSITION_NED`` and ``ATTITUDE`` (optionally ``ODOMETRY``) at
-``rate_hz``. It answers ``COMMAND_LONG`` arm/disarm, ``DO_SET_MODE`` and
-``NAV_LAND`` with ``COMMAND_ACK``, and, when armed in OFFBOARD (PX4) or
+``rate_hz`` (10 Hz by default, an autopilot's usual stream rate) until a
+``MAV_CMD_SET_MESSAGE_INTERVAL`` sets a message's own interval. It answers
+``COMMAND_LONG`` arm/disarm, ``DO_SET_MODE``, ``NAV_LAND`` and
+``SET_MESSAGE_INTERVAL`` with ``COMMAND_ACK`` (``refuse_intervals`` names
+messages it refuses with ``MAV_RESULT_DENIED``; ``ignore_intervals`` acks
+them but keeps its rate, as an autopilot capped by its stream settings;
+``silent_intervals`` drops the command unanswered). With a signing key it
+accepts only frames signed with that key. The ids of every heartbeat it
+hears are in :attr:`MavlinkVehicle.heartbeat_ids`. When armed in OFFBOARD (PX4) or
 GUIDED (ArduPilot), tracks the velocity of ``SET_POSITION_TARGET_LOCAL_NED``
 messages whose ``type_mask`` asks for velocity, with a first-order lag
 ``tau_s``. Like the real autopilots it holds (zero velocity) when setpoints
@@ -26,6 +33,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from tests.support.peers.threaded import ThreadedPeer
 
 _VEL_BITS = 8 | 16 | 32
+_MESSAGE_NAMES = {mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+                  mav2.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE",
+                  mav2.MAVLINK_MSG_ID_ODOMETRY: "ODOMETRY"}
 
 
 @dataclass(frozen=True)
@@ -61,15 +71,20 @@ class MavlinkVehicle(ThreadedPeer):
         Also send ``ODOMETRY`` (velocity in the body FRD frame).
     signing_key
         Require MAVLink 2 signing with this key (unsigned messages are dropped).
+    refuse_intervals, ignore_intervals, silent_intervals
+        Message names whose ``SET_MESSAGE_INTERVAL`` is denied, acked but not
+        applied, or left unanswered.
     pos_ned_m
         Start position, local NED [m].
     """
 
     def __init__(self, address: str, autopilot: str = "px4", armed: bool = False,
-                 mode: str | None = None, rate_hz: float = 50.0, tau_s: float = 0.05,
+                 mode: str | None = None, rate_hz: float = 10.0, tau_s: float = 0.05,
                  offboard_timeout_s: float = 0.5, odometry: bool = False,
                  signing_key: bytes | None = None, system: int = 1, component: int = 1,
-                 pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+                 pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 refuse_intervals: tuple[str, ...] = (), ignore_intervals: tuple[str, ...] = (),
+                 silent_intervals: tuple[str, ...] = ()) -> None:
         self.conn = mavutil.mavlink_connection(address, source_system=system,
                                                source_component=component)
         self.conn.mav = mav2.MAVLink(self.conn, srcSystem=system, srcComponent=component)
@@ -92,6 +107,15 @@ class MavlinkVehicle(ThreadedPeer):
         self.setpoints: list[Setpoint] = []
         self.commands: list[tuple[float, int, tuple[float, ...]]] = []
         self.gcs_heartbeats: list[float] = []
+        self.heartbeat_ids: set[tuple[int, int]] = set()
+        self.refuse_intervals = set(refuse_intervals)
+        self.ignore_intervals = set(ignore_intervals)
+        self.silent_intervals = set(silent_intervals)
+        #: message name -> period [s] set by SET_MESSAGE_INTERVAL
+        self.intervals_s: dict[str, float] = {}
+        #: message name -> send times (``time.monotonic``)
+        self.sent: dict[str, list[float]] = {}
+        self._next_send: dict[str, float] = {}
         self.bad_data = 0
         self.trajectory: list[tuple[float, float, float, float]] = []   # t, north, east, down
         self._lock = threading.Lock()
@@ -115,7 +139,6 @@ class MavlinkVehicle(ThreadedPeer):
 
     def _run(self) -> None:
         last = time.monotonic()
-        next_tel = last
         next_hb = last
         while not self._stop.is_set():
             while True:
@@ -133,9 +156,7 @@ class MavlinkVehicle(ThreadedPeer):
             if now >= next_hb:
                 next_hb = now + 1.0
                 self._send_heartbeat()
-            if now >= next_tel:
-                next_tel = now + 1.0 / self.rate_hz
-                self._send_telemetry(now)
+            self._send_telemetry(now)
             self.conn.select(0.002)
 
     def _on_message(self, msg) -> None:
@@ -145,6 +166,7 @@ class MavlinkVehicle(ThreadedPeer):
             self.bad_data += 1
         elif kind == "HEARTBEAT":
             self.gcs_heartbeats.append(now)
+            self.heartbeat_ids.add((msg.get_srcSystem(), msg.get_srcComponent()))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             with self._lock:
                 self.setpoints.append(Setpoint(now, msg.coordinate_frame, msg.type_mask,
@@ -168,6 +190,21 @@ class MavlinkVehicle(ThreadedPeer):
                 self.mode = name
         elif msg.command == mav2.MAV_CMD_NAV_LAND:
             self.mode = "LAND"
+        elif msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = _MESSAGE_NAMES.get(int(params[0]))
+            if name in self.silent_intervals:
+                return
+            if name is None:
+                result = mav2.MAV_RESULT_FAILED
+            elif name in self.refuse_intervals:
+                result = mav2.MAV_RESULT_DENIED
+            elif name not in self.ignore_intervals:
+                if params[1] > 0:
+                    self.intervals_s[name] = params[1] * 1e-6
+                    if name == "ODOMETRY":
+                        self.odometry = True
+                elif params[1] == 0:
+                    self.intervals_s.pop(name, None)
         else:
             result = mav2.MAV_RESULT_UNSUPPORTED
         self.conn.mav.command_ack_send(msg.command, result)
@@ -210,15 +247,30 @@ class MavlinkVehicle(ThreadedPeer):
         self.conn.mav.heartbeat_send(mav2.MAV_TYPE_QUADROTOR, autopilot, base,
                                      self._custom_mode(), mav2.MAV_STATE_ACTIVE)
 
+    def _due(self, name: str, now: float) -> bool:
+        if now < self._next_send.get(name, 0.0):
+            return False
+        self._next_send[name] = now + self.intervals_s.get(name, 1.0 / self.rate_hz)
+        self.sent.setdefault(name, []).append(now)
+        return True
+
+    def rate_of(self, name: str, since: float) -> float:
+        """Send rate of a message since a ``time.monotonic`` instant [Hz]."""
+        ts = [t for t in self.sent.get(name, []) if t >= since]
+        return (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 2 else 0.0
+
     def _send_telemetry(self, now: float) -> None:
         t_ms = int((now - self._t0) * 1000)
         with self._lock:
             pos, vel, yaw, rate = list(self.pos), list(self.vel), self.yaw, self.yaw_rate
-            self.trajectory.append((now, *pos))
         m = self.conn.mav
-        m.local_position_ned_send(t_ms, *pos, *vel)
-        m.attitude_send(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
-        if self.odometry:
+        if self._due("LOCAL_POSITION_NED", now):
+            with self._lock:
+                self.trajectory.append((now, *pos))
+            m.local_position_ned_send(t_ms, *pos, *vel)
+        if self._due("ATTITUDE", now):
+            m.attitude_send(t_ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
+        if self.odometry and self._due("ODOMETRY", now):
             c, s = math.cos(yaw), math.sin(yaw)
             vel_frd = (c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1], vel[2])
             q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
