@@ -41,7 +41,8 @@ timestamps); the recorder records it like any image and ``lfh annotate``
 shows it. ``scale`` < 1 publishes smaller frames (960×720 rgb8 is 2 MB a
 frame, 62 MB/s at 30 frames/s).
 
-Failsafe: no frame for ``timeout_s`` (or none since the start) → counter
+Failsafe: no frame for ``timeout_s`` (or none ``first_frame_s`` after the
+start: the stream decodes from its next IDR frame) → counter
 ``fault/video_lost`` (once per loss), status WARN ``"no video from the
 Tello for X s; ..."``, ``streamon`` sent again every ``streamon_retry_s``
 (on a thread of its own); the node keeps flying and forwarding commands.
@@ -166,7 +167,8 @@ class H264Decoder:
             return frame.to_ndarray(format="rgb24")
         w = max(2, 2 * round(frame.width * self.scale / 2))
         h = max(2, 2 * round(frame.height * self.scale / 2))
-        return frame.to_ndarray(format="rgb24", width=w, height=h)
+        return frame.to_ndarray(format="rgb24", width=w, height=h,
+                                interpolation="AREA")   # area: no aliasing when shrinking
 
 
 # ---------------------------------------------------------------- receiver
@@ -360,6 +362,9 @@ class TelloVideoSettings:
     frame_id: str = "tello_camera"
     #: no frame for this long -> fault/video_lost, status WARN [s]
     timeout_s: float = 1.0
+    #: the first frame may take this long after the start (a stream joined between
+    #: two IDR frames decodes from the next one) [s]
+    first_frame_s: float = 3.0
     #: while the video is lost, send ``streamon`` again this often [s]
     streamon_retry_s: float = 2.0
     #: published size relative to the stream's (0.5: 480x360 of 960x720)
@@ -368,7 +373,7 @@ class TelloVideoSettings:
     frame_end_datagram: bool = True
 
     def __post_init__(self) -> None:
-        require_positive(self, "timeout_s", "streamon_retry_s", "scale")
+        require_positive(self, "timeout_s", "first_frame_s", "streamon_retry_s", "scale")
         if self.scale > 1:
             raise ValidationError("scale", f"expected a number in (0, 1], got {self.scale!r}")
         _address("video.address", self.address)
@@ -424,8 +429,9 @@ class TelloVideoFeed:
 
     def problem(self, now: float) -> str | None:
         """``"no video from the Tello for X s; ..."`` while the stream is lost, else None."""
+        s = self.settings
         age = self.receiver.frame_age_s(now)
-        if age <= self.settings.timeout_s or now - self._started <= self.settings.timeout_s:
+        if age <= s.timeout_s or now - self._started <= max(s.timeout_s, s.first_frame_s):
             return None
         since = "ever" if math.isinf(age) else f"{age:.1f} s"
         return (f"no video from the Tello for {since}; streamon again every "
