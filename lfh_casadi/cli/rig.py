@@ -21,7 +21,13 @@ simulated rig)::
     [foxglove]                        # bridge.nodes.foxglove_scene.FoxgloveSettings
 
 The live view (``lfh run foxglove``, docs/foxglove.md) is started only when
-``nodes`` names it (``"foxglove"``, after the others).
+``nodes`` names it (``"foxglove"``, after the others). So are the mocap
+nodes (docs/rig.md, "Motion capture"): ``"mocap-state"`` (the drone's state
+from its rigid-body pose; a ``[mocap-state]`` table,
+``bridge.nodes.mocap_state.MocapStateSettings``) and ``"sdf"`` (constraint
+rows of a world file's obstacles; an ``[sdf]`` table,
+``bridge.nodes.sdf_constraints.SdfNodeSettings``, whose ``world`` path is
+relative to the rig file).
 
 A rig may also start drone drivers (``drivers.registry.DRIVERS``): list
 the driver's name in ``nodes`` and give its own arguments (``lfh run NAME
@@ -52,7 +58,9 @@ from bridge.config import _endpoint
 from bridge.keys import Keys
 from bridge.nodes.foxglove_scene import FoxgloveSettings
 from bridge.nodes.haptic import HapticSettings
+from bridge.nodes.mocap_state import MocapStateSettings
 from bridge.nodes.recorder import RecorderSettings
+from bridge.nodes.sdf_constraints import SdfNodeSettings
 from bridge.nodes.stylus import StylusSettings
 from drivers.sim.node import SimSettings
 from lfh_casadi.errors import ValidationError
@@ -65,7 +73,7 @@ else:  # pragma: no cover
 #: Nodes a rig can run, in the order ``lfh up`` starts them by default.
 NODE_NAMES = ("haptic", "sim", "stylus", "record")
 #: Nodes a rig runs only when its ``nodes`` names them.
-OPTIONAL_NODE_NAMES = ("foxglove",)
+OPTIONAL_NODE_NAMES = ("foxglove", "mocap-state", "sdf")
 
 #: Driver arguments ``lfh up`` sets itself (from the rig's robot and endpoint).
 DRIVER_FLAGS_SET_BY_UP = ("--robot", "--listen", "--connect")
@@ -108,11 +116,21 @@ class Rig:
     drivers: dict[str, DriverSettings] = field(default_factory=dict)
     #: file the rig was read from
     path: Path | None = None
+    mocap_state: MocapStateSettings = field(default_factory=MocapStateSettings)
+    sdf: SdfNodeSettings = field(default_factory=SdfNodeSettings)
 
     @property
     def keys(self) -> Keys:
         """The robot's keys."""
         return Keys(self.robot)
+
+    @property
+    def world_path(self) -> Path:
+        """The SDF node's world file (``[sdf] world``, relative to the rig file)."""
+        world = Path(self.sdf.world)
+        if world.is_absolute() or self.path is None:
+            return world
+        return Path(self.path).parent / world
 
 
 def gains_from_table(table: Any, source: str = "nominal") -> M.Gains:
@@ -192,7 +210,9 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
                    StylusSettings.from_mapping(doc.get("stylus", {})),
                    RecorderSettings.from_mapping(doc.get("record", {})),
                    FoxgloveSettings.from_mapping(doc.get("foxglove", {})),
-                   drivers_from_table(doc.get("drivers", {}), nodes), path)
+                   drivers_from_table(doc.get("drivers", {}), nodes), path,
+                   mocap_state=MocapStateSettings.from_mapping(doc.get("mocap-state", {})),
+                   sdf=SdfNodeSettings.from_mapping(doc.get("sdf", {})))
     except ValidationError as exc:
         if exc.source or not src:
             raise

@@ -21,14 +21,13 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 #: nodes ``lfh run`` knows
-NODES = ("haptic", "sim", "stylus", "foxglove")
+NODES = ("haptic", "sim", "stylus", "foxglove", "mocap-state", "sdf")
 
 
 def register(sub) -> None:
     """Add the ``run`` parser."""
-    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus, foxglove) or a drone "
-                                   "driver "
-                                   "(tello, mavlink, ...)",
+    p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus, foxglove, "
+                                   "mocap-state, sdf) or a drone driver (tello, mavlink, ...)",
                        description=__doc__.splitlines()[0])
     add_arguments(p)
 
@@ -229,6 +228,15 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
         return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus)
     if name == "foxglove":
         return foxglove_node(rig, bus)
+    if name == "mocap-state":
+        from bridge.nodes.mocap_state import MocapStateNode
+
+        return MocapStateNode(rig.keys, rig.mocap_state, bus)
+    if name == "sdf":
+        from bridge.nodes.sdf_constraints import SdfConstraintNode, load_world
+
+        world = load_world(rig.world_path, rig.gains.group_names)
+        return SdfConstraintNode(rig.keys, world, rig.sdf, bus)
     raise ValueError(name)
 
 

@@ -11,6 +11,12 @@ gossip (multicast scouting stays off). Children run in their own process
 groups: on Ctrl-C (SIGINT) or SIGTERM ``lfh up`` sends them SIGINT (the
 recorder last, so it records the others' last words), waits up to
 ``--grace`` seconds, then terminates whatever is left.
+
+``lfh up --check RIG`` starts nothing: it validates the rig file (an error
+names the field), says what each node needs (device, library, address,
+files, the keys it waits for and who publishes them) and whether the
+timeouts agree with each source's rate; exit code 0 when nothing is
+missing, 1 otherwise (warnings alone do not fail).
 """
 
 from __future__ import annotations
@@ -23,6 +29,22 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+#: timeouts must span at least this many periods of the source they watch
+TIMEOUT_PERIODS = 3.0
+
+#: what each driver drives, and the parsed arguments that hold its addresses
+DRIVER_NEEDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "tello": ("a Tello drone (its Wi-Fi)", ("tello", "state")),
+    "mavlink": ("a MAVLink autopilot or SITL", ("address",)),
+    "touch": ("a Geomagic Touch (OpenHaptics)", ("device",)),
+    "keyboard": ("the terminal's keyboard", ()),
+    "natnet": ("OptiTrack Motive streaming NatNet", ("server", "local_ip", "data_port")),
+    "airsim": ("an AirSim simulator", ("airsim",)),
+    "mock": ("none (a simulated vehicle)", ()),
+}
+#: Python modules a driver imports besides the bus
+DRIVER_LIBRARIES: dict[str, tuple[str, ...]] = {"mavlink": ("pymavlink",), "airsim": ("msgpack",)}
 
 
 def register(sub) -> None:
@@ -39,6 +61,8 @@ def register(sub) -> None:
                    help="stop the rig after this many seconds (default: Ctrl-C)")
     p.add_argument("--grace", type=float, default=5.0,
                    help="seconds each node gets to stop before it is terminated (5)")
+    p.add_argument("--check", action="store_true",
+                   help="start nothing: validate the rig and say what each node needs")
     p.set_defaults(func=run)
 
 
@@ -135,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
 
     rig_path = (args.rig or sim_rig_path()).resolve()
     rig = load_rig(rig_path)
+    if args.check:
+        return print_check(rig)
     names = [n for n in rig.nodes if (not args.only or n in args.only)
              and not (args.no_record and n == "record")]
     if not names:
@@ -183,3 +209,238 @@ def run(args: argparse.Namespace) -> int:
     if bad and not stopping:
         return 1
     return 1 if failed or bad else 0
+
+
+# ---------------------------------------------------------------- lfh up --check
+
+
+def _driver_args(name: str, rig: Any) -> argparse.Namespace:
+    """Return the driver's arguments as its own parser reads them (``ValueError`` if refused)."""
+    import contextlib
+    import importlib
+    import io
+
+    from drivers.registry import DRIVERS
+
+    module_name, _ = DRIVERS[name].split(":")
+    module = importlib.import_module(module_name)
+    if module_name == "drivers.devices.node":
+        parser = module.build_parser(f"lfh run {name}", name == "keyboard")
+    else:
+        parser = module.build_parser()
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return parser.parse_args([*rig.drivers[name].args, "--robot", rig.robot])
+    except SystemExit:
+        lines = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
+        raise ValueError(lines[-1].split("error:", 1)[1].strip() if lines
+                         else "refused") from None
+
+
+def _library(module: str) -> str | None:
+    """``None`` if ``module`` imports, else the reason."""
+    import importlib.util
+
+    try:
+        return None if importlib.util.find_spec(module) is not None else "not installed"
+    except (ImportError, ValueError) as exc:
+        return str(exc)
+
+
+def _hd_library(path: str | None) -> tuple[str, str | None]:
+    """Return the OpenHaptics library a ``touch`` driver loads and why it is missing (or None)."""
+    import ctypes.util
+    import os
+
+    lib = path or os.environ.get("LFH_HD_LIB") or ""
+    if lib:
+        return lib, None if Path(lib).exists() else "file not found"
+    found = ctypes.util.find_library("HD")
+    return (found or "libHD.so"), None if found else (
+        "not on the loader's path; install OpenHaptics or pass --hd-lib PATH (or $LFH_HD_LIB)")
+
+
+def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
+    """Say what each node of ``rig`` needs, and what is missing or inconsistent.
+
+    Returns
+    -------
+    needs, warnings, errors
+        Lines to print: one block per node; warnings (the rig can start);
+        errors (it cannot, or a timeout cannot hold), each naming the field.
+    """
+    from drivers.registry import DRIVERS, EXTRAS
+
+    needs: list[str] = []
+    warnings: list[str] = []
+    errors: list[str] = []
+    #: key -> [(publisher, rate_hz or None)]
+    pubs: dict[str, list[tuple[str, float | None]]] = {}
+    waits: list[tuple[str, str, str]] = []   # (node, key, the timeout field watching it)
+
+    def publishes(node: str, key: str, rate: float | None) -> None:
+        pubs.setdefault(key, []).append((node, rate))
+
+    for name in rig.nodes:
+        lines: list[str] = []
+        if name == "haptic":
+            h = rig.haptic
+            lines += ["device: none (the force goes to the device node over the bus)",
+                      f"waits for: cmd_vel (device_timeout_s = {h.device_timeout_s:g} s), "
+                      f"state and constraints (stale_s = {h.stale_s:g} s)"]
+            waits += [(name, "cmd_vel", f"haptic.device_timeout_s={h.device_timeout_s}"),
+                      (name, "state", f"haptic.stale_s={h.stale_s}"),
+                      (name, "constraints", f"haptic.stale_s={h.stale_s}")]
+            lines.append(f"groups: {', '.join(rig.gains.group_names)}")
+        elif name == "sim":
+            lib = "mujoco" if rig.sim.simulator.startswith("mujoco") else None
+            lines.append(f"library: {lib or 'none beyond numpy'} ({rig.sim.simulator})")
+            if lib and _library(lib):
+                errors.append(f"sim.simulator: {rig.sim.simulator!r} needs {lib} "
+                              f"({_library(lib)}): pip install -e '.[sim]'")
+            publishes(name, "state", 100.0)
+            publishes(name, "constraints", rig.sim.constraints_hz)
+            waits.append((name, "cmd_vel", f"sim.cmd_timeout_s={rig.sim.cmd_timeout_s}"))
+        elif name == "stylus":
+            lines.append("device: none (a scripted operator)")
+            publishes(name, "cmd_vel", rig.stylus.rate_hz)
+        elif name == "record":
+            lines.append(f"folder: {rig.record.out} (a rosbag2 folder, MCAP storage)")
+            for lib in ("rosbags", "mcap"):
+                if _library(lib):
+                    errors.append(f"record: needs {lib} ({_library(lib)}): "
+                                  f"pip install -e '.[bus]'")
+        elif name == "foxglove":
+            f = rig.foxglove
+            lines.append(f"library: foxglove-sdk; address: ws://{f.host}:{f.port}")
+            if _library("foxglove"):
+                errors.append("foxglove: needs foxglove-sdk (not installed): "
+                              "pip install -e '.[viz]'")
+        elif name == "mocap-state":
+            m = rig.mocap_state
+            lines += [f"waits for: pose/{m.body} (mocap at {m.mocap_rate_hz:g} Hz; "
+                      f"max_gap_s = {m.filter.max_gap_s:g} s)",
+                      f"publishes: state at {m.mocap_rate_hz:g} Hz"]
+            publishes(name, "state", m.mocap_rate_hz)
+            if m.filter.max_gap_s < TIMEOUT_PERIODS / m.mocap_rate_hz:
+                errors.append(f"mocap-state.max_gap_s = {m.filter.max_gap_s:g} s is shorter "
+                              f"than {TIMEOUT_PERIODS:g} mocap frames at mocap_rate_hz = "
+                              f"{m.mocap_rate_hz:g} Hz: a dropped frame would lose the track")
+            waits.append((name, f"pose/{m.body}", f"mocap-state.max_gap_s={m.filter.max_gap_s}"))
+        elif name == "sdf":
+            from bridge.nodes.sdf_constraints import load_world
+            from lfh_casadi.errors import ValidationError
+
+            sd = rig.sdf
+            try:
+                world = load_world(rig.world_path, rig.gains.group_names)
+            except ValidationError as exc:
+                errors.append(f"sdf.world: {exc}")
+                world = None
+            lines.append(f"world file: {rig.world_path}"
+                         + (f" ({len(world.obstacles)} obstacles)" if world else ""))
+            bodies = world.bodies if world else ()
+            lines.append("waits for: state (state_stale_s = "
+                         f"{sd.state_stale_s:g} s)" + "".join(f", pose/{b}" for b in bodies))
+            lines.append(f"publishes: constraints at {sd.rate_hz:g} Hz")
+            if not 30.0 <= sd.rate_hz <= 100.0:
+                warnings.append(f"sdf.rate_hz = {sd.rate_hz:g} Hz is outside 30-100 Hz, "
+                                "the range the haptic loop's rows are propagated over")
+            publishes(name, "constraints", sd.rate_hz)
+            waits.append((name, "state", f"sdf.state_stale_s={sd.state_stale_s}"))
+            for b in bodies:
+                waits.append((name, f"pose/{b}", ""))
+        elif name in DRIVERS:
+            device, addr_fields = DRIVER_NEEDS.get(name, ("?", ()))
+            lines.append(f"device: {device}")
+            try:
+                args = _driver_args(name, rig)
+            except ModuleNotFoundError as exc:
+                errors.append(f"drivers.{name}: needs {exc.name} (not installed): "
+                              f"pip install -e '.[{EXTRAS.get(name, 'bus')}]'")
+                needs += [f"{name}:", *(f"  {ln}" for ln in lines)]
+                continue
+            except ValueError as exc:
+                errors.append(f"drivers.{name}.args: lfh run {name} refuses them: {exc}")
+                needs += [f"{name}:", *(f"  {ln}" for ln in lines)]
+                continue
+            addrs = [f"{f} = {_fmt_addr(getattr(args, f, None))}" for f in addr_fields]
+            libs = list(DRIVER_LIBRARIES.get(name, ()))
+            if name == "tello" and getattr(args, "video", False):
+                libs.append("av")
+                addrs.append(f"video_address = {_fmt_addr(args.video_address)}")
+            if name == "touch":
+                lib, why = _hd_library(getattr(args, "hd_lib", None))
+                lines.append(f"library: {lib}" + (f" (MISSING: {why})" if why else ""))
+                if why:
+                    errors.append(f"drivers.touch: the OpenHaptics library {lib}: {why}")
+            for lib in libs:
+                why = _library(lib)
+                lines.append(f"library: {lib}" + (f" (MISSING: {why})" if why else ""))
+                if why:
+                    errors.append(f"drivers.{name}: needs {lib} ({why}): "
+                                  f"pip install -e '.[{EXTRAS.get(name, 'bus')}]'")
+            if addrs:
+                lines.append("address: " + ", ".join(addrs))
+            rate = {"tello": 10.0, "mock": getattr(args, "state_rate", None),
+                    "airsim": None, "mavlink": None}
+            if name in rate:
+                publishes(name, "state", rate[name])
+                lines.append("publishes: state at " + (f"{rate[name]:g} Hz" if rate[name]
+                                                       else "the vehicle's telemetry rate"))
+            if name in ("touch", "keyboard"):
+                publishes(name, "cmd_vel", float(getattr(args, "rate", 1000.0)))
+            if name == "natnet":
+                publishes(name, "pose", None)
+                lines.append("publishes: pose/<body> at Motive's rate")
+            if name == "airsim":
+                publishes(name, "constraints", None)
+        needs += [f"{name}:", *(f"  {ln}" for ln in lines)]
+
+    for node, key, timeout in waits:
+        family = "pose" if key.startswith("pose/") else key
+        sources = [(n, r) for n, r in pubs.get(family, []) if n != node]
+        if not sources:
+            warnings.append(f"{node}: nothing in this rig publishes {key}; it must come from "
+                            f"another machine on the bus")
+            continue
+        if family == "state" and len(sources) > 1 and node == "haptic":
+            warnings.append(f"state: published by {' and '.join(n for n, _ in sources)}; every "
+                            f"consumer sees both streams interleaved. The vehicle drivers have "
+                            f"no switch yet to keep their own state off the bus when "
+                            f"mocap-state provides it")
+        if not timeout:
+            continue
+        if family == "state" and any(n == "mocap-state" for n, _ in sources):
+            sources = [(n, r) for n, r in sources if n == "mocap-state"]  # the rig's estimate
+        field_name, value = timeout.split("=")
+        limit = float(value)
+        for src, rate in sources:
+            if rate and limit < TIMEOUT_PERIODS / rate:
+                errors.append(f"{field_name} = {limit:g} s is shorter than "
+                              f"{TIMEOUT_PERIODS:g} periods of {key} from {src} ({rate:g} Hz, "
+                              f"{TIMEOUT_PERIODS / rate:g} s): one late message would trip it; "
+                              f"raise it or feed {key} faster")
+    return needs, warnings, errors
+
+
+def _fmt_addr(value: Any) -> str:
+    if isinstance(value, tuple) and len(value) == 2:
+        return f"{value[0]}:{value[1]}"
+    return "default" if value is None else str(value)
+
+
+def print_check(rig: Any) -> int:
+    """Print :func:`check_rig` for ``lfh up --check``; 0 when nothing is missing."""
+    needs, warnings, errors = check_rig(rig)
+    print(f"rig {rig.path}: robot {rig.robot}, endpoint {rig.endpoint}, nodes "
+          f"{', '.join(rig.nodes)}")
+    for line in needs:
+        print(f"  {line}")
+    for w in warnings:
+        print(f"warning: {w}")
+    for e in errors:
+        print(f"error: {e}")
+    print("lfh up --check: " + ("ok" if not errors else f"{len(errors)} problem(s)"))
+    return 1 if errors else 0
