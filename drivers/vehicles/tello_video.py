@@ -431,7 +431,10 @@ class TelloVideoFeed:
         """``"no video from the Tello for X s; ..."`` while the stream is lost, else None."""
         s = self.settings
         age = self.receiver.frame_age_s(now)
-        if age <= s.timeout_s or now - self._started <= max(s.timeout_s, s.first_frame_s):
+        if math.isinf(age):         # no frame yet: the first one has first_frame_s
+            if now - self._started <= max(s.timeout_s, s.first_frame_s):
+                return None
+        elif age <= s.timeout_s:
             return None
         since = "ever" if math.isinf(age) else f"{age:.1f} s"
         return (f"no video from the Tello for {since}; streamon again every "
