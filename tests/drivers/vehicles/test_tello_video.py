@@ -333,6 +333,21 @@ def test_no_video_at_all_is_the_same_fault_and_stopping_stays_bounded(bus) -> No
     assert stop_s < 1.5
 
 
+def test_a_drone_that_ignores_streamon_is_a_counted_fault_not_a_failed_start(bus) -> None:
+    _, bus_settings = bus
+    with TelloPeer(state_port=free_port(), ignore=("streamon",)) as peer:
+        settings = TelloSettings(remote=peer.address, local=("127.0.0.1", 0),
+                                 state=("127.0.0.1", peer.state_port), reply_timeout_s=0.1,
+                                 video=TelloVideoSettings(address=("127.0.0.1", free_port()),
+                                                          timeout_s=0.2, first_frame_s=0.2,
+                                                          streamon_retry_s=0.3))
+        with TelloNode(Keys("t1"), settings, bus_settings, status_period_s=0.2) as node:
+            assert node.counters.get("fault/video_streamon") == 1    # 3 sends, one fault
+            assert wait_until(lambda: node.counters.get("fault/video_streamon") >= 2, 2.0)
+            assert node.running and node.client.counts["state"] > 0
+    assert peer.words().count("streamon") >= 4
+
+
 # ------------------------------------------------------------------ command line
 
 
