@@ -1,11 +1,12 @@
-"""OptiTrack NatNet 3.1 packets: decoded types, decoding and packing (no I/O).
+"""OptiTrack NatNet 3.x and 4.x packets: decoded types, decoding and packing (no I/O).
 
 Wire format
 -----------
-NatNet **3.1** bitstream (Motive 2.1+; set *Streaming > Bitstream Version*
-to 3.1 if Motive offers newer), little endian. Every packet is
+NatNet **3.x** (Motive 2.x) and **4.x** (Motive 3.x) bitstreams, little
+endian; the version is the one ``NAT_SERVERINFO`` announces, and every
+decoder takes it (:data:`SUPPORTED_MAJOR`). Every packet is
 ``uint16 message id, uint16 payload bytes, payload``; the length is checked
-against the datagram. Messages used:
+against the datagram. Messages used (3.x layout, then what 4.x changes):
 
 * ``NAT_CONNECT`` (0), client -> command port: an ``sSender`` payload
   (``char name[256]``, ``uint8 version[4]``, ``uint8 natnet_version[4]``);
@@ -28,6 +29,29 @@ against the datagram. Messages used:
 * ``NAT_KEEPALIVE`` (10), client -> command port, once a second (a unicast
   server drops clients that stop sending it); ``NAT_DISCONNECT`` (9) on close.
 
+NatNet 4.x changes, as the NatNet SDK's ``NatNetClient.py`` decodes them:
+
+* **4.0**: the frame's tail gains ``uint32`` precision timestamp seconds and
+  ``uint32`` fractional seconds (after the three high-resolution stamps,
+  before ``params``; 0 when Motive has no precision clock); a rigid-body
+  description gains one marker name (C string) per marker after the labels;
+* **4.1**: every frame section count (marker sets, "other" markers, rigid
+  bodies, skeletons, assets, labeled markers, force plates, devices) is
+  followed by an ``int32`` **bytes in that section**; a new **assets**
+  section (trained markersets: ``int32`` id, rigid bodies as in a frame,
+  markers of 26 bytes) sits between skeletons and labeled markers; in
+  ``NAT_MODELDEF`` every data set's type is followed by an ``int32`` size,
+  so every type (force plates, devices, cameras, assets) can be skipped.
+  Section sizes are checked against what was decoded (a mismatch says the
+  version is not the one announced); sections this client skips are skipped
+  by their size. Rigid bodies keep their 38-byte layout.
+
+Timestamps: ``timestamp`` is Motive's frame time [s]; the high-resolution
+stamps are ticks of the server's clock, ``clock_hz`` ticks per second
+(``HighResClockFrequency`` of ``NAT_SERVERINFO``): mid-exposure of the
+cameras, camera data received, and transmit. :class:`HostClock` maps them
+to the host's clock (see there).
+
 Frames may also arrive on the command socket (Motive answers
 ``NAT_REQUEST_FRAMEOFDATA`` there); both sockets are read.
 
@@ -36,6 +60,7 @@ The sockets, the requests and the receiver thread are :mod:`drivers.mocap.natnet
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 
@@ -56,8 +81,12 @@ NAT_DISCONNECT = 9
 NAT_KEEPALIVE = 10
 NAT_UNRECOGNIZED_REQUEST = 100
 
-#: NatNet bitstream version this client decodes.
-NATNET_VERSION = (3, 1, 0, 0)
+#: NatNet bitstream version announced in ``NAT_CONNECT`` (the newest this module decodes).
+NATNET_VERSION = (4, 1, 0, 0)
+#: NatNet major versions the decoders read.
+SUPPORTED_MAJOR = (3, 4)
+#: Motive's default multicast group.
+MULTICAST_GROUP = "239.255.42.99"
 COMMAND_PORT = 1510
 DATA_PORT = 1511
 #: Largest datagram read.
@@ -67,7 +96,10 @@ MAX_NAMELENGTH = 256
 _SENDER_LEN = MAX_NAMELENGTH + 8
 _RIGID_BODY = struct.Struct("<i3f4ffh")            # 38 bytes
 _LABELED_MARKER = struct.Struct("<i3ffhf")         # 26 bytes
-_FRAME_TAIL = struct.Struct("<IIdQQQh")            # timecode, sub, timestamp, 3 stamps, params
+_FRAME_TAIL = struct.Struct("<IIdQQQ")             # timecode, sub, timestamp, 3 stamps
+_PRECISION = struct.Struct("<II")                  # 4.0+: precision seconds, fraction
+_PARAMS = struct.Struct("<h")
+_ASSET_MARKER = 26                                 # id, pos, size, params, residual
 
 
 # ---------------------------------------------------------------- decoded types
@@ -84,6 +116,11 @@ class ServerInfo:
     data_port: int = 0
     multicast: bool = False
     multicast_group: str = ""
+
+    @property
+    def version(self) -> tuple[int, int]:
+        """``(major, minor)`` of the bitstream the server streams."""
+        return int(self.natnet_version[0]), int(self.natnet_version[1])
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +158,13 @@ class FrameOfData:
     stamp_exposure_ticks: int = 0
     stamp_transmit_ticks: int = 0
     params: int = 0
+    stamp_received_ticks: int = 0
+    #: 4.0+: precision timestamp seconds and fraction (0 if Motive has none)
+    precision_s: int = 0
+    precision_frac: int = 0
+    #: mid-exposure on the host's wall clock [ns since the epoch]; set by the
+    #: receiving client (:class:`HostClock`), 0 as decoded
+    exposure_host_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -167,6 +211,27 @@ class _Reader:
                                            f"{self.remaining()} bytes left")
         return n
 
+    def section(self, item_bytes: int, name: str, sized: bool) -> tuple[int, int]:
+        """``(count, end offset or -1)``: a count and, with ``sized`` (4.1+), its byte size."""
+        n = self.count(item_bytes, name)
+        if not sized:
+            return n, -1
+        size = self.i32()
+        if size < 0 or size > self.remaining():
+            raise ProtocolError(self.what, f"{name} section of {size} bytes does not fit in "
+                                           f"the {self.remaining()} bytes left")
+        return n, self.pos + size
+
+    def end_section(self, end: int, name: str) -> None:
+        """Check that a sized section ended where its size said (no-op unsized)."""
+        if end >= 0 and self.pos != end:
+            raise ProtocolError(self.what, f"{name} section decoded to offset {self.pos}, its "
+                                           f"size says {end}; is the server streaming the "
+                                           "NatNet version it announced?")
+
+    def skip_to(self, end: int) -> None:
+        self.take(end - self.pos)
+
     def cstring(self, max_len: int = MAX_NAMELENGTH) -> str:
         end = bytes(self.data[self.pos:self.pos + max_len + 1]).find(b"\0")
         if end < 0:
@@ -189,6 +254,16 @@ def split_packet(packet: bytes) -> tuple[int, memoryview]:
     return msg_id, memoryview(packet)[4:]
 
 
+def check_version(version: tuple[int, ...]) -> tuple[int, int]:
+    """Return ``(major, minor)`` of a version this module decodes, or raise ProtocolError."""
+    major, minor = int(version[0]), int(version[1])
+    if major not in SUPPORTED_MAJOR:
+        raise ProtocolError("NatNet version", f"{'.'.join(map(str, version))} is not decoded "
+                                              "here (NatNet 3.x and 4.x are); set Motive's "
+                                              "bitstream version to 4.1 or 3.1")
+    return major, minor
+
+
 def parse_server_info(payload: bytes | memoryview) -> ServerInfo:
     """Decode a ``NAT_SERVERINFO`` payload."""
     if len(payload) < _SENDER_LEN:
@@ -205,38 +280,60 @@ def parse_server_info(payload: bytes | memoryview) -> ServerInfo:
     return ServerInfo(name, ver, nn)  # type: ignore[arg-type]
 
 
-def _rigid_body_description(r: _Reader) -> tuple[int, str]:
+def _rigid_body_description(r: _Reader, major: int) -> tuple[int, str]:
     name = r.cstring()
     rb_id, _parent = r.i32(), r.i32()
     r.take(12)                                   # offset from parent
     n = r.count(16, "rigid-body marker")
     r.take(12 * n + 4 * n)                       # marker positions, required labels
+    if major >= 4:                               # 4.0+: marker names
+        for _ in range(n):
+            r.cstring()
     return rb_id, name
 
 
-def parse_model_defs(payload: bytes | memoryview) -> ModelDefs:
-    """Decode a ``NAT_MODELDEF`` payload (NatNet 3.x): rigid-body names by id."""
+def parse_model_defs(payload: bytes | memoryview,
+                     version: tuple[int, ...] = (3, 1)) -> ModelDefs:
+    """Decode a ``NAT_MODELDEF`` payload of this NatNet version: rigid-body names by id.
+
+    Raises
+    ------
+    ProtocolError
+        If the payload does not fit the version's layout.
+    """
+    major, minor = check_version(version)
+    sized = (major, minor) >= (4, 1)
     r = _Reader(payload, "NAT_MODELDEF")
     n = r.count(4, "data set")
     bodies: dict[int, str] = {}
     sets: list[str] = []
     for _ in range(n):
         kind = r.i32()
+        end = -1
+        if sized:
+            size = r.i32()
+            if size < 0 or size > r.remaining():
+                raise ProtocolError("NAT_MODELDEF", f"data set of {size} bytes does not fit "
+                                                    f"in the {r.remaining()} bytes left")
+            end = r.pos + size
         if kind == 0:                            # marker set
             sets.append(r.cstring())
             for _ in range(r.count(1, "marker name")):
                 r.cstring()
         elif kind == 1:                          # rigid body
-            rb_id, name = _rigid_body_description(r)
+            rb_id, name = _rigid_body_description(r, major)
             bodies[rb_id] = name
         elif kind == 2:                          # skeleton: its bones are rigid bodies
             r.cstring()
             r.i32()
             for _ in range(r.count(4, "skeleton bone")):
-                rb_id, name = _rigid_body_description(r)
+                rb_id, name = _rigid_body_description(r, major)
                 bodies.setdefault(rb_id, name)
-        else:                                    # force plate, device, camera: no sizes in 3.x
+        elif sized:                              # force plate, device, camera, asset
+            r.skip_to(end)
+        else:                                    # no sizes before 4.1: the parse ends here
             return ModelDefs(bodies, tuple(sets), complete=False)
+        r.end_section(end, f"data set type {kind}")
     return ModelDefs(bodies, tuple(sets))
 
 
@@ -249,31 +346,116 @@ def _rigid_bodies(r: _Reader, n: int) -> list[RigidBodyData]:
     return out
 
 
-def parse_frame(payload: bytes | memoryview) -> FrameOfData:
-    """Decode a ``NAT_FRAMEOFDATA`` payload (NatNet 3.x); see the module docstring."""
+def parse_frame(payload: bytes | memoryview, version: tuple[int, ...] = (3, 1)) -> FrameOfData:
+    """Decode a ``NAT_FRAMEOFDATA`` payload of this NatNet version (see the module docstring).
+
+    Raises
+    ------
+    ProtocolError
+        If the payload does not fit the version's layout (a count or a
+        section size that does not fit, trailing bytes).
+    """
+    major, minor = check_version(version)
+    sized = (major, minor) >= (4, 1)
     r = _Reader(payload, "NAT_FRAMEOFDATA")
     frame = r.i32()
-    for _ in range(r.count(5, "marker set")):
+    n, end = r.section(5, "marker set", sized)
+    for _ in range(n):
         r.cstring()
         r.take(12 * r.count(12, "marker"))
-    r.take(12 * r.count(12, "other marker"))
-    bodies = _rigid_bodies(r, r.count(_RIGID_BODY.size, "rigid body"))
-    for _ in range(r.count(8, "skeleton")):
+    r.end_section(end, "marker set")
+    n, end = r.section(12, "other marker", sized)
+    r.take(12 * n)
+    r.end_section(end, "other marker")
+    n, end = r.section(_RIGID_BODY.size, "rigid body", sized)
+    bodies = _rigid_bodies(r, n)
+    r.end_section(end, "rigid body")
+    n, end = r.section(8, "skeleton", sized)
+    for _ in range(n):
         r.i32()
         bodies.extend(_rigid_bodies(r, r.count(_RIGID_BODY.size, "skeleton bone")))
-    r.take(_LABELED_MARKER.size * r.count(_LABELED_MARKER.size, "labeled marker"))
+    r.end_section(end, "skeleton")
+    if sized:                                    # 4.1+: assets (skipped by their size)
+        n, end = r.section(8, "asset", sized)
+        r.skip_to(end)
+    n, end = r.section(_LABELED_MARKER.size, "labeled marker", sized)
+    r.take(_LABELED_MARKER.size * n)
+    r.end_section(end, "labeled marker")
     for what in ("force plate", "device"):
-        for _ in range(r.count(8, what)):
+        n, end = r.section(8, what, sized)
+        for _ in range(n):
             r.i32()
             for _ in range(r.count(4, f"{what} channel")):
                 r.take(4 * r.count(4, f"{what} sample"))
-    _tc, _sub, ts, exposure, _received, transmit, params = r.unpack(_FRAME_TAIL)
+        r.end_section(end, what)
+    _tc, _sub, ts, exposure, received, transmit = r.unpack(_FRAME_TAIL)
+    prec_s = prec_frac = 0
+    if major >= 4:
+        prec_s, prec_frac = r.unpack(_PRECISION)
+    (params,) = r.unpack(_PARAMS)
     if r.remaining() not in (0, 4):              # optional int32 end-of-data tag
         raise ProtocolError("NAT_FRAMEOFDATA", f"{r.remaining()} trailing bytes after the "
                                                "frame (expected 0 or a 4-byte tag); is the "
-                                               "server streaming NatNet 3.x?")
+                                               f"server streaming NatNet {major}.{minor}?")
     return FrameOfData(frame, tuple(bodies), float(ts), int(exposure), int(transmit),
-                       int(params))
+                       int(params), int(received), int(prec_s), int(prec_frac))
+
+
+# ---------------------------------------------------------------- clocks
+
+
+class HostClock:
+    """Maps the server's high-resolution clock to the host's clock (no I/O).
+
+    Each frame gives one sample of ``offset = rx_host − transmit / clock_hz``:
+    the true offset between the clocks plus the network transit and the
+    receiver's scheduling delay, never less. The estimate is the **lower
+    envelope** of the samples, allowed to rise by ``drift_s_per_s`` (clock
+    drift; 100 ppm is ten times a quartz's) and reset on a jump larger than
+    ``reset_s`` (a restarted server). A frame's mid-exposure on the host
+    clock is then ``stamp_camera_mid_exposure / clock_hz + offset``: Motive's
+    own latency (exposure → transmit) is taken out exactly, the receive
+    jitter is filtered out, and what remains is the smallest transit seen
+    (tens of µs on a LAN, the same on loopback).
+
+    Parameters
+    ----------
+    clock_hz
+        Server ticks per second (``NAT_SERVERINFO``); 0: unknown.
+    drift_s_per_s
+        How fast the estimate may rise [s/s].
+    reset_s
+        A sample this far from the estimate restarts it [s].
+    """
+
+    def __init__(self, clock_hz: int = 0, drift_s_per_s: float = 1e-4,
+                 reset_s: float = 0.5) -> None:
+        self.clock_hz = int(clock_hz)
+        self.drift_s_per_s = float(drift_s_per_s)
+        self.reset_s = float(reset_s)
+        self.offset_s = math.nan
+        self._last_rx = math.nan
+        #: estimate restarts (the first sample included)
+        self.resets = 0
+
+    def update(self, frame: FrameOfData, rx_host_s: float) -> None:
+        """Fold in one frame received at ``rx_host_s`` (host clock [s])."""
+        if self.clock_hz <= 0 or frame.stamp_transmit_ticks <= 0:
+            return
+        sample = rx_host_s - frame.stamp_transmit_ticks / self.clock_hz
+        if math.isnan(self.offset_s) or abs(sample - self.offset_s) > self.reset_s:
+            self.offset_s = sample
+            self.resets += 1
+        else:
+            risen = self.offset_s + self.drift_s_per_s * max(0.0, rx_host_s - self._last_rx)
+            self.offset_s = min(risen, sample)
+        self._last_rx = rx_host_s
+
+    def exposure_s(self, frame: FrameOfData, rx_host_s: float) -> float:
+        """Return the frame's mid-exposure on the host clock [s] (``rx_host_s`` if unknown)."""
+        if math.isnan(self.offset_s) or frame.stamp_exposure_ticks <= 0:
+            return rx_host_s
+        return frame.stamp_exposure_ticks / self.clock_hz + self.offset_s
 
 
 def pack_sender(name: str = "lfh", version: tuple[int, ...] = (0, 1, 0, 0),

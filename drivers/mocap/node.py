@@ -3,17 +3,37 @@
 Wire format
 -----------
 Bus side: publishes ``lfh/<robot>/pose/<body>`` (``Pose`` in the world frame
-``frame_id``, stamped with the wall clock at reception) for every tracked
-rigid body of every frame, and ``lfh/<robot>/status/mocap``. Mocap side: the
-NatNet 3.1 unicast stream of :mod:`drivers.mocap.natnet` (``NAT_CONNECT`` /
-``NAT_SERVERINFO`` and ``NAT_MODELDEF`` on the command port,
-``NAT_FRAMEOFDATA`` on the data port, keep-alives once a second).
+``frame_id``, stamped with the frame's **mid-exposure time on this host's
+wall clock**, see *Timestamps*) for every tracked rigid body of every frame,
+and ``lfh/<robot>/status/mocap``. Mocap side: the NatNet 3.x / 4.x stream of
+:mod:`drivers.mocap.natnet` (``NAT_CONNECT`` / ``NAT_SERVERINFO`` and
+``NAT_MODELDEF`` on the command port, ``NAT_FRAMEOFDATA`` multicast or
+unicast on the data port, keep-alives once a second in unicast).
 
 Address form
 ------------
 ``--server HOST:PORT`` (Motive's command port, default ``127.0.0.1:1510``),
-``--local-ip`` (our interface, default ``127.0.0.1``), ``--data-port``
-(default 1511), plus the bus flags.
+``--local-ip`` (our interface, default ``127.0.0.1``: unicast sockets bind
+it, the multicast group is joined on it), ``--data-port`` (default 1511),
+``--multicast [GROUP]`` / ``--unicast`` (default: as Motive's
+``NAT_SERVERINFO`` says; Motive multicasts to ``239.255.42.99`` by
+default), plus the bus flags.
+
+Timestamps
+----------
+``Pose.stamp_ns`` = the frame's camera mid-exposure on the host's wall clock
+(``time.time_ns`` scale): ``stamp_camera_mid_exposure / HighResClockFrequency
++ offset``, the offset between Motive's clock and ours being the lower
+envelope of ``receive time − stamp_transmit / HighResClockFrequency`` over
+the frames (:class:`drivers.mocap.natnet_wire.HostClock`). This takes out
+Motive's own latency (exposure → transmit, reported by Motive in the same
+frame) and the receiver's scheduling jitter; the smallest network transit
+seen remains (tens of µs on a LAN). A server that sends no high-resolution
+clock (``HighResClockFrequency`` 0 or zero stamps) gives the receive time.
+The status shows the latest latency (receive − exposure) and its rate map
+carries ``latency_ms``. Motive's ``timestamp`` [s] and 4.x's precision
+timestamp are decoded but not used (the latter needs Motive's clock synced
+to ours, which NatNet does not say).
 
 Bodies
 ------
@@ -72,7 +92,7 @@ from bridge.nodes.base import Node, RateMeter
 from drivers.errors import DriverTimeout, ProtocolError
 from drivers.frames import matrix_to_quat_xyzw
 from drivers.mocap.natnet import NatNetClient
-from drivers.mocap.natnet_wire import COMMAND_PORT, DATA_PORT, FrameOfData
+from drivers.mocap.natnet_wire import COMMAND_PORT, DATA_PORT, MULTICAST_GROUP, FrameOfData
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
@@ -164,9 +184,22 @@ class NatNetSettings:
     reconnect_s: float = 1.0
     #: how long start waits for NAT_SERVERINFO / NAT_MODELDEF [s]
     connect_timeout_s: float = 2.0
+    #: None: multicast or unicast as the server says; True: join multicast_group; False: unicast
+    multicast: bool | None = None
+    #: the group joined with multicast=True
+    multicast_group: str = MULTICAST_GROUP
 
     def __post_init__(self) -> None:
         require_positive(self, "stale_s", "reconnect_s", "connect_timeout_s")
+        if self.multicast not in (None, True, False):
+            raise ValidationError("multicast", f"expected None, True or False, got "
+                                               f"{self.multicast!r}")
+        parts = str(self.multicast_group).split(".")
+        if len(parts) != 4 or not all(p.isdigit() and int(p) < 256 for p in parts) or not (
+                224 <= int(parts[0]) <= 239):
+            raise ValidationError("multicast_group", f"expected an IPv4 multicast address "
+                                                     f"(224.0.0.0-239.255.255.255), got "
+                                                     f"{self.multicast_group!r}")
         if not isinstance(self.to_world, MocapToWorld):
             raise ValidationError("to_world", "expected a MocapToWorld")
         names = {}
@@ -197,7 +230,8 @@ class NatNetNode(Node):
         super().__init__(name, keys, bus, period_s=0.05)
         self.settings = settings
         self.client = NatNetClient(settings.server, settings.local_ip, settings.data_port,
-                                   self._on_frame)
+                                   self._on_frame, multicast=settings.multicast,
+                                   multicast_group=settings.multicast_group)
         self.rates = {k: RateMeter() for k in ("frames", "poses")}
         self._pubs: dict[str, Any] = {}
         self._names: dict[int, str] = {}
@@ -241,7 +275,7 @@ class NatNetNode(Node):
     def _on_frame(self, frame: FrameOfData, _rx: float) -> None:
         if self.session is None:
             return
-        stamp = time.time_ns()
+        stamp = frame.exposure_host_ns or time.time_ns()
         self.rates["frames"].tick()
         for rb in frame.rigid_bodies:
             name = self.body_name(rb.id)
@@ -277,6 +311,9 @@ class NatNetNode(Node):
         """Rates, watchdog and a one-line state for the status message."""
         now = time.monotonic()
         rates = {f"{k}_hz": m.rate(now) for k, m in self.rates.items()}
+        latency = self.client.latency_s
+        if math.isfinite(latency):
+            rates["latency_ms"] = latency * 1e3
         age = self.client.frame_age_s(now)
         if age > self.settings.stale_s:
             since = "ever" if math.isinf(age) else f"{age:.1f} s"
@@ -284,7 +321,8 @@ class NatNetNode(Node):
                                                f"for {since}")
         if self._untracked:
             return rates, M.WATCHDOG_WARN, f"not tracked: {', '.join(sorted(self._untracked))}"
-        return rates, M.WATCHDOG_OK, (f"frame {self.client.last_frame_number}, bodies "
+        lat = f", latency {latency * 1e3:.1f} ms" if math.isfinite(latency) else ""
+        return rates, M.WATCHDOG_OK, (f"frame {self.client.last_frame_number}{lat}, bodies "
                                       f"{sorted(self.last_poses)}")
 
     def status(self) -> M.Status:
@@ -312,6 +350,12 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="HOST:PORT", help="Motive's command port (default 127.0.0.1:1510)")
     p.add_argument("--local-ip", default="127.0.0.1", help="our interface (default 127.0.0.1)")
     p.add_argument("--data-port", type=int, default=DATA_PORT, help="data port (default 1511)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--multicast", nargs="?", const=MULTICAST_GROUP, default=None,
+                      metavar="GROUP", help="join this multicast group (default group "
+                                            "239.255.42.99); default: as Motive says")
+    mode.add_argument("--unicast", action="store_true",
+                      help="unicast only (error if Motive multicasts); default: as Motive says")
     p.add_argument("--body", type=_body, action="append", default=[], metavar="ID=NAME",
                    help="name a rigid body (repeatable; overrides Motive's names)")
     p.add_argument("--up", choices=("y", "z"), default="y",
@@ -336,8 +380,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _build_node(args: argparse.Namespace, bus: BusSettings) -> NatNetNode:
     offset = tuple(float(v) for v in args.offset.split(","))
     to_world = MocapToWorld(args.up, offset, math.radians(args.yaw))  # type: ignore[arg-type]
+    multicast = True if args.multicast else (False if args.unicast else None)
     settings = NatNetSettings(args.server, args.local_ip, args.data_port, dict(args.body),
-                              to_world, stale_s=args.stale)
+                              to_world, stale_s=args.stale, multicast=multicast,
+                              multicast_group=args.multicast or MULTICAST_GROUP)
     return NatNetNode(Keys(args.robot), settings, bus)
 
 

@@ -1,9 +1,10 @@
 """NatNet motion-capture driver tests.
 
-Against a NatNet 3.1 stream on 127.0.0.1 (tests/support/peers/natnet_server.py):
-packet decoding and validation, the y-up -> z-up conversion, the node's poses
-on a loopback Zenoh bus feeding an SDF scene, and the failsafes (stream stops
--> tripped status, no hang).
+Against NatNet 3.1, 4.0 and 4.1 streams, unicast and multicast, on 127.0.0.1
+(tests/support/peers/natnet_server.py): packet decoding and validation, the
+y-up -> z-up conversion, Motive's timestamps on the host clock against the
+server's own truth, the node's poses on a loopback Zenoh bus feeding an SDF
+scene, and the failsafes (stream stops -> tripped status, no hang).
 """
 
 from __future__ import annotations
@@ -17,8 +18,16 @@ import pytest
 
 from drivers.errors import DriverTimeout, ProtocolError
 from drivers.mocap.natnet import NatNetClient
-from drivers.mocap.natnet_wire import NAT_FRAMEOFDATA, parse_frame, parse_model_defs, split_packet
+from drivers.mocap.natnet_wire import (
+    NAT_FRAMEOFDATA,
+    FrameOfData,
+    HostClock,
+    parse_frame,
+    parse_model_defs,
+    split_packet,
+)
 from drivers.mocap.node import MocapToWorld, NatNetNode, NatNetSettings, pose_to_rigid
+from lfh_casadi.errors import ValidationError
 from tests.support.net import free_tcp_port, free_udp_port
 from tests.support.net import wait_until as _wait
 from tests.support.peers.natnet_server import Body, NatNetServer
@@ -100,14 +109,180 @@ def test_a_server_with_another_bitstream_version_or_none_is_a_clear_error() -> N
     data_port = free_udp_port()
     with NatNetServer(_bodies(), data_port=data_port, natnet_version=(4, 1, 0, 0)) as srv:
         with NatNetClient(("127.0.0.1", srv.port), data_port=data_port) as c:
+            c.connect(1.0)                                        # 4.1 is decoded now
+        assert c.version == (4, 1)
+    with NatNetServer(_bodies(), data_port=data_port, natnet_version=(5, 0, 0, 0)) as srv:
+        with NatNetClient(("127.0.0.1", srv.port), data_port=data_port) as c:
             with pytest.raises(ProtocolError, match="set Motive's bitstream version"):
                 c.connect(1.0)
     silent = free_udp_port()
+    with NatNetServer(_bodies(), data_port=data_port, natnet_version=(2, 9, 0, 0)) as srv:
+        with NatNetClient(("127.0.0.1", srv.port), data_port=data_port) as c:
+            with pytest.raises(ProtocolError, match="3.x and 4.x"):
+                c.connect(1.0)
     with NatNetClient(("127.0.0.1", silent), data_port=free_udp_port()) as c:
         t0 = time.monotonic()
         with pytest.raises(DriverTimeout, match=f"127.0.0.1:{silent}"):
             c.connect(0.3)
         assert time.monotonic() - t0 < 1.0
+
+
+# ---------------------------------------------------------------- NatNet 4.x
+
+
+VERSIONS = [(3, 1, 0, 0), (4, 0, 0, 0), (4, 1, 0, 0)]
+
+
+@pytest.mark.parametrize("version", VERSIONS, ids=["3.1", "4.0", "4.1"])
+def test_every_version_decodes_its_frames_and_model_definitions(version) -> None:
+    srv = NatNetServer(_bodies(), natnet_version=version, extra_model_types=True)
+    try:
+        frame = parse_frame(split_packet(srv.frame())[1], version)
+        assert [rb.id for rb in frame.rigid_bodies] == [1, 2, 3]      # the asset's 501 skipped
+        np.testing.assert_allclose(frame.rigid_bodies[1].pos_m, [0.5, 0.0, -4.0])
+        assert frame.stamp_transmit_ticks - frame.stamp_exposure_ticks == 40_000   # 4 ms
+        assert (frame.precision_s > 0) == (version[0] >= 4)
+        defs = parse_model_defs(split_packet(srv.model_defs())[1], version)
+        names = {1: "drone", 2: "tree 3", 3: "ghost"}
+        if version[:2] >= (4, 1):                  # sizes: the force plate is skipped
+            assert defs.complete and defs.rigid_bodies == {**names, 99: "late"}
+        else:                                      # no sizes: the parse stops at it
+            assert not defs.complete and defs.rigid_bodies == names
+    finally:
+        srv.stop()
+
+
+@pytest.mark.parametrize("streamed, read_as", [((4, 1, 0, 0), (3, 1)), ((3, 1, 0, 0), (4, 1)),
+                                               ((4, 1, 0, 0), (4, 0)), ((4, 0, 0, 0), (3, 1))])
+def test_a_frame_read_as_another_version_is_rejected_not_misread(streamed, read_as) -> None:
+    srv = NatNetServer(_bodies(), natnet_version=streamed)
+    try:
+        with pytest.raises(ProtocolError):
+            parse_frame(split_packet(srv.frame())[1], read_as)
+    finally:
+        srv.stop()
+
+
+def test_a_wrong_section_size_in_a_4_1_frame_is_named() -> None:
+    srv = NatNetServer(_bodies(), natnet_version=(4, 1, 0, 0))
+    try:
+        payload = bytearray(split_packet(srv.frame())[1])
+        i = payload.find(struct.pack("<ii", 3, 3 * 38))     # rigid body count, section size
+        assert i > 0
+        payload[i + 4:i + 8] = struct.pack("<i", 3 * 38 - 2)
+        with pytest.raises(ProtocolError, match="rigid body section decoded to offset"):
+            parse_frame(bytes(payload), (4, 1))
+    finally:
+        srv.stop()
+
+
+def _frames_of(client_kw: dict, server_kw: dict, n: int = 20):
+    data_port = free_udp_port()
+    got: list[FrameOfData] = []
+    with NatNetServer(_bodies(), data_port=data_port, rate_hz=100.0, **server_kw) as srv:
+        with NatNetClient(("127.0.0.1", srv.port), data_port=data_port,
+                          on_frame=lambda f, _rx: got.append(f), **client_kw) as c:
+            c.connect(1.0)
+            c.request_model_defs(1.0)
+            assert _wait(lambda: len(got) >= n, 3.0), (len(got), c.counts)
+            time.sleep(1.1)                                   # one keep-alive period
+            return c, srv, list(got)
+
+
+@pytest.mark.parametrize("version", VERSIONS, ids=["3.1", "4.0", "4.1"])
+@pytest.mark.parametrize("transport", ["unicast", "multicast-auto", "multicast-asked"])
+def test_the_client_receives_every_version_unicast_and_multicast(version, transport) -> None:
+    server_kw = {"natnet_version": version, "multicast": transport != "unicast"}
+    client_kw = {"multicast": True} if transport == "multicast-asked" else {}
+    c, srv, frames = _frames_of(client_kw, server_kw)
+    assert c.version == version[:2] and c.model_defs.rigid_bodies[2] == "tree 3"
+    assert c.counts["malformed"] == 0
+    np.testing.assert_allclose(frames[-1].rigid_bodies[0].pos_m, [1.0, 2.0, 3.0])
+    numbers = [f.frame_number for f in frames]
+    assert numbers == sorted(numbers)
+    if transport == "unicast":
+        assert c.joined_group == "" and srv.keepalives >= 1
+    else:
+        assert c.joined_group == "239.255.42.99" and srv.keepalives == 0
+
+
+def test_two_multicast_clients_on_one_host_share_the_stream() -> None:
+    data_port = free_udp_port()
+    counts = [0, 0]
+
+    def counter(i):
+        def on_frame(_f, _rx):
+            counts[i] += 1
+        return on_frame
+
+    with NatNetServer(_bodies(), data_port=data_port, multicast=True,
+                      natnet_version=(4, 1, 0, 0)) as srv:
+        with NatNetClient(("127.0.0.1", srv.port), data_port=data_port, on_frame=counter(0)) as a, \
+                NatNetClient(("127.0.0.1", srv.port), data_port=data_port, multicast=True,
+                             on_frame=counter(1)) as b:
+            a.connect(1.0)
+            b.connect(1.0)
+            assert _wait(lambda: min(counts) > 30, 3.0), counts
+
+
+def test_unicast_asked_of_a_multicasting_server_is_a_clear_error() -> None:
+    data_port = free_udp_port()
+    with NatNetServer(_bodies(), data_port=data_port, multicast=True) as srv:
+        with NatNetClient(("127.0.0.1", srv.port), data_port=data_port, multicast=False) as c:
+            with pytest.raises(ProtocolError, match="multicasts to 239.255.42.99.*--unicast"):
+                c.connect(1.0)
+        c2 = NatNetClient(("127.0.0.1", srv.port), data_port=data_port, multicast=True,
+                          multicast_group="not a group")
+        with pytest.raises(ValidationError, match="not a group") as err:
+            c2.open()
+        assert err.value.field == "multicast_group" and c2._cmd is None   # closed again
+    with pytest.raises(ValidationError, match="multicast address") as err:
+        NatNetSettings(multicast_group="10.0.0.1")
+    assert err.value.field == "multicast_group"
+
+
+# ---------------------------------------------------------------- timestamps
+
+
+def _frame(exposure: int, transmit: int) -> FrameOfData:
+    return FrameOfData(1, (), 0.0, exposure, transmit)
+
+
+def test_the_host_clock_is_the_lower_envelope_of_the_receive_delays() -> None:
+    rng = np.random.default_rng(3)
+    hz, true_offset, latency = 1_000_000, 1000.0, 0.008      # host = server + 1000 s
+    clock = HostClock(hz, drift_s_per_s=1e-4)
+    errors = []
+    for k in range(600):                                     # 5 s at 120 Hz
+        t_server = 50.0 + k / 120
+        delay = 0.0002 + rng.exponential(0.002)              # transit + scheduling, >= 0.2 ms
+        f = _frame(int((t_server - latency) * hz), int(t_server * hz))
+        rx = t_server + true_offset + delay
+        clock.update(f, rx)
+        errors.append(clock.exposure_s(f, rx) - (t_server - latency + true_offset))
+    errors = np.array(errors[60:])
+    # the estimate lags the truth by the smallest delay seen (0.2 ms), never by the jitter
+    assert np.all(errors >= 0.0002 - 2e-6) and np.all(errors < 0.0006), errors.max()
+    assert np.std(errors) < 1e-4 < np.std(rng.exponential(0.002, 1000)) / 10
+    # a restarted server (its clock jumps back) restarts the estimate
+    f = _frame(int(1.0 * hz), int(1.01 * hz))
+    clock.update(f, 5000.0)
+    assert clock.resets == 2 and clock.exposure_s(f, 5000.0) == pytest.approx(5000.0 - 0.01)
+    # no clock: the receive time
+    assert HostClock(0).exposure_s(f, 7.0) == 7.0
+
+
+def test_frame_stamps_are_the_exposure_on_the_host_clock_not_the_reception() -> None:
+    latency = 0.020
+    c, srv, frames = _frames_of({}, {"natnet_version": (4, 1, 0, 0), "multicast": True,
+                                     "latency_s": latency}, n=60)
+    err_ms = np.array([(f.exposure_host_ns - srv.exposure_wall_ns[f.frame_number]) * 1e-6
+                       for f in frames[10:]])
+    print(f"natnet exposure stamp error: median {np.median(err_ms):.3f} ms, "
+          f"max {err_ms.max():.3f} ms over {err_ms.size} frames; "
+          f"latency {c.latency_s * 1e3:.1f} ms")
+    assert abs(np.median(err_ms)) < 0.5 and np.all(np.abs(err_ms) < 2.0), err_ms
+    assert latency <= c.latency_s < latency + 0.010         # receive - exposure
 
 
 # ---------------------------------------------------------------- the node

@@ -1,8 +1,9 @@
-"""A NatNet 3.1 unicast server on loopback, standing in for Motive in tests.
+"""A NatNet 3.x / 4.x server on loopback, unicast or multicast, standing in for Motive.
 
 It speaks the packets :mod:`drivers.mocap.natnet` documents, packed here on their
-own (struct formats written from the NatNet 3.x bitstream, not the client's
-code), so a test exercises the real wire format:
+own (struct formats written from the NatNet 3.x and 4.x bitstreams as the
+NatNet SDK's ``NatNetClient.py`` reads them, not the client's code), so a test
+exercises the real wire format:
 
 * command port (UDP, ``127.0.0.1:<port>``): answers ``NAT_CONNECT`` (0) with
   ``NAT_SERVERINFO`` (1), ``NAT_REQUEST_MODELDEF`` (4) with ``NAT_MODELDEF``
@@ -11,13 +12,25 @@ code), so a test exercises the real wire format:
 * data: once a client connected, ``NAT_FRAMEOFDATA`` (7) at ``rate_hz`` to
   ``(client ip, data_port)``, with a marker set, "other" markers, the rigid
   bodies, an empty skeleton, one labeled marker, no force plates or devices,
-  the timing tail and an end-of-data tag.
+  the timing tail and an end-of-data tag. **4.0** adds the precision
+  timestamp to the tail and marker names to the rigid-body descriptions;
+  **4.1** adds an ``int32`` byte size after every frame section count and
+  after every model-definition type, and an assets section (one asset with
+  a rigid body and a marker, which a client must skip);
+* **multicast** (``multicast=True``): frames go to ``(group, data_port)``
+  from a socket with ``IP_MULTICAST_IF`` 127.0.0.1, loop on and TTL 0 (they
+  never leave the host), whether or not a client connected, as Motive does;
+  ``NAT_SERVERINFO`` says so (is-multicast flag and group);
+* clocks: a high-resolution clock of ``clock_hz`` ticks/s with its own
+  origin; each frame's mid-exposure is ``latency_s`` before its transmit
+  stamp, and the truth (the exposure on this host's wall clock) is logged
+  in :attr:`NatNetServer.exposure_wall_ns` by frame number.
 
 ``pause()`` stops answering and streaming (a server that vanishes),
 ``send_raw()`` injects arbitrary datagrams on the data port.
 
 Run alone: ``python tests/support/peers/natnet_server.py --port 1510`` streams a
-body circling the origin.
+body circling the origin (``--version 4.1 --multicast`` for Motive 3's default).
 """
 
 from __future__ import annotations
@@ -68,20 +81,42 @@ class NatNetServer(ThreadedPeer):
     rate_hz
         Frame rate.
     natnet_version
-        Version announced in ``NAT_SERVERINFO``.
+        Version announced in ``NAT_SERVERINFO`` and streamed (3.x, 4.0, 4.1).
+    extra_model_types
+        Add a force plate to ``NAT_MODELDEF``.
+    multicast, group
+        Stream to this multicast group instead of the client's address.
+    latency_s
+        Mid-exposure to transmit [s] (Motive's own latency).
+    clock_hz
+        High-resolution clock rate (``HighResClockFrequency``).
     """
 
     def __init__(self, bodies: list[Body], port: int = 0, data_port: int = 1511,
                  rate_hz: float = 120.0, natnet_version: tuple[int, int, int, int] = (3, 1, 0, 0),
-                 extra_model_types: bool = False) -> None:
+                 extra_model_types: bool = False, multicast: bool = False,
+                 group: str = "239.255.42.99", latency_s: float = 0.004,
+                 clock_hz: int = 10_000_000) -> None:
         self.bodies = {b.id: b for b in bodies}
         self.data_port = data_port
         self.rate_hz = rate_hz
         self.natnet_version = natnet_version
         self.extra_model_types = extra_model_types
+        self.multicast = multicast
+        self.group = group
+        self.latency_s = latency_s
+        self.clock_hz = clock_hz
+        self._clock_origin = time.monotonic() - 4321.0     # the server's clock: its own origin
+        #: frame number -> its mid-exposure on this host's wall clock [ns]
+        self.exposure_wall_ns: dict[int, int] = {}
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.port = self.sock.getsockname()[1]
+        self.mcast = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.mcast.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                              socket.inet_aton("127.0.0.1"))
+        self.mcast.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        self.mcast.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
         self.client: tuple[str, int] | None = None
         self.frame_number = 0
         self.frames_sent = 0
@@ -93,6 +128,20 @@ class NatNetServer(ThreadedPeer):
 
     def _close(self) -> None:
         self.sock.close()
+        self.mcast.close()
+
+    @property
+    def v41(self) -> bool:
+        """Whether the stream has 4.1's section sizes."""
+        return tuple(self.natnet_version[:2]) >= (4, 1)
+
+    def _ticks(self, t_monotonic: float) -> int:
+        return int((t_monotonic - self._clock_origin) * self.clock_hz)
+
+    def _section(self, count: int, body: bytes) -> bytes:
+        """A frame section: count, 4.1's byte size, items."""
+        size = struct.pack("<i", len(body)) if self.v41 else b""
+        return struct.pack("<i", count) + size + body
 
     def pause(self, paused: bool = True, forget_client: bool = True) -> None:
         """Stop (or resume) answering and streaming; a restart forgets the client."""
@@ -107,8 +156,10 @@ class NatNetServer(ThreadedPeer):
                 setattr(self.bodies[rb_id], k, v)
 
     def send_raw(self, data: bytes) -> None:
-        """One datagram to the client's data port (malformed-packet tests)."""
-        if self.client is not None:
+        """One datagram to the client's data port or the group (malformed-packet tests)."""
+        if self.multicast:
+            self.mcast.sendto(data, (self.group, self.data_port))
+        elif self.client is not None:
             self.sock.sendto(data, (self.client[0], self.data_port))
 
     # -------------------------------------------------------------- packets
@@ -116,46 +167,71 @@ class NatNetServer(ThreadedPeer):
     def server_info(self) -> bytes:
         """The ``NAT_SERVERINFO`` packet."""
         sender = b"Motive".ljust(256, b"\0") + bytes((2, 2, 0, 0)) + bytes(self.natnet_version)
-        extra = struct.pack("<QHB4B", 10_000_000, self.data_port, 0, 239, 255, 42, 99)
+        group = [int(b) for b in self.group.split(".")]
+        extra = struct.pack("<QHB4B", self.clock_hz, self.data_port, 1 if self.multicast else 0,
+                            *group)
         return _packet(1, sender + extra)
+
+    def _model(self, kind: int, body: bytes) -> bytes:
+        size = struct.pack("<i", len(body)) if self.v41 else b""
+        return struct.pack("<i", kind) + size + body
 
     def model_defs(self) -> bytes:
         """The ``NAT_MODELDEF`` packet: a marker set and the rigid bodies."""
-        items = [struct.pack("<i", 0) + _cstr("all") + struct.pack("<i", 2) + _cstr("m1")
-                 + _cstr("m2")]
+        items = [self._model(0, _cstr("all") + struct.pack("<i", 2) + _cstr("m1") + _cstr("m2"))]
+        names = self.natnet_version[0] >= 4
         with self._lock:
             for b in self.bodies.values():
                 markers = 3
-                items.append(struct.pack("<i", 1) + _cstr(b.name)
-                             + struct.pack("<ii3f", b.id, -1, 0.0, 0.0, 0.0)
-                             + struct.pack("<i", markers)
-                             + struct.pack(f"<{3 * markers}f", *([0.01] * 3 * markers))
-                             + struct.pack(f"<{markers}i", *range(markers)))
-        if self.extra_model_types:        # a force plate: the client stops parsing here
-            items.append(struct.pack("<i", 3) + b"\x01\x02\x03")
+                items.append(self._model(
+                    1, _cstr(b.name) + struct.pack("<ii3f", b.id, -1, 0.0, 0.0, 0.0)
+                    + struct.pack("<i", markers)
+                    + struct.pack(f"<{3 * markers}f", *([0.01] * 3 * markers))
+                    + struct.pack(f"<{markers}i", *range(markers))
+                    + (b"".join(_cstr(f"{b.name}_m{i}") for i in range(markers)) if names
+                       else b"")))
+        if self.extra_model_types:        # a force plate: before 4.1 the client stops here
+            items.append(self._model(3, b"\x01\x02\x03"))
+        if self.extra_model_types and self.v41:   # ... and a body after it, found by sizes
+            items.append(self._model(1, _cstr("late") + struct.pack("<ii3fi", 99, -1, 0, 0, 0,
+                                                                     0)))
         return _packet(5, struct.pack("<i", len(items)) + b"".join(items))
 
     def frame(self) -> bytes:
         """The next ``NAT_FRAMEOFDATA`` packet."""
         self.frame_number += 1
         out = [struct.pack("<i", self.frame_number)]
-        out.append(struct.pack("<i", 1) + _cstr("all") + struct.pack("<i", 2)
-                   + struct.pack("<6f", 0.1, 0.2, 0.3, 0.4, 0.5, 0.6))        # marker set
-        out.append(struct.pack("<i", 1) + struct.pack("<3f", 9.0, 9.0, 9.0))  # other markers
+        out.append(self._section(1, _cstr("all") + struct.pack("<i", 2)
+                                 + struct.pack("<6f", 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)))  # marker set
+        out.append(self._section(1, struct.pack("<3f", 9.0, 9.0, 9.0)))        # other markers
         with self._lock:
             bodies = list(self.bodies.values())
-            out.append(struct.pack("<i", len(bodies)))
-            for b in bodies:
-                out.append(struct.pack("<i3f4ffh", b.id, *b.pos_m, *b.quat_xyzw,
-                                       b.mean_error_m, 1 if b.tracked else 0))
-        out.append(struct.pack("<i", 1) + struct.pack("<ii", 77, 0))         # empty skeleton
-        out.append(struct.pack("<i", 1) + struct.pack("<i3ffhf", 5, 1.0, 2.0, 3.0, 0.014, 0,
-                                                      0.0001))                # labeled marker
-        out.append(struct.pack("<i", 0))                                      # force plates
-        out.append(struct.pack("<i", 0))                                      # devices
-        t = time.monotonic()
-        ticks = int(t * 10_000_000)
-        out.append(struct.pack("<IIdQQQh", 0, 0, t, ticks, ticks + 100, ticks + 200, 0))
+            out.append(self._section(len(bodies), b"".join(
+                struct.pack("<i3f4ffh", b.id, *b.pos_m, *b.quat_xyzw, b.mean_error_m,
+                            1 if b.tracked else 0) for b in bodies)))
+        out.append(self._section(1, struct.pack("<ii", 77, 0)))               # empty skeleton
+        if self.v41:                       # one asset: a rigid body and a marker (skipped)
+            asset = (struct.pack("<ii", 500, 1)
+                     + struct.pack("<i3f4ffh", 501, 7.0, 7.0, 7.0, 0, 0, 0, 1, 0.001, 1)
+                     + struct.pack("<i", 1) + struct.pack("<i3ffhf", 502, 1, 2, 3, 0.01, 0, 0))
+            out.append(self._section(1, asset))
+        out.append(self._section(1, struct.pack("<i3ffhf", 5, 1.0, 2.0, 3.0, 0.014, 0,
+                                                0.0001)))                     # labeled marker
+        out.append(self._section(0, b""))                                     # force plates
+        out.append(self._section(0, b""))                                     # devices
+        now = time.monotonic()
+        wall = time.time_ns()
+        transmit = self._ticks(now)
+        exposure = transmit - int(self.latency_s * self.clock_hz)
+        received = exposure + int(0.5 * self.latency_s * self.clock_hz)
+        self.exposure_wall_ns[self.frame_number] = wall - int(self.latency_s * 1e9)
+        if len(self.exposure_wall_ns) > 5000:
+            self.exposure_wall_ns.pop(min(self.exposure_wall_ns))
+        out.append(struct.pack("<IIdQQQ", 0, 0, self.frame_number / self.rate_hz, exposure,
+                               received, transmit))
+        if self.natnet_version[0] >= 4:
+            out.append(struct.pack("<II", int(wall // 1_000_000_000), 0))   # precision time
+        out.append(struct.pack("<h", 0))                                      # params
         out.append(struct.pack("<i", 0))                                      # end of data
         return _packet(7, b"".join(out))
 
@@ -182,12 +258,17 @@ class NatNetServer(ThreadedPeer):
                 next_frame += period
                 if next_frame < now:
                     next_frame = now + period
-                if self.client is not None and not self.paused:
-                    try:
+                if self.paused:
+                    continue
+                try:
+                    if self.multicast:          # Motive multicasts whether or not anyone listens
+                        self.mcast.sendto(self.frame(), (self.group, self.data_port))
+                        self.frames_sent += 1
+                    elif self.client is not None:
                         self.sock.sendto(self.frame(), (self.client[0], self.data_port))
                         self.frames_sent += 1
-                    except OSError:
-                        pass
+                except OSError:
+                    pass
 
     def _command(self, data: bytes, addr: tuple[str, int]) -> None:
         if len(data) < 4:
@@ -211,12 +292,16 @@ class NatNetServer(ThreadedPeer):
 
 def main() -> None:
     """Stream one body circling the origin until Ctrl-C."""
-    p = argparse.ArgumentParser(description="NatNet 3.1 test server on 127.0.0.1")
+    p = argparse.ArgumentParser(description="NatNet 3.x / 4.x test server on 127.0.0.1")
     p.add_argument("--port", type=int, default=1510)
     p.add_argument("--data-port", type=int, default=1511)
+    p.add_argument("--version", default="3.1", help="NatNet version streamed (3.1, 4.0, 4.1)")
+    p.add_argument("--multicast", action="store_true", help="stream to 239.255.42.99")
     args = p.parse_args()
     body = Body(1, "drone")
-    with NatNetServer([body], args.port, args.data_port) as srv:
+    major, minor = (int(v) for v in args.version.split("."))
+    with NatNetServer([body], args.port, args.data_port, natnet_version=(major, minor, 0, 0),
+                      multicast=args.multicast) as srv:
         print(f"natnet test server on 127.0.0.1:{srv.port}", flush=True)
         t0 = time.monotonic()
         try:
