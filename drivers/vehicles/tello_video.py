@@ -312,7 +312,12 @@ class TelloVideoReceiver:
                 except OSError:
                     continue
                 t, stamp = time.monotonic(), time.time_ns()
-                pixels = dec.feed(data)
+                try:
+                    pixels = dec.feed(data)
+                except Exception:  # noqa: BLE001 - the receive thread must keep running
+                    dec.decode_errors += 1
+                    log.exception("tello video: decoding a datagram failed")
+                    pixels = []
                 with self._lock:
                     self._counts["datagrams"] += 1
                     self._counts["bytes"] += len(data)
