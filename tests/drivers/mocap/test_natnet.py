@@ -384,3 +384,52 @@ def test_a_node_whose_server_does_not_answer_fails_to_start_quickly() -> None:
         node.start()
     assert time.monotonic() - t0 < 1.5
     assert node.client._cmd is None                   # sockets closed again
+
+
+def test_node_poses_carry_the_exposure_stamp_over_multicast_natnet_4_1() -> None:
+    pytest.importorskip("zenoh")
+    from bridge import messages as M
+    from bridge.config import BusSettings, open_session
+    from bridge.keys import Keys
+
+    keys = Keys("mc")
+    data_port, bus_port = free_udp_port(), free_tcp_port()
+    latency = 0.020
+    got: list[tuple[int, M.Pose]] = []
+
+    def on_pose(sample) -> None:
+        got.append((time.time_ns(), M.decode_pose(sample.payload.to_bytes())))
+
+    with NatNetServer(_bodies()[:1], data_port=data_port, rate_hz=100.0, multicast=True,
+                      natnet_version=(4, 1, 0, 0), latency_s=latency) as srv:
+        node = NatNetNode(keys, NatNetSettings(("127.0.0.1", srv.port), data_port=data_port),
+                          BusSettings(listen=bus_port))
+        with node, open_session(BusSettings(connect=(f"tcp/127.0.0.1:{bus_port}",))) as s:
+            s.declare_subscriber(keys.pose("drone").key, on_pose)
+            assert _wait(lambda: len(got) > 80, 5.0)
+            status = node.status()
+        truth = np.array(sorted(srv.exposure_wall_ns.values()))
+    assert node.client.joined_group == "239.255.42.99"
+    stamps = np.array([p.stamp_ns for _, p in got[10:]])
+    # each stamp is one of the server's exposure instants (10 ms apart), not a receive time
+    nearest = np.abs(truth[np.searchsorted(truth, stamps).clip(1, truth.size - 1) - 1] - stamps)
+    nearest = np.minimum(nearest, np.abs(
+        truth[np.searchsorted(truth, stamps).clip(0, truth.size - 1)] - stamps))
+    assert np.median(nearest) < 0.5e6 and np.mean(nearest < 2e6) > 0.95, nearest
+    delay_ms = np.array([(rx - p.stamp_ns) * 1e-6 for rx, p in got[10:]])
+    assert np.all(delay_ms >= latency * 1e3), delay_ms.min()          # exposure precedes
+    assert np.median(delay_ms) < latency * 1e3 + 25               # + bus and scheduling
+    assert status.rates_hz.get("latency_ms", 0) >= 20, status
+    assert "latency" in status.message, status
+
+
+def test_the_command_line_picks_the_transport() -> None:
+    from drivers.mocap.node import build_parser
+
+    p = build_parser()
+    assert p.parse_args([]).multicast is None and not p.parse_args([]).unicast
+    assert p.parse_args(["--multicast"]).multicast == "239.255.42.99"
+    assert p.parse_args(["--multicast", "239.1.2.3"]).multicast == "239.1.2.3"
+    assert p.parse_args(["--unicast"]).unicast
+    with pytest.raises(SystemExit):
+        p.parse_args(["--unicast", "--multicast"])
