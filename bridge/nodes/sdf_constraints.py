@@ -47,9 +47,8 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
-from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.sdf import SdfSceneSettings
-from lfh_casadi.constraints.world import World, WorldScene, parse_world
+from lfh_casadi.constraints.world import World, WorldScene, body_pose, parse_world
 from lfh_casadi.errors import ValidationError
 
 if sys.version_info >= (3, 11):
@@ -150,9 +149,10 @@ class SdfConstraintNode(Node):
         self._state_stamp = 0
         self._state_rx = -math.inf
         self._body_rx: dict[str, float] = {}
+        self._pending: dict[str, M.Pose] = {}
         self._next_tick = 0.0
         self.rates = {"constraints": RateMeter(), "state": RateMeter(), "pose": RateMeter()}
-        #: seconds per rows update (last 4096)
+        #: seconds per update: the new body poses applied, the rows computed (last 4096)
         self.update_times_s: deque[float] = deque(maxlen=4096)
         self.published = 0
         self.last_rows: tuple[Any, tuple[str, ...]] | None = None
@@ -176,9 +176,8 @@ class SdfConstraintNode(Node):
         msg = self.decode_in_frame(sample, self.world.frame_id, "pose")
         if msg is None:
             return
-        pose = RigidPose.from_quaternion(msg.quat_xyzw, msg.pos_m, order="xyzw")
-        with self._lock:
-            self.scene.set_body_pose(body, pose)
+        with self._lock:   # applied at the next update: at most one per body and update
+            self._pending[body] = msg
             self._body_rx[body] = time.monotonic()
         self.rates["pose"].tick()
 
@@ -195,9 +194,12 @@ class SdfConstraintNode(Node):
             self._next_tick = now + self.period_s
             self.counters.add("overrun")
         with self._lock:
+            t0 = time.perf_counter()
+            pending, self._pending = self._pending, {}
+            for body, msg in pending.items():
+                self.scene.set_body_pose(body, body_pose(msg.quat_xyzw, msg.pos_m))
             if self._x_p is None or now - self._state_rx > self.settings.state_stale_s:
                 return
-            t0 = time.perf_counter()
             rows, names = self.scene.rows(self._x_p[:3])
             dt = time.perf_counter() - t0
             stamp = self._state_stamp

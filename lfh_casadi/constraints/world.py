@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
-from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.constraints.sdf import SdfObstacle, SdfScene, SdfSceneSettings
 from lfh_casadi.constraints.sdf_grid import SdfGrid
@@ -143,6 +143,27 @@ class World:
     def build(self, settings: SdfSceneSettings) -> WorldScene:
         """Compute every grid once and return the scene that moves them."""
         return WorldScene(self, settings)
+
+
+def body_pose(quat_xyzw: np.ndarray, pos_m: np.ndarray) -> RigidPose:
+    """Return the :class:`RigidPose` of a body's (unit) quaternion and position, built fast.
+
+    The rotation of a normalised quaternion is orthonormal to rounding, so
+    the SVD check of ``RigidPose`` (about 90 % of its cost, tens of
+    microseconds per pose) is left out; the inputs must be finite (a bus
+    ``Pose`` is checked when decoded). Same matrix as
+    ``RigidPose.from_quaternion(quat_xyzw, pos_m, order="xyzw")`` up to rounding.
+    """
+    r = quaternion_to_matrix(quat_xyzw, order="xyzw")
+    t = np.array(pos_m, dtype=float).reshape(3)
+    if not np.isfinite(t).all():
+        raise ValidationError("pos_m", f"expected 3 finite numbers, got {pos_m!r}")
+    r.setflags(write=False)
+    t.setflags(write=False)
+    pose = object.__new__(RigidPose)
+    object.__setattr__(pose, "rotation", r)
+    object.__setattr__(pose, "translation", t)
+    return pose
 
 
 def _vector(where: str, value: Any, n: int) -> np.ndarray:
@@ -328,11 +349,20 @@ class WorldScene:
     _obstacles: dict[str, SdfObstacle] = field(init=False, repr=False)
     _placed: set[str] = field(init=False, repr=False)
     _scene: SdfScene | None = field(init=False, repr=False, default=None)
+    _carried: dict[str, list[WorldObstacle]] = field(init=False, repr=False)
+    _at_body: set[str] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._obstacles = {}
         self._placed = set()
+        self._carried = {}
+        self._at_body = set()   # obstacles at the identity pose in their body's frame
+        eye = np.eye(3)
         for o in self.world.obstacles:
+            if o.body is not None:
+                self._carried.setdefault(o.body, []).append(o)
+                if np.array_equal(o.pose.rotation, eye) and not o.pose.translation.any():
+                    self._at_body.add(o.name)
             grid = o.grid(self.settings.activation_distance)
             self._obstacles[o.name] = SdfObstacle(o.name, grid, o.group, o.pose)
             if o.body is None:
@@ -354,17 +384,17 @@ class WorldScene:
         grids are the same objects.
         """
         moved = 0
-        for o in self.world.obstacles:
-            if o.body == body:
-                self._obstacles[o.name] = self._obstacles[o.name].with_pose(pose.compose(o.pose))
+        for o in self._carried.get(body, ()):
+            world_pose = pose if o.name in self._at_body else pose.compose(o.pose)
+            if self._scene is not None and o.name in self._placed:
+                self._scene.set_pose(o.name, world_pose)
+                self._obstacles[o.name] = self._scene.obstacle(o.name)
+            else:
+                self._obstacles[o.name] = self._obstacles[o.name].with_pose(world_pose)
                 if o.name not in self._placed:
                     self._placed.add(o.name)
                     self._scene = None
-                moved += 1
-        if moved and self._scene is not None:
-            for o in self.world.obstacles:
-                if o.body == body:
-                    self._scene.set_pose(o.name, self._obstacles[o.name].pose)  # type: ignore[arg-type]
+            moved += 1
         return moved
 
     def rows(self, x_p: np.ndarray) -> tuple[ConstraintSet, tuple[str, ...]]:

@@ -111,3 +111,17 @@ def test_repeated_names_and_unknown_top_level_keys_are_refused() -> None:
         parse_world(doc, GROUPS)
     with pytest.raises(ValidationError, match="walls"):
         parse_world({**world_doc(), "walls": []}, GROUPS)
+
+
+def test_the_fast_body_pose_is_the_checked_one() -> None:
+    from lfh_casadi.constraints.world import body_pose
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q, t = rng.normal(size=4), rng.normal(size=3)
+        fast, checked = body_pose(q, t), RigidPose.from_quaternion(q, t, order="xyzw")
+        np.testing.assert_allclose(fast.rotation, checked.rotation, atol=1e-12)
+        np.testing.assert_allclose(fast.translation, checked.translation, atol=0)
+        assert np.abs(fast.rotation.T @ fast.rotation - np.eye(3)).max() < 1e-12
+    with pytest.raises(ValidationError, match="pos_m"):
+        body_pose(np.array([0.0, 0.0, 0.0, 1.0]), np.array([0.0, np.inf, 0.0]))
