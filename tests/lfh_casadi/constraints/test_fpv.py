@@ -134,9 +134,14 @@ def test_a_sphere_gives_its_clearance_and_the_direction_to_its_centre(
         closest = pose.to_world(center - radius * c_hat)
         assert np.linalg.norm(det.point_world[0] - closest) <= 2 * dist * ang
     a, b = results
-    np.testing.assert_allclose(a.constraints.h, b.constraints.h, atol=1e-5)
-    np.testing.assert_allclose(a.constraints.grad, b.constraints.grad, atol=1e-5)
-    assert a.pixel.tolist() == b.pixel.tolist()
+    # both conventions pick the same closest pixel and agree there, unless two pixels tie
+    # (a centre on a pixel boundary, e.g. y = 6e-8: rounding picks either; each was held
+    # against the analytic sphere above)
+    if a.pixel.tolist() == b.pixel.tolist():
+        np.testing.assert_allclose(a.constraints.h, b.constraints.h, atol=1e-5)
+        np.testing.assert_allclose(a.constraints.grad, b.constraints.grad, atol=1e-5)
+    else:
+        assert np.max(np.abs(a.pixel - b.pixel)) == 1, (a.pixel, b.pixel)
 
 
 @pytest.mark.parametrize("convention", ["planar", "perspective"])
