@@ -70,7 +70,7 @@ def register(sub) -> None:
                         "refit)")
     f.add_argument("--refit-samples", type=int, default=None, metavar="N",
                    help="informative samples the live refit fits on at most, evenly spaced in "
-                        "time (default 400; 0: all, which is lfh fit's result); the drawn force "
+                        "time (default 200; 0: all, which is lfh fit's result); the drawn force "
                         "is always solved at every sample")
     r = p.add_argument_group("replay through the haptic device (bus extra)")
     r.add_argument("--replay", metavar="ENDPOINT", action="append", default=None,

@@ -59,7 +59,7 @@ C_REFIT = "tab:green"
 #: alpha of the refit curve while it belongs to older edits (a refit is pending)
 REFIT_STALE_ALPHA = 0.3
 #: period [ms] of the timer that picks up finished refits
-REFIT_POLL_MS = 40
+REFIT_POLL_MS = 20
 #: longest refit line in the window [characters]
 REFIT_TEXT_CHARS = 150
 PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))

@@ -23,7 +23,7 @@ The bilevel fit's KKT NLP takes the desired forces as parameters and is
 cached by structure, so from the second call on a refit reuses its Ipopt
 instances.  On a 10⁴-sample flight (3950 informative samples) a refit of
 ``topk`` costs about 0.2 s this way; fitting all informative samples costs
-0.5 to 0.7 s for the same MSE reduction to 0.3 points
+0.5 to 0.8 s for the same MSE reduction to 0.1 point
 (``scripts/bench_annotate.py`` prints both).
 """
 
@@ -42,7 +42,7 @@ from lfh_casadi.qp import forces as forces_mod
 from lfh_casadi.session.model import Annotations, Session
 
 #: informative samples a live refit fits on at most (0: all)
-DEFAULT_MAX_SAMPLES = 400
+DEFAULT_MAX_SAMPLES = 200
 
 
 @dataclass

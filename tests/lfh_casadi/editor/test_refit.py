@@ -85,7 +85,8 @@ def request(version: int) -> RefitRequest:
 
 def test_the_refit_curve_equals_forces_solve_of_the_fitted_gains(session, tmp_path):
     model = AnnotationModel.from_session(session, out=tmp_path / "e.toml")
-    refit = BackgroundRefit(LiveRefit(session, "topk"), "topk", debounce_s=0.0)
+    # on all 320 informative samples (--refit-samples 0), to compare with lfh fit below
+    refit = BackgroundRefit(LiveRefit(session, "topk", max_samples=0), "topk", debounce_s=0.0)
     view = AnnotateView(model, refit=refit)
     try:
         settle(view)                                   # the edits it opened with
@@ -99,7 +100,7 @@ def test_the_refit_curve_equals_forces_solve_of_the_fitted_gains(session, tmp_pa
         want = np.linalg.norm(forces.solve(session, r.theta).force, axis=1)
         np.testing.assert_allclose(view.line_refit.get_ydata(), want, rtol=0, atol=1e-12)
         assert view.line_refit.get_visible() and view.line_refit.get_alpha() == 1.0
-        # 320 informative samples (< 400): the live refit is lfh fit's own result
+        # on every informative sample, the live refit is lfh fit's own result
         fitted = fit_session(session.with_annotations(model.annotations()), ["topk"])
         np.testing.assert_allclose(r.theta, fitted.variants["topk"].theta, rtol=1e-9)
         assert r.mse_reduction_pct == pytest.approx(fitted.variants["topk"].mse_reduction_pct)
@@ -135,6 +136,16 @@ def test_the_refit_problem_is_lfh_fits_problem_for_the_same_edits(session):
         np.testing.assert_array_equal(got.pmap, ref.pmap)
         if variant == "topk-gp":
             np.testing.assert_allclose(got.weights, ref.weights, rtol=1e-9)
+
+
+@pytest.mark.parametrize("variant", ["topk", "grouped"])
+def test_a_refit_on_a_subset_of_the_samples_reduces_the_mse_about_as_much(session, variant):
+    sub = SessionRefit(session, variant, max_samples=200)(session.annotations)
+    full = SessionRefit(session, variant, max_samples=0)(session.annotations)
+    assert (sub.n_fitted, full.n_fitted, sub.n_informative) == (200, 320, 320)
+    assert full.mse_reduction_pct > 50
+    assert abs(sub.mse_reduction_pct - full.mse_reduction_pct) < 1.0   # both on all 320
+    np.testing.assert_allclose(sub.force_n, forces.solve(session, sub.theta).force, atol=1e-12)
 
 
 def test_no_edits_refit_to_the_nominal_gains(session):
