@@ -284,9 +284,24 @@ class NatNetClient:
 
     def request_model_defs(self, timeout_s: float = 2.0) -> ModelDefs:
         """``NAT_REQUEST_MODELDEF`` -> :class:`ModelDefs` (also kept in :attr:`model_defs`)."""
-        defs = parse_model_defs(self._request(NAT_REQUEST_MODELDEF, b"", NAT_MODELDEF,
-                                              "NAT_MODELDEF", timeout_s),
-                                self.version or (3, 1))
+        payload = self._request(NAT_REQUEST_MODELDEF, b"", NAT_MODELDEF, "NAT_MODELDEF",
+                                timeout_s)
+        first = self.version or (3, 1)
+        try:
+            defs = parse_model_defs(payload, first)
+        except ProtocolError:                   # another bitstream than announced (see frames)
+            for candidate in ((3, 1), (4, 1), (4, 0)):
+                if candidate == first:
+                    continue
+                try:
+                    defs = parse_model_defs(payload, candidate)
+                except ProtocolError:
+                    continue
+                log.warning("natnet: model definitions decode as NatNet %d.%d, not the "
+                            "announced %d.%d", *candidate, *first)
+                break
+            else:
+                raise
         if not defs.complete:
             log.info("natnet: model definitions end with a data set type we skip; "
                      "rigid bodies read so far: %s", defs.rigid_bodies)
@@ -343,6 +358,30 @@ class NatNetClient:
                     continue
                 self._handle(packet, time.monotonic(), time.time_ns())
 
+    def _other_version(self, payload: memoryview, failed: tuple[int, int]) -> FrameOfData | None:
+        """Decode a frame that failed as ``failed`` with the other layouts; adopt the one that fits.
+
+        Motive can stream another bitstream than the NatNet version its
+        ``NAT_SERVERINFO`` announces (Motive 3 set to stream 3.1). A frame
+        that decodes completely (every count, every 4.1 size and no trailing
+        bytes) under another layout switches the decoder to it (counted,
+        ``version_switch``, and logged once).
+        """
+        for candidate in ((3, 1), (4, 1), (4, 0)):
+            if candidate == failed:
+                continue
+            try:
+                frame = parse_frame(payload, candidate)
+            except ProtocolError:
+                continue
+            self.version = candidate
+            self._count("version_switch", ProtocolError(
+                "NAT_FRAMEOFDATA", f"frames decode as NatNet {candidate[0]}.{candidate[1]}, "
+                f"not the announced {failed[0]}.{failed[1]}; decoding them as "
+                f"{candidate[0]}.{candidate[1]} from now on"))
+            return frame
+        return None
+
     def _handle(self, packet: bytes, rx: float, rx_wall_ns: int | None = None) -> None:
         try:
             msg_id, payload = split_packet(packet)
@@ -357,8 +396,10 @@ class NatNetClient:
             try:
                 frame = parse_frame(payload, version)
             except ProtocolError as exc:
-                self._count("malformed", exc)
-                return
+                frame = self._other_version(payload, version)
+                if frame is None:
+                    self._count("malformed", exc)
+                    return
             wall_ns = time.time_ns() if rx_wall_ns is None else rx_wall_ns
             self.clock.update(frame, wall_ns * 1e-9)
             exposure_ns = int(round(self.clock.exposure_s(frame, wall_ns * 1e-9) * 1e9))

@@ -206,6 +206,18 @@ def test_the_client_receives_every_version_unicast_and_multicast(version, transp
         assert c.joined_group == "239.255.42.99" and srv.keepalives == 0
 
 
+@pytest.mark.parametrize("streamed, announced", [((3, 1, 0, 0), (4, 1, 0, 0)),
+                                                 ((4, 1, 0, 0), (3, 1, 0, 0))])
+def test_a_stream_in_another_version_than_announced_is_decoded_as_it_is(streamed,
+                                                                         announced) -> None:
+    c, _srv, frames = _frames_of({}, {"natnet_version": streamed,
+                                      "announced_version": announced})
+    assert c.version == streamed[:2] and c.counts["version_switch"] == 1
+    assert c.model_defs.rigid_bodies == {1: "drone", 2: "tree 3", 3: "ghost"}
+    assert c.counts["malformed"] == 0
+    np.testing.assert_allclose(frames[-1].rigid_bodies[0].pos_m, [1.0, 2.0, 3.0])
+
+
 def test_two_multicast_clients_on_one_host_share_the_stream() -> None:
     data_port = free_udp_port()
     counts = [0, 0]

@@ -90,17 +90,22 @@ class NatNetServer(ThreadedPeer):
         Mid-exposure to transmit [s] (Motive's own latency).
     clock_hz
         High-resolution clock rate (``HighResClockFrequency``).
+    announced_version
+        Version ``NAT_SERVERINFO`` announces if not the streamed one (a Motive
+        3 set to stream 3.1 still announces 4.x).
     """
 
     def __init__(self, bodies: list[Body], port: int = 0, data_port: int = 1511,
                  rate_hz: float = 120.0, natnet_version: tuple[int, int, int, int] = (3, 1, 0, 0),
                  extra_model_types: bool = False, multicast: bool = False,
                  group: str = "239.255.42.99", latency_s: float = 0.004,
-                 clock_hz: int = 10_000_000) -> None:
+                 clock_hz: int = 10_000_000,
+                 announced_version: tuple[int, int, int, int] | None = None) -> None:
         self.bodies = {b.id: b for b in bodies}
         self.data_port = data_port
         self.rate_hz = rate_hz
         self.natnet_version = natnet_version
+        self.announced_version = announced_version or natnet_version
         self.extra_model_types = extra_model_types
         self.multicast = multicast
         self.group = group
@@ -166,7 +171,7 @@ class NatNetServer(ThreadedPeer):
 
     def server_info(self) -> bytes:
         """The ``NAT_SERVERINFO`` packet."""
-        sender = b"Motive".ljust(256, b"\0") + bytes((2, 2, 0, 0)) + bytes(self.natnet_version)
+        sender = b"Motive".ljust(256, b"\0") + bytes((2, 2, 0, 0)) + bytes(self.announced_version)
         group = [int(b) for b in self.group.split(".")]
         extra = struct.pack("<QHB4B", self.clock_hz, self.data_port, 1 if self.multicast else 0,
                             *group)
