@@ -22,6 +22,8 @@ Failsafes
 ---------
 * **state stale** (none for ``state_stale_s``): no rows are published, so
   the haptic loop's own watchdog ramps the force to zero; TRIPPED.
+* poses are taken at each update (the latest per body, from a one-slot
+  ring; ``rates`` counts the poses applied, not those streamed).
 * **a body never seen**: its obstacles yield no rows; WARN naming them.
 * **a body gone quiet** (no pose for ``body_stale_s``): its obstacles stay
   where they were last seen; WARN naming the body.
@@ -149,7 +151,7 @@ class SdfConstraintNode(Node):
         self._state_stamp = 0
         self._state_rx = -math.inf
         self._body_rx: dict[str, float] = {}
-        self._pending: dict[str, M.Pose] = {}
+        self._rings: list[tuple[str, Any]] = []
         self._next_tick = 0.0
         self.rates = {"constraints": RateMeter(), "state": RateMeter(), "pose": RateMeter()}
         #: seconds per update: the new body poses applied, the rows computed (last 4096)
@@ -160,9 +162,15 @@ class SdfConstraintNode(Node):
     def _declare(self, session: Any) -> None:
         self._pub = session.declare_publisher(self.keys.constraints.key)
         self.subscribe(self.keys.state.key, self._on_state, "state")
+        import zenoh
+
+        # the poses stream at the mocap rate per body: a one-slot ring per body, drained
+        # at each update, instead of a Python callback per pose competing for the GIL
         for body in self.world.bodies:
-            self.subscribe(self.keys.pose(body).key,
-                           lambda s, b=body: self._on_pose(b, s), f"pose/{body}")
+            sub = session.declare_subscriber(self.keys.pose(body).key,
+                                             zenoh.handlers.RingChannel(1))
+            self._subs.append(sub)  # undeclared by Node.stop
+            self._rings.append((body, sub))
 
     def _on_state(self, sample: Any) -> None:
         msg = self.decode_in_frame(sample, self.world.frame_id, "state")
@@ -172,14 +180,21 @@ class SdfConstraintNode(Node):
                 self._state_rx = time.monotonic()
             self.rates["state"].tick()
 
-    def _on_pose(self, body: str, sample: Any) -> None:
-        msg = self.decode_in_frame(sample, self.world.frame_id, "pose")
-        if msg is None:
-            return
-        with self._lock:   # applied at the next update: at most one per body and update
-            self._pending[body] = msg
+    def _drain_poses(self) -> None:
+        """Apply the latest pose of every body that sent one since the last update."""
+        for body, sub in self._rings:
+            try:
+                sample = sub.try_recv()
+            except Exception:  # noqa: BLE001 - the subscriber is gone (stopping)
+                sample = None
+            if sample is None:
+                continue
+            msg = self.decode_in_frame(sample, self.world.frame_id, "pose")
+            if msg is None:
+                continue
+            self.scene.set_body_pose(body, body_pose(msg.quat_xyzw, msg.pos_m))
             self._body_rx[body] = time.monotonic()
-        self.rates["pose"].tick()
+            self.rates["pose"].tick()
 
     def _next_delay(self, now: float) -> float:
         return self._next_tick - now
@@ -195,9 +210,7 @@ class SdfConstraintNode(Node):
             self.counters.add("overrun")
         with self._lock:
             t0 = time.perf_counter()
-            pending, self._pending = self._pending, {}
-            for body, msg in pending.items():
-                self.scene.set_body_pose(body, body_pose(msg.quat_xyzw, msg.pos_m))
+            self._drain_poses()
             if self._x_p is None or now - self._state_rx > self.settings.state_stale_s:
                 return
             rows, names = self.scene.rows(self._x_p[:3])
