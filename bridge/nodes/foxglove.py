@@ -51,8 +51,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["FoxgloveNode", "FoxgloveSettings", "SceneObstacle"]
 
-#: ring size per subscription: the states keep a history for the rows' positions
-_RINGS = {"state": 32, "constraints": 4, "force": 1, "sample": 1, "gains": 8,
+#: ring size per subscription: the states keep a history for the rows' positions; force
+#: and sample keep a few, so a newer one in another frame cannot push out the newest valid
+_RINGS = {"state": 32, "constraints": 4, "force": 8, "sample": 8, "gains": 8,
           "image": 8, "pose": 64, "status": 32}
 
 
@@ -69,6 +70,16 @@ class _Subscriptions:
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
         self.active = max(0, self.active - 1)
+
+
+def _frame_of(sample: Any) -> str | None:
+    """Return the ``header.frame_id`` of a CDR payload with a std_msgs Header (None: unreadable)."""
+    try:
+        data = sample.payload.to_bytes()
+        (n,) = struct.unpack_from("<I", data, 12)
+        return data[16:16 + n - 1].decode("utf-8") if 0 < n <= len(data) - 16 else None
+    except (struct.error, UnicodeDecodeError, AttributeError):
+        return None
 
 
 class FoxgloveNode(Node):
@@ -176,7 +187,13 @@ class FoxgloveNode(Node):
                     break
                 n += 1
                 if name in ("force", "sample"):
-                    latest = s
+                    # the newest in the view's frame (read from the header, not decoded):
+                    # a newer one in another frame must not hide it
+                    if _frame_of(s) == self.settings.frame_id:
+                        latest = s
+                    else:
+                        self.fault("dropped/frame", f"{s.key_expr}: another frame, expected "
+                                                    f"{self.settings.frame_id!r}")
                 elif name == "state":
                     states.append(s)
                     self._states.append(s)
