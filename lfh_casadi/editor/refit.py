@@ -47,6 +47,9 @@ log = logging.getLogger(__name__)
 #: repeat (30-50 ms) or a slider drag's steps, and short enough that a refit of
 #: about 0.25 s on a 10^4-sample flight is drawn within 0.5 s of the last edit
 DEBOUNCE_S = 0.1
+#: niceness the refit's child process adds to its own: on a busy machine the
+#: editor's key and mouse events win the CPU over the background refit
+CHILD_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -251,6 +254,10 @@ def _serve(fd_in: int, fd_out: int) -> None:
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # ctrl+c in the terminal is the editor's
+    try:
+        os.nice(CHILD_NICE)
+    except (AttributeError, OSError):   # no nice here: run at the editor's priority
+        pass
     conn_in, conn_out = Connection(fd_in, writable=False), Connection(fd_out, readable=False)
     try:
         sys.path[:0] = [p for p in conn_in.recv() if p not in sys.path]
@@ -278,10 +285,11 @@ class ProcessRefitter:
 
     The child is a fresh interpreter (``sys.executable``, this process's
     ``sys.path``; nothing of the GUI process is inherited and the caller's
-    ``__main__`` is not imported again), started at once; the first call
-    sends it the spec, and it builds the refitter.  Each call sends the
-    request and waits for the answer, releasing the GIL.  A child that died
-    is started again on the next call.
+    ``__main__`` is not imported again) at :data:`CHILD_NICE` lower
+    priority, started at once; the first call sends it the spec, and it
+    builds the refitter.  Each call sends the request and waits for the
+    answer, releasing the GIL.  A child that died is started again on the
+    next call.
 
     Parameters
     ----------

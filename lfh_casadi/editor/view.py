@@ -5,9 +5,10 @@ its controller half (:class:`~lfh_casadi.editor.controls.EditorControls`)
 turns keys, clicks and widgets into calls on it.  The window shows, at
 the cursor instant, the FPV frame (or a placeholder), the force in the xy,
 xz and yz planes (original ``F0`` on top, edited ``rho_hat F0`` below with,
-given a live refit, the refitted force ``F(Θ̂)``; same scale), and two timelines over the whole flight: force magnitude (nominal,
-edited, edit points, ±2σ band, and with a live refit the force ``|F(Θ̂)|``
-of the refitted gains) and the scale ``rho`` itself (GP mean, ±2σ, edits).
+given a live refit, the refitted force ``F(Θ̂)``; same scale), and two
+timelines over the whole flight: force magnitude (nominal, edited, edit
+points, ±2σ band, and with a live refit the force ``|F(Θ̂)|`` of the
+refitted gains) and the scale ``rho`` itself (GP mean, ±2σ, edits).
 
 With a :class:`~lfh_casadi.editor.refit.BackgroundRefit` (``refit=``), every
 change of the edits is sent to it (:meth:`AnnotateView.refresh`), a GUI
