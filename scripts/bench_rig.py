@@ -194,10 +194,11 @@ def bench_sdf(n: int, rate_hz: float, seconds: float, port: int) -> dict[str, An
     node = SdfConstraintNode(keys, world, settings, BusSettings(listen=port))
     build_s = time.perf_counter() - t_build
     got: list[tuple[float, int]] = []
+    last: list[bytes] = []
     with node, open_session(BusSettings(connect=(f"tcp/127.0.0.1:{port}",))) as s:
-        s.declare_subscriber(keys.constraints.key, lambda x: got.append(
-            (time.monotonic(), M.decode(keys.constraints.ros_type,
-                                        x.payload.to_bytes()).constraints.m)))
+        # count here, decode the last one only: the bench shares the node's process and GIL
+        s.declare_subscriber(keys.constraints.key, lambda x: (
+            got.append((time.monotonic(), 0)), last.append(x.payload.to_bytes())))
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
@@ -215,7 +216,8 @@ def bench_sdf(n: int, rate_hz: float, seconds: float, port: int) -> dict[str, An
         stop.set()
         proc.join(5.0)
     upd = [1e3 * x for x in node.update_times_s]
-    return {"obstacles": n, "rows": got[-1][1] if got else 0, "set_rate_hz": rate_hz,
+    m = M.decode(keys.constraints.ros_type, last[-1]).constraints.m if last else 0
+    return {"obstacles": n, "rows": m, "set_rate_hz": rate_hz,
             "rate_hz": (n1 - n0) / (t1 - t0), "update_ms_p50": pct(upd, 50),
             "update_ms_p99": pct(upd, 99), "update_ms_max": max(upd) if upd else float("nan"),
             "build_s": build_s}

@@ -1,6 +1,7 @@
 """``lfh run NAME``: run one bus node (a rig node or a drone driver).
 
-Rig nodes (haptic loop, simulator, scripted stylus) take their settings from
+Rig nodes (haptic loop, simulator, scripted stylus, live view, mocap state,
+SDF constraints) take their settings from
 a rig file (``--rig``, default the bundled simulated rig
 ``lfh_casadi/data/sim-rig.toml``). Drivers (``drivers.registry.DRIVERS``:
 tello, mavlink, touch, ...) take their own arguments after the name: ``lfh
