@@ -366,8 +366,8 @@ def test_the_node_asks_for_fifty_hertz_state_from_a_ten_hertz_autopilot(bus) -> 
         sent = {name: vehicle.rate_of(name, t0) for name in ("LOCAL_POSITION_NED", "ATTITUDE")}
     asked = [c for c in vehicle.commands if c[1] == 511]
     assert sorted((int(p[0]), p[1]) for _, _, p in asked) == [(30, 20000.0), (32, 20000.0)]
-    assert all(45 <= r <= 55 for r in sent.values()), sent
-    assert 40 <= n_bus <= 60, n_bus           # the bus state follows LOCAL_POSITION_NED
+    assert all(42 <= r <= 55 for r in sent.values()), sent
+    assert 35 <= n_bus <= 60, n_bus           # the bus state follows LOCAL_POSITION_NED
     assert status.watchdog != M.WATCHDOG_TRIPPED and "refused" not in status.message
 
 

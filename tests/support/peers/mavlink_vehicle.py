@@ -248,9 +248,11 @@ class MavlinkVehicle(ThreadedPeer):
                                      self._custom_mode(), mav2.MAV_STATE_ACTIVE)
 
     def _due(self, name: str, now: float) -> bool:
-        if now < self._next_send.get(name, 0.0):
+        due = self._next_send.get(name, 0.0)
+        if now < due:
             return False
-        self._next_send[name] = now + self.intervals_s.get(name, 1.0 / self.rate_hz)
+        period = self.intervals_s.get(name, 1.0 / self.rate_hz)
+        self._next_send[name] = max(due + period, now - period)   # no drift, no long burst
         self.sent.setdefault(name, []).append(now)
         return True
 
