@@ -121,14 +121,14 @@ class MavlinkSettings:
     max_speed_m_s: float = 2.0
     #: MAVLink 2 signing key (32 bytes), None for unsigned
     signing_key: bytes | None = None
+    #: frame name of commands and state
+    frame_id: str = "world"
     #: telemetry asked for at start with SET_MESSAGE_INTERVAL: (message, Hz); 0 Hz: not asked
     message_rates_hz: tuple[tuple[str, float], ...] = DEFAULT_MESSAGE_RATES_HZ
     #: our MAVLink system id (1..255; 255 is the usual ground station's)
     source_system: int = 1
     #: our MAVLink component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)
     source_component: int = 191
-    #: frame name of commands and state
-    frame_id: str = "world"
 
     def __post_init__(self) -> None:
         require_positive(self, "cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
@@ -137,13 +137,16 @@ class MavlinkSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
                 raise ValidationError(name, f"expected an int in 1..255, got {v!r}")
-        for item in self.message_rates_hz:
-            ok = isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)
+        rates = []
+        for item in self.message_rates_hz:      # pairs (lists too, as a TOML file gives them)
+            ok = isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)
             rate = item[1] if ok else None
             if not ok or isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (
                     0 <= rate <= 1000):
                 raise ValidationError("message_rates_hz", f"expected (message name, 0..1000 "
                                                           f"Hz) pairs, got {item!r}")
+            rates.append((item[0].upper(), float(rate)))
+        object.__setattr__(self, "message_rates_hz", tuple(rates))
         if not (isinstance(self.hold_on_exit_s, (int, float)) and 0 <= self.hold_on_exit_s < 10):
             raise ValidationError("hold_on_exit_s",
                                   f"expected 0..10 s, got {self.hold_on_exit_s!r}")
