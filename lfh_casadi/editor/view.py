@@ -267,6 +267,8 @@ class AnnotateView(EditorControls):
         (self.line_refit,) = ax.plot(t, m.norm0_n, color=C_REFIT, lw=1.2, animated=True,
                                      label=(
                                          r"refit $|F(\hat\Theta)|$" if self.refit else None))
+        # under the wish in a snapshot too (savefig draws by zorder, the window by layer)
+        self.line_refit.set_zorder(self.line_edit.get_zorder() - 0.1)
         # the refit variant, its gains per group and the MSE, above the |F| timeline
         self.refit_text = MonoText(fig, 0.0, 1.03, "", 8, C_REFIT, va="baseline",
                                    transform=ax.transAxes)
