@@ -10,6 +10,11 @@ are rotated back, ``g_W = R g``, ``H_W = R H R^T``, so a moving obstacle never
 recomputes its grid.  An :class:`SdfScene` holds named obstacles with groups
 and returns the constraint rows ``h = sdf - d_safe`` of every obstacle whose
 signed distance is below the activation distance.
+
+The scene evaluates all its obstacles at once (:class:`_Batch`: the grids'
+fields in one array, the poses, origins and strides stacked), the same
+trilinear interpolation as :meth:`SdfGrid.evaluate`, so a scene of 50
+obstacles costs about one numpy pass, not 50.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numpy as np
 
 from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.constraints.sdf_grid import SdfGrid
+from lfh_casadi.constraints.sdf_grid import _EDGE_TOL, SdfGrid
 from lfh_casadi.errors import ValidationError
 
 __all__ = ["SdfGrid", "SdfObstacle", "SdfScene", "SdfSceneSettings"]
@@ -106,6 +111,60 @@ class SdfSceneSettings:
                 f"{self.activation_distance!r}; rows inside the safety margin would be dropped")
 
 
+class _Batch:
+    """Every obstacle of a scene stacked for one vectorized evaluation (see the module docstring).
+
+    The fields of all grids are concatenated once (rebuilt when an obstacle
+    is added); a pose change only updates that obstacle's rotation and
+    translation.
+    """
+
+    def __init__(self, obstacles: list[SdfObstacle]) -> None:
+        grids = [ob.grid for ob in obstacles]
+        d = grids[0].d
+        self.d = d
+        n_fields = grids[0]._fields.shape[1]
+        sizes = [g._fields.shape[0] for g in grids]
+        self.fields = np.concatenate([g._fields for g in grids]).reshape(-1, n_fields)
+        base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        ix = [g._index for g in grids]
+        self.origin = np.array([g.origin for g in grids])                 # (n, d)
+        self.inv = np.array([1.0 / g.spacing for g in grids])             # (n,)
+        self.top = np.array([i.top for i in ix])                          # (n, d)
+        self.strides = np.array([i.strides for i in ix])                  # (n, d)
+        self.base = base
+        self.corner_bits = ix[0].corner_bits                              # (2^d, d)
+        self.corner_flat = np.array([i.corner_flat for i in ix])          # (n, 2^d)
+        self.iu, self.ju = ix[0].iu, ix[0].ju
+        self.rot = np.array([ob.pose.rotation for ob in obstacles])       # (n, d, d)
+        self.trans = np.array([ob.pose.translation for ob in obstacles])  # (n, d)
+
+    def set_pose(self, k: int, pose: RigidPose) -> None:
+        self.rot[k] = pose.rotation
+        self.trans[k] = pose.translation
+
+    def evaluate(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return each obstacle's signed distance (n,), world gradient (n, d), Hessian (n, d, d)."""
+        d = self.d
+        q = np.einsum("nji,nj->ni", self.rot, p[None, :] - self.trans)   # R^T (p - t)
+        s = (q - self.origin) * self.inv[:, None]
+        inside = ((s >= -_EDGE_TOL) & (s <= self.top + _EDGE_TOL)).all(axis=1)
+        s[~np.isfinite(s)] = 0.0
+        i0 = np.minimum(np.maximum(np.floor(s).astype(np.int64), 0), self.top - 1)
+        t = np.minimum(np.maximum(s - i0, 0.0), 1.0)
+        flat = (self.base + np.sum(i0 * self.strides, axis=1))[:, None] + self.corner_flat
+        w = np.where(self.corner_bits[None], t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)
+        out = np.einsum("nc,ncf->nf", w, self.fields[flat])
+        out[~inside] = np.nan
+        value = out[:, 0]
+        grad = np.einsum("nij,nj->ni", self.rot, out[:, 1:1 + d])        # R g
+        hess = np.empty((out.shape[0], d, d))
+        hess[:, self.iu, self.ju] = out[:, 1 + d:]
+        hess[:, self.ju, self.iu] = out[:, 1 + d:]
+        hess = self.rot @ hess @ np.swapaxes(self.rot, 1, 2)              # R H R^T
+        return value, grad, hess
+
+
 class SdfScene:
     """Named SDF obstacles; the constraint rows of those near the drone.
 
@@ -124,6 +183,8 @@ class SdfScene:
         self._settings = settings
         self._obstacles: dict[str, SdfObstacle] = {}
         self._d: int | None = None
+        #: the stacked obstacles (None: to be rebuilt after an add)
+        self._batch: _Batch | None = None
         for ob in obstacles:
             self.add(ob)
 
@@ -164,6 +225,7 @@ class SdfScene:
                 "the activation distance")
         self._obstacles[obstacle.name] = obstacle
         self._d = obstacle.grid.d
+        self._batch = None
 
     def obstacle(self, name: str) -> SdfObstacle:
         """Return the obstacle called ``name``."""
@@ -176,6 +238,8 @@ class SdfScene:
     def set_pose(self, name: str, pose: RigidPose) -> None:
         """Move obstacle ``name`` (e.g. on a motion-capture update); no recomputation."""
         self._obstacles[name] = self.obstacle(name).with_pose(pose)
+        if self._batch is not None:
+            self._batch.set_pose(list(self._obstacles).index(name), self._obstacles[name].pose)
 
     def set_poses(self, poses: Mapping[str, RigidPose]) -> None:
         """Move several obstacles at once."""
@@ -202,20 +266,19 @@ class SdfScene:
             raise ValidationError(
                 "x_p", f"expected {d} finite coordinates for this {d}-D scene, got {x_p!r}")
         act = self._settings.activation_distance
-        hs, gs, Hs, groups, names = [], [], [], [], []
-        for ob in self._obstacles.values():
-            value, grad, hess = ob.evaluate(p[None, :])
-            if not np.isfinite(value[0]) or value[0] > act:
-                continue   # off the grid means farther than boundary_min >= act
-            hs.append(value[0] - self._settings.d_safe)
-            gs.append(grad[0])
-            Hs.append(hess[0])
-            groups.append(ob.group)
-            names.append(ob.name)
-        if not hs:
+        if not self._obstacles:
             return ConstraintSet.empty(d), ()
-        return ConstraintSet(np.array(hs), np.array(gs), np.array(Hs),
-                             np.array(groups, dtype=np.int64)), tuple(names)
+        if self._batch is None:
+            self._batch = _Batch(list(self._obstacles.values()))
+        value, grad, hess = self._batch.evaluate(p)
+        # off the grid (NaN) means farther than boundary_min >= act
+        keep = np.flatnonzero(np.isfinite(value) & (value <= act))
+        if not keep.size:
+            return ConstraintSet.empty(d), ()
+        obs = list(self._obstacles.values())
+        return (ConstraintSet(value[keep] - self._settings.d_safe, grad[keep], hess[keep],
+                              np.array([obs[k].group for k in keep], dtype=np.int64)),
+                tuple(obs[k].name for k in keep))
 
     def constraints(self, x_p: np.ndarray) -> ConstraintSet:
         """Constraint rows at drone position ``x_p`` (see :meth:`rows`)."""

@@ -376,3 +376,45 @@ def test_a_2d_scene_from_an_occupancy_grid_moves_with_its_pose() -> None:
     rows = scene.constraints(np.array([2.0 + 1.0, 0.0]))  # the long face now faces +x
     assert rows.m == 1 and rows.h[0] == pytest.approx(0.75 - 0.2, abs=0.5 * h)
     np.testing.assert_allclose(rows.grad[0], [1.0, 0.0], atol=0.05)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), d=st.sampled_from([2, 3]))
+def test_the_scenes_batched_rows_equal_each_obstacles_own_evaluation(seed, d) -> None:
+    # the scene evaluates all obstacles in one pass; each obstacle's own (single-point,
+    # scalar-index) evaluation is the reference, for random grids, poses and drone positions
+    rng = np.random.default_rng(seed)
+    settings_ = SdfSceneSettings(d_safe=0.2, activation_distance=1.0)
+    obstacles = []
+    for k in range(int(rng.integers(1, 8))):
+        c = rng.uniform(-1, 1, d)
+        prim = (Sphere(tuple(c), float(rng.uniform(0.2, 0.5))) if k % 2 or d == 2
+                else Box(tuple(c), tuple(rng.uniform(0.2, 0.4, d))))
+        grid = SdfGrid.from_primitive(prim, spacing=float(rng.uniform(0.08, 0.15)), margin=1.2)
+        if d == 3:
+            q = rng.normal(size=4)
+            rot = quaternion_to_matrix(q / np.linalg.norm(q))
+        else:
+            a = rng.uniform(-np.pi, np.pi)
+            rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        obstacles.append(SdfObstacle(f"o{k}", grid, k % 3, RigidPose(rot, rng.uniform(-1, 1, d))))
+    scene = SdfScene(obstacles, settings_)
+    for _ in range(5):
+        x = rng.uniform(-2.5, 2.5, d)
+        rows, names = scene.rows(x)
+        want = []
+        for ob in obstacles:
+            v, g, h = ob.evaluate(x[None])
+            if np.isfinite(v[0]) and v[0] <= settings_.activation_distance:
+                want.append((ob.name, v[0] - settings_.d_safe, g[0], h[0], ob.group))
+        assert names == tuple(w[0] for w in want)
+        if want:
+            np.testing.assert_allclose(rows.h, [w[1] for w in want], atol=1e-12)
+            np.testing.assert_allclose(rows.grad, [w[2] for w in want], atol=1e-10)
+            np.testing.assert_allclose(rows.hess, [w[3] for w in want], atol=1e-8)
+            assert rows.group.tolist() == [w[4] for w in want]
+        # moving one obstacle updates the batch
+        ob = obstacles[0]
+        moved = RigidPose(ob.pose.rotation, ob.pose.translation + 0.1)
+        scene.set_pose(ob.name, moved)
+        obstacles[0] = ob.with_pose(moved)
