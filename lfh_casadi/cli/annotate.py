@@ -72,6 +72,10 @@ def register(sub) -> None:
                    help="informative samples the live refit fits on at most, evenly spaced in "
                         "time (default 200; 0: all, which is lfh fit's result); the drawn force "
                         "is always solved at every sample")
+    f.add_argument("--refit-cold", action="store_true",
+                   help="every refit is lfh fit's full bilevel fit (default: a refit starts from "
+                        "the last one's gains, with a full fit at the first, when the learned "
+                        "groups change and every 8th)")
     r = p.add_argument_group("replay through the haptic device (bus extra)")
     r.add_argument("--replay", metavar="ENDPOINT", action="append", default=None,
                    help="connect to the bus here (e.g. tcp/127.0.0.1:7448, repeatable); b then "
@@ -94,11 +98,12 @@ class LiveRefit:
     :class:`~lfh_casadi.editor.refit.RefitResult`.
     """
 
-    def __init__(self, session: Session, variant: str, max_samples: int | None = None) -> None:
+    def __init__(self, session: Session, variant: str, max_samples: int | None = None,
+                 warm: bool = True) -> None:
         from lfh_casadi.fit.refit import DEFAULT_MAX_SAMPLES, SessionRefit
 
         self.fit = SessionRefit(session, variant, max_samples=DEFAULT_MAX_SAMPLES
-                                if max_samples is None else max_samples)
+                                if max_samples is None else max_samples, warm=warm)
         self.group_names = tuple(session.group_names)
 
     def __call__(self, request: RefitRequest) -> RefitResult:
@@ -127,13 +132,15 @@ def check_refit(args: argparse.Namespace) -> str | None:
 
 
 def open_refit(session: Session, variant: str, max_samples: int | None,
-               in_process: bool = False) -> BackgroundRefit:
+               in_process: bool = False, warm: bool = True) -> BackgroundRefit:
     """Start the live refit of ``variant``: in a child process (or here, for a screenshot)."""
     from lfh_casadi.editor.refit import BackgroundRefit, ProcessRefitter
 
     if in_process:
-        return BackgroundRefit(LiveRefit(session, variant, max_samples), variant, debounce_s=0.0)
-    return BackgroundRefit(ProcessRefitter(LiveRefit, session, variant, max_samples), variant)
+        return BackgroundRefit(LiveRefit(session, variant, max_samples, warm), variant,
+                               debounce_s=0.0)
+    return BackgroundRefit(ProcessRefitter(LiveRefit, session, variant, max_samples, warm),
+                           variant)
 
 
 def default_out(session_path: Path) -> Path:
@@ -245,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
         refit = None
         if variant is not None:
             refit = open_refit(session, variant, args.refit_samples,
-                               in_process=args.screenshot is not None)
+                               in_process=args.screenshot is not None, warm=not args.refit_cold)
             stack.callback(refit.close)
         view = AnnotateView(model, frames=frames, title=title, sink=replay, refit=refit)
         if args.screenshot is not None:

@@ -12,18 +12,24 @@ Each call then
 2. builds the variant's problem on that cache
    (:func:`~lfh_casadi.fit.problem.build_problem`: the same desired forces,
    informative samples, top-K choice and weights as ``lfh fit``),
-3. fits it with :func:`~lfh_casadi.fit.bilevel.fit_bilevel` on at most
-   ``max_samples`` informative samples (the bilevel fit's own subset: evenly
-   spaced in time plus samples of every learned pair; all of them when there
-   are no more, which makes the result ``lfh fit``'s),
+3. fits it on at most ``max_samples`` informative samples (the bilevel
+   fit's own subset: evenly spaced in time plus samples of every learned
+   pair): with :func:`~lfh_casadi.fit.bilevel.fit_bilevel` (screened
+   starts, the KKT NLP, the exact polish: ``lfh fit``'s result when all
+   samples are used) at the first call, when the learned groups change and
+   every :data:`FULL_EVERY` calls; otherwise (``warm``) by the exact polish
+   alone (:func:`~lfh_casadi.fit.bilevel.polish`) from the previous call's
+   gains, which follows the optimum as the edits change,
 4. solves the exact QPs at the fitted gains on **every** sample: the force
    ``F(Θ̂)`` the editor draws, and the MSE on all informative samples.
 
 The bilevel fit's KKT NLP takes the desired forces as parameters and is
 cached by structure, so from the second call on a refit reuses its Ipopt
-instances.  On a 10⁴-sample flight (3950 informative samples) a refit of
-``topk`` costs about 0.2 s this way; fitting all informative samples costs
-0.5 to 0.8 s for the same MSE reduction to 0.1 point
+instances.  On a 10⁴-sample flight (3950 informative samples) a full
+refit of ``topk`` costs about 0.2 s this way, a warm one 10–80 ms plus the
+exact QPs on every sample (about 30 ms), for the same gains as the full
+refit to 3 decimals over ten successive edits; fitting all informative
+samples costs 0.5 to 0.8 s for the same MSE reduction to 0.1 point
 (``scripts/bench_annotate.py`` prints both).
 """
 
@@ -43,6 +49,8 @@ from lfh_casadi.session.model import Annotations, Session
 
 #: informative samples a live refit fits on at most (0: all)
 DEFAULT_MAX_SAMPLES = 200
+#: a warm refit runs the full bilevel fit at least every this many calls
+FULL_EVERY = 8
 
 
 @dataclass
@@ -85,11 +93,14 @@ class SessionRefit:
         Fit settings (as ``lfh fit``'s).
     max_samples
         Informative samples the fit uses at most (0: all).
+    warm
+        Start from the previous call's gains (see the module docstring);
+        False: every call is the full bilevel fit.
     """
 
     def __init__(self, session: Session, variant: str = "topk",
                  settings: FitSettings = FitSettings(),
-                 max_samples: int = DEFAULT_MAX_SAMPLES) -> None:
+                 max_samples: int = DEFAULT_MAX_SAMPLES, warm: bool = True) -> None:
         if variant not in VARIANTS:
             raise ValidationError("variant", f"unknown variant {variant!r}; choose from "
                                   f"{list(VARIANTS)}")
@@ -99,6 +110,9 @@ class SessionRefit:
         self.variant = variant
         self.settings = settings
         self.max_samples = int(max_samples)
+        self.warm = bool(warm)
+        self._last: tuple[bytes, np.ndarray] | None = None   # (learned pairs, x) of the last fit
+        self._since_full = 0
         # the parts of nominal() that do not depend on the edits (one placeholder edit
         # at rho = 1 satisfies its check; its GP results are replaced on every call)
         probe = Annotations(np.array([session.t[0]]), np.ones(1))
@@ -159,12 +173,23 @@ class SessionRefit:
         else:
             prob = build_problem(s, self.variant, self.settings, cache=cache)
             sub = prob if self.max_samples == 0 else bilevel._kkt_subset(prob, self.max_samples)
-            res = bilevel.fit_bilevel(sub)
-            theta, n_fit = res.theta, int(sub.idx.size)
+            key = prob.pmap.tobytes()
+            t_fit = time.perf_counter()
+            if (self.warm and self._last is not None and self._last[0] == key
+                    and self._since_full < FULL_EVERY - 1 and sub.idx.size and prob.n_pairs):
+                x, _ = bilevel.polish(sub, self._last[1])
+                self._since_full += 1
+                info = {"fit": "warm"}
+            else:
+                res = bilevel.fit_bilevel(sub)
+                x, self._since_full = res.x, 0
+                info = {"fit": "full", "nlp_cached": res.info.get("nlp_cached")}
+                if "note" in res.info:
+                    info["note"] = res.info["note"]
+            info["fit_seconds"] = time.perf_counter() - t_fit
+            self._last = (key, np.asarray(x, dtype=float).copy())
+            theta, n_fit = prob.theta_full(x), int(sub.idx.size)
             learned = [s.group_names[g] for g in np.flatnonzero(prob.pmap >= 0)]
-            info = {"nlp_cached": res.info.get("nlp_cached"), "fit_seconds": res.seconds}
-            if "note" in res.info:
-                info["note"] = res.info["note"]
         force = forces_mod.solve(s, theta).force
         err = np.linalg.norm(force[idx] - f_wish[idx], axis=1)
         mse = float(np.mean(err**2)) if idx.size else 0.0

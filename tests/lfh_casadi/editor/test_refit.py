@@ -85,8 +85,9 @@ def request(version: int) -> RefitRequest:
 
 def test_the_refit_curve_equals_forces_solve_of_the_fitted_gains(session, tmp_path):
     model = AnnotationModel.from_session(session, out=tmp_path / "e.toml")
-    # on all 320 informative samples (--refit-samples 0), to compare with lfh fit below
-    refit = BackgroundRefit(LiveRefit(session, "topk", max_samples=0), "topk", debounce_s=0.0)
+    # on all 320 informative samples, full fits (--refit-samples 0 --refit-cold): lfh fit's
+    refit = BackgroundRefit(LiveRefit(session, "topk", max_samples=0, warm=False), "topk",
+                            debounce_s=0.0)
     view = AnnotateView(model, refit=refit)
     try:
         settle(view)                                   # the edits it opened with
@@ -146,6 +147,28 @@ def test_a_refit_on_a_subset_of_the_samples_reduces_the_mse_about_as_much(sessio
     assert full.mse_reduction_pct > 50
     assert abs(sub.mse_reduction_pct - full.mse_reduction_pct) < 1.0   # both on all 320
     np.testing.assert_allclose(sub.force_n, forces.solve(session, sub.theta).force, atol=1e-12)
+
+
+def test_warm_refits_follow_the_full_fit_through_successive_edits(session):
+    warm = SessionRefit(session, "topk")
+    cold = SessionRefit(session, "topk", warm=False)
+    ann = session.annotations
+    rho = ann.rho.copy()
+    rng = np.random.default_rng(3)
+    kinds = []
+    for _ in range(6):
+        j = rng.integers(ann.m)
+        rho[j] = float(np.clip(rho[j] + rng.choice([-0.4, 0.4]), 0.0, 5.0))
+        a = Annotations(ann.t, rho.copy(), ann.length_scale, ann.noise)
+        w, c = warm(a), cold(a)
+        kinds.append(w.info["fit"])
+        assert w.mse <= c.mse * (1 + 1e-3) + 1e-12          # as good as the full fit
+        np.testing.assert_allclose(w.theta, c.theta, atol=2e-2)
+        np.testing.assert_allclose(w.force_n, forces.solve(session, w.theta).force, atol=1e-12)
+    assert kinds == ["full"] + ["warm"] * 5
+    for _ in range(8):   # a full fit at least every FULL_EVERY calls
+        kinds.append(warm(a).info["fit"])
+    assert "full" in kinds[6:]
 
 
 def test_no_edits_refit_to_the_nominal_gains(session):
