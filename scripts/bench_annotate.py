@@ -13,7 +13,7 @@ median, p95 and the worst event; an event that needed a full redraw
 Then the live refit (``lfh annotate --refit VARIANT``), on the session's own
 edits: a GUI-like loop sends, at a human pace, a click on the timeline and
 an edit (↑/↓ on an edit), then for 0.8 s cursor keys and a mouse drag every
-50 ms, and polls the refit every 40 ms as the window's timer does.  It
+50 ms, and polls the refit as often as the window's timer does.  It
 reports, with the refit off, in a child process (what ``lfh annotate``
 does) and in a thread of the editor's process, the refit latency (the edit
 event's scheduled time to the end of the poll that drew the refit curve)
@@ -82,7 +82,7 @@ class Paced:
             self.refit = BackgroundRefit(LiveRefit(session, variant, samples), variant)
         self.view = AnnotateView(self.model, title=f"bench {mode}", refit=self.refit)
         self.out: dict = {"refit": [], "key": [], "mouse": [], "edit": [], "compute": [],
-                          "missed": 0}
+                          "missed": 0, "unchanged": 0}
         if self.refit is not None:   # the first refit: process start, imports, NLP build
             if not self.refit.wait(120):
                 raise RuntimeError("the first refit did not finish in 120 s")
@@ -126,6 +126,7 @@ class Paced:
         sched += [(t0 + poll_s * j, "poll", None) for j in range(1, int(1.0 / poll_s) + 1)]
         sched.sort(key=lambda e: e[0])
         seen = self.refit is None
+        version = self.model.version
         for at, kind, fn in sched:
             wait = at - time.perf_counter()
             if wait > 0:
@@ -139,7 +140,9 @@ class Paced:
             fn()
             if kind != "untimed":
                 out[kind].append(time.perf_counter() - at)
-        if not seen:   # not within the trial's second: wait for it (counted, not timed)
+        if self.model.version == version:   # ρ was at its bound: nothing to refit
+            out["unchanged"] += 1
+        elif not seen:   # not within the trial's second: wait for it (counted, not timed)
             out["missed"] += 1
             self.refit.wait(30)
             view.poll_refit()
@@ -285,11 +288,11 @@ def live_refit(args: argparse.Namespace, session: session_mod.Session) -> None:
             if r[k]:
                 print(f"{mode:<8} {label:<34} {len(r[k]):5d} {stats(r[k])}")
         if mode != "off":
-            print(f"{mode:<8} {'late (> 1 s), stale dropped':<34} {r['missed']:5d} "
-                  f"{r.get('dropped', 0):7d}")
+            print(f"{mode:<8} {'late (> 1 s), stale dropped, no-ops':<34} {r['missed']:5d} "
+                  f"{r.get('dropped', 0):7d} {r['unchanged']:7d}")
             print(f"{mode:<8} {'open -> first refit drawn [s]':<34} {1:5d} {r['first']:7.2f}")
-    print("late: refits not drawn within 1 s of their edit; first refit: process start, "
-          "imports, NLP build")
+    print("late: refits not drawn within 1 s of their edit; no-ops: edits at a bound of ρ "
+          "(nothing to refit); first refit: process start, imports, NLP build")
     for mode, r in res.items():
         if mode == "off" or r.get("result") is None:
             continue

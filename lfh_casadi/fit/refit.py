@@ -26,9 +26,9 @@ Each call then
 The bilevel fit's KKT NLP takes the desired forces as parameters and is
 cached by structure, so from the second call on a refit reuses its Ipopt
 instances.  On a 10⁴-sample flight (3950 informative samples) a full
-refit of ``topk`` costs about 0.2 s this way, a warm one 10–80 ms plus the
-exact QPs on every sample (about 30 ms), for the same gains as the full
-refit to 3 decimals over ten successive edits; fitting all informative
+refit of ``topk`` costs about 0.2 s this way; a warm one's fit 7–80 ms
+(plus about 50 ms for the problem and the exact QPs on every sample), for
+the same gains as the full refit to 3 decimals over ten successive edits; fitting all informative
 samples costs 0.5 to 0.8 s for the same MSE reduction to 0.1 point
 (``scripts/bench_annotate.py`` prints both).
 """
