@@ -291,6 +291,24 @@ def read_odometry(payload: bytes | bytearray | memoryview) -> tuple | None:
     return stamp, frame, child, pose, twist
 
 
+def read_pose(payload: bytes | bytearray | memoryview) -> tuple | None:
+    """``(stamp_ns, frame_id, pose7)`` of a canonical ``PoseStamped`` (position, quaternion xyzw).
+
+    ``None`` when the bytes are not canonical or a number is not finite.
+    """
+    try:
+        r = Reader(payload)
+        stamp, frame = r.stamp(), r.string()
+        pose = r.f64s(7)
+        if not r.done():
+            return None
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not all(map(_NAN_FREE, pose)):
+        return None
+    return stamp, frame, pose
+
+
 def read_rows(payload: bytes | bytearray | memoryview) -> tuple | None:
     """``(stamp_ns, frame_id, dim, h, grad, hess, group)`` of a canonical ``ConstraintArray``.
 

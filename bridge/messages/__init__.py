@@ -118,6 +118,7 @@ def _pair_from(cls: type, stamp_ns: int, frame_id: str, v: tuple[float, ...]) ->
 _FAST_READERS: dict[str, tuple[Callable[[Any], Any], Callable[..., Any]]] = {
     State.ros_type: (cdr.read_odometry, State._from_checked),
     ConstraintArray.ros_type: (cdr.read_rows, ConstraintArray._from_checked),
+    Pose.ros_type: (cdr.read_pose, Pose._from_checked),
 }
 
 

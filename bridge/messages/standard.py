@@ -259,6 +259,23 @@ class Pose:
         o = m.pose.orientation
         return cls(_xyz(m.pose.position), [o.x, o.y, o.z, o.w], stamp_ns, frame_id)
 
+    @classmethod
+    def _from_checked(cls, stamp_ns: int, frame_id: str, pose7: Sequence[float]) -> Pose:
+        """Return the pose of the fast reader's finite numbers (:func:`bridge.cdr.read_pose`).
+
+        The same checks as :meth:`__post_init__` that can fail on finite
+        numbers (the quaternion's norm), the same normalisation; mocap bodies
+        stream at 120-240 Hz each.
+        """
+        pos = np.array(pose7[:3], dtype=np.float64)
+        pos.flags.writeable = False
+        msg = object.__new__(cls)
+        object.__setattr__(msg, "pos_m", pos)
+        object.__setattr__(msg, "quat_xyzw", _quat("quat_xyzw", pose7[3:7]))
+        object.__setattr__(msg, "stamp_ns", stamp_ns)
+        object.__setattr__(msg, "frame_id", frame_id)
+        return msg
+
 
 #: Image encodings we can view as arrays: encoding -> (numpy dtype, channels).
 IMAGE_ENCODINGS: dict[str, tuple[str, int]] = {

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
-from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
+from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.constraints.sdf import SdfObstacle, SdfScene, SdfSceneSettings
 from lfh_casadi.constraints.sdf_grid import SdfGrid
@@ -154,7 +154,15 @@ def body_pose(quat_xyzw: np.ndarray, pos_m: np.ndarray) -> RigidPose:
     ``Pose`` is checked when decoded). Same matrix as
     ``RigidPose.from_quaternion(quat_xyzw, pos_m, order="xyzw")`` up to rounding.
     """
-    r = quaternion_to_matrix(quat_xyzw, order="xyzw")
+    x, y, z, w = (float(v) for v in np.asarray(quat_xyzw, dtype=float).reshape(4))
+    n2 = x * x + y * y + z * z + w * w
+    if not (math.isfinite(n2) and n2 > 1e-18):
+        raise ValidationError("quaternion", f"expected 4 finite numbers of norm > 0, got "
+                                            f"{quat_xyzw!r}")
+    s = 2.0 / n2   # the rotation of q / |q| (the formula of quaternion_to_matrix)
+    r = np.array([[1 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
+                  [s * (x * y + w * z), 1 - s * (x * x + z * z), s * (y * z - w * x)],
+                  [s * (x * z - w * y), s * (y * z + w * x), 1 - s * (x * x + y * y)]])
     t = np.array(pos_m, dtype=float).reshape(3)
     if not np.isfinite(t).all():
         raise ValidationError("pos_m", f"expected 3 finite numbers, got {pos_m!r}")

@@ -148,7 +148,17 @@ def state_and_rows(seed: int, frame: str) -> list[tuple[type, object, object]]:
     rows = M.ConstraintArray(ConstraintSet(rng.uniform(0, 2, m), rng.normal(size=(m, d)),
                                            rng.normal(size=(m, d, d)), rng.integers(0, 9, m)),
                              int(rng.integers(0, 10**15)), frame)
-    return [(M.State, state, same_state), (M.ConstraintArray, rows, same_rows)]
+    q2 = rng.normal(size=4)
+    pose = M.Pose(rng.normal(size=3), q2 / np.linalg.norm(q2), int(rng.integers(0, 10**15)),
+                  frame)
+    return [(M.State, state, same_state), (M.ConstraintArray, rows, same_rows),
+            (M.Pose, pose, same_pose)]
+
+
+def same_pose(a: M.Pose, b: M.Pose) -> None:
+    assert (a.stamp_ns, a.frame_id) == (b.stamp_ns, b.frame_id)
+    np.testing.assert_array_equal(a.pos_m, b.pos_m)
+    np.testing.assert_array_equal(a.quat_xyzw, b.quat_xyzw)
 
 
 @settings(max_examples=200, deadline=None)
@@ -157,7 +167,8 @@ def test_state_and_rows_read_at_fixed_offsets_equal_the_generic_decoding(seed, f
     for cls, msg, same in state_and_rows(seed, frame):
         wire = rosbags_bytes(msg)
         assert M.encode(msg) == wire
-        reader = cdr.read_odometry if cls is M.State else cdr.read_rows
+        reader = {M.State: cdr.read_odometry, M.ConstraintArray: cdr.read_rows,
+                  M.Pose: cdr.read_pose}[cls]
         assert reader(wire) is not None  # the fast path took it
         same(M.decode(cls.ros_type, wire), rosbags_decode(cls, wire))
 

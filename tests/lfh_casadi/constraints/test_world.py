@@ -125,3 +125,6 @@ def test_the_fast_body_pose_is_the_checked_one() -> None:
         assert np.abs(fast.rotation.T @ fast.rotation - np.eye(3)).max() < 1e-12
     with pytest.raises(ValidationError, match="pos_m"):
         body_pose(np.array([0.0, 0.0, 0.0, 1.0]), np.array([0.0, np.inf, 0.0]))
+    for bad in ([0.0, 0.0, 0.0, 0.0], [0.0, np.nan, 0.0, 1.0]):
+        with pytest.raises(ValidationError, match="quaternion"):
+            body_pose(np.array(bad), np.zeros(3))
