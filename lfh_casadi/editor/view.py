@@ -184,7 +184,7 @@ class AnnotateView(EditorControls):
         self.refit_timer = None
         if refit is not None:
             self.refit_timer = self.canvas.new_timer(interval=REFIT_POLL_MS)
-            self.refit_timer.add_callback(self.poll_refit)
+            self.refit_timer.add_callback(self._on_refit_timer)
             self.refit_timer.start()
         self.refresh()
 
@@ -530,6 +530,10 @@ class AnnotateView(EditorControls):
         else:
             self.show_refit(out)
         return True
+
+    def _on_refit_timer(self) -> None:
+        # returns None, never False: matplotlib drops a timer callback that returns False
+        self.poll_refit()
 
     def _ask_refit(self) -> None:
         m = self.model

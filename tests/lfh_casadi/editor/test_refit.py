@@ -259,6 +259,31 @@ def test_the_view_never_draws_a_result_for_older_edits(tmp_path):
         plt.close(view.fig)
 
 
+def test_the_gui_timer_keeps_polling_while_nothing_is_new(tmp_path):
+    """Matplotlib drops a timer callback that returns False; the poll must stay registered."""
+    n = 100
+    model = AnnotationModel(np.arange(n) * 0.01, np.ones((n, 3)), out=tmp_path / "e.toml")
+    gate = threading.Event()
+
+    def refit(req: RefitRequest) -> RefitResult:
+        assert gate.wait(10)
+        return result(req, n=n)
+
+    bg = BackgroundRefit(refit, debounce_s=0.0)
+    view = AnnotateView(model, refit=bg)
+    try:
+        for _ in range(3):
+            view.refit_timer._on_timer()      # a tick with nothing new
+        assert view.refit_result is None and view.refit_timer.callbacks
+        gate.set()
+        assert bg.wait(5)
+        view.refit_timer._on_timer()          # what the window's timer does
+        assert view.refit_result is not None and view.refit_result.version == model.version
+    finally:
+        bg.close()
+        plt.close(view.fig)
+
+
 def test_a_failing_refit_shows_a_message_and_the_editor_keeps_working(tmp_path):
     n = 200
     out = tmp_path / "e.toml"
