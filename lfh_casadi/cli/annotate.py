@@ -70,7 +70,8 @@ def register(sub) -> None:
                         "refit)")
     f.add_argument("--refit-samples", type=int, default=None, metavar="N",
                    help="informative samples the live refit fits on at most, evenly spaced in "
-                        "time (default 200; 0: all, which is lfh fit's result); the drawn force "
+                        "time (default 200; 0: all, and with --refit-cold lfh fit's result); the "
+                        "drawn force "
                         "is always solved at every sample")
     f.add_argument("--refit-cold", action="store_true",
                    help="every refit is lfh fit's full bilevel fit (default: a refit starts from "
