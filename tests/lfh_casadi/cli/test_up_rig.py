@@ -137,8 +137,11 @@ def test_lfh_status_shows_each_nodes_rate_faults_and_watchdog(rig_run) -> None:
     assert code == 0, err
     nodes = {d["node"]: d for d in map(json.loads, out.splitlines())}
     assert {"haptic", "sim", "stylus", "recorder"} <= set(nodes), out
+    # rates of the running nodes (nominal 1 kHz and 100 Hz), measured while this test's own
+    # Python subscriber decodes every payload on the same 2 cores: the status shows live
+    # rates, not their nominal values (a fresh CI machine gave the sim 45.8 Hz once)
     assert nodes["haptic"]["rates_hz"]["step"] > 300
-    assert nodes["sim"]["rates_hz"]["step"] > 50
+    assert nodes["sim"]["rates_hz"]["step"] > 25
     assert nodes["haptic"]["watchdog"] in (0, 1, 2)
     assert "steps" in nodes["haptic"]["counters"]
 
