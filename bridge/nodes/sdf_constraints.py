@@ -34,7 +34,6 @@ Failsafes
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from collections import deque
@@ -52,11 +51,7 @@ from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.constraints.sdf import SdfSceneSettings
 from lfh_casadi.constraints.world import World, WorldScene, body_pose, parse_world
 from lfh_casadi.errors import ValidationError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from lfh_casadi.session.files import read_toml
 
 
 @dataclass(frozen=True)
@@ -109,13 +104,7 @@ class SdfNodeSettings:
 def load_world(path: str | Path, groups: Sequence[str]) -> World:
     """Read a world file; occupancy ``file`` names are relative to its folder."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ValidationError("world", "world file not found", str(path)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValidationError("world", f"not valid TOML ({exc})", str(path)) from None
+    doc = read_toml(path, "world", "world file")
 
     def load_array(name: str) -> np.ndarray:
         return np.load(path.parent / name, allow_pickle=False)

@@ -48,7 +48,6 @@ Unknown keys raise :class:`~lfh_casadi.errors.ValidationError` naming them.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,11 +63,7 @@ from bridge.nodes.sdf_constraints import SdfNodeSettings
 from bridge.nodes.stylus import StylusSettings
 from drivers.sim.node import SimSettings
 from lfh_casadi.errors import ValidationError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from lfh_casadi.session.files import read_toml
 
 #: Nodes a rig can run, in the order ``lfh up`` starts them by default.
 NODE_NAMES = ("haptic", "sim", "stylus", "record")
@@ -224,11 +219,4 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
 def load_rig(path: str | Path) -> Rig:
     """Read a rig file."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ValidationError("path", "rig file not found", str(path)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValidationError("path", f"not valid TOML ({exc})", str(path)) from None
-    return parse_rig(doc, path)
+    return parse_rig(read_toml(path, "path", "rig file"), path)

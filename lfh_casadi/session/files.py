@@ -38,14 +38,22 @@ else:  # pragma: no cover
 import tomli_w
 
 
-def _read_toml(path: Path) -> dict:
+def read_toml(path: str | Path, field: str = "path", what: str = "file") -> dict:
+    """Return the TOML document at ``path``.
+
+    Raises
+    ------
+    ValidationError
+        ``field`` named, with the path: "<what> not found" or "not valid TOML (...)".
+    """
+    path = Path(path)
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ValidationError("path", "file not found", str(path)) from None
+        raise ValidationError(field, f"{what} not found", str(path)) from None
     except tomllib.TOMLDecodeError as exc:
-        raise ValidationError("path", f"not valid TOML ({exc})", str(path)) from None
+        raise ValidationError(field, f"not valid TOML ({exc})", str(path)) from None
 
 
 def _atomic_write(path: Path, text: str) -> Path:
@@ -66,7 +74,7 @@ def save_annotations(ann: Annotations, path: str | Path) -> Path:
 def load_annotations(path: str | Path) -> Annotations:
     """Read an annotations TOML file; errors name the field."""
     path = Path(path)
-    doc = _read_toml(path)
+    doc = read_toml(path)
     if doc.get("format", "lfh-annotations") != "lfh-annotations":
         raise ValidationError("format",
                               f"expected 'lfh-annotations', got {doc.get('format')!r}", str(path))
@@ -106,7 +114,7 @@ def save_gains(path: str | Path, group_names, theta: np.ndarray, **meta) -> Path
 def load_gains(path: str | Path) -> dict[str, tuple[float, float]]:
     """Read a gains TOML file: ``{group: (k1, k2)}``; gains must be finite and > 0."""
     path = Path(path)
-    doc = _read_toml(path)
+    doc = read_toml(path)
     if doc.get("format", "lfh-gains") != "lfh-gains":
         raise ValidationError("format",
                               f"expected 'lfh-gains', got {doc.get('format')!r}", str(path))
