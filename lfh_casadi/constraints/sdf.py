@@ -11,10 +11,11 @@ recomputes its grid.  An :class:`SdfScene` holds named obstacles with groups
 and returns the constraint rows ``h = sdf - d_safe`` of every obstacle whose
 signed distance is below the activation distance.
 
-The scene evaluates all its obstacles at once (:class:`_Batch`: the grids'
-fields in one array, the poses, origins and strides stacked), the same
-trilinear interpolation as :meth:`SdfGrid.evaluate`, so a scene of 50
-obstacles costs about one numpy pass, not 50.
+The scene evaluates all its obstacles at once (:class:`_Batch`: the poses,
+origins and strides stacked, one gather of the 2^d cell corners per grid,
+the grids' own field arrays uncopied), the same trilinear interpolation as
+:meth:`SdfGrid.evaluate`, so a scene of 50 obstacles costs about one numpy
+pass, not 50.
 """
 
 from __future__ import annotations
@@ -114,25 +115,21 @@ class SdfSceneSettings:
 class _Batch:
     """Every obstacle of a scene stacked for one vectorized evaluation (see the module docstring).
 
-    The fields of all grids are concatenated once (rebuilt when an obstacle
-    is added); a pose change only updates that obstacle's rotation and
-    translation.
+    Built when the scene is first queried after an obstacle was added; the
+    grids' field arrays are referenced, not copied (they are megabytes each).
+    A pose change only updates that obstacle's rotation and translation.
     """
 
     def __init__(self, obstacles: list[SdfObstacle]) -> None:
         grids = [ob.grid for ob in obstacles]
         d = grids[0].d
         self.d = d
-        n_fields = grids[0]._fields.shape[1]
-        sizes = [g._fields.shape[0] for g in grids]
-        self.fields = np.concatenate([g._fields for g in grids]).reshape(-1, n_fields)
-        base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.fields = [g._fields for g in grids]
         ix = [g._index for g in grids]
         self.origin = np.array([g.origin for g in grids])                 # (n, d)
         self.inv = np.array([1.0 / g.spacing for g in grids])             # (n,)
         self.top = np.array([i.top for i in ix])                          # (n, d)
         self.strides = np.array([i.strides for i in ix])                  # (n, d)
-        self.base = base
         self.corner_bits = ix[0].corner_bits                              # (2^d, d)
         self.corner_flat = np.array([i.corner_flat for i in ix])          # (n, 2^d)
         self.iu, self.ju = ix[0].iu, ix[0].ju
@@ -152,9 +149,10 @@ class _Batch:
         s[~np.isfinite(s)] = 0.0
         i0 = np.minimum(np.maximum(np.floor(s).astype(np.int64), 0), self.top - 1)
         t = np.minimum(np.maximum(s - i0, 0.0), 1.0)
-        flat = (self.base + np.sum(i0 * self.strides, axis=1))[:, None] + self.corner_flat
+        flat = np.sum(i0 * self.strides, axis=1)[:, None] + self.corner_flat
         w = np.where(self.corner_bits[None], t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)
-        out = np.einsum("nc,ncf->nf", w, self.fields[flat])
+        corners = np.stack([f[c] for f, c in zip(self.fields, flat, strict=True)])
+        out = np.einsum("nc,ncf->nf", w, corners)
         out[~inside] = np.nan
         value = out[:, 0]
         grad = np.einsum("nij,nj->ni", self.rot, out[:, 1:1 + d])        # R g
