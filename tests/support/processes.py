@@ -44,3 +44,16 @@ def sigterm(proc: subprocess.Popen, timeout_s: float = 10.0) -> str:
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=timeout_s)
     return out
+
+
+def interrupt_all(*procs: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Ctrl-C (SIGINT) every process still running, then wait for each; kill what hangs."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)

@@ -43,6 +43,7 @@ from lfh_casadi.errors import ValidationError  # noqa: E402
 from lfh_casadi.scripted.synthetic import FlightConfig, make_world  # noqa: E402
 from tests.support import REPO_ROOT  # noqa: E402
 from tests.support.net import free_tcp_port, loopback_endpoint, wait_until  # noqa: E402
+from tests.support.processes import interrupt_all  # noqa: E402
 
 ROBOT = "fxtest"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -288,15 +289,7 @@ def live(tmp_path_factory):
             with lock:
                 got["bus_forces"] = dict(forces)
     finally:
-        for p in (viewer, up):
-            if p.poll() is None:
-                p.send_signal(2)
-        for p in (viewer, up):
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        interrupt_all(viewer, up)
     got.update(rig=rig, rig_file=rig_file, out=out, logs=logs, codes=(viewer.returncode,
                                                                       up.returncode))
     return got
@@ -549,15 +542,7 @@ def live_mujoco(tmp_path_factory):
             with lock:
                 got["bus_images"] = dict(images)
     finally:
-        for p in (viewer, up):
-            if p.poll() is None:
-                p.send_signal(2)
-        for p in (viewer, up):
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        interrupt_all(viewer, up)
     got.update(logs=logs, codes=(viewer.returncode, up.returncode))
     return got
 

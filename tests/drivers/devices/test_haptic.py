@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -22,11 +20,9 @@ from drivers.devices.haptic import OpenHapticsDevice, clamp_force
 from drivers.devices.keyboard import KeyboardClosed, KeyboardDevice
 from drivers.errors import HdError, HdLibraryNotFound
 from lfh_casadi.loop.stylus import StylusMapping, stylus_to_velocity
-from tests.support import REPO_ROOT  # noqa: E402
+from tests.support.fake_hd import build_fake_hd  # noqa: E402
 from tests.support.net import free_tcp_port as free_port  # noqa: E402
 from tests.support.net import wait_until as _wait
-
-FAKE_HD_C = REPO_ROOT / "tests" / "support" / "peers" / "fake_hd.c"
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -47,13 +43,7 @@ def test_the_force_clamp_keeps_the_direction_and_zeroes_non_finite_forces() -> N
 @pytest.fixture
 def fake_hd(tmp_path: Path) -> Path:
     """The stand-in HD library, compiled into a fresh tmp dir (fresh global state)."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler")
-    out = tmp_path / "libfakehd.so"
-    subprocess.run([cc, "-shared", "-fPIC", "-O2", "-pthread", "-o", str(out), str(FAKE_HD_C),
-                    "-lm"], check=True, capture_output=True, timeout=60)
-    return out
+    return build_fake_hd(tmp_path)
 
 
 def _fake(lib_path: Path) -> ctypes.CDLL:

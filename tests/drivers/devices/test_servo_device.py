@@ -33,9 +33,8 @@ from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.servo import Servo, ServoSettings
 from lfh_casadi.loop.stylus import StylusMapping
 from lfh_casadi.qp.status import Status
-from tests.support import REPO_ROOT
+from tests.support.fake_hd import FAKE_HD_C, build_fake_hd
 
-FAKE_HD_C = REPO_ROOT / "tests" / "support" / "peers" / "fake_hd.c"
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = [pytest.mark.skipif(CC is None, reason="no C compiler"), pytest.mark.timeout(60)]
 
@@ -58,10 +57,7 @@ def library() -> Path:
 @pytest.fixture
 def fake_hd(tmp_path: Path) -> Path:
     """The stand-in HD library, compiled into a fresh tmp dir (fresh global state)."""
-    out = tmp_path / "libfakehd.so"
-    subprocess.run([CC, "-shared", "-fPIC", "-O2", "-pthread", "-o", str(out), str(FAKE_HD_C),
-                    "-lm"], check=True, capture_output=True, timeout=60)
-    return out
+    return build_fake_hd(tmp_path)
 
 
 def _fake(path: Path) -> ctypes.CDLL:
