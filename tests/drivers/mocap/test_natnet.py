@@ -295,7 +295,8 @@ def test_frame_stamps_are_the_exposure_on_the_host_clock_not_the_reception() -> 
           f"latency {c.latency_s * 1e3:.1f} ms")
     # (a preempted receiver or peer spoils single frames on a loaded machine: percentiles)
     assert abs(np.median(err_ms)) < 0.5 and np.mean(np.abs(err_ms) < 2.0) > 0.95, err_ms
-    assert latency <= c.latency_s < latency + 0.1, c.latency_s     # receive - exposure
+    # receive - exposure, the exposure being an estimate on the host clock (within 1 ms, above)
+    assert latency - 1e-3 <= c.latency_s < latency + 0.1, c.latency_s
 
 
 # ---------------------------------------------------------------- the node
