@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "up": "lfh_casadi.cli.up",
     "status": "lfh_casadi.cli.status",
     "study": "lfh_casadi.cli.study",
+    "certs": "lfh_casadi.cli.certs",
 }
 
 
