@@ -12,6 +12,7 @@ constraints     ``lfh_msgs/msg/ConstraintArray``            CBF rows (h, grad, h
 force           ``geometry_msgs/msg/WrenchStamped``         haptic force to the device
 sample          ``lfh_msgs/msg/Sample``                     one haptic-loop step, all QP inputs
 gains           ``lfh_msgs/msg/Gains``                      CBF gains per group (on change)
+replay          ``lfh_msgs/msg/Replay``                     a replayed edit (rho_hat, F0, F)
 image/<camera>  ``sensor_msgs/msg/Image``                   camera frames (depth, labels, rgb)
 pose/<body>     ``geometry_msgs/msg/PoseStamped``           motion-capture body poses
 status/<node>   ``lfh_msgs/msg/Status``                     node health, rates, fault counters
@@ -188,6 +189,12 @@ _SPECS: dict[str, tuple[str, str, float, int, str, str, str]] = {
         "fit / operator tools", "haptic loop (hot reload), recorder",
         "CBF gains k1 [1/s^2], k2 [1/s] per named group",
     ),
+    "replay": (
+        "replay", "lfh_msgs/msg/Replay", 0.0, 4 * KiB,
+        "lfh annotate --replay", "live view, recorder",
+        "a replayed edit: sample time, the editor's scale rho_hat, F0 and rho_hat F0 [N] "
+        "(at the recorded rate while a replay plays)",
+    ),
     "image": (
         "image/<camera>", "sensor_msgs/msg/Image", 30.0, 64 * MiB,
         "sim / camera driver", "perception, recorder",
@@ -237,6 +244,7 @@ class Keys:
         self.force = self._spec("force")
         self.sample = self._spec("sample")
         self.gains = self._spec("gains")
+        self.replay = self._spec("replay")
 
     def __repr__(self) -> str:
         return f"Keys({self.robot!r})"

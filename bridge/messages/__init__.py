@@ -65,6 +65,7 @@ from bridge.messages.lfh import (
     WATCHDOG_WARN,
     ConstraintArray,
     Gains,
+    Replay,
     Sample,
     Status,
 )
@@ -74,25 +75,25 @@ from lfh_casadi.errors import ValidationError
 
 __all__ = [
     "ConstraintArray", "Force", "Gains", "IMAGE_ENCODINGS", "Image", "LFH_TYPES",
-    "MESSAGE_TYPES", "MSG_PACKAGE_DIR", "Message", "Pose", "ROS_STORE", "Sample", "State",
+    "MESSAGE_TYPES", "MSG_PACKAGE_DIR", "Message", "Pose", "ROS_STORE", "Replay", "Sample", "State",
     "Status", "VelocityCommand", "WATCHDOG_OK", "WATCHDOG_TRIPPED", "WATCHDOG_WARN", "decode",
     "decode_cmd_vel", "decode_constraints", "decode_force", "decode_gains", "decode_image",
-    "decode_pose", "decode_sample", "decode_state", "decode_status", "encode",
+    "decode_pose", "decode_replay", "decode_sample", "decode_state", "decode_status", "encode",
     "encode_cmd_vel", "encode_constraints", "encode_force", "encode_gains", "encode_image",
-    "encode_pose", "encode_sample", "encode_state", "encode_status", "examples",
+    "encode_pose", "encode_replay", "encode_sample", "encode_state", "encode_status", "examples",
     "msg_definitions", "typestore", "warm_up", "SAMPLE_V1",
 ]
 
 # ---------------------------------------------------------------- encode / decode
 
 Message = (VelocityCommand | State | ConstraintArray | Force | Sample | Gains | Image | Pose
-           | Status)
+           | Status | Replay)
 
 #: Python message class of each ROS 2 type on the bus.
 MESSAGE_TYPES: dict[str, type] = {
     cls.ros_type: cls
     for cls in (VelocityCommand, State, ConstraintArray, Force, Sample, Gains, Image, Pose,
-                Status)
+                Status, Replay)
 }
 
 
@@ -203,6 +204,7 @@ encode_gains, decode_gains = _pair(Gains)
 encode_image, decode_image = _pair(Image)
 encode_pose, decode_pose = _pair(Pose)
 encode_status, decode_status = _pair(Status)
+encode_replay, decode_replay = _pair(Replay)
 
 
 def examples() -> list[Message]:
@@ -212,7 +214,8 @@ def examples() -> list[Message]:
     v = np.zeros(3)
     return [VelocityCommand(v), State(v, v), rows, Force(v),
             Sample(0, 0.0, v, v, v, v, rows, gains, 1.0, 0.5, v), gains,
-            Image(1, 1, "mono8", np.zeros(1, dtype=np.uint8)), Pose(v), Status("warmup")]
+            Image(1, 1, "mono8", np.zeros(1, dtype=np.uint8)), Pose(v), Status("warmup"),
+            Replay(0.0, 1.0, v, v)]
 
 
 def warm_up() -> None:

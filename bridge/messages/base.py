@@ -32,6 +32,7 @@ SAMPLE_V1 = "lfh_msgs/msg/SampleV1"
 LFH_TYPES = (
     "lfh_msgs/msg/ConstraintArray",
     "lfh_msgs/msg/Gains",
+    "lfh_msgs/msg/Replay",
     "lfh_msgs/msg/Sample",
     "lfh_msgs/msg/Status",
 )

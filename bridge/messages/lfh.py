@@ -1,4 +1,5 @@
-"""The project's own types (ROS 2 package ``lfh_msgs``): rows, gains, sample, status.
+"""The project's own types (ROS 2 package ``lfh_msgs``): rows, gains, sample, replay,
+status.
 
 Their ``.msg`` files ship in ``bridge/msg/lfh_msgs/msg``. Use them through
 :mod:`bridge.messages` (which encodes and decodes them).
@@ -294,6 +295,54 @@ class Sample:
                    ConstraintArray._from_ros(m.constraints), Gains._from_ros(m.gains),
                    m.k_f, m.dt_ref, m.force_n, int(m.status), int(m.seq), frame_id,
                    _known(getattr(m, "f_max", math.nan)))
+
+
+@dataclass(frozen=True, eq=False)
+class Replay:
+    """One sample of an edited force played back by ``lfh annotate --replay`` (``replay``).
+
+    Attributes
+    ----------
+    t
+        The recorded sample time [s] (the session's clock).
+    rho_hat
+        The editor's scale at ``t`` (the GP mean, as the editor draws it), finite.
+    force0_n
+        (3,) the recorded force ``F0`` [N] (a 2-D session's padded with z = 0).
+    force_n
+        (3,) the played force ``rho_hat F0`` [N].
+    stamp_ns
+        ``round(t * 1e9)``, as on the force key (a listener matches the two).
+    frame_id
+        Frame of the forces (the device driver's, ``world``).
+    """
+
+    ros_type: ClassVar[str] = "lfh_msgs/msg/Replay"
+
+    t: float
+    rho_hat: float
+    force0_n: np.ndarray
+    force_n: np.ndarray
+    stamp_ns: int = 0
+    frame_id: str = "world"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t", finite_number("t", self.t))
+        object.__setattr__(self, "rho_hat", finite_number("rho_hat", self.rho_hat))
+        for name in ("force0_n", "force_n"):
+            object.__setattr__(self, name, _vec(name, getattr(self, name), 3))
+        object.__setattr__(self, "stamp_ns", _stamp(self.stamp_ns))
+        _str("frame_id", self.frame_id)
+
+    def _to_ros(self) -> Any:
+        return _t(self.ros_type)(header=_header(self.stamp_ns, self.frame_id), t=self.t,
+                                 rho_hat=self.rho_hat, force0=np.array(self.force0_n),
+                                 force=np.array(self.force_n))
+
+    @classmethod
+    def _from_ros(cls, m: Any) -> Replay:
+        stamp_ns, frame_id = _from_header(m.header)
+        return cls(float(m.t), float(m.rho_hat), m.force0, m.force, stamp_ns, frame_id)
 
 
 #: Watchdog states of :class:`Status` (``WATCHDOG_*`` in Status.msg).

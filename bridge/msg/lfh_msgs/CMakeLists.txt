@@ -8,6 +8,7 @@ find_package(std_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ConstraintArray.msg"
   "msg/Gains.msg"
+  "msg/Replay.msg"
   "msg/Sample.msg"
   "msg/Status.msg"
   DEPENDENCIES std_msgs
