@@ -71,7 +71,6 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,11 +80,11 @@ from bridge import messages as M
 from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
+from bridge.nodes.loop_gains import AB_LABELS, AB_PREFIX, SWITCH_PREFIX, LoopGains
 from bridge.nodes.queued import QueuedPublisher
 from lfh_casadi.checks import require_positive
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.loop.gains import GainsTable, UnknownGroups
 from lfh_casadi.loop.law import ForceLaw, LawSettings
 
 log = logging.getLogger(__name__)
@@ -140,14 +139,6 @@ class HapticSettings(LawSettings):
     def from_mapping(cls, table: dict[str, Any]) -> HapticSettings:
         """Read the settings from a TOML table; unknown keys raise naming them."""
         return _from_mapping(cls, table, "haptic")
-
-
-#: the labels of the blinded sets
-AB_LABELS = ("A", "B")
-#: source prefix of a switch request (a Gains message whose groups are ignored)
-SWITCH_PREFIX = "switch:"
-#: source prefix of the gains of a blinded set in the samples
-AB_PREFIX = "ab:"
 
 
 def switch_request(target: str = "toggle", stamp_ns: int = 0) -> M.Gains:
@@ -318,23 +309,13 @@ class HapticLoop(Node):
         super().__init__("haptic", keys, bus, period_s=0.005, status_period_s=status_period_s)
         self.settings = settings
         self._lock = threading.Lock()
-        table = GainsTable(gains.group_names, gains.k1, gains.k2, gains.source or "nominal",
-                           settings.default_gains)
+        #: the gains table, its hot reload and the blinded A/B sets
+        self.loop_gains = LoopGains(gains, settings, self._lock, self.fault, self.counters.add,
+                                    name=self.name)
         #: the force law (the node holds ``_lock`` around its steps and gains updates)
-        self.law = ForceLaw(settings, table, solver, fault=self.fault, count=self.counters.add)
+        self.law = ForceLaw(settings, self.loop_gains.table, solver, fault=self.fault,
+                            count=self.counters.add)
         self.solver = self.law.solver
-        #: the blinded sets ``{label: {group: (k1, k2)}}`` (empty: no A/B) and the one flown
-        self.ab_sets: dict[str, dict[str, tuple[float, float]]] = {}
-        self._ab: str | None = None
-        if settings.gains_a_file is not None:
-            self.ab_sets = {x: self._load_set(x, getattr(settings, f"gains_{x.lower()}_file"))
-                            for x in AB_LABELS}
-            table.update(self.ab_sets[settings.ab_start], AB_PREFIX + settings.ab_start)
-            self._ab = settings.ab_start
-            gains = M.Gains(tuple(table.names), table.k1.copy(), table.k2.copy(), table.source,
-                            time.time_ns())
-        self._gains_msg = gains
-        self._gains_version = table.version
         d = settings.dim
         self._empty_rows = M.ConstraintArray(ConstraintSet.empty(d), 0, settings.frame_id)
         self._no_state = np.full(d, np.nan)
@@ -352,8 +333,6 @@ class HapticLoop(Node):
         self.t0 = time.monotonic()
         self.rates = {k: RateMeter() for k in ("step", "cmd_vel", "state", "constraints")}
         self._step_us: list[float] = []
-        self._gains_mtime: float | None = None
-        self._next_gains_poll = 0.0
         self.last_force = np.zeros(d)
         self._enc = _Encoder()
 
@@ -374,8 +353,7 @@ class HapticLoop(Node):
         self.subscribe(k.state.key, self._on_state, "state")
         self.subscribe(k.constraints.key, self._on_constraints, "constraints")
         self.subscribe(k.gains.key, self._on_gains, "gains")
-        if self.settings.gains_file:
-            self._poll_gains_file(force=True)
+        self.loop_gains.poll(time.monotonic(), force=True)
 
     def _finish(self) -> None:
         self._samples.close()  # what the loop stepped before stop reaches the recorder
@@ -402,123 +380,28 @@ class HapticLoop(Node):
             self._cons, self._cons_rx = msg, time.monotonic()
             self.rates["constraints"].tick()
 
-    def _load_set(self, label: str, path: str) -> dict[str, tuple[float, float]]:
-        """Set ``label``: the nominal gains overlaid with the groups of its file."""
-        from lfh_casadi.session.files import load_gains
-
-        where = f"haptic.gains_{label.lower()}_file"
-        try:
-            named = load_gains(Path(path))
-        except OSError as exc:
-            raise ValidationError(where, f"cannot read {path}: {exc}") from exc
-        except ValidationError as exc:
-            raise ValidationError(where, f"{path}: {exc}") from exc
-        table = self.law.gains
-        unknown = sorted(set(named) - set(table.names))
-        if unknown:
-            raise ValidationError(where, f"{path} names groups {unknown} the loop does not "
-                                         f"have ({table.names}); use gains fitted for this world")
-        return {**table.as_dict(), **named}
-
     def _on_gains(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
-        if msg is None:
-            return
-        if msg.source.startswith(SWITCH_PREFIX):
-            self.switch(msg.source[len(SWITCH_PREFIX):])
-        else:
-            self.apply_gains(msg.as_dict(), msg.source or "message")
+        if msg is not None:
+            self.loop_gains.on_message(msg)
+
+    @property
+    def ab_sets(self) -> dict[str, dict[str, tuple[float, float]]]:
+        """The blinded sets ``{label: {group: (k1, k2)}}`` (empty: no A/B)."""
+        return self.loop_gains.ab_sets
 
     def switch(self, target: str) -> bool:
-        """Ramp to the blinded set ``target`` (``"A"``, ``"B"``, ``"toggle"``); whether it did.
-
-        A request without A/B sets, for another label, or for the set
-        already flown is counted (``gains/switch_rejected``,
-        ``gains/switch_same``) and changes nothing.
-        """
-        if not self.ab_sets or target not in (*AB_LABELS, "toggle"):
-            why = ("no A/B sets: set gains_a_file and gains_b_file in [haptic]"
-                   if not self.ab_sets else f"expected switch:A, switch:B or switch:toggle, "
-                                            f"got switch:{target}")
-            self.fault("gains/switch_rejected", why)
-            return False
-        with self._lock:
-            current = self._ab
-            if target == "toggle":
-                target = "B" if current == "A" else "A"
-            if target == current:
-                self.counters.add("gains/switch_same")
-                return False
-            self.law.gains.update(self.ab_sets[target], AB_PREFIX + target,
-                                  self.settings.gains_ramp_s)
-            self._ab = target
-            self._rebuild_gains()
-        self.counters.add("gains/switched")  # the label goes to the samples only
-        return True
+        """Ramp to the blinded set ``target`` (see :meth:`LoopGains.switch`)."""
+        return self.loop_gains.switch(target)
 
     def apply_gains(self, gains: dict[str, tuple[float, float]], source: str) -> bool:
         """Ramp to ``gains`` for the groups they name; whether they were accepted."""
-        with self._lock:
-            try:
-                self.law.gains.update(gains, source, self.settings.gains_ramp_s)
-            except UnknownGroups as exc:
-                self.fault("gains/rejected", f"from {source}: unknown groups {exc.unknown}; "
-                                             f"the loop has {exc.known}")
-                return False
-            except ValidationError as exc:
-                self.fault("gains/rejected", f"from {source}: {exc}")
-                return False
-            self._ab = None  # explicit gains: no blinded set is flown
-            self._rebuild_gains()
-        self.counters.add("gains/applied")
-        log.info("%s: gains from %s applied: %s", self.name, source, gains)
-        return True
-
-    def _rebuild_gains(self, ramp_tick: bool = False) -> None:
-        """Make the gains message of the law's table (after a change of it).
-
-        On a ramp tick (``ramp_tick`` and the table still ramping) the
-        message keeps the stamp of the update that started the ramp.
-        """
-        t = self.law.gains
-        if ramp_tick and t.ramping:
-            # every tick of a ramp: the gains are convex combinations of checked ones, so
-            # the message is built without re-checking them (about 35 us a tick otherwise)
-            msg = object.__new__(M.Gains)
-            for name, value in (("group_names", tuple(t.names)), ("k1", t.k1.copy()),
-                                ("k2", t.k2.copy()), ("source", t.source),
-                                ("stamp_ns", self._gains_msg.stamp_ns)):
-                object.__setattr__(msg, name, value)
-            self._gains_msg = msg
-        else:
-            self._gains_msg = M.Gains(tuple(t.names), t.k1.copy(), t.k2.copy(), t.source,
-                                      time.time_ns())
-        self._gains_version = t.version
+        return self.loop_gains.apply(gains, source)
 
     def gains(self) -> M.Gains:
         """Return the gains in use."""
         with self._lock:
-            return self._gains_msg
-
-    def _poll_gains_file(self, force: bool = False) -> None:
-        from lfh_casadi.session.files import load_gains
-
-        path = Path(self.settings.gains_file)  # type: ignore[arg-type]
-        try:
-            mtime = path.stat().st_mtime_ns
-        except OSError:
-            if force:
-                self.fault("gains/file_missing", f"{path} does not exist (yet)")
-            return
-        if mtime == self._gains_mtime:
-            return
-        self._gains_mtime = mtime
-        try:
-            gains = load_gains(path)
-        except ValidationError as exc:
-            self.fault("gains/rejected", f"{exc}")
-            return
-        self.apply_gains(gains, f"file:{path.name}")
+            return self.loop_gains.message
 
     # -------------------------------------------------------------- the step
 
@@ -573,10 +456,11 @@ class HapticLoop(Node):
         cons = self._cons
         force, u_ref, status, rows = self.law.step(x_vd, x_v, cons.constraints, now,
                                                    now - self._state_rx, now - self._cons_rx)
-        if self.law.gains.version != self._gains_version:  # a ramp tick, or new groups
-            self._rebuild_gains(ramp_tick=True)
+        lg = self.loop_gains
+        if lg.table.version != lg.version:  # a ramp tick, or new groups
+            lg.rebuild(ramp_tick=True)
         used = self._used(cons, rows)
-        gains = self._gains_msg
+        gains = lg.message
         t = now - self.t0
 
         def sample(seq: int) -> bytes:
@@ -610,9 +494,7 @@ class HapticLoop(Node):
                 self.counters.add("watchdog/stop_commands")
             except Exception:  # noqa: BLE001
                 self.fault("fault/publish_stop", exc_info=True)
-        if s.gains_file and now >= self._next_gains_poll:
-            self._next_gains_poll = now + 0.5
-            self._poll_gains_file()
+        self.loop_gains.poll(now)
 
     def health(self) -> tuple[dict[str, float], int, str]:
         """Rates, watchdog state and a one-line message."""
@@ -639,9 +521,7 @@ class HapticLoop(Node):
             watchdog = M.WATCHDOG_WARN
             message = f"stale {', '.join(stale)}: force ramping" if stale else "force ramping up"
         else:
-            source = self.law.gains.source
-            shown = "blinded" if source.startswith(AB_PREFIX) else source
-            watchdog, message = M.WATCHDOG_OK, f"running, gains {shown}"
+            watchdog, message = M.WATCHDOG_OK, f"running, gains {self.loop_gains.shown_source}"
         return rates, watchdog, message
 
     def status(self) -> M.Status:
