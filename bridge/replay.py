@@ -13,6 +13,13 @@ render from the cursor on, and a thread publishes one
 flight, scaled. When the last sample is out, or on :meth:`ForceReplay.stop`,
 one zero force follows, so the device does not hold the last one.
 
+Given the editor's scale ``rho_hat`` and the recorded ``F0`` too (the editor
+passes both), each force is followed by a :class:`bridge.messages.Replay`
+on ``lfh/<robot>/replay`` (:attr:`bridge.keys.Keys.replay`) with the same
+stamp: the sample time, ``rho_hat``, ``F0`` and the played force, which
+``lfh run foxglove`` plots and ``lfh record`` records. Nothing is published
+there without them.
+
 Wire format: the bus's ``geometry_msgs/msg/WrenchStamped`` CDR bytes
 (:func:`bridge.messages.encode`); ``force_n`` the edited force ``rho_hat F0``
 [N] (a 2-D session's padded with z = 0), zero torque, ``stamp_ns`` the
@@ -72,10 +79,13 @@ class ForceReplay:
         self.speed = float(speed)
         #: forces published since :meth:`open` (zero forces at the end included)
         self.published = 0
+        #: Replay messages published since :meth:`open`
+        self.published_replay = 0
         self._stack: contextlib.ExitStack | None = None
         #: the Zenoh session (``None`` when closed)
         self.session: Any = None
         self._pub: Any = None
+        self._pub_replay: Any = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -103,6 +113,8 @@ class ForceReplay:
 
             self._pub = self.session.declare_publisher(
                 self.key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pub_replay = self.session.declare_publisher(
+                self.keys.replay.key, congestion_control=zenoh.CongestionControl.BLOCK)
             self._stack = stack
         return self
 
@@ -112,7 +124,7 @@ class ForceReplay:
         if self._stack is not None:
             stack, self._stack = self._stack, None
             with self._lock:
-                self._pub = None
+                self._pub = self._pub_replay = None
             self.session = None
             stack.close()
 
@@ -129,10 +141,12 @@ class ForceReplay:
         """A replay is being published."""
         return self._thread is not None and self._thread.is_alive()
 
-    def start(self, t: np.ndarray, force_n: np.ndarray) -> None:
+    def start(self, t: np.ndarray, force_n: np.ndarray, *, rho_hat: np.ndarray | None = None,
+              force0_n: np.ndarray | None = None) -> None:
         """Publish ``force_n[j]`` at ``(t[j] - t[0]) / speed`` from now (a running replay stops).
 
-        The arguments are those of :meth:`lfh_casadi.editor.sink.ForceSink.start`.
+        The arguments are those of :meth:`lfh_casadi.editor.sink.ForceSink.start`; with
+        ``rho_hat`` and ``force0_n`` a :class:`~bridge.messages.Replay` follows each force.
         """
         if self._pub is None:
             raise ValidationError("replay", "the bus session is not open; use ForceReplay as a "
@@ -143,11 +157,23 @@ class ForceReplay:
             raise ValidationError("force_n", f"expected a ({t.size}, 2 or 3) array, got {f.shape}")
         if t.size == 0 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
             raise ValidationError("t", "expected finite, increasing sample times (K >= 1)")
-        if f.shape[1] == 2:
-            f = np.column_stack([f, np.zeros(t.size)])
+        f = _padded(f)
+        extra = None
+        if (rho_hat is None) != (force0_n is None):
+            raise ValidationError("rho_hat", "expected rho_hat and force0_n together, or neither")
+        if rho_hat is not None:
+            rho = np.asarray(rho_hat, dtype=float).reshape(-1)
+            f0 = np.asarray(force0_n, dtype=float)
+            if rho.shape != t.shape or not np.all(np.isfinite(rho)):
+                raise ValidationError("rho_hat", f"expected {t.size} finite scales, "
+                                                 f"got shape {rho.shape}")
+            if f0.shape != np.asarray(force_n).shape or not np.all(np.isfinite(f0)):
+                raise ValidationError("force0_n", f"expected finite forces of shape "
+                                                  f"{np.asarray(force_n).shape}, got {f0.shape}")
+            extra = (rho.copy(), _padded(f0))
         self.stop()
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, args=(t, f.copy()),
+        self._thread = threading.Thread(target=self._run, args=(t, f.copy(), extra),
                                         name="lfh-annotate-replay", daemon=True)
         self._thread.start()
 
@@ -158,13 +184,17 @@ class ForceReplay:
         if th is not None:
             th.join(timeout=2.0)
 
-    def _put(self, force_n: np.ndarray, stamp_ns: int) -> None:
+    def _put(self, force_n: np.ndarray, stamp_ns: int, replay: M.Replay | None = None) -> None:
         with self._lock:
             if self._pub is not None:
                 self._pub.put(M.encode(M.Force(force_n, stamp_ns=stamp_ns, frame_id=self.frame_id)))
                 self.published += 1
+                if replay is not None:
+                    self._pub_replay.put(M.encode(replay))
+                    self.published_replay += 1
 
-    def _run(self, t: np.ndarray, f: np.ndarray) -> None:
+    def _run(self, t: np.ndarray, f: np.ndarray,
+             extra: tuple[np.ndarray, np.ndarray] | None) -> None:
         start = time.perf_counter()
         due = (t - t[0]) / self.speed
         stamps = np.round(t * 1e9).astype(np.int64)
@@ -178,9 +208,17 @@ class ForceReplay:
                 k = int(np.searchsorted(due, time.perf_counter() - start, side="right"))
                 k = min(max(k, j + 1), j + MAX_BURST)
                 for i in range(j, k):
-                    self._put(f[i], int(stamps[i]))
+                    replay = None if extra is None else M.Replay(
+                        float(t[i]), float(extra[0][i]), extra[1][i], f[i], int(stamps[i]),
+                        self.frame_id)
+                    self._put(f[i], int(stamps[i]), replay)
                 j = k
             self._put(np.zeros(3), int(stamps[max(j, 1) - 1]))
         except Exception:  # the session closed under us: nothing left to stop
             log.exception("force replay stopped by an error")
         log.debug("replay: %d of %d samples published", min(j, n), n)
+
+
+def _padded(f: np.ndarray) -> np.ndarray:
+    """(K, 3) forces: a 2-D session's padded with z = 0."""
+    return np.column_stack([f, np.zeros(f.shape[0])]) if f.shape[1] == 2 else f

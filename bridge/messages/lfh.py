@@ -1,5 +1,4 @@
-"""The project's own types (ROS 2 package ``lfh_msgs``): rows, gains, sample, replay,
-status.
+"""The project's own types (ROS 2 package ``lfh_msgs``): rows, gains, sample, replay, status.
 
 Their ``.msg`` files ship in ``bridge/msg/lfh_msgs/msg``. Use them through
 :mod:`bridge.messages` (which encodes and decodes them).

@@ -107,7 +107,8 @@ class EditorControls:
             if m.index >= m.n - 1:
                 m.set_index(0)
             i = m.index
-            r.start(m.t[i:], m.rho_hat()[i:, None] * m.force0_n[i:])
+            rho = m.rho_hat()[i:]
+            r.start(m.t[i:], rho[:, None] * m.force0_n[i:], rho_hat=rho, force0_n=m.force0_n[i:])
             self.status = (f"replaying the edited force on {r.target} from t={m.t_now:.3f} s "
                            "(b or space: stop)")
             if not self.playing:

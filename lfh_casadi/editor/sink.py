@@ -38,7 +38,8 @@ class ForceSink(Protocol):
         """Where the force goes, for the editor's status line (e.g. a bus key)."""
         ...
 
-    def start(self, t: np.ndarray, force_n: np.ndarray) -> None:
+    def start(self, t: np.ndarray, force_n: np.ndarray, *, rho_hat: np.ndarray | None = None,
+              force0_n: np.ndarray | None = None) -> None:
         """Play ``force_n[j]`` at ``(t[j] - t[0]) / speed`` from now (a running play stops).
 
         Parameters
@@ -47,6 +48,10 @@ class ForceSink(Protocol):
             (K,) sample times [s], increasing.
         force_n
             (K, 2) or (K, 3) forces [N].
+        rho_hat, force0_n
+            (K,) the editor's scale and (K, 2|3) the recorded forces the played ones
+            come from (``force_n = rho_hat F0``), for a sink that also shows them
+            (e.g. on the bus's ``replay`` key); a sink may ignore them.
         """
         ...
 

@@ -47,6 +47,7 @@ class Listener:
     def __init__(self) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.forces: list[tuple[float, M.Force]] = []
+        self.replays: list[M.Replay] = []
         self.lock = threading.Lock()
         self.decoder = D.Decoder(KEYS)
 
@@ -54,10 +55,12 @@ class Listener:
         self._ctx = open_session(BusSettings(listen=[self.endpoint]))
         self.session = self._ctx.__enter__()
         self.sub = self.session.declare_subscriber(KEYS.force.key, self._on)
+        self.sub_replay = self.session.declare_subscriber(KEYS.replay.key, self._on_replay)
         return self
 
     def __exit__(self, *exc) -> None:
         self.sub.undeclare()
+        self.sub_replay.undeclare()
         self._ctx.__exit__(*exc)
 
     def _on(self, sample) -> None:
@@ -65,6 +68,12 @@ class Listener:
         if msg is not None:
             with self.lock:
                 self.forces.append((time.perf_counter(), msg))
+
+    def _on_replay(self, sample) -> None:
+        msg = self.decoder.decode(sample.key_expr, sample.payload)
+        if msg is not None:
+            with self.lock:
+                self.replays.append(msg)
 
     def got(self) -> list[tuple[float, M.Force]]:
         """Return the forces heard so far."""
@@ -137,6 +146,21 @@ def test_b_replays_the_edited_force_from_the_cursor_at_the_recorded_timing():
     lag = arrive - (t[40:] - t[40])
     assert lag.min() > -0.02 and np.median(lag) < 0.25, (lag.min(), np.median(lag))
     assert arrive[-1] - arrive[0] > 0.9 * (t[-1] - t[40])
+    # beside each force, on the replay key: the editor's scale and the recorded force
+    deadline = time.monotonic() + 5.0
+    while len(lis.replays) < len(stamps) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    reps = list(lis.replays)
+    assert replay.published_replay == len(stamps) == len(reps)
+    np.testing.assert_array_equal([r.stamp_ns for r in reps], stamps)
+    np.testing.assert_array_equal([r.t for r in reps], t[40:])
+    np.testing.assert_array_equal([r.rho_hat for r in reps], model.rho_hat()[40:])
+    np.testing.assert_array_equal([r.force0_n for r in reps], f[40:])
+    np.testing.assert_array_equal([r.force_n for r in reps], forces)
+    # the scale the editor fitted through its edits: rho_hat near 2 at 3.3 s, near 0.4 at 3.9 s
+    rho = np.array([r.rho_hat for r in reps])
+    assert abs(rho[np.argmin(abs(t[40:] - 3.3))] - 2.0) < 0.3
+    assert abs(rho[np.argmin(abs(t[40:] - 3.9))] - 0.4) < 0.3
 
 
 @pytest.mark.timeout(60)
