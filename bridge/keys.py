@@ -18,6 +18,12 @@ pose/<body>     ``geometry_msgs/msg/PoseStamped``           motion-capture body 
 status/<node>   ``lfh_msgs/msg/Status``                     node health, rates, fault counters
 ==============  ==========================================  ==================================
 
+Clock queries (no topic, not in the table, never recorded): in a rig that
+spans hosts each host's router answers a Zenoh query on
+``lfh/<robot>/clock/<host>`` (:meth:`Keys.clock`) with a ``Status`` whose
+``stamp_ns`` is that host's wall clock; ``lfh status`` measures each
+host's clock offset from them.
+
 ``docs/bus.md`` holds the full table (rates, publishers, size limits); it is
 generated from :meth:`Keys.table`.
 
@@ -272,6 +278,10 @@ class Keys:
     def status(self, node: str) -> KeySpec:
         """Health of one node, ``lfh/<robot>/status/<node>``."""
         return self._spec("status", _check_name("node", node))
+
+    def clock(self, host: str) -> str:
+        """Clock query key of one host of a rig, ``lfh/<robot>/clock/<host>`` (not a topic)."""
+        return f"{self.prefix}/clock/{_check_name('host', host)}"
 
     def family(self, name: str) -> str:
         """Key expression for every member of a family, e.g. ``lfh/r1/image/*``."""
