@@ -27,7 +27,9 @@ from its rigid-body pose; a ``[mocap-state]`` table,
 ``bridge.nodes.mocap_state.MocapStateSettings``) and ``"sdf"`` (constraint
 rows of a world file's obstacles; an ``[sdf]`` table,
 ``bridge.nodes.sdf_constraints.SdfNodeSettings``, whose ``world`` path is
-relative to the rig file).
+relative to the rig file); likewise ``"fpv"`` (rows from a camera's depth
+and label images; an ``[fpv]`` table,
+``bridge.nodes.fpv_constraints.FpvNodeSettings``).
 
 A rig may also start drone drivers (``drivers.registry.DRIVERS``): list
 the driver's name in ``nodes`` and give its own arguments (``lfh run NAME
@@ -43,6 +45,27 @@ arguments)::
 ``--connect`` (the rig's ``endpoint``) itself, so ``args`` may not hold
 them.
 
+A rig that spans machines names its hosts instead of ``endpoint`` and
+``nodes`` (docs/rig.md, "Rigs on several hosts")::
+
+    router = "drone"                  # the host whose lfh up runs the rig's Zenoh router
+    [hosts.operator]
+    endpoint = "tcp/10.0.0.1:7448"    # this host's router listens here
+    nodes = ["touch", "record"]
+    [hosts.drone]
+    endpoint = "tcp/10.0.0.2:7447"
+    nodes = ["mavlink", "sdf", "record"]
+    [security]                        # files of the bus's TLS, relative to the rig file
+    ca = "certs/ca.pem"
+    certs = "certs"                   # <certs>/<host>.pem and <host>.key
+
+Every node runs on exactly one host, except ``record`` (one recorder per
+host may run). ``lfh up RIG --host NAME`` starts one host's part.
+
+``[supervise]`` (any rig) says what ``lfh up`` does when a node ends on
+its own: ``NODE = "restart"`` or ``"stop"`` (the rig); defaults in
+:data:`DEFAULT_RESTART`, limits ``max_restarts`` within ``restart_window_s``.
+
 Unknown keys raise :class:`~lfh_casadi.errors.ValidationError` naming them.
 """
 
@@ -54,8 +77,9 @@ from typing import Any
 
 from bridge import messages as M
 from bridge.config import _endpoint
-from bridge.keys import Keys
+from bridge.keys import NAME_RE, Keys
 from bridge.nodes.foxglove_scene import FoxgloveSettings
+from bridge.nodes.fpv_constraints import FpvNodeSettings
 from bridge.nodes.haptic import HapticSettings
 from bridge.nodes.mocap_state import MocapStateSettings
 from bridge.nodes.recorder import RecorderSettings
@@ -68,10 +92,20 @@ from lfh_casadi.session.files import read_toml
 #: Nodes a rig can run, in the order ``lfh up`` starts them by default.
 NODE_NAMES = ("haptic", "sim", "stylus", "record")
 #: Nodes a rig runs only when its ``nodes`` names them.
-OPTIONAL_NODE_NAMES = ("foxglove", "mocap-state", "sdf")
+OPTIONAL_NODE_NAMES = ("foxglove", "mocap-state", "sdf", "fpv")
 
 #: Driver arguments ``lfh up`` sets itself (from the rig's robot and endpoint).
 DRIVER_FLAGS_SET_BY_UP = ("--robot", "--listen", "--connect")
+
+
+#: Supervision policies of ``[supervise]``.
+POLICIES = ("restart", "stop")
+#: Nodes ``lfh up`` restarts by default when they end on their own (the others stop the
+#: rig): the recorder (into a new folder), the live view and a host's router. A lost
+#: vehicle driver, device, simulator or constraint source stops the rig.
+DEFAULT_RESTART = ("record", "foxglove", "router")
+#: Nodes that may run on several hosts of one rig.
+MULTI_HOST_NODES = ("record",)
 
 
 def sim_rig_path() -> Path:
@@ -88,6 +122,52 @@ class DriverSettings:
     #: the driver's own arguments (``lfh run NAME --help``), after ``--robot`` and the bus
     #: flags ``lfh up`` sets; e.g. ``["--address", "udpin:127.0.0.1:14540"]``
     args: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Host:
+    """One host of a rig that spans machines (a ``[hosts.NAME]`` table)."""
+
+    #: host name (a key chunk: letters, digits, ``_``, ``-``), as ``lfh up --host`` takes it
+    name: str
+    #: where this host's router listens and the other hosts reach it, ``tcp/ADDR:PORT``
+    endpoint: str
+    #: the nodes ``lfh up --host NAME`` starts there, in order
+    nodes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class SecurityFiles:
+    """The ``[security]`` table: certificate files of the bus's TLS (paths resolved)."""
+
+    #: the rig's certificate authority (PEM)
+    ca: Path
+    #: folder holding ``<host>.pem`` and ``<host>.key`` of every host
+    certs: Path
+
+    def cert(self, host: str) -> Path:
+        """Certificate of ``host`` (``<certs>/<host>.pem``)."""
+        return self.certs / f"{host}.pem"
+
+    def key(self, host: str) -> Path:
+        """Private key of ``host`` (``<certs>/<host>.key``)."""
+        return self.certs / f"{host}.key"
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """The ``[supervise]`` table: what ``lfh up`` does when a node ends on its own."""
+
+    #: per-node policy, ``"restart"`` or ``"stop"``; unlisted nodes: :data:`DEFAULT_RESTART`
+    policies: dict[str, str] = field(default_factory=dict)
+    #: restarts of one node allowed within ``restart_window_s``; one more stops the rig
+    max_restarts: int = 5
+    #: the window of ``max_restarts`` [s]
+    restart_window_s: float = 60.0
+
+    def policy(self, node: str) -> str:
+        """Return ``"restart"`` or ``"stop"`` for ``node``."""
+        return self.policies.get(node, "restart" if node in DEFAULT_RESTART else "stop")
 
 
 @dataclass(frozen=True)
@@ -113,6 +193,28 @@ class Rig:
     path: Path | None = None
     mocap_state: MocapStateSettings = field(default_factory=MocapStateSettings)
     sdf: SdfNodeSettings = field(default_factory=SdfNodeSettings)
+    fpv: FpvNodeSettings = field(default_factory=FpvNodeSettings)
+    #: hosts of a rig that spans machines, by name (empty: one host)
+    hosts: dict[str, Host] = field(default_factory=dict)
+    #: the host that runs the rig's Zenoh router (``None`` without hosts)
+    router: str | None = None
+    #: TLS files (``[security]``), or ``None``
+    security: SecurityFiles | None = None
+    supervise: Supervision = field(default_factory=Supervision)
+
+    def host(self, name: str) -> Host:
+        """Return the host ``name``; a :class:`ValidationError` lists the rig's hosts."""
+        if not self.hosts:
+            raise ValidationError("host", f"the rig names no [hosts]; run lfh up without "
+                                          f"--host (got {name!r})")
+        if name not in self.hosts:
+            raise ValidationError("host", f"unknown host {name!r}; the rig's hosts are "
+                                          f"{sorted(self.hosts)}")
+        return self.hosts[name]
+
+    def hosts_of(self, node: str) -> tuple[str, ...]:
+        """Return the hosts that run ``node`` (empty for a single-host rig)."""
+        return tuple(h.name for h in self.hosts.values() if node in h.nodes)
 
     @property
     def keys(self) -> Keys:
@@ -175,6 +277,109 @@ def drivers_from_table(table: Any, nodes: tuple[str, ...]) -> dict[str, DriverSe
             if n in DRIVERS}
 
 
+def _node_list(field_name: str, value: Any) -> tuple[str, ...]:
+    """Validate a list of node names (rig nodes or drivers, each once)."""
+    from drivers.registry import DRIVERS
+
+    rig_nodes = NODE_NAMES + OPTIONAL_NODE_NAMES
+    if not isinstance(value, list) or not all(isinstance(n, str) for n in value):
+        raise ValidationError(field_name, f"expected a list of node names, got {value!r}")
+    nodes = tuple(value)
+    bad = [n for n in nodes if n not in rig_nodes and n not in DRIVERS]
+    if bad or len(set(nodes)) != len(nodes):
+        raise ValidationError(field_name, f"expected distinct names of rig nodes {rig_nodes} "
+                                          f"or drivers {tuple(DRIVERS)}, got {list(nodes)}"
+                                          + (f" ({bad[0]!r} is unknown)" if bad else ""))
+    return nodes
+
+
+def hosts_from_doc(doc: dict[str, Any]) -> tuple[dict[str, Host], str]:
+    """Return the ``[hosts]`` of a rig document and its ``router`` host."""
+    table = doc["hosts"]
+    if not isinstance(table, dict) or not table:
+        raise ValidationError("hosts", "expected tables [hosts.NAME] with endpoint = "
+                                       "'tcp/ADDR:PORT' and nodes = [...]")
+    for key in ("nodes", "endpoint"):
+        if key in doc:
+            raise ValidationError(key, f"a rig with [hosts] gives {key} per host "
+                                       f"([hosts.NAME] {key} = ...); remove the top-level one")
+    hosts: dict[str, Host] = {}
+    where: dict[str, str] = {}
+    for name, t in table.items():
+        f = f"hosts.{name}"
+        if NAME_RE.fullmatch(name) is None:
+            raise ValidationError(f, "a host name is letters, digits, '_' or '-'")
+        if not isinstance(t, dict):
+            raise ValidationError(f, f"expected a table with endpoint and nodes, got {t!r}")
+        unknown = sorted(set(t) - {"endpoint", "nodes"})
+        if unknown:
+            raise ValidationError(f"{f}.{unknown[0]}", "unknown key; expected endpoint, nodes")
+        if "endpoint" not in t:
+            raise ValidationError(f"{f}.endpoint", "missing: where this host's router "
+                                                   "listens, e.g. 'tcp/10.0.0.2:7447'")
+        endpoint = _endpoint(f"{f}.endpoint", t["endpoint"])
+        nodes = _node_list(f"{f}.nodes", t.get("nodes", []))
+        for n in nodes:
+            if n in where and n not in MULTI_HOST_NODES:
+                raise ValidationError(f"{f}.nodes", f"{n!r} also runs on host {where[n]!r}; "
+                                                    f"every node runs on one host (only "
+                                                    f"{list(MULTI_HOST_NODES)} may run on "
+                                                    f"several)")
+            where.setdefault(n, name)
+        hosts[name] = Host(name, endpoint, nodes)
+    eps = [h.endpoint for h in hosts.values()]
+    if len(set(eps)) != len(eps):
+        raise ValidationError("hosts", f"two hosts share an endpoint: {eps}")
+    router = doc.get("router")
+    if router not in hosts:
+        raise ValidationError("router", f"expected the name of the host that runs the Zenoh "
+                                        f"router, one of {sorted(hosts)}, got {router!r}")
+    return hosts, router
+
+
+def security_from_table(table: Any, path: Path | None) -> SecurityFiles:
+    """Return the ``[security]`` files, relative to the rig file's folder."""
+    if not isinstance(table, dict):
+        raise ValidationError("security", f"expected a table with ca and certs, got {table!r}")
+    unknown = sorted(set(table) - {"ca", "certs"})
+    if unknown:
+        raise ValidationError(f"security.{unknown[0]}", "unknown key; expected ca, certs")
+    base = Path(path).parent if path is not None else Path(".")
+    out = []
+    for key, example in (("ca", "certs/ca.pem"), ("certs", "certs")):
+        v = table.get(key)
+        if not isinstance(v, str) or not v:
+            raise ValidationError(f"security.{key}", f"expected a path such as {example!r}, "
+                                                     f"got {v!r}")
+        out.append(Path(v) if Path(v).is_absolute() else base / v)
+    return SecurityFiles(*out)
+
+
+def supervision_from_table(table: Any, nodes: tuple[str, ...]) -> Supervision:
+    """Return the ``[supervise]`` policies of ``nodes`` (and of ``router``)."""
+    if not isinstance(table, dict):
+        raise ValidationError("supervise", f"expected a table NODE = 'restart' | 'stop', "
+                                           f"got {table!r}")
+    limits = {"max_restarts": 5, "restart_window_s": 60.0}
+    policies = {}
+    for name, v in table.items():
+        f = f"supervise.{name}"
+        if name in limits:
+            ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+                  and (name != "max_restarts" or isinstance(v, int)))
+            if not ok:
+                raise ValidationError(f, f"expected a positive {'integer' if name == 'max_restarts' else 'number'}, got {v!r}")  # noqa: E501
+            limits[name] = v
+            continue
+        if name not in nodes and name != "router":
+            raise ValidationError(f, f"{name!r} is not a node of this rig {list(nodes)} "
+                                     f"(nor 'router', max_restarts, restart_window_s)")
+        if v not in POLICIES:
+            raise ValidationError(f, f"expected one of {POLICIES}, got {v!r}")
+        policies[name] = v
+    return Supervision(policies, int(limits["max_restarts"]), float(limits["restart_window_s"]))
+
+
 def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
     """Return a :class:`Rig` from a parsed TOML document."""
     src = str(path) if path else None
@@ -183,22 +388,29 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
             raise ValidationError("format", f"expected 'lfh-rig', got {doc.get('format')!r}")
         if doc.get("version", 1) != 1:
             raise ValidationError("version", f"this lfh reads version 1, got {doc['version']!r}")
-        from drivers.registry import DRIVERS
-
         known = {"format", "version", "robot", "endpoint", "nodes", "gains", "drivers",
+                 "router", "hosts", "security", "supervise",
                  *NODE_NAMES, *OPTIONAL_NODE_NAMES}
         unknown = sorted(set(doc) - known)
         if unknown:
             raise ValidationError(unknown[0], f"unknown key; expected one of {sorted(known)}")
         robot = doc.get("robot", "sim1")
         Keys(robot)
-        endpoint = _endpoint("endpoint", doc.get("endpoint", "tcp/127.0.0.1:7448"))
-        nodes = tuple(doc.get("nodes", NODE_NAMES))
-        rig_nodes = NODE_NAMES + OPTIONAL_NODE_NAMES
-        bad = [n for n in nodes if n not in rig_nodes and n not in DRIVERS]
-        if bad or len(set(nodes)) != len(nodes):
-            raise ValidationError("nodes", f"expected distinct names of rig nodes {rig_nodes} "
-                                           f"or drivers {tuple(DRIVERS)}, got {list(nodes)}")
+        hosts: dict[str, Host] = {}
+        router = None
+        if "hosts" in doc:
+            hosts, router = hosts_from_doc(doc)
+            endpoint = hosts[router].endpoint
+            nodes = tuple(dict.fromkeys(n for h in hosts.values() for n in h.nodes))
+        else:
+            if "router" in doc:
+                raise ValidationError("router", "names the router host of [hosts]; this rig "
+                                                "has none (add [hosts.NAME] or remove it)")
+            endpoint = _endpoint("endpoint", doc.get("endpoint", "tcp/127.0.0.1:7448"))
+            nodes = _node_list("nodes", doc.get("nodes", list(NODE_NAMES)))
+        security = (security_from_table(doc["security"], path) if "security" in doc
+                    else None)
+        supervise = supervision_from_table(doc.get("supervise", {}), nodes)
         return Rig(robot, endpoint, nodes, gains_from_table(doc.get("gains")),
                    HapticSettings.from_mapping(doc.get("haptic", {})),
                    SimSettings.from_mapping(doc.get("sim", {})),
@@ -207,7 +419,9 @@ def parse_rig(doc: dict[str, Any], path: Path | None = None) -> Rig:
                    FoxgloveSettings.from_mapping(doc.get("foxglove", {})),
                    drivers_from_table(doc.get("drivers", {}), nodes), path,
                    mocap_state=MocapStateSettings.from_mapping(doc.get("mocap-state", {})),
-                   sdf=SdfNodeSettings.from_mapping(doc.get("sdf", {})))
+                   sdf=SdfNodeSettings.from_mapping(doc.get("sdf", {})),
+                   fpv=FpvNodeSettings.from_mapping(doc.get("fpv", {})),
+                   hosts=hosts, router=router, security=security, supervise=supervise)
     except ValidationError as exc:
         if exc.source or not src:
             raise
