@@ -22,13 +22,13 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 #: nodes ``lfh run`` knows
-NODES = ("haptic", "sim", "stylus", "foxglove", "mocap-state", "sdf")
+NODES = ("haptic", "sim", "stylus", "foxglove", "mocap-state", "sdf", "fpv")
 
 
 def register(sub) -> None:
     """Add the ``run`` parser."""
     p = sub.add_parser("run", help="run one bus node (haptic, sim, stylus, foxglove, "
-                                   "mocap-state, sdf) or a drone driver (tello, mavlink, ...)",
+                                   "mocap-state, sdf, fpv) or a drone driver (tello, mavlink, ...)",
                        description=__doc__.splitlines()[0])
     add_arguments(p)
 
@@ -238,6 +238,10 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
 
         world = load_world(rig.world_path, rig.gains.group_names)
         return SdfConstraintNode(rig.keys, world, rig.sdf, bus)
+    if name == "fpv":
+        from bridge.nodes.fpv_constraints import FpvConstraintNode
+
+        return FpvConstraintNode(rig.keys, rig.fpv, rig.gains.group_names, bus)
     raise ValueError(name)
 
 
