@@ -12,6 +12,21 @@ groups: on Ctrl-C (SIGINT) or SIGTERM ``lfh up`` sends them SIGINT (the
 recorder last, so it records the others' last words), waits up to
 ``--grace`` seconds, then terminates whatever is left.
 
+A rig that names ``[hosts]`` runs one part per machine: ``lfh up RIG
+--host NAME`` starts that host's Zenoh router (a child process, ``python -m
+lfh_casadi.cli.up --router RIG NAME``) on the host's ``endpoint`` (the
+rig's ``router`` host listens; every other host's router also connects to
+it), then the host's nodes, each connecting to its own host's router. The
+router answers clock queries on ``lfh/<robot>/clock/<host>`` (``lfh
+status`` measures each host's clock offset with them).
+
+Supervision: a node that ends on its own is restarted or stops the rig, by
+its ``[supervise]`` policy (:class:`~lfh_casadi.cli.rig.Supervision`; by
+default the recorder, the live view and the router restart, the others
+stop the rig). A restarted recorder writes a new folder (``<out>-r1``,
+``-r2``, ...). More than ``max_restarts`` restarts of one node within
+``restart_window_s`` stop the rig.
+
 ``lfh up --check RIG`` starts nothing: it validates the rig file (an error
 names the field), says what each node needs (device, library, address,
 files, the keys it waits for and who publishes them) and whether the
@@ -22,11 +37,13 @@ missing, 1 otherwise (warnings alone do not fail).
 from __future__ import annotations
 
 import argparse
+import collections
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +80,8 @@ def register(sub) -> None:
                    help="seconds each node gets to stop before it is terminated (5)")
     p.add_argument("--check", action="store_true",
                    help="start nothing: validate the rig and say what each node needs")
+    p.add_argument("--host", metavar="NAME",
+                   help="a rig with [hosts]: start this host's router and nodes")
     p.set_defaults(func=run)
 
 
@@ -116,9 +135,13 @@ class Rig:
         self.procs: list[tuple[str, subprocess.Popen[Any]]] = []
 
     def start(self, name: str, cmd: list[str]) -> subprocess.Popen[Any]:
-        """Start one node in its own process group."""
+        """Start one node in its own process group (a restart replaces the ended one)."""
         proc = subprocess.Popen(cmd, start_new_session=True)
-        self.procs.append((name, proc))
+        ended = [i for i, (n, p) in enumerate(self.procs) if n == name and p.poll() is not None]
+        if ended:
+            self.procs[ended[0]] = (name, proc)
+        else:
+            self.procs.append((name, proc))
         print(f"lfh up: started {name} (pid {proc.pid})", file=sys.stderr, flush=True)
         return proc
 
@@ -126,12 +149,104 @@ class Rig:
         """Nodes that have ended, with their exit codes."""
         return [(n, p.returncode) for n, p in self.procs if p.poll() is not None]
 
+
+class Restarts:
+    """Restart budget of each node: ``max_restarts`` within ``window_s`` (monotonic time)."""
+
+    def __init__(self, max_restarts: int, window_s: float) -> None:
+        self.max_restarts = int(max_restarts)
+        self.window_s = float(window_s)
+        self._times: dict[str, collections.deque[float]] = {}
+        #: restarts made per node
+        self.count: dict[str, int] = {}
+
+    def allow(self, node: str, now: float) -> bool:
+        """Whether ``node`` may restart at ``now``; counts the restart if so."""
+        times = self._times.setdefault(node, collections.deque())
+        while times and now - times[0] > self.window_s:
+            times.popleft()
+        if len(times) >= self.max_restarts:
+            return False
+        times.append(now)
+        self.count[node] = self.count.get(node, 0) + 1
+        return True
+
+
+def restart_folder(out: Path, n: int) -> Path:
+    """Return the recording folder of a recorder's ``n``-th restart, ``<out>-r<n>``."""
+    return out.with_name(f"{out.name}-r{n}")
+
+
+def router_command(rig: Any, host: str) -> list[str]:
+    """Command line of ``host``'s Zenoh router process (``python -m lfh_casadi.cli.up``)."""
+    return [sys.executable, "-m", "lfh_casadi.cli.up", "--router", str(rig.path), host]
+
+
+def router_settings(rig: Any, host: str) -> Any:
+    """Bus settings of ``host``'s router: listens on its endpoint, connects to the rig's router."""
+    from bridge.config import BusSettings
+
+    h = rig.host(host)
+    connect = () if host == rig.router else (rig.hosts[rig.router].endpoint,)
+    return BusSettings(mode="router", listen=(h.endpoint,), connect=connect)
+
+
+def clock_reply(host: str, now_ns: int) -> bytes:
+    """Payload of a clock reply: a :class:`~bridge.messages.Status` stamped with ``now_ns``."""
+    from bridge import messages as M
+
+    return M.encode(M.Status(host, message="clock", stamp_ns=now_ns))
+
+
+def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
+    """Run ``host``'s Zenoh router until SIGINT/SIGTERM; answer its clock queries.
+
+    The router listens on the host's endpoint; a host other than the rig's
+    ``router`` also connects to the router host. Queries on
+    ``lfh/<robot>/clock/<host>`` get a ``Status`` whose ``stamp_ns`` is this
+    host's wall clock (``clock()``) when the query arrived.
+    """
+    import threading
+
+    import zenoh
+
+    stop = threading.Event()
+
+    def on_signal(_sig: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    key = rig.keys.clock(host)
+
+    def on_query(query: Any) -> None:
+        try:
+            query.reply(key, clock_reply(host, clock()))
+        except Exception:  # noqa: BLE001 - a failed reply must not stop the router
+            pass
+
+    settings = router_settings(rig, host)
+    session = zenoh.open(settings.to_zenoh())
+    try:
+        queryable = session.declare_queryable(key, on_query)
+        print(f"lfh up: router of host {host} on {', '.join(settings.listen)}"
+              + (f", connected to {settings.connect[0]}" if settings.connect else ""),
+              file=sys.stderr, flush=True)
+        while not stop.wait(0.2):
+            pass
+        queryable.undeclare()
+    finally:
+        session.close()
+    print(f"lfh: router {host} stopped", file=sys.stderr, flush=True)
+    return 0
+
     def stop(self, grace_s: float) -> dict[str, int]:
-        """SIGINT every node (recorder last), wait ``grace_s`` each, then terminate/kill."""
-        order = [x for x in reversed(self.procs) if x[0] != "record"]
-        order += [x for x in self.procs if x[0] == "record"]
+        """SIGINT every node (recorder, then router last), wait ``grace_s`` each, then kill."""
+        last = ("record", "router")
+        groups = [[x for x in reversed(self.procs) if x[0] not in last]]
+        groups += [[x for x in self.procs if x[0] == n] for n in last]
         codes: dict[str, int] = {}
-        for group in (order[:-1], order[-1:]) if order and order[-1][0] == "record" else (order,):
+        for group in (g for g in groups if g):
             for _, p in group:
                 if p.poll() is None:
                     try:
@@ -156,18 +271,33 @@ class Rig:
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh up``."""
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
+    from lfh_casadi.errors import ValidationError
 
     rig_path = (args.rig or sim_rig_path()).resolve()
     rig = load_rig(rig_path)
     if args.check:
         return print_check(rig)
-    names = [n for n in rig.nodes if (not args.only or n in args.only)
+    host = None
+    try:
+        if args.host is not None:
+            host = rig.host(args.host)
+        elif rig.hosts:
+            raise ValidationError("host", f"the rig spans hosts {sorted(rig.hosts)}: start "
+                                          f"one host's part with --host NAME")
+    except ValidationError as exc:
+        print(f"lfh up: error: {exc}", file=sys.stderr)
+        return 2
+    nodes = host.nodes if host is not None else rig.nodes
+    names = [n for n in nodes if (not args.only or n in args.only)
              and not (args.no_record and n == "record")]
-    if not names:
+    if not names and host is None:
         print("lfh up: no nodes to start", file=sys.stderr)
         return 2
     procs = Rig()
     stopping = False
+    restarts = Restarts(rig.supervise.max_restarts, rig.supervise.restart_window_s)
+    commands: dict[str, list[str]] = {}
+    out = Path(args.out) if args.out is not None else None
 
     def on_signal(_sig: int, _frame: Any) -> None:
         raise KeyboardInterrupt
@@ -179,22 +309,31 @@ def run(args: argparse.Namespace) -> int:
     t_end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
     failed = False
     try:
-        for i, name in enumerate(names):
-            listen = rig.endpoint if i == 0 else None
-            connect = None if i == 0 else rig.endpoint
-            procs.start(name, node_command(name, rig, listen, connect, args.out))
-            if i == 0 and not wait_for_port(rig.endpoint, 30.0):
+        if host is not None:
+            commands["router"] = router_command(rig, host.name)
+            procs.start("router", commands["router"])
+            if not wait_for_port(host.endpoint, 30.0):
+                print(f"lfh up: the router of host {host.name} does not listen on "
+                      f"{host.endpoint}", file=sys.stderr)
+                failed = True
+        for i, name in enumerate(names if not failed else ()):
+            if host is not None:  # every node connects to its host's router
+                listen, connect = None, host.endpoint
+            else:
+                listen = rig.endpoint if i == 0 else None
+                connect = None if i == 0 else rig.endpoint
+            commands[name] = node_command(name, rig, listen, connect, out)
+            procs.start(name, commands[name])
+            if host is None and i == 0 and not wait_for_port(rig.endpoint, 30.0):
                 print(f"lfh up: {name} does not listen on {rig.endpoint}", file=sys.stderr)
                 failed = True
                 break
-        print(f"lfh up: rig {rig.robot} running ({', '.join(names)}); Ctrl-C stops it",
-              file=sys.stderr, flush=True)
+        where = f" host {host.name}" if host is not None else ""
+        print(f"lfh up: rig {rig.robot}{where} running ({', '.join(names) or 'router only'}); "
+              f"Ctrl-C stops it", file=sys.stderr, flush=True)
         while not failed and time.monotonic() < t_end:
-            ended = procs.exited()
-            if ended:
-                for name, code in ended:
-                    print(f"lfh up: {name} exited with code {code}", file=sys.stderr)
-                failed = any(code != 0 for _, code in ended)
+            failed, done = supervise_once(procs, rig, restarts, commands, out)
+            if done:
                 break
             time.sleep(0.2)
     except KeyboardInterrupt:
@@ -209,6 +348,61 @@ def run(args: argparse.Namespace) -> int:
     if bad and not stopping:
         return 1
     return 1 if failed or bad else 0
+
+
+def supervise_once(procs: Rig, rig: Any, restarts: Restarts, commands: dict[str, list[str]],
+                   out: Path | None) -> tuple[bool, bool]:
+    """Handle the nodes that ended since the last call; return ``(failed, stop the rig)``.
+
+    A node whose policy is ``restart`` is started again (a recorder into a new
+    folder) while its budget lasts; any other ending stops the rig, failed
+    unless every ended node exited with 0.
+    """
+    ended = procs.exited()
+    if not ended:
+        return False, False
+    stop = []
+    for name, code in ended:
+        print(f"lfh up: {name} exited with code {code}", file=sys.stderr, flush=True)
+        if rig.supervise.policy(name) != "restart":
+            stop.append((name, code))
+            continue
+        if not restarts.allow(name, time.monotonic()):
+            print(f"lfh up: {name} ended {restarts.max_restarts + 1} times within "
+                  f"{restarts.window_s:g} s; giving up ([supervise] max_restarts, "
+                  f"restart_window_s): stopping the rig", file=sys.stderr, flush=True)
+            stop.append((name, code or 1))
+            continue
+        cmd = commands[name]
+        if name == "record":
+            n = restarts.count[name]
+            base = out if out is not None else Path(rig.record.path_for(rig.robot))
+            cmd = node_command(name, rig, *_bus_flags(cmd), restart_folder(base, n))
+        print(f"lfh up: restarting {name} ([supervise] {name} = \"restart\")",
+              file=sys.stderr, flush=True)
+        procs.start(name, cmd)
+    if stop:
+        return any(code != 0 for _, code in stop), True
+    return False, False
+
+
+def _bus_flags(cmd: Sequence[str]) -> tuple[str | None, str | None]:
+    """Return the ``--listen`` and ``--connect`` values of a node command."""
+    def value(flag: str) -> str | None:
+        return cmd[cmd.index(flag) + 1] if flag in cmd else None
+    return value("--listen"), value("--connect")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m lfh_casadi.cli.up --router RIG HOST``: one host's router (started by lfh up)."""
+    from lfh_casadi.cli.rig import load_rig
+
+    p = argparse.ArgumentParser(prog="python -m lfh_casadi.cli.up",
+                                description="run one host's Zenoh router of a rig")
+    p.add_argument("--router", nargs=2, metavar=("RIG", "HOST"), required=True)
+    args = p.parse_args(argv)
+    rig_path, host = args.router
+    return serve_router(load_rig(rig_path), host)
 
 
 # ---------------------------------------------------------------- lfh up --check
@@ -300,7 +494,12 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
                 errors.append(f"sim.simulator: {rig.sim.simulator!r} needs {lib} "
                               f"({_library(lib)}): pip install -e '.[sim]'")
             publishes(name, "state", 100.0)
-            publishes(name, "constraints", rig.sim.constraints_hz)
+            if rig.sim.simulator == "mujoco-fpv":  # images and camera pose; the fpv node's rows
+                publishes(name, "pose", rig.sim.camera_hz)
+            else:
+                publishes(name, "constraints", rig.sim.constraints_hz)
+            if rig.sim.camera_hz > 0:
+                publishes(name, "image", rig.sim.camera_hz)
             waits.append((name, "cmd_vel", f"sim.cmd_timeout_s={rig.sim.cmd_timeout_s}"))
         elif name == "stylus":
             lines.append("device: none (a scripted operator)")
@@ -351,6 +550,20 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
             waits.append((name, "state", f"sdf.state_stale_s={sd.state_stale_s}"))
             for b in bodies:
                 waits.append((name, f"pose/{b}", ""))
+        elif name == "fpv":
+            from lfh_casadi.errors import ValidationError
+
+            fp = rig.fpv
+            try:
+                fp.source_settings(rig.gains.group_names)
+            except ValidationError as exc:
+                errors.append(f"fpv.{exc.field}: {str(exc).split(': ', 1)[-1]}")
+            lines += [f"waits for: image/{fp.depth_image}, image/{fp.labels_image}, "
+                      f"pose/{fp.camera} (image_stale_s = {fp.image_stale_s:g} s)",
+                      "publishes: constraints at the image rate"]
+            publishes(name, "constraints", None)
+            for key in (f"image/{fp.depth_image}", f"image/{fp.labels_image}", f"pose/{fp.camera}"):
+                waits.append((name, key, ""))
         elif name in DRIVERS:
             device, addr_fields = DRIVER_NEEDS.get(name, ("?", ()))
             lines.append(f"device: {device}")
@@ -395,11 +608,12 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
                 publishes(name, "pose", None)
                 lines.append("publishes: pose/<body> at Motive's rate")
             if name == "airsim":
-                publishes(name, "constraints", None)
+                publishes(name, "image", None)
+                publishes(name, "pose", None)
         needs += [f"{name}:", *(f"  {ln}" for ln in lines)]
 
     for node, key, timeout in waits:
-        family = "pose" if key.startswith("pose/") else key
+        family = key.split("/", 1)[0]
         sources = [(n, r) for n, r in pubs.get(family, []) if n != node]
         if not sources:
             warnings.append(f"{node}: nothing in this rig publishes {key}; it must come from "
@@ -444,3 +658,7 @@ def print_check(rig: Any) -> int:
         print(f"error: {e}")
     print("lfh up --check: " + ("ok" if not errors else f"{len(errors)} problem(s)"))
     return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
