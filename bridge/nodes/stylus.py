@@ -1,11 +1,27 @@
 """The scripted stylus as a device node (``lfh run stylus``).
 
+Two loops (``loop`` of the ``[stylus]`` table, ``lfh run stylus --loop``):
+
+* ``"servo"`` (the default): the haptic loop runs in this process. A C
+  servo (:class:`lfh_casadi.loop.servo.Servo`, configured from the rig's
+  ``[haptic]`` table by :func:`bridge.nodes.servo_loop.servo_settings`)
+  ticks at ``rate_hz`` on a runner thread (``lfh run stylus``: the C timer
+  thread :class:`drivers.devices.servo_device.TimedServo`; without a runner
+  this node's own thread calls ``Servo.tick``). The operator's ``x_vd`` is
+  the servo's stylus input through a direct map (world = device axes,
+  1 mm = 1 m/s, no dead band), and the compliance term uses the force of
+  the servo's last tick. :class:`bridge.nodes.servo_loop.ServoLoop` feeds the
+  servo from the bus and publishes ``cmd_vel``, ``force``, ``sample`` and
+  ``status/haptic`` (its module docstring has the wire format); no
+  ``lfh run haptic`` is needed.
+* ``"remote"``: the fallback for split hosts (the loop elsewhere).
+
 Wire format
 -----------
-Publishes ``cmd_vel`` at ``rate_hz`` (1 kHz), stamped with ``time.time_ns()``
-at the moment of sending; subscribes ``force`` (what the operator feels) and
-``state`` (where the drone is, as the operator sees it). Publishes
-``status/stylus``.
+Remote loop: publishes ``cmd_vel`` at ``rate_hz`` (1 kHz), stamped with
+``time.time_ns()`` at the moment of sending; subscribes ``force`` (what the
+operator feels). Both loops: subscribes ``state`` (where the drone is, as
+the operator sees it) and publishes ``status/stylus``.
 
 The operator is :class:`lfh_casadi.scripted.operator.ScriptedOperator` (the one of
 the synthetic sessions): it flies the simulator's loop of waypoints with a
@@ -30,6 +46,7 @@ from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.loop.stylus import StylusMapping
 from lfh_casadi.scripted.operator import ScriptedOperator
 from lfh_casadi.scripted.operator import StylusSettings as OperatorSettings
 
@@ -48,8 +65,13 @@ class StylusSettings:
     operator_dt: float = 0.01
     #: frame of the command
     frame_id: str = "world"
+    #: where the haptic loop runs: "servo" (in this process, the C servo) or "remote"
+    #: (lfh run haptic elsewhere computes the force; the fallback for split hosts)
+    loop: str = "servo"
 
     def __post_init__(self) -> None:
+        if self.loop not in ("servo", "remote"):
+            raise ValidationError("loop", f"expected 'servo' or 'remote', got {self.loop!r}")
         if not (isinstance(self.rate_hz, (int, float)) and 1 <= self.rate_hz <= 20_000):
             raise ValidationError("rate_hz", f"expected a rate in [1, 20000] Hz, "
                                              f"got {self.rate_hz!r}")
@@ -64,18 +86,46 @@ class StylusSettings:
         return _from_mapping(cls, table, "stylus")
 
 
+def direct_mapping(dim: int = 3) -> StylusMapping:
+    """Return the servo's stylus map for a scripted operator: ``x_vd`` [m/s] = stylus [mm]."""
+    return StylusMapping((0.0, 0.0, 0.0), 1.0, 0.0, 1e3, ("x", "y", "z"), dim)
+
+
 class StylusNode(Node):
-    """The scripted-stylus device node (see the module docstring)."""
+    """The scripted-stylus device node (see the module docstring).
+
+    Parameters
+    ----------
+    keys, waypoints, settings, bus, operator, status_period_s
+        The robot, the operator's loop of waypoints and the node's settings.
+    haptic, gains
+        The ``[haptic]`` settings and the nominal gains of the servo loop
+        (``settings.loop == "servo"``; default: the defaults and no groups).
+    runner
+        ``runner(servo, rate_hz)`` returns a started-on-demand runner that
+        ticks the servo (``start``, ``stop``, ``set_stylus``, ``output``,
+        ``stats``: :class:`drivers.devices.servo_device.TimedServo`); None:
+        this node's thread ticks the servo itself (``Servo.tick``).
+    library
+        The servo's library (default: the cached build).
+    """
 
     def __init__(self, keys: Keys, waypoints: np.ndarray,
                  settings: StylusSettings = StylusSettings(), bus: BusSettings | None = None,
                  operator: OperatorSettings = OperatorSettings(),
-                 status_period_s: float = 1.0) -> None:
+                 status_period_s: float = 1.0, *, haptic: Any = None, gains: M.Gains | None = None,
+                 runner: Any = None, library: Any = None) -> None:
         super().__init__("stylus", keys, bus, period_s=1.0 / settings.rate_hz,
                          status_period_s=status_period_s)
         self.settings = settings
         self.operator = ScriptedOperator(waypoints, operator, settings.seed)
         self.d = int(self.operator.waypoints.shape[1])
+        #: the servo loop (settings.loop == "servo"), its servo and runner
+        self.loop: Any = None
+        self.servo: Any = None
+        self.runner: Any = None
+        if settings.loop == "servo":
+            self._make_servo_loop(haptic, gains, runner, library, status_period_s)
         self._intent = np.zeros(self.d)
         self._lock = threading.Lock()
         self._force = np.zeros(3)
@@ -87,14 +137,50 @@ class StylusNode(Node):
         self.forces = 0
         self.rates = {"cmd_vel": RateMeter(), "force": RateMeter()}
         self.paused = threading.Event()
+        self._last_tick = 0
+        self._force_now = np.zeros(3)
+
+    def _make_servo_loop(self, haptic: Any, gains: M.Gains | None, runner: Any, library: Any,
+                         status_period_s: float) -> None:
+        from bridge.nodes.haptic import HapticSettings
+        from bridge.nodes.servo_loop import ServoLoop, servo_settings
+        from lfh_casadi.loop.servo import Servo
+
+        haptic = HapticSettings() if haptic is None else haptic
+        if haptic.frame_id != self.settings.frame_id:
+            raise ValidationError("stylus.frame_id", f"{self.settings.frame_id!r} differs from "
+                                  f"haptic.frame_id {haptic.frame_id!r}")
+        gains = M.Gains((), [], [], "nominal") if gains is None else gains
+        self.servo = Servo(servo_settings(haptic, ring_capacity=1 << 14),
+                           direct_mapping(haptic.dim), library=library)
+        self.runner = None if runner is None else runner(self.servo, self.settings.rate_hz)
+        stats = None if self.runner is None else self.runner.stats
+        self.loop = ServoLoop(self.keys, gains, haptic, self.servo, runner_stats=stats,
+                              status_period_s=status_period_s)
 
     def _declare(self, session: Any) -> None:
         k = self.keys
-        self._pub = session.declare_publisher(k.cmd_vel.key, express=True)
-        self.subscribe(k.force.key, self._on_force, "force")
+        if self.loop is None:
+            self._pub = session.declare_publisher(k.cmd_vel.key, express=True)
+            self.subscribe(k.force.key, self._on_force, "force")
         self.subscribe(k.state.key, self._on_state, "state")
+        if self.loop is not None:
+            self.loop.attach(self, session)
+            if self.runner is not None:
+                self.runner.start()
+            self.loop.start()
         if self.settings.duration_s:
             self._t_end = time.monotonic() + self.settings.duration_s
+
+    def _finish(self) -> None:
+        if self.loop is None:
+            return
+        try:
+            if self.runner is not None:
+                self.runner.stop()
+        finally:
+            self.loop.close()
+            self.servo.close()
 
     def _on_force(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
@@ -129,6 +215,8 @@ class StylusNode(Node):
             return
         with self._lock:
             x_p, force = self._x_p, self._force
+        if self.loop is not None:
+            force = self._servo_force()
         dt_op = self.settings.operator_dt
         if x_p is not None and now >= self._next_op:
             self._next_op += dt_op
@@ -137,10 +225,26 @@ class StylusNode(Node):
             self._intent = self.operator.command(x_p[:self.d], np.zeros(self.d))
         vel = np.zeros(3)
         vel[:self.d] = self._intent + self.operator.settings.compliance * force[:self.d]
-        self._pub.put(M.encode(M.VelocityCommand(vel, stamp_ns=time.time_ns(),
-                                                 frame_id=self.settings.frame_id)))
+        if self.loop is None:
+            self._pub.put(M.encode(M.VelocityCommand(vel, stamp_ns=time.time_ns(),
+                                                     frame_id=self.settings.frame_id)))
+        elif self.runner is not None:
+            self.runner.set_stylus(vel)   # direct map: stylus [mm] = x_vd [m/s]
+        else:
+            self._force_now = self.servo.tick(now, vel)[0]
         self.sent += 1
         self.rates["cmd_vel"].tick()
+
+    def _servo_force(self) -> np.ndarray:
+        """Return the force of the servo's last tick (world = device frame: the direct map)."""
+        if self.runner is not None:
+            out = self.runner.output()
+            if out.tick > self._last_tick:
+                self._last_tick = out.tick
+                self.forces += 1
+                self.rates["force"].tick()
+            return out.force_n
+        return self._force_now
 
     def health(self) -> tuple[dict[str, float], int, str]:
         """Command and force rates."""
