@@ -53,7 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"rig node ({', '.join(NODES)}) or driver ({', '.join(DRIVERS)})")
     add_node_arguments(p)
     p.add_argument("--gains", type=Path, metavar="FILE",
-                   help="haptic: gains-*.toml to start from and hot-reload")
+                   help="haptic, stylus: gains-*.toml to start from and hot-reload")
+    p.add_argument("--loop", choices=("servo", "remote"),
+                   help="stylus: the haptic loop in this process's C servo (servo) or in "
+                        "lfh run haptic elsewhere (remote) (default: the rig's [stylus] loop)")
     add_foxglove_arguments(p)
     add_bus_arguments(p)
     p.set_defaults(func=run)
@@ -224,9 +227,14 @@ def build_node(name: str, rig: Any, bus: Any, gains_file: Path | None = None) ->
         return SimNode(rig.keys, make_simulator(rig.sim), rig.sim, bus)
     if name == "stylus":
         from bridge.nodes.stylus import StylusNode
+        from drivers.devices.servo_device import TimedServo
         from drivers.sim.node import simulator_waypoints
 
-        return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus)
+        settings = rig.haptic
+        if gains_file is not None:
+            settings = dataclasses.replace(settings, gains_file=str(gains_file))
+        return StylusNode(rig.keys, simulator_waypoints(rig.sim), rig.stylus, bus,
+                          haptic=settings, gains=rig.gains, runner=TimedServo)
     if name == "foxglove":
         return foxglove_node(rig, bus)
     if name == "mocap-state":
@@ -257,6 +265,10 @@ def run(args: argparse.Namespace) -> int:
     if args.node == "haptic":
         sys.setswitchinterval(2e-4)  # the cmd_vel callback waits less for the GIL
     rig = load_rig_args(args)
+    if getattr(args, "loop", None) and args.node == "stylus":
+        import dataclasses
+
+        rig = dataclasses.replace(rig, stylus=dataclasses.replace(rig.stylus, loop=args.loop))
     if args.node == "foxglove":
         return run_foxglove(args, rig, settings_from_args(args))
     node = build_node(args.node, rig, settings_from_args(args), args.gains)
