@@ -106,10 +106,10 @@ def test_default_config_is_a_loopback_peer_without_multicast_scouting() -> None:
 
 
 def test_a_port_a_router_and_connect_endpoints_are_one_option_each() -> None:
-    cfg = C.bus_config(listen=7455, connect=["tcp/127.0.0.1:7456"], router="10.0.0.2:7447")
+    cfg = C.bus_config(listen=7455, connect=["tcp/127.0.0.1:7456"], router="127.0.0.2:7447")
     assert cfg_json(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7455"]
-    assert cfg_json(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7456", "tcp/10.0.0.2:7447"]
-    client = C.bus_config(mode="client", router="tcp/10.0.0.2:7447")
+    assert cfg_json(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7456", "tcp/127.0.0.2:7447"]
+    client = C.bus_config(mode="client", router="tcp/127.0.0.2:7447")
     assert cfg_json(client, "mode") == "client"
     assert cfg_json(client, "listen/endpoints") == []
     router = C.bus_config(mode="router")
@@ -137,9 +137,10 @@ def test_command_line_flags_build_the_same_settings() -> None:
     parser = argparse.ArgumentParser()
     C.add_bus_arguments(parser)
     assert C.settings_from_args(parser.parse_args([])) == C.BusSettings()
-    args = parser.parse_args(["--router", "192.168.1.10:7447", "--listen", "tcp/127.0.0.1:7460"])
+    args = parser.parse_args(["--router", "127.0.0.5:7447", "--listen", "tcp/127.0.0.1:7460"])
     s = C.settings_from_args(args)
-    assert s.connect == ("tcp/192.168.1.10:7447",) and s.listen == ("tcp/127.0.0.1:7460",)
+    assert s.connect == ("tcp/127.0.0.5:7447",) and s.listen == ("tcp/127.0.0.1:7460",)
+    assert s.security is None
 
 
 # ------------------------------------------------------------------ a real bus
