@@ -3,7 +3,7 @@
 Wire format
 -----------
 Subscribes ``state``, ``constraints``, ``force``, ``sample``, ``gains``,
-``image/*``, ``pose/*`` and ``status/*`` of one robot; serves the scene of
+``replay``, ``image/*``, ``pose/*`` and ``status/*`` of one robot; serves the scene of
 :mod:`bridge.nodes.foxglove_scene` (its topic table) with the official
 ``foxglove-sdk`` WebSocket server on ``host:port`` (``127.0.0.1:8765`` by
 default; Foxglove: *Open connection* -> ``ws://127.0.0.1:8765``, then load
@@ -54,7 +54,7 @@ __all__ = ["FoxgloveNode", "FoxgloveSettings", "SceneObstacle"]
 #: ring size per subscription: the states keep a history for the rows' positions; force
 #: and sample keep a few, so a newer one in another frame cannot push out the newest valid
 _RINGS = {"state": 32, "constraints": 4, "force": 8, "sample": 8, "gains": 8,
-          "image": 8, "pose": 64, "status": 32}
+          "replay": 8, "image": 8, "pose": 64, "status": 32}
 
 
 class _Subscriptions:
@@ -147,6 +147,7 @@ class FoxgloveNode(Node):
             # state ring by the time the rows are drained
             keys = {"constraints": k.constraints.key, "state": k.state.key,
                     "force": k.force.key, "sample": k.sample.key, "gains": k.gains.key,
+                    "replay": k.replay.key,
                     "image": k.family("image"), "pose": k.family("pose"),
                     "status": k.family("status")}
             for name, key in keys.items():
@@ -186,7 +187,7 @@ class FoxgloveNode(Node):
                 if s is None:
                     break
                 n += 1
-                if name in ("force", "sample"):
+                if name in ("force", "sample", "replay"):
                     # the newest in the view's frame (read from the header, not decoded):
                     # a newer one in another frame must not hide it
                     if _frame_of(s) == self.settings.frame_id:

@@ -7,7 +7,9 @@ shipped file is what :func:`layout_json` returns (a test checks it)::
 
 Panels: the 3D scene (drone, arrows, constraint rows, obstacles; world frame,
 following the drone), the FPV camera (``/lfh/image/rgb``, the MuJoCo rig's),
-the force magnitude and its components, and each node's watchdog state.
+the force magnitude and its components, the edit being replayed by ``lfh
+annotate --replay`` (the editor's scale and the recorded and played force
+magnitudes), and each node's watchdog state.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from bridge.nodes.foxglove_scene import (
     TOPIC_DRONE,
     TOPIC_FORCE,
     TOPIC_OBSTACLES,
+    TOPIC_REPLAY,
     TOPIC_WATCHDOG,
     foxglove_module,
 )
@@ -53,6 +56,10 @@ def layout() -> object:
         fl.PlotSeries(value=f"{TOPIC_FORCE}.force_n.y", label="F y"),
         fl.PlotSeries(value=f"{TOPIC_FORCE}.force_n.z", label="F z"),
     ]))
+    replay = fl.PlotPanel(title="replayed edit (lfh annotate --replay)", config=fl.PlotConfig(
+        paths=[fl.PlotSeries(value=f"{TOPIC_REPLAY}.rho_hat", label="rho_hat"),
+               fl.PlotSeries(value=f"{TOPIC_REPLAY}.norm0_n", label="|F0| [N]"),
+               fl.PlotSeries(value=f"{TOPIC_REPLAY}.norm_n", label="|rho_hat F0| [N]")]))
     watchdog = fl.PlotPanel(title="watchdog (0 ok, 1 warn, 2 tripped)", config=fl.PlotConfig(
         paths=[fl.PlotSeries(value=f"{TOPIC_WATCHDOG}.worst", label="worst",
                              line_interpolation="step")]
@@ -61,6 +68,7 @@ def layout() -> object:
     right = fl.SplitContainer(direction="column", items=[
         fl.SplitItem(proportion=2, content=image),
         fl.SplitItem(proportion=2, content=force),
+        fl.SplitItem(proportion=1, content=replay),
         fl.SplitItem(proportion=1, content=watchdog),
     ])
     return fl.Layout(content=fl.SplitContainer(direction="row", items=[

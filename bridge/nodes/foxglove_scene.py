@@ -23,6 +23,10 @@ topic                       schema                        what
 ``/lfh/force``              JSON (JSON schema)            F [N], its norm, ``u_ref``,
                                                           ``u_cbf`` [m/s²], QP status, seq
 ``/lfh/watchdog``           JSON (JSON schema)            each node's watchdog and message
+``/lfh/replay``             JSON (JSON schema)            while ``lfh annotate --replay``
+                                                          plays: the editor's scale
+                                                          ``rho_hat``, ``|F0|`` and the
+                                                          played ``|rho_hat F0|`` [N]
 ``/lfh/image/<camera>``     ``foxglove.RawImage``         camera frames as sent (``32FC1``
                                                           depth, ``mono8``/``16UC1``, ``rgb8``)
 ==========================  ============================  ====================================
@@ -71,6 +75,7 @@ TOPIC_CONSTRAINTS = "/lfh/scene/constraints"
 TOPIC_OBSTACLES = "/lfh/scene/obstacles"
 TOPIC_FORCE = "/lfh/force"
 TOPIC_WATCHDOG = "/lfh/watchdog"
+TOPIC_REPLAY = "/lfh/replay"
 IMAGE_TOPIC_PREFIX = "/lfh/image/"
 
 #: Colours of groups not named in the palette handed to the scene (cycled).
@@ -310,6 +315,7 @@ class SceneState:
         self.states: deque[M.State] = deque(maxlen=state_history)
         self.sample: M.Sample | None = None
         self.force: M.Force | None = None
+        self.replay: M.Replay | None = None
         self.constraints: M.ConstraintArray | None = None
         self.rows_x_p: np.ndarray | None = None
         self.statuses: dict[str, M.Status] = {}
@@ -328,6 +334,9 @@ class SceneState:
         elif isinstance(msg, M.Force):
             self.force = msg
             self.changed.add("force")
+        elif isinstance(msg, M.Replay):
+            self.replay = msg
+            self.changed.add("replay")
         elif isinstance(msg, M.State):
             self.state = msg
             self.states.append(msg)
@@ -394,6 +403,7 @@ class ScenePublisher:
         self.obstacle_channel = C.SceneUpdateChannel(TOPIC_OBSTACLES, context=context)
         self.force = fg.Channel(TOPIC_FORCE, schema=FORCE_SCHEMA, context=context)
         self.watchdog = fg.Channel(TOPIC_WATCHDOG, schema=WATCHDOG_SCHEMA, context=context)
+        self.replay = fg.Channel(TOPIC_REPLAY, schema=REPLAY_SCHEMA, context=context)
         self.images: dict[str, Any] = {}
         self._group_names: tuple[str, ...] = ()
         self._next_obstacles_ns = 0
@@ -575,6 +585,14 @@ class ScenePublisher:
                 "worst": max((v["watchdog"] for v in nodes.values()), default=0),
                 "nodes": nodes}
 
+    @staticmethod
+    def replay_json(replay: M.Replay, stamp_ns: int) -> dict[str, Any]:
+        """Return the ``/lfh/replay`` message (:data:`REPLAY_SCHEMA`) of a replayed sample."""
+        return {"timestamp": _json_ts(stamp_ns), "stamp_ns": int(replay.stamp_ns),
+                "t": float(replay.t), "rho_hat": float(replay.rho_hat),
+                "norm0_n": float(np.linalg.norm(replay.force0_n)),
+                "norm_n": float(np.linalg.norm(replay.force_n))}
+
     def raw_image(self, img: M.Image) -> Any:
         """RawImage of a bus image (bytes and encoding unchanged)."""
         return self.fm.RawImage(timestamp=self._ts(img.stamp_ns), frame_id=img.frame_id,
@@ -618,6 +636,8 @@ class ScenePublisher:
             log(self.rows, self.constraints_update(state, stamp_ns))
         if "watchdog" in changed:
             log(self.watchdog, self.watchdog_json(state, stamp_ns))
+        if "replay" in changed and state.replay is not None:
+            log(self.replay, self.replay_json(state.replay, stamp_ns))
         if self.obstacles and s.obstacles_hz > 0 and stamp_ns >= self._next_obstacles_ns:
             self._next_obstacles_ns = stamp_ns + int(1e9 / s.obstacles_hz)
             log(self.obstacle_channel, self.obstacles_update(stamp_ns))
@@ -682,6 +702,21 @@ WATCHDOG_SCHEMA: dict[str, Any] = {
             "required": ["watchdog", "message"]}},
     },
     "required": ["timestamp", "worst", "nodes"],
+}
+
+#: JSON schema of ``/lfh/replay``.
+REPLAY_SCHEMA: dict[str, Any] = {
+    "title": "lfh.Replay", "type": "object",
+    "properties": {
+        "timestamp": _TS,
+        "stamp_ns": {"type": "integer", "description": "the replayed sample's time [ns], "
+                                                       "as on the force key"},
+        "t": {"type": "number", "description": "the replayed sample's time [s]"},
+        "rho_hat": {"type": "number", "description": "the editor's scale at t"},
+        "norm0_n": {"type": "number", "description": "|F0|, the recorded force [N]"},
+        "norm_n": {"type": "number", "description": "|rho_hat F0|, the played force [N]"},
+    },
+    "required": ["timestamp", "stamp_ns", "t", "rho_hat", "norm0_n", "norm_n"],
 }
 
 

@@ -227,10 +227,10 @@ def test_the_shipped_layout_is_the_generated_one_and_names_served_topics():
 
     walk(json.loads(shipped))
     served = {S.TOPIC_TF, S.TOPIC_DRONE, S.TOPIC_CONSTRAINTS, S.TOPIC_OBSTACLES, S.TOPIC_FORCE,
-              S.TOPIC_WATCHDOG}
+              S.TOPIC_WATCHDOG, S.TOPIC_REPLAY}
     assert topics, "the layout names no topic"
     assert {t for t in topics if not t.startswith(S.IMAGE_TOPIC_PREFIX)} <= served
-    assert {S.TOPIC_DRONE, S.TOPIC_FORCE, S.TOPIC_OBSTACLES} <= topics
+    assert {S.TOPIC_DRONE, S.TOPIC_FORCE, S.TOPIC_OBSTACLES, S.TOPIC_REPLAY} <= topics
 
 
 # ------------------------------------------------------------------ the live rig
@@ -677,3 +677,35 @@ def test_a_rig_file_can_name_the_viewer_and_its_settings(tmp_path):
     assert "foxglove" not in parse_rig({k: v for k, v in doc.items() if k != "nodes"}).nodes
     with pytest.raises(ValidationError, match="colour"):
         parse_rig({**doc, "foxglove": {"colour": 1}})
+
+
+def test_a_replayed_edit_is_plotted_with_the_editors_scale(tmp_path):
+    """``lfh annotate --replay``'s Replay messages become the ``/lfh/replay`` series."""
+    from bridge.nodes.foxglove import FoxgloveNode
+    from bridge.replay import ForceReplay
+
+    keys = Keys("fxreplay")
+    ep = loopback_endpoint()
+    ws_port = free_tcp_port()
+    node = FoxgloveNode(keys, S.FoxgloveSettings(port=ws_port), BusSettings(listen=(ep,)))
+    t = 10.0 + np.arange(600) * 0.005                     # 3 s at 200 Hz
+    f0 = np.column_stack([2.0 + np.sin(t), np.cos(t), 0.1 * t])
+    rho = 0.5 + 0.4 * np.sin(2.0 * t)                      # the editor's scale
+    with node, ForceReplay(keys, BusSettings(connect=(ep,))) as replay:
+        wait_until(lambda: len(list(replay.session.info.peers_zid())) > 0, 10.0)
+        time.sleep(0.3)
+        replay.start(t, rho[:, None] * f0, rho_hat=rho, force0_n=f0)
+        got = asyncio.run(collect(ws_port, {S.TOPIC_REPLAY}, 3.0))
+        replay.stop()
+    schema = json.loads(got["advertised"][S.TOPIC_REPLAY]["schema"])
+    msgs = [m for _, m in got["messages"][S.TOPIC_REPLAY]]
+    assert len(msgs) > 20, len(msgs)          # decimated to the display rate (30 Hz)
+    by_stamp = {int(s): j for j, s in enumerate(np.round(t * 1e9).astype(np.int64))}
+    for m in msgs:
+        check_json(m, schema)
+        j = by_stamp[m["stamp_ns"]]
+        assert m["t"] == t[j] and m["rho_hat"] == rho[j]
+        assert m["norm0_n"] == pytest.approx(np.linalg.norm(f0[j]), rel=1e-12)
+        assert m["norm_n"] == pytest.approx(rho[j] * np.linalg.norm(f0[j]), rel=1e-12)
+    seen = np.array([m["rho_hat"] for m in msgs])
+    assert seen.max() - seen.min() > 0.3      # the series follows the scale, not one value
