@@ -112,6 +112,46 @@ def servo_settings(haptic: HapticSettings, **device: Any) -> ServoSettings:
     return ServoSettings(**law, **device)
 
 
+def gains_from_table(table: Any, source: str = "nominal") -> M.Gains:
+    """:class:`~bridge.messages.Gains` from a rig's ``[gains]`` table ``{group: {k1=, k2=}}``.
+
+    Raises
+    ------
+    ValidationError
+        Naming the group whose gains are not numbers.
+    """
+    if not isinstance(table, dict) or not table:
+        raise ValidationError("gains", "expected tables [gains] with GROUP = {k1 = .., k2 = ..}")
+    k1, k2 = [], []
+    for name, g in table.items():
+        try:
+            k1.append(float(g["k1"]))
+            k2.append(float(g["k2"]))
+        except (KeyError, TypeError, ValueError):
+            raise ValidationError(f"gains.{name}", "needs numbers k1 and k2") from None
+    return M.Gains(tuple(table), k1, k2, source)
+
+
+def read_rig_loop(path: Any) -> tuple[HapticSettings, M.Gains]:
+    """Return the ``[haptic]`` settings and the ``[gains]`` of a rig file (for a device node).
+
+    Raises
+    ------
+    ValidationError
+        If the file cannot be read or a setting is unusable (naming the field and the file).
+    """
+    from pathlib import Path
+
+    from lfh_casadi.session.files import read_toml
+
+    doc = read_toml(Path(path), "rig", "rig file")
+    try:
+        return HapticSettings.from_mapping(doc.get("haptic", {})), gains_from_table(
+            doc.get("gains"))
+    except ValidationError as exc:
+        raise ValidationError(exc.field, str(exc).split(": ", 1)[-1], str(path)) from None
+
+
 class _Rows(NamedTuple):
     """The rows of one sample (what the sample encoder reads of a ConstraintSet)."""
 
@@ -253,17 +293,23 @@ class ServoLoop:
             return
         try:
             self.drain_once()
-            t_ns = time.time_ns()
-            frame = self.settings.frame_id
-            self._pubs["cmd_vel"].put(cdr.pack_stamped_pair(t_ns, frame, (0.0, 0.0, 0.0),
-                                                            (0.0, 0.0, 0.0)))
-            self._pubs["force"].put(self._enc.force(self._zero, t_ns, frame))
+            self.send_stop()
             self.publish_status()
         except Exception:  # noqa: BLE001 - closing anyway
             log.exception("%s: error while closing", self.name)
         if self._samples is not None:
             self._samples.close()   # what the servo ticked before stop reaches the recorder
         self._pubs = {}
+
+    def send_stop(self) -> None:
+        """Publish a zero ``cmd_vel`` and a zero force now (a device fault, the exit)."""
+        if not self._pubs:
+            return
+        t_ns = time.time_ns()
+        frame = self.settings.frame_id
+        self._pubs["cmd_vel"].put(cdr.pack_stamped_pair(t_ns, frame, (0.0, 0.0, 0.0),
+                                                        (0.0, 0.0, 0.0)))
+        self._pubs["force"].put(self._enc.force(self._zero, t_ns, frame))
 
     # ------------------------------------------------------------- clock
 
