@@ -232,16 +232,9 @@ class Rig:
 
 def gains_from_table(table: Any, source: str = "nominal") -> M.Gains:
     """:class:`~bridge.messages.Gains` from ``{group: {k1=, k2=}}`` (table order)."""
-    if not isinstance(table, dict) or not table:
-        raise ValidationError("gains", "expected tables [gains] with GROUP = {k1 = .., k2 = ..}")
-    k1, k2 = [], []
-    for name, g in table.items():
-        try:
-            k1.append(float(g["k1"]))
-            k2.append(float(g["k2"]))
-        except (KeyError, TypeError, ValueError):
-            raise ValidationError(f"gains.{name}", "needs numbers k1 and k2") from None
-    return M.Gains(tuple(table), k1, k2, source)
+    from bridge.nodes.servo_loop import gains_from_table as from_table
+
+    return from_table(table, source)   # one reader, shared with the device nodes' --rig
 
 
 def drivers_from_table(table: Any, nodes: tuple[str, ...]) -> dict[str, DriverSettings]:
