@@ -20,7 +20,8 @@ and publishes ``lfh/<robot>/constraints`` (``ConstraintArray``, one row per
 mapped label seen in the central region of interest, computed by
 :class:`lfh_casadi.constraints.fpv.FpvConstraintSource` and nothing else,
 stamped with the images' stamp) once per frame, i.e. at the image rate, and
-``lfh/<robot>/status/fpv``.
+``lfh/<robot>/status/fpv``. A frame is processed on the receiving thread of
+the message that completes it (no polling), one frame at a time.
 
 A frame is the depth and label images of one stamp plus the camera pose
 nearest that stamp within ``pose_tolerance_s`` (equal stamps when the
@@ -219,11 +220,12 @@ class FpvConstraintNode(Node):
     def __init__(self, keys: Keys, settings: FpvNodeSettings = FpvNodeSettings(),
                  group_names: Sequence[str] | None = None, bus: BusSettings | None = None,
                  name: str = "fpv") -> None:
-        super().__init__(name, keys, bus, period_s=0.002)
+        super().__init__(name, keys, bus, period_s=0.05)
         self.settings = settings
         self.fpv_settings = settings.source_settings(group_names)
         self._source: FpvConstraintSource | None = None
         self._lock = threading.Lock()
+        self._busy = threading.Lock()  # one frame at a time, on whichever thread completed it
         self._depth: OrderedDict[int, M.Image] = OrderedDict()
         self._labels: OrderedDict[int, M.Image] = OrderedDict()
         self._poses: deque[M.Pose] = deque(maxlen=256)
@@ -256,6 +258,7 @@ class FpvConstraintNode(Node):
                 table.popitem(last=False)
             self._rx[what] = time.monotonic()
             self.rates[what].tick()
+        self._process()
 
     def _on_depth(self, sample: Any) -> None:
         self._store(sample, self._depth, "depth")
@@ -270,6 +273,9 @@ class FpvConstraintNode(Node):
                 self._poses.append(msg)
                 self._rx["pose"] = time.monotonic()
                 self.rates["pose"].tick()
+                pending = bool(self._depth) and bool(self._labels)
+            if pending:
+                self._process()
 
     # ------------------------------------------------------------ frames
 
@@ -323,10 +329,20 @@ class FpvConstraintNode(Node):
         return src.constraints(depth, labels, camera_pose(pose))
 
     def _periodic(self, now: float) -> None:
-        frame = self._take_frame()
-        if frame is None:
-            return
-        stamp, depth_img, labels_img, pose = frame
+        self._process()
+
+    def _process(self) -> None:
+        """Turn the newest complete frame into rows, on the thread whose message completed it."""
+        if not self._busy.acquire(blocking=False):
+            return  # another thread is on a frame; it takes the newest when done
+        try:
+            while (frame := self._take_frame()) is not None:
+                self._publish(*frame)
+        finally:
+            self._busy.release()
+
+    def _publish(self, stamp: int, depth_img: M.Image, labels_img: M.Image,
+                 pose: M.Pose) -> None:
         t0 = time.perf_counter()
         try:
             rows = self.rows_of(depth_img, labels_img, pose)
