@@ -5,10 +5,13 @@ Wire format
 Bus side: subscribes ``lfh/<robot>/cmd_vel`` (world frame); publishes
 ``lfh/<robot>/state`` (``State``, at ``state_hz``), ``image/depth``
 (``32FC1``, DepthPerspective [m]) and ``image/labels`` (``16UC1``, labels
-from the segmentation colours) at ``camera_hz``, ``constraints``
-(``ConstraintArray``, one FPV row per visible mapped label, computed with
-:class:`lfh_casadi.constraints.fpv.FpvConstraintSource` exactly as for our own
-simulator) and ``status/airsim``. Simulator side: msgpack-rpc
+from the segmentation colours) at ``camera_hz`` with ``pose/<pose_name>``
+(``Pose``, default ``pose/fpv``: the optical camera-to-world pose AirSim
+returned with those images, stamped like them), and ``status/airsim``.
+The driver computes no constraint rows: the FPV node (``lfh run fpv``,
+:mod:`bridge.nodes.fpv_constraints`) makes them from these three keys; its
+``[fpv]`` table needs ``depth_convention = "perspective"`` and ``hfov_deg``
+equal to ``fov_deg``. Simulator side: msgpack-rpc
 (:mod:`drivers.vehicles.airsim`): ``getMultirotorState``, ``simGetImages``
 (DepthPerspective as float + Segmentation uncompressed),
 ``moveByVelocity``, ``enableApiControl``, ``armDisarm``, ``ping``.
@@ -20,18 +23,18 @@ Address form
 
 Two connections, each with its own thread: the node's thread does commands
 and state on one (an :class:`AirSimVehicle` under the generic vehicle node,
-:mod:`drivers.vehicles.node`); a camera thread fetches images and computes
-constraints on the other, so a slow image never delays a command.
+:mod:`drivers.vehicles.node`); a camera thread fetches and publishes images
+on the other, so a slow image never delays a command.
 
 Frames
 ------
 World = AirSim's NED turned z up (x north, y west, z up; see
-:mod:`drivers.vehicles.airsim`). The constraint rows use the camera pose AirSim
-returns with the images (``R_WC = C R_ned_cam R_FRD_FROM_OPTICAL``), the
-intrinsics from the image size and ``fov_deg`` (AirSim's default 90°).
+:mod:`drivers.vehicles.airsim`). The published camera pose is the one AirSim
+returns with the images (``R_WC = C R_ned_cam R_FRD_FROM_OPTICAL``); the
+camera's horizontal field of view is ``fov_deg`` (AirSim's default 90°).
 Segmentation colour ``(r, g, b)`` -> label comes from ``segmentation_colors``
-(AirSim's palette colour of each object id); label -> group from
-``fpv.label_groups``.
+(AirSim's palette colour of each object id); label -> group is the FPV
+node's ``label_groups``.
 
 Failsafes
 ---------
@@ -46,8 +49,8 @@ Failsafes
   sees them go stale and ramps the force down), and the node reconnects
   every ``reconnect_s``. Stopping never waits longer than the RPC timeout.
   A failed call counts as ``fault/airsim_rpc`` (commands and state) or
-  ``fault/airsim_images`` (camera); a failed constraint computation as
-  ``fault/constraints``.
+  ``fault/airsim_images`` (camera); any other camera failure as
+  ``fault/camera``.
 * **exit**: a last hold command, then the connections close.
 
 Status: rates ``cmd_vel_hz``, ``commands_hz``, ``state_hz``, ``frames_hz``;
@@ -69,9 +72,10 @@ import numpy as np
 
 from bridge import messages as M
 from bridge.config import BusSettings
-from bridge.keys import Keys
+from bridge.keys import Keys, _check_name
 from bridge.nodes.base import RateMeter
 from drivers.errors import DriverError
+from drivers.frames import matrix_to_quat_xyzw
 from drivers.node_cli import driver_parser, finish_parser, run_driver, server_address, to_stderr
 from drivers.vehicles.airsim import (
     DEFAULT_PORT,
@@ -84,15 +88,9 @@ from drivers.vehicles.airsim import (
 from drivers.vehicles.base import Vehicle, VehicleState, VehicleTexts
 from drivers.vehicles.node import VehicleNode, VehicleNodeSettings
 from lfh_casadi.checks import require_positive
-from lfh_casadi.constraints.fpv import CameraIntrinsics, FpvConstraintSource, FpvSettings
 from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
-
-
-def _default_fpv() -> FpvSettings:
-    return FpvSettings(label_groups={1: 0}, d_safe=1.0, depth_convention="perspective",
-                       max_depth=100.0)
 
 
 @dataclass(frozen=True)
@@ -106,21 +104,19 @@ class AirSimSettings:
     vehicle_name: str = ""
     #: camera name ("0" = front centre)
     camera_name: str = "0"
-    #: horizontal field of view of the camera [deg]
+    #: horizontal field of view of the camera [deg] (the FPV node's ``hfov_deg``)
     fov_deg: float = 90.0
     #: segmentation colour (r, g, b) -> label
     segmentation_colors: Mapping[tuple[int, int, int], int] = field(
         default_factory=lambda: {(255, 255, 255): 1})
     #: channel order of uncompressed segmentation images ("bgr" for AirSim)
     segmentation_channel_order: str = "bgr"
-    #: FPV constraint settings (label -> group, d_safe, ROI, percentile); perspective depth
-    fpv: FpvSettings = field(default_factory=_default_fpv)
     #: state rate [Hz]
     state_hz: float = 50.0
-    #: image + constraint rate [Hz] (0: no camera)
+    #: image rate [Hz] (0: no camera)
     camera_hz: float = 10.0
-    #: publish the depth and label images (constraints are published either way)
-    publish_images: bool = True
+    #: the camera pose goes on ``pose/<pose_name>`` (the FPV node's ``camera``)
+    pose_name: str = "fpv"
     #: command forwarding rate [Hz]
     cmd_rate_hz: float = 20.0
     #: no cmd_vel for this long -> hold (zero velocity) [s]
@@ -150,9 +146,7 @@ class AirSimSettings:
             raise ValidationError("cmd_duration_s", f"must exceed the command period "
                                                     f"{1.0 / self.cmd_rate_hz:.3f} s, or the "
                                                     "vehicle hovers between commands")
-        if not isinstance(self.fpv, FpvSettings) or self.fpv.depth_convention != "perspective":
-            raise ValidationError("fpv", "expected FpvSettings with depth_convention="
-                                         "'perspective' (the node requests DepthPerspective)")
+        _check_name("pose_name", self.pose_name)
         if self.segmentation_channel_order not in ("bgr", "rgb"):
             raise ValidationError("segmentation_channel_order", "expected 'bgr' or 'rgb'")
         colors = {}
@@ -291,7 +285,7 @@ class AirSimVehicle(Vehicle):
 
 
 class AirSimNode(VehicleNode):
-    """AirSim state, images and FPV constraints out; ``cmd_vel`` in (see the module docstring).
+    """AirSim state, images and camera pose out; ``cmd_vel`` in (see the module docstring).
 
     Parameters
     ----------
@@ -315,16 +309,16 @@ class AirSimNode(VehicleNode):
         self._cam_error: str | None = None
         self._cam_thread: threading.Thread | None = None
         self._cam_stop = threading.Event()
-        self._fpv: FpvConstraintSource | None = None
         self._pubs: dict[str, Any] = {}
-        self.last_constraints: M.ConstraintArray | None = None
+        #: the stamp and size of the last frame published
+        self.last_frame: tuple[int, int, int] | None = None
 
     # -------------------------------------------------------------- lifecycle
 
     def _declare(self, session: Any) -> None:
         super()._declare(session)
         k = self.keys
-        self._pubs = {"constraints": session.declare_publisher(k.constraints.key),
+        self._pubs = {"pose": session.declare_publisher(k.pose(self.settings.pose_name).key),
                       "depth": session.declare_publisher(k.image("depth").key),
                       "labels": session.declare_publisher(k.image("labels").key)}
         if self.settings.camera_hz > 0:
@@ -372,7 +366,7 @@ class AirSimNode(VehicleNode):
                     self.cam.close()
             except Exception as exc:  # noqa: BLE001 - the camera thread must keep running
                 self._cam_error = f"{type(exc).__name__}: {exc}"
-                self.fault("fault/constraints", str(exc), exc_info=True)
+                self.fault("fault/camera", str(exc), exc_info=True)
             next_t = max(next_t + period, time.monotonic())
             self._cam_stop.wait(max(0.0, next_t - time.monotonic()))
 
@@ -385,22 +379,16 @@ class AirSimNode(VehicleNode):
         depth = depth_r.pixels
         labels = segmentation_labels(seg_r.pixels, s.segmentation_colors,
                                      s.segmentation_channel_order)
-        fpv = self._fpv
-        if fpv is None or (fpv.intrinsics.width, fpv.intrinsics.height) != (depth_r.width,
-                                                                             depth_r.height):
-            k = CameraIntrinsics.from_fov(depth_r.width, depth_r.height, s.fov_deg)
-            fpv = self._fpv = FpvConstraintSource(k, s.fpv)
         pose = depth_r.camera_pose_world()
-        rows = fpv.constraints(depth, labels, pose)
         stamp = time.time_ns()
-        msg = M.ConstraintArray(rows, stamp, s.frame_id)
-        self._pubs["constraints"].put(M.encode(msg))
-        self.last_constraints = msg
-        if s.publish_images:
-            self._pubs["depth"].put(M.encode(M.Image.from_array(depth, "32FC1", stamp,
-                                                                "camera_depth")))
-            self._pubs["labels"].put(M.encode(M.Image.from_array(labels, "16UC1", stamp,
-                                                                 "camera_labels")))
+        self._pubs["pose"].put(M.encode(M.Pose(pose.translation,
+                                               matrix_to_quat_xyzw(pose.rotation), stamp,
+                                               s.frame_id)))
+        self._pubs["depth"].put(M.encode(M.Image.from_array(depth, "32FC1", stamp,
+                                                            "camera_depth")))
+        self._pubs["labels"].put(M.encode(M.Image.from_array(labels, "16UC1", stamp,
+                                                             "camera_labels")))
+        self.last_frame = (stamp, depth_r.width, depth_r.height)
         self._cam_error = None
         with self._lock:
             self.rates["frames"].tick()
@@ -413,8 +401,9 @@ class AirSimNode(VehicleNode):
         return None
 
     def _detail(self) -> str:
-        m = self.last_constraints.constraints.m if self.last_constraints else 0
-        return f"{m} constraint rows"
+        if self.last_frame is None:
+            return "no camera frame yet"
+        return f"camera frames {self.last_frame[1]}x{self.last_frame[2]}"
 
 
 # ---------------------------------------------------------------- command line
@@ -430,15 +419,6 @@ def _color(text: str) -> tuple[tuple[int, int, int], int]:
                                          f"got {text!r}") from exc
 
 
-def _group(text: str) -> tuple[int, int]:
-    try:
-        label, group = text.split("=")
-        return int(label), int(group)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected LABEL=GROUP such as 1=0, got {text!r}") \
-            from exc
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``lfh run airsim`` argument parser."""
     d = AirSimSettings()
@@ -451,14 +431,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera horizontal FOV (default 90)")
     p.add_argument("--color", type=_color, action="append", default=[], metavar="R,G,B=LABEL",
                    help="segmentation colour -> label (repeatable; default 255,255,255=1)")
-    p.add_argument("--group", type=_group, action="append", default=[], metavar="LABEL=GROUP",
-                   help="label -> constraint group (repeatable; default 1=0)")
-    p.add_argument("--d-safe", type=float, default=1.0, metavar="M", help="clearance (1.0)")
+    p.add_argument("--pose-name", default=d.pose_name, metavar="NAME",
+                   help="the camera pose goes on pose/NAME (default fpv, the fpv node's camera)")
     p.add_argument("--camera-hz", type=float, default=d.camera_hz, help="image rate (10)")
     p.add_argument("--state-hz", type=float, default=d.state_hz, help="state rate (50)")
     p.add_argument("--cmd-timeout", type=float, default=d.cmd_timeout_s, metavar="S",
                    help="hold after this long without cmd_vel (default 0.25)")
-    p.add_argument("--no-images", action="store_true", help="publish constraints only")
     return finish_parser(p)
 
 
@@ -470,13 +448,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _build_node(args: argparse.Namespace, bus: BusSettings) -> AirSimNode:
-    groups = dict(args.group) or {1: 0}
-    fpv = FpvSettings(label_groups=groups, d_safe=args.d_safe, depth_convention="perspective")
     settings = AirSimSettings(args.airsim[0], args.airsim[1], args.vehicle, args.camera,
                               args.fov, dict(args.color) or {(255, 255, 255): 1},
-                              fpv=fpv, state_hz=args.state_hz, camera_hz=args.camera_hz,
-                              publish_images=not args.no_images,
-                              cmd_timeout_s=args.cmd_timeout)
+                              state_hz=args.state_hz, camera_hz=args.camera_hz,
+                              pose_name=args.pose_name, cmd_timeout_s=args.cmd_timeout)
     return AirSimNode(Keys(args.robot), settings, bus)
 
 

@@ -2,7 +2,8 @@
 
 Against a msgpack-rpc peer on 127.0.0.1 (tests/support/peers/airsim_rpc_peer.py): the
 RPC client and AirSim types, frame conversions, the node's state, images and
-FPV constraints (h of a wall at a known distance) on a loopback Zenoh bus, and
+camera pose on a loopback Zenoh bus, turned into FPV constraints by the FPV node
+(h of a wall at a known distance), and
 the failsafes (commands stop -> hold; simulator vanishes -> tripped status, no
 hang).
 """
@@ -24,7 +25,6 @@ from drivers.vehicles.airsim import (  # noqa: E402
     ImageRequest,
     segmentation_labels,
 )
-from lfh_casadi.constraints.fpv import FpvSettings  # noqa: E402
 from tests.support.net import free_tcp_port as free_port  # noqa: E402
 from tests.support.net import wait_until as _wait
 from tests.support.peers.airsim_rpc_peer import AirSimRpcPeer  # noqa: E402
@@ -81,16 +81,18 @@ def test_move_by_velocity_does_not_wait_for_the_motion_to_end_and_errors_are_cle
 
 
 @pytest.mark.timeout(40)
-def test_the_node_publishes_fpv_constraints_of_the_wall_forwards_and_fails_safe() -> None:
+def test_the_fpv_node_makes_the_wall_row_of_its_frames_and_the_node_fails_safe() -> None:
     pytest.importorskip("zenoh")
     from bridge import messages as M
     from bridge.config import BusSettings, open_session
     from bridge.keys import Keys
+    from bridge.nodes.fpv_constraints import FpvConstraintNode, FpvNodeSettings
     from drivers.vehicles.airsim_node import AirSimNode, AirSimSettings
 
     keys = Keys("as")
     bus_port = free_port()
-    got: dict[str, list] = {"constraints": [], "state": [], "depth": [], "labels": []}
+    got: dict[str, list] = {"constraints": [], "state": [], "depth": [], "labels": [],
+                            "pose": []}
 
     def on_any(sample) -> None:
         key = str(sample.key_expr)
@@ -99,18 +101,19 @@ def test_the_node_publishes_fpv_constraints_of_the_wall_forwards_and_fails_safe(
         if name in got:
             got[name].append(M.decode(spec.ros_type, sample.payload.to_bytes()))
 
-    fpv = FpvSettings(label_groups={1: 2}, d_safe=1.5, percentile=5.0,
-                      depth_convention="perspective", min_pixels=10)
+    fpv = FpvNodeSettings(label_groups={1: 2}, d_safe=1.5, percentile=5.0, hfov_deg=90.0,
+                          depth_convention="perspective", min_pixels=10)
     with AirSimRpcPeer(wall_distance_m=4.0) as peer:
-        settings = AirSimSettings(port=peer.port, segmentation_colors={WALL: 1}, fpv=fpv,
+        settings = AirSimSettings(port=peer.port, segmentation_colors={WALL: 1},
                                   state_hz=50.0, camera_hz=20.0, cmd_rate_hz=50.0,
                                   cmd_timeout_s=0.2, cmd_duration_s=0.5, rpc_timeout_s=0.5,
                                   reconnect_s=0.2)
         node = AirSimNode(keys, settings, BusSettings(listen=bus_port))
-        with node, open_session(BusSettings(connect=(f"tcp/127.0.0.1:{bus_port}",))) as s:
+        bus = BusSettings(connect=(f"tcp/127.0.0.1:{bus_port}",))
+        with node, FpvConstraintNode(keys, fpv, bus=bus), open_session(bus) as s:
             s.declare_subscriber(keys.all, on_any)
             cmd_pub = s.declare_publisher(keys.cmd_vel.key)
-            assert _wait(lambda: len(got["constraints"]) >= 3 and len(got["state"]) >= 5)
+            assert _wait(lambda: len(got["constraints"]) >= 3 and len(got["state"]) >= 5, 10.0)
             assert peer.api_control and peer.armed
 
             # the constraint row of the wall: h = (5th percentile of the ROI ranges) - d_safe
@@ -125,6 +128,10 @@ def test_the_node_publishes_fpv_constraints_of_the_wall_forwards_and_fails_safe(
             assert depth.encoding == "32FC1" and depth.to_array().shape == (48, 64)
             labels = got["labels"][-1].to_array()
             assert labels[0, 0] == 0 and labels[-1, -1] == 1
+            # the rows are stamped like the frame they come from, whose pose came with it
+            assert got["constraints"][-1].stamp_ns in {p.stamp_ns for p in got["pose"]}
+            pose = got["pose"][-1]
+            np.testing.assert_allclose(pose.pos_m, [1.0, -2.0, 3.0])
             st = got["state"][-1]
             assert st.frame_id == "world" and abs(st.pos_m[2] - 3.0) < 0.5
 
