@@ -4,6 +4,15 @@ Listens on ``lfh/<robot>/status/*`` for ``--seconds`` (nodes report about
 once a second) and prints one block per node; ``--watch`` keeps printing.
 By default it connects to the endpoint of the rig (``--rig``, default the
 bundled simulated rig).
+
+For a rig with ``[hosts]`` it connects to the router host's endpoint (or,
+with ``--host NAME``, to that host's router), groups the nodes by host
+and shows each host's clock offset measured over the bus: ``--clock-rounds``
+NTP-style exchanges on ``lfh/<robot>/clock/*`` (send time ``t0``, the
+host's stamp ``t_h``, receive time ``t1``: offset ``t_h - (t0 + t1) / 2``,
+known to within half the round trip; the exchange with the shortest round
+trip is kept). A positive offset means the host's clock is ahead of this
+one; a node's stamp ``t`` from that host is ``t - offset`` here.
 """
 
 from __future__ import annotations
@@ -29,6 +38,10 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=2.5, help="listen this long (2.5 s)")
     p.add_argument("--watch", action="store_true", help="keep printing until Ctrl-C")
     p.add_argument("--json", action="store_true", help="print JSON, one object per node")
+    p.add_argument("--host", metavar="NAME",
+                   help="a rig with [hosts]: connect through this host's router")
+    p.add_argument("--clock-rounds", type=int, default=8, metavar="N",
+                   help="clock exchanges per host for the offsets (8; 0: none)")
     add_bus_arguments(p)
     p.set_defaults(func=run)
 
@@ -49,8 +62,67 @@ def format_status(st: Any, age_s: float) -> str:
     return "\n".join(lines)
 
 
-def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None) -> dict[str, Any]:
-    """Latest status per node heard within ``seconds``: ``{node: (Status, rx time)}``."""
+def clock_offset(t0_ns: int, t_host_ns: int, t1_ns: int) -> tuple[int, int]:
+    """Return ``(offset_ns, rtt_ns)`` of one exchange (NTP-style, symmetric paths assumed).
+
+    ``t0_ns`` / ``t1_ns``: this host's clock when the query left and the reply
+    arrived; ``t_host_ns``: the other host's clock when it answered.
+    """
+    return t_host_ns - (t0_ns + t1_ns) // 2, t1_ns - t0_ns
+
+
+def measure_clocks(session: Any, keys: Any, rounds: int = 8, timeout_s: float = 1.0,
+                   clock: Any = time.time_ns) -> dict[str, tuple[int, int]]:
+    """Clock offset of every host that answers on ``lfh/<robot>/clock/*``.
+
+    Returns
+    -------
+    dict
+        ``{host: (offset_ns, rtt_ns)}`` of each host's exchange with the
+        shortest round trip (the offset's error is at most half of it).
+    """
+    from bridge import decoding as D
+    from bridge import messages as M
+
+    best: dict[str, tuple[int, int]] = {}
+    for _ in range(max(0, int(rounds))):
+        t0 = clock()
+        for reply in session.get(f"{keys.prefix}/clock/*", timeout=timeout_s):
+            t1 = clock()
+            ok = getattr(reply, "ok", None)
+            if ok is None:
+                continue
+            st = D.safe_decode("lfh_msgs/msg/Status", ok.payload.to_bytes())
+            if not isinstance(st, M.Status):
+                continue
+            offset, rtt = clock_offset(t0, st.stamp_ns, t1)
+            if st.node not in best or rtt < best[st.node][1]:
+                best[st.node] = (offset, rtt)
+    return best
+
+
+def format_clock(host: str, clock: tuple[int, int] | None) -> str:
+    """Return the header line of one host: its clock offset, or that it did not answer."""
+    if clock is None:
+        return f"== host {host}: clock not reached (its router does not answer)"
+    offset, rtt = clock
+    return (f"== host {host}: clock offset {offset / 1e6:+.3f} ms "
+            f"(± {rtt / 2e6:.3f} ms, round trip {rtt / 1e6:.3f} ms)")
+
+
+def status_name(node: str) -> str:
+    """Return the name a rig node reports under (``record`` reports as ``recorder``)."""
+    return "recorder" if node == "record" else node
+
+
+def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None,
+            clocks: dict[str, tuple[int, int]] | None = None,
+            clock_rounds: int = 0) -> dict[str, Any]:
+    """Latest status per node heard within ``seconds``: ``{node: (Status, rx time)}``.
+
+    With ``clock_rounds`` > 0 the hosts' clock offsets (:func:`measure_clocks`)
+    are measured at the end and stored into ``clocks``.
+    """
     from bridge import decoding as D
     from bridge import messages as M
     from bridge.config import open_session
@@ -74,6 +146,8 @@ def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None) -> dict[
                 with lock:
                     on_update(dict(latest))
         sub.undeclare()
+        if clock_rounds > 0 and clocks is not None:
+            clocks.update(measure_clocks(session, keys, clock_rounds))
     with lock:  # a callback still running may add a node while the caller iterates
         return dict(latest)
 
@@ -85,17 +159,29 @@ def run(args: argparse.Namespace) -> int:
     from bridge.config import settings_from_args
     from bridge.keys import Keys
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
+    from lfh_casadi.errors import ValidationError
 
     rig = load_rig(args.rig or sim_rig_path())
     keys = Keys(args.robot) if args.robot else rig.keys
     bus = settings_from_args(args)
+    endpoint = rig.endpoint
+    if args.host is not None:
+        try:
+            endpoint = rig.host(args.host).endpoint
+        except ValidationError as exc:
+            print(f"lfh status: error: {exc}", file=sys.stderr)
+            return 2
     if not bus.connect and bus.mode != "router":
-        bus = dataclasses.replace(bus, connect=(rig.endpoint,))
+        bus = dataclasses.replace(bus, connect=(endpoint,))
     seconds = args.seconds
+    rounds = args.clock_rounds if rig.hosts else 0
     while True:
-        latest = collect(keys, bus, seconds)
+        clocks: dict[str, tuple[int, int]] = {}
+        latest = collect(keys, bus, seconds, clocks=clocks, clock_rounds=rounds)
         now = time.monotonic()
-        if args.json:
+        if rig.hosts:
+            print_hosts(rig, latest, clocks, now, args.json)
+        elif args.json:
             for st, _ in latest.values():
                 print(json.dumps({"node": st.node, "watchdog": st.watchdog,
                                   "message": st.message, "rates_hz": st.rates_hz,
@@ -111,5 +197,49 @@ def run(args: argparse.Namespace) -> int:
                 print(format_status(st, now - t))
         sys.stdout.flush()
         if not args.watch:
+            if rig.hosts:
+                return 0 if latest and len(clocks) == len(rig.hosts) else 1
             return 0 if latest else 1
         seconds = 1.0
+
+
+def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, int]],
+                now: float, as_json: bool) -> None:
+    """Print the nodes of a rig with ``[hosts]`` grouped by host, each host's clock first.
+
+    JSON: one object per host (``host``, ``clock_offset_ms``, ``clock_rtt_ms``,
+    ``nodes``), then one per node heard (with its ``host``, or ``null`` for a
+    node the rig does not place).
+    """
+    placed: dict[str, str] = {}
+    for h in rig.hosts.values():
+        for n in h.nodes:
+            placed.setdefault(status_name(n), h.name)
+    if as_json:
+        for h in rig.hosts.values():
+            c = clocks.get(h.name)
+            print(json.dumps({"host": h.name, "endpoint": h.endpoint,
+                              "clock_offset_ms": c[0] / 1e6 if c else None,
+                              "clock_rtt_ms": c[1] / 1e6 if c else None,
+                              "nodes": [status_name(n) for n in h.nodes]}))
+        for st, _ in latest.values():
+            print(json.dumps({"node": st.node, "host": placed.get(st.node),
+                              "watchdog": st.watchdog, "message": st.message,
+                              "rates_hz": st.rates_hz, "counters": st.counters}))
+        return
+    print(f"-- {rig.robot}: {len(rig.hosts)} host(s), {len(latest)} node(s) heard")
+    for h in rig.hosts.values():
+        print(format_clock(h.name, clocks.get(h.name)))
+        for n in h.nodes:
+            name = status_name(n)
+            if name in latest:
+                st, t = latest[name]
+                print(format_status(st, now - t))
+            else:
+                print(f"{name:<10} no status heard")
+    others = sorted(n for n in latest if n not in placed)
+    if others:
+        print("== not in the rig's hosts")
+        for name in others:
+            st, t = latest[name]
+            print(format_status(st, now - t))

@@ -150,6 +150,34 @@ class Rig:
         return [(n, p.returncode) for n, p in self.procs if p.poll() is not None]
 
 
+    def stop(self, grace_s: float) -> dict[str, int]:
+        """SIGINT every node (recorder, then router last), wait ``grace_s`` each, then kill."""
+        last = ("record", "router")
+        groups = [[x for x in reversed(self.procs) if x[0] not in last]]
+        groups += [[x for x in self.procs if x[0] == n] for n in last]
+        codes: dict[str, int] = {}
+        for group in (g for g in groups if g):
+            for _, p in group:
+                if p.poll() is None:
+                    try:
+                        p.send_signal(signal.SIGINT)
+                    except ProcessLookupError:
+                        pass
+            for name, p in group:
+                try:
+                    codes[name] = p.wait(grace_s)
+                except subprocess.TimeoutExpired:
+                    print(f"lfh up: {name} did not stop in {grace_s:g} s; terminating",
+                          file=sys.stderr)
+                    p.terminate()
+                    try:
+                        codes[name] = p.wait(2.0)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        codes[name] = p.wait()
+        return codes
+
+
 class Restarts:
     """Restart budget of each node: ``max_restarts`` within ``window_s`` (monotonic time)."""
 
@@ -239,34 +267,6 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
         session.close()
     print(f"lfh: router {host} stopped", file=sys.stderr, flush=True)
     return 0
-
-    def stop(self, grace_s: float) -> dict[str, int]:
-        """SIGINT every node (recorder, then router last), wait ``grace_s`` each, then kill."""
-        last = ("record", "router")
-        groups = [[x for x in reversed(self.procs) if x[0] not in last]]
-        groups += [[x for x in self.procs if x[0] == n] for n in last]
-        codes: dict[str, int] = {}
-        for group in (g for g in groups if g):
-            for _, p in group:
-                if p.poll() is None:
-                    try:
-                        p.send_signal(signal.SIGINT)
-                    except ProcessLookupError:
-                        pass
-            for name, p in group:
-                try:
-                    codes[name] = p.wait(grace_s)
-                except subprocess.TimeoutExpired:
-                    print(f"lfh up: {name} did not stop in {grace_s:g} s; terminating",
-                          file=sys.stderr)
-                    p.terminate()
-                    try:
-                        codes[name] = p.wait(2.0)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        codes[name] = p.wait()
-        return codes
-
 
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh up``."""

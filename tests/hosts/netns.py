@@ -1,0 +1,139 @@
+"""Emulated hosts for the multi-host tests: Linux network namespaces joined by veth pairs.
+
+:class:`HostNet` makes one namespace per host and a hub namespace holding a
+Linux bridge; each host's ``eth0`` is one end of a veth pair whose other end
+is a port of that bridge, with an address ``10.<net>.0.<i>/24``. Nothing is
+routed beyond the bridge: the addresses exist only inside these namespaces.
+
+Faults act on a host's ``eth0``: :meth:`HostNet.netem` (``tc qdisc ... netem
+delay/loss``), :meth:`HostNet.partition` / :meth:`HostNet.heal`
+(``ip link set down/up``). :meth:`HostNet.close` deletes every namespace
+(their veths go with them) and is safe to call twice; the ``hostnet``
+fixtures call it in ``finally``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Sequence
+
+from tests.support import REPO_ROOT
+
+
+def netns_unavailable() -> str | None:
+    """The reason network namespaces cannot be made here, or ``None`` when they can."""
+    if not sys.platform.startswith("linux"):
+        return "network namespaces need Linux"
+    if os.geteuid() != 0:
+        return "network namespaces need root (CI runs these tests as root)"
+    for tool in ("ip", "tc"):
+        if shutil.which(tool) is None:
+            return f"the {tool!r} tool (iproute2) is not installed"
+    probe = f"lfhprobe{os.getpid()}"
+    r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"ip netns add failed: {r.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    r = subprocess.run(["tc", "qdisc", "show"], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"tc does not run: {r.stderr.strip()}"
+    return None
+
+
+def _run(*cmd: str) -> None:
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()}")
+
+
+class HostNet:
+    """Hosts as network namespaces on one bridge (see the module docstring).
+
+    Parameters
+    ----------
+    hosts
+        Host names, in address order: the first is ``10.<net>.0.1``.
+    net
+        Second octet of the hosts' subnet.
+    """
+
+    def __init__(self, hosts: Sequence[str], net: int = 77) -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.tag = tag
+        self.hub = f"lfhhub{tag}"
+        self.ns = {h: f"lfh{h[:6]}{tag}" for h in hosts}
+        self.addr = {h: f"10.{net}.0.{i + 1}" for i, h in enumerate(hosts)}
+        self._made: list[str] = []
+        try:
+            self._build(hosts)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, hosts: Sequence[str]) -> None:
+        _run("ip", "netns", "add", self.hub)
+        self._made.append(self.hub)
+        _run("ip", "-n", self.hub, "link", "add", "br0", "type", "bridge")
+        _run("ip", "-n", self.hub, "link", "set", "br0", "up")
+        for i, h in enumerate(hosts):
+            ns = self.ns[h]
+            _run("ip", "netns", "add", ns)
+            self._made.append(ns)
+            _run("ip", "-n", ns, "link", "set", "lo", "up")
+            peer = f"p{i}h{self.tag}"[:15]
+            _run("ip", "-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", peer,
+                 "netns", self.hub)
+            _run("ip", "-n", self.hub, "link", "set", peer, "master", "br0")
+            _run("ip", "-n", self.hub, "link", "set", peer, "up")
+            _run("ip", "-n", ns, "addr", "add", f"{self.addr[h]}/24", "dev", "eth0")
+            _run("ip", "-n", ns, "link", "set", "eth0", "up")
+
+    def endpoint(self, host: str, port: int) -> str:
+        """Zenoh TCP endpoint of ``host`` on ``port``."""
+        return f"tcp/{self.addr[host]}:{port}"
+
+    def exec_prefix(self, host: str) -> list[str]:
+        """Command prefix that runs a program inside ``host``'s namespace."""
+        return ["ip", "netns", "exec", self.ns[host]]
+
+    def popen(self, host: str, cmd: Sequence[str], **kw) -> subprocess.Popen:
+        """Start ``cmd`` inside ``host``'s namespace (repository root, PYTHONPATH set)."""
+        env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), **kw.pop("env", {})}
+        return subprocess.Popen([*self.exec_prefix(host), *cmd], cwd=kw.pop("cwd", REPO_ROOT),
+                                env=env, **kw)
+
+    def netem(self, host: str, delay_ms: float = 0.0, loss_pct: float = 0.0) -> None:
+        """Delay and/or drop packets leaving ``host`` (``tc netem``); zeros remove it."""
+        ns = self.ns[host]
+        subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", "eth0", "root"],
+                       capture_output=True)
+        if delay_ms <= 0 and loss_pct <= 0:
+            return
+        cmd = ["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", "eth0", "root", "netem"]
+        if delay_ms > 0:
+            cmd += ["delay", f"{delay_ms:g}ms"]
+        if loss_pct > 0:
+            cmd += ["loss", f"{loss_pct:g}%"]
+        _run(*cmd)
+
+    def partition(self, host: str) -> None:
+        """Cut ``host`` off the others (its ``eth0`` down)."""
+        _run("ip", "-n", self.ns[host], "link", "set", "eth0", "down")
+
+    def heal(self, host: str) -> None:
+        """Join ``host`` again (its ``eth0`` up)."""
+        _run("ip", "-n", self.ns[host], "link", "set", "eth0", "up")
+
+    def close(self) -> None:
+        """Delete every namespace made (processes inside should be stopped first)."""
+        while self._made:
+            subprocess.run(["ip", "netns", "del", self._made.pop()], capture_output=True)
+
+    def __enter__(self) -> HostNet:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
