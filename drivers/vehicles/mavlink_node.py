@@ -129,6 +129,8 @@ class MavlinkSettings:
     source_system: int = 1
     #: our MAVLink component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)
     source_component: int = 191
+    #: publish the autopilot's state on ``state`` (False where mocap is the state source)
+    publish_state: bool = True
 
     def __post_init__(self) -> None:
         require_positive(self, "cmd_timeout_s", "heartbeat_timeout_s", "wait_heartbeat_s",
@@ -157,7 +159,8 @@ class MavlinkSettings:
         return VehicleNodeSettings(cmd_timeout_s=self.cmd_timeout_s,
                                    command_rate_hz=self.setpoint_rate_hz,
                                    max_speed_m_s=self.max_speed_m_s,
-                                   land_on_exit=self.land_on_exit, frame_id=self.frame_id)
+                                   land_on_exit=self.land_on_exit, frame_id=self.frame_id,
+                                   publish_state=self.publish_state)
 
 
 class MavlinkVehicle(Vehicle):
@@ -349,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "255 is the ground station's and can mask its loss on ArduPilot)")
     p.add_argument("--source-component", type=int, default=d.source_component, metavar="ID",
                    help="our MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER)")
+    p.add_argument("--no-state", action="store_true",
+                   help="keep the autopilot's state off the bus (mocap-state provides it)")
     return finish_parser(p)
 
 
@@ -393,7 +398,8 @@ def _build_node(args: argparse.Namespace, bus: BusSettings) -> MavlinkNode:
                                message_rates_hz=message_rates(args.state_rate,
                                                               args.message_rate),
                                source_system=args.source_system,
-                               source_component=args.source_component)
+                               source_component=args.source_component,
+                               publish_state=not args.no_state)
     return MavlinkNode(Keys(args.robot), settings, bus)
 
 

@@ -8,7 +8,10 @@ Wire format
 -----------
 Subscribes ``lfh/<robot>/cmd_vel`` (``VelocityCommand``; dropped and counted
 as ``dropped/cmd_vel/frame`` unless in ``frame_id``); publishes
-``lfh/<robot>/state`` (``State``, one per state the vehicle reports) and
+``lfh/<robot>/state`` (``State``, one per state the vehicle reports; not
+with ``publish_state = False``, where another node, e.g. ``lfh run
+mocap-state``, is the rig's state source: the vehicle's own state then only
+feeds the status's ``state_hz`` and the link watchdog) and
 ``lfh/<robot>/status/<vehicle name>``.
 
 Failsafes
@@ -82,8 +85,13 @@ class VehicleNodeSettings:
     max_send_faults: int | None = None
     #: frame name of commands and state
     frame_id: str = "world"
+    #: publish the vehicle's own state on ``state`` (False: another node is the state source)
+    publish_state: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.publish_state, bool):
+            raise ValidationError("publish_state", f"expected true or false, got "
+                                                   f"{self.publish_state!r}")
         for name in ("cmd_timeout_s", "command_rate_hz"):     # required; the others optional
             if getattr(self, name) is None:
                 raise ValidationError(name, "expected a finite number > 0, got None")
@@ -174,7 +182,8 @@ class VehicleNode(Node):
             self.vehicle.close()
 
     def _declare(self, session: Any) -> None:
-        self._state_pub = session.declare_publisher(self.keys.state.key)
+        if self.node_settings.publish_state:
+            self._state_pub = session.declare_publisher(self.keys.state.key)
         self.subscribe(self.keys.cmd_vel.key, self._on_cmd, "cmd_vel")
 
     def _finish(self) -> None:

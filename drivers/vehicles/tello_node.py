@@ -123,6 +123,8 @@ class TelloSettings:
     frame_id: str = "world"
     #: the video (streamon, decode, image/<camera>); None: no video
     video: TelloVideoSettings | None = None
+    #: publish the Tello's own state on ``state`` (False where mocap is the state source)
+    publish_state: bool = True
 
     def __post_init__(self) -> None:
         require_positive(self, "full_scale_m_s", "full_scale_yaw_rad_s", "vel_unit_m_s",
@@ -141,7 +143,8 @@ class TelloSettings:
                                    command_rate_hz=self.rc_rate_hz,
                                    land_on_exit=self.land_on_exit,
                                    min_battery_pct=self.min_battery_pct,
-                                   max_send_faults=self.max_send_faults, frame_id=self.frame_id)
+                                   max_send_faults=self.max_send_faults, frame_id=self.frame_id,
+                                   publish_state=self.publish_state)
 
 
 class TelloVehicle(Vehicle):
@@ -320,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera name of the frames, key image/NAME (default rgb)")
     p.add_argument("--video-scale", type=float, default=v.scale, metavar="S",
                    help="publish frames scaled by S in (0, 1] (default 1: 960x720)")
+    p.add_argument("--no-state", action="store_true",
+                   help="keep the Tello's own 10 Hz state off the bus (mocap-state provides it)")
     return finish_parser(p)
 
 
@@ -332,7 +337,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     settings = TelloSettings(remote=args.tello, local=args.local, state=args.state,
                              full_scale_m_s=args.full_scale, rc_rate_hz=args.rc_rate,
                              cmd_timeout_s=args.cmd_timeout, takeoff=args.takeoff,
-                             land_on_exit=not args.no_land, video=video)
+                             land_on_exit=not args.no_land, video=video,
+                             publish_state=not args.no_state)
     return run_driver(args, lambda a, bus: TelloNode(Keys(a.robot), settings, bus),
                       (DriverTimeout, CommandRejected, ValidationError, OSError),
                       lambda exc: log.error("tello: %s", exc))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import builtins
+import dataclasses
 import math
 import threading
 import time
@@ -430,6 +431,8 @@ def test_our_ids_default_to_a_companion_computer_not_the_ground_station(bus) -> 
     _, bus_settings = bus
     args = build_parser().parse_args(["--source-system", "7", "--source-component", "195"])
     assert (args.source_system, args.source_component) == (7, 195)
+    assert args.no_state is False and build_parser().parse_args(["--no-state"]).no_state
+    assert MavlinkSettings(publish_state=False).node_settings().publish_state is False
     for sysid, comp in ((1, 191), (7, 195)):
         port = free_port()
         with MavlinkVehicle(f"udpout:127.0.0.1:{port}") as vehicle:
@@ -575,7 +578,9 @@ def test_stylus_haptic_loop_mavlink_driver_and_vehicle_fly_a_recorded_flight_tha
                                                max_speed_m_s=5.0), peer)
     haptic = HapticLoop(keys, rig.gains, rig.haptic, hub)
     recorder = Recorder(keys, out, rig.record, peer)
-    stylus = StylusNode(keys, world.waypoints, rig.stylus, peer)
+    # the remote loop (lfh run haptic's HapticLoop): the stylus only publishes cmd_vel
+    stylus = StylusNode(keys, world.waypoints, dataclasses.replace(rig.stylus, loop="remote"),
+                        peer)
     with vehicle, haptic, driver, recorder:
         with open_session(peer) as session, ConstraintSource(session, keys, world) as cons:
             with stylus:

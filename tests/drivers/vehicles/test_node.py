@@ -203,8 +203,22 @@ def test_fast_commands_are_scaled_down_and_other_frames_dropped(bus) -> None:
     assert node.counters.get("cmd_vel/clamped") > 0
 
 
+def test_without_publish_state_the_vehicle_flies_but_its_state_stays_off_the_bus(bus) -> None:
+    session, bus_settings = bus
+    states = Collector(session, KEYS.state.key, M.decode_state)
+    vehicle = MockVehicle(state_rate_hz=50.0)
+    with node_for(vehicle, bus_settings, command_rate_hz=50.0, publish_state=False) as node:
+        with Publisher(session, KEYS.cmd_vel.key, lambda: cmd([0.5, 0.0, 0.0])):
+            assert wait_until(lambda: moving(vehicle), 3.0)       # commands still go out
+            assert wait_until(lambda: node.rates["state"].count > 20, 3.0)   # it reports
+            time.sleep(0.2)
+    assert states.last() is None                              # ... but none on the bus
+    assert node.status().rates_hz["state_hz"] >= 0.0
+
+
 @pytest.mark.parametrize("field, value", [
-    ("cmd_timeout_s", 0.0), ("command_rate_hz", math.inf), ("max_speed_m_s", -1.0),
+    ("publish_state", "no"), ("cmd_timeout_s", 0.0), ("command_rate_hz", math.inf),
+    ("max_speed_m_s", -1.0),
     ("min_battery_pct", 120.0), ("max_send_faults", 0), ("period_s", True),
 ])
 def test_bad_node_settings_are_refused_naming_the_field(field, value) -> None:

@@ -205,6 +205,22 @@ def test_bus_velocity_reaches_the_drone_as_rc_and_its_state_comes_back(bus) -> N
     assert peer.words()[:2] == ["command", "takeoff"] and peer.words()[-1] == "land"
 
 
+def test_with_no_state_the_drone_flies_but_its_state_stays_off_the_bus(bus) -> None:
+    from drivers.vehicles.tello_node import build_parser
+
+    assert build_parser().parse_args(["--no-state"]).no_state is True
+    session, bus_settings = bus
+    keys = Keys("t1")
+    states = Collector(session, keys.state.key, M.decode_state)
+    peer = TelloPeer(state_port=free_port())
+    with peer, node_for(peer, bus_settings, takeoff=True, publish_state=False) as node:
+        with Publisher(session, keys.cmd_vel.key, lambda: cmd([0.5, 0.0, 0.2])):
+            assert wait_until(lambda: peer.rc == (0, 50, 20, 0), 3.0)
+            assert wait_until(lambda: node.rates["state"].count > 3, 3.0)  # the link is read
+            time.sleep(0.2)
+    assert states.last() is None
+
+
 def test_a_fast_diagonal_command_flies_its_heading_on_the_peer(bus) -> None:
     # world (3, -1) at heading 90 deg: clamping each stick gave rc (100, -100), 45 deg off
     # the body axis; the direction is atan(1/3) = 18.4 deg, measured on the peer's motion
