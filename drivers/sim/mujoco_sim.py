@@ -20,6 +20,15 @@ Safety sources (``source``):
   primitives give one row per obstacle within the activation distance, at
   every step.
 
+With ``detect=False`` (what the simulator node runs: ``lfh run sim`` with
+``mujoco-fpv``) the simulator computes no rows at all: it renders when
+:meth:`~MujocoDroneSim.render` is called and reports the optical camera pose
+(:meth:`~MujocoDroneSim.camera_pose`, camera :attr:`~MujocoDroneSim.camera_name`),
+and the FPV node (``lfh run fpv``, :mod:`bridge.nodes.fpv_constraints`) turns
+the published images and pose into rows; :meth:`~MujocoDroneSim.fpv_node_table`
+gives that node's settings for this world. The in-process
+scenarios (``lfh demo``) keep ``detect=True``.
+
 A failing camera does not stop the drone: :meth:`MujocoDroneSim.step` always
 advances the physics; a frame it cannot render is counted
 (``camera_failures``) and, until a frame renders again, :meth:`constraints`
@@ -133,15 +142,24 @@ class MujocoDroneSim:
         ``"fpv"`` or ``"sdf"``: which safety representation :meth:`constraints` reports.
     settings, safety
         Simulation and safety settings.
+    detect
+        ``"fpv"`` source: detect rows from every ``camera_every``-th frame here
+        (``True``), or leave them to the FPV node (``False``: :meth:`constraints`
+        refuses, :attr:`computes_rows` is ``False``).
     """
+
+    #: the camera :meth:`camera_pose` describes (``pose/<camera_name>`` on the bus)
+    camera_name = "fpv"
 
     def __init__(self, world: WorldSpec, source: Source = "fpv",
                  settings: SimSettings = SimSettings(),
-                 safety: SafetySettings = SafetySettings()) -> None:
+                 safety: SafetySettings = SafetySettings(), detect: bool = True) -> None:
         if source not in ("fpv", "sdf"):
             raise ValidationError("source", f"expected 'fpv' or 'sdf', got {source!r}")
         self._mj = mj = import_mujoco()
         self.world, self.source, self.settings, self.safety = world, source, settings, safety
+        #: whether :meth:`constraints` gives rows (``False``: the FPV node computes them)
+        self.computes_rows = source == "sdf" or bool(detect)
         self.dt = float(settings.dt)
         xml = world.to_mjcf(settings.camera, settings.dynamics,
                             settings.dt / settings.physics_substeps)
@@ -155,11 +173,7 @@ class MujocoDroneSim:
         for k, ob in enumerate(world.obstacles):
             self.geom_obstacle[mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_GEOM, ob.name)] = k
         self.obstacle_group = world.obstacle_groups.astype(np.int32)
-        self._fpv = FpvConstraintSource(self.intrinsics, FpvSettings(
-            label_groups={k: int(g) for k, g in enumerate(self.obstacle_group)},
-            d_safe=safety.d_safe, percentile=safety.fpv_percentile, roi_fraction=safety.fpv_roi,
-            min_pixels=safety.fpv_min_pixels, max_depth=safety.d_safe + safety.activation_distance,
-            depth_convention="planar"))
+        self._fpv = FpvConstraintSource(self.intrinsics, self.fpv_settings())
         self._sdf = world.sdf_scene(SdfSceneSettings(safety.d_safe, safety.activation_distance),
                                     safety.sdf_spacing) if source == "sdf" else None
         self._cam_id = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_CAMERA, "fpv")
@@ -197,6 +211,31 @@ class MujocoDroneSim:
         r = self.data.cam_xmat[self._cam_id].reshape(3, 3) @ _R_MJCAM_OPTICAL
         return RigidPose(r, self.data.cam_xpos[self._cam_id].copy())
 
+    def fpv_settings(self) -> FpvSettings:
+        """Return the FPV settings of this world's ``instances`` images (label = obstacle index)."""
+        safety = self.safety
+        return FpvSettings(
+            label_groups={k: int(g) for k, g in enumerate(self.obstacle_group)},
+            d_safe=safety.d_safe, percentile=safety.fpv_percentile, roi_fraction=safety.fpv_roi,
+            min_pixels=safety.fpv_min_pixels, max_depth=safety.d_safe + safety.activation_distance,
+            depth_convention="planar")
+
+    def fpv_node_table(self) -> dict[str, object]:
+        """Return the ``[fpv]`` table of a rig whose FPV node reads this simulator's images.
+
+        Its rows equal those :meth:`constraints` detects in-process (same
+        images, same settings): labels are the ``instances`` image, each
+        obstacle index mapped to its group.
+        """
+        f = self.fpv_settings()
+        return {"camera": self.camera_name, "depth_image": "depth", "labels_image": "instances",
+                "hfov_deg": float(self.settings.camera.hfov_deg),
+                "label_groups": {str(k): self.world.group_names[g]
+                                 for k, g in f.label_groups.items()},
+                "d_safe": f.d_safe, "percentile": f.percentile,
+                "roi_fraction": list(f.roi_fraction), "min_pixels": f.min_pixels,
+                "max_depth": f.max_depth, "depth_convention": f.depth_convention}
+
     def reset(self, seed: int = 0) -> SimState:
         """Drone at ``waypoints[0]`` (plus a seeded offset), at rest, facing ``waypoints[1]``."""
         mj = self._mj
@@ -214,7 +253,7 @@ class MujocoDroneSim:
         self._frame = None
         self._detections = None
         self.camera_error = None
-        if self.source == "fpv":
+        if self.source == "fpv" and self.computes_rows:
             self._capture()
         return self.state()
 
@@ -237,7 +276,7 @@ class MujocoDroneSim:
             self._mj.mj_step(self.model, d)
         self._steps += 1
         self._frame = None
-        if self.source == "fpv" and self._steps % s.camera_every == 0:
+        if self.source == "fpv" and self.computes_rows and self._steps % s.camera_every == 0:
             self._capture()
         return self.state()
 
@@ -269,8 +308,13 @@ class MujocoDroneSim:
         ------
         RenderError
             ``"fpv"`` source: the latest frame failed to render.
+        ValidationError
+            ``detect=False``: the FPV node computes the rows.
         """
         x_p = self.data.qpos[:3]
+        if not self.computes_rows:
+            raise ValidationError("detect", "this simulator computes no rows (detect=False): "
+                                            "run the FPV node (lfh run fpv) on its images")
         if self.source == "sdf":
             assert self._sdf is not None
             return self._sdf.constraints(x_p.copy())

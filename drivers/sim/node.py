@@ -7,7 +7,15 @@ command); publishes ``state`` every simulator step (``1/dt``, 100 Hz for the
 analytic simulator), ``constraints`` at ``constraints_hz`` and, when the
 simulator renders, ``image/<name>`` for each image of ``render()``
 (``depth`` as ``32FC1`` [m], ``labels`` as ``mono8``/``16UC1``, ``rgb`` as
-``rgb8``) at ``camera_hz``. Publishes ``status/sim``.
+``rgb8``) at ``camera_hz``, with, for a simulator that has a camera pose
+(MuJoCo), ``pose/<camera>`` (``fpv``): the optical camera-to-world pose
+stamped like the images. Publishes ``status/sim``.
+
+The MuJoCo FPV simulator (``mujoco-fpv``) computes no rows here: it
+publishes depth, ``instances`` (label = obstacle index) and the camera
+pose, and the FPV node (``lfh run fpv``, an ``[fpv]`` table such as
+:meth:`drivers.sim.mujoco_sim.MujocoDroneSim.fpv_node_table` gives) turns
+them into ``constraints``; ``constraints_hz`` does not apply to it.
 
 A failing camera does not make the drone's state stale: the state is
 published every step whatever happens to the rows and the images; a failure
@@ -91,7 +99,8 @@ def make_simulator(settings: SimSettings) -> Any:
     from drivers.sim.mujoco_sim import MujocoDroneSim
     from drivers.sim.world import default_world
 
-    return MujocoDroneSim(default_world(), source=settings.simulator.split("-", 1)[1])
+    source = settings.simulator.split("-", 1)[1]
+    return MujocoDroneSim(default_world(), source=source, detect=source != "fpv")
 
 
 def simulator_waypoints(settings: SimSettings) -> np.ndarray:
@@ -152,12 +161,17 @@ class SimNode(Node):
         self._next_cons = 0.0
         self._next_cam = 0.0
         self.last_state: Any = None
+        #: whether the simulator's own rows are published (not for the MuJoCo FPV camera)
+        self.publishes_rows = bool(getattr(sim, "computes_rows", True))
 
     def _declare(self, session: Any) -> None:
         k = self.keys
         self._state_pub = session.declare_publisher(k.state.key, express=True)
         self._cons_pub = session.declare_publisher(k.constraints.key, express=True)
         self._image_pubs: dict[str, Any] = {}
+        camera = getattr(self.sim, "camera_name", None)
+        self._pose_pub = None if camera is None else session.declare_publisher(
+            k.pose(camera).key)
         self.subscribe(k.cmd_vel.key, self._on_cmd, "cmd_vel")
         self.last_state = self.sim.reset(self.settings.seed)
 
@@ -194,7 +208,7 @@ class SimNode(Node):
         self.rates["step"].tick()
         self._state_pub.put(M.encode(M.State(st.x_p, st.x_v, matrix_to_quat_xyzw(st.R_wb),
                                              stamp_ns=t_ns, frame_id=s.frame_id)))
-        if s.constraints_hz > 0 and now >= self._next_cons:
+        if self.publishes_rows and s.constraints_hz > 0 and now >= self._next_cons:
             self._next_cons = max(self._next_cons + 1.0 / s.constraints_hz, now - 0.1)
             self._publish_constraints(t_ns)
         if s.camera_hz > 0 and now >= self._next_cam:
@@ -216,6 +230,11 @@ class SimNode(Node):
         except Exception:  # noqa: BLE001 - a failing camera must not stop state and rows
             self.fault("fault/camera", "no images published", exc_info=True)
             return
+        if images and self._pose_pub is not None:  # the pose the images were rendered from
+            pose = self.sim.camera_pose()
+            quat = matrix_to_quat_xyzw(pose.rotation)
+            self._pose_pub.put(M.encode(M.Pose(pose.translation, quat, t_ns,
+                                               self.settings.frame_id)))
         for name, pixels in images.items():
             pub = self._image_pubs.get(name)
             if pub is None:

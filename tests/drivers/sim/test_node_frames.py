@@ -6,7 +6,8 @@ started from the test's thread, so the simulator is built and reset (and
 renders its first frame) in one thread and steps and renders in the node's
 own thread: the rig's situation that once left every frame failing with
 ``EGL_BAD_ACCESS``.  A separate Zenoh session receives what the node
-publishes.
+publishes; the rig's FPV node (``lfh run fpv``, its ``[fpv]`` table from
+``MujocoDroneSim.fpv_node_table``) turns the frames into rows.
 """
 
 from __future__ import annotations
@@ -33,11 +34,18 @@ from bridge import decoding as D  # noqa: E402
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
+from bridge.nodes.fpv_constraints import (  # noqa: E402
+    FpvConstraintNode,
+    FpvNodeSettings,
+    camera_pose,
+)
 from drivers.sim.node import SimNode, SimSettings  # noqa: E402
 from drivers.sim.synthetic import SyntheticSim  # noqa: E402
 from drivers.sim.world import CameraSpec  # noqa: E402
 from lfh_casadi.cli.rig import load_rig, sim_rig_path  # noqa: E402
 from lfh_casadi.cli.run import build_node  # noqa: E402
+from lfh_casadi.constraints.fpv import FpvConstraintSource  # noqa: E402
+from lfh_casadi.errors import ValidationError  # noqa: E402
 from tests.support.net import free_tcp_port as free_port  # noqa: E402
 
 ROBOT = "framestest"
@@ -64,6 +72,7 @@ class Listener:
         self.constraints: list[M.ConstraintArray] = []
         self.images: dict[str, list[M.Image]] = {}
         self.status: list[M.Status] = []
+        self.poses: list[M.Pose] = []
         self.errors: list[str] = []
         self.decoder = D.Decoder(keys)
 
@@ -93,6 +102,8 @@ class Listener:
                 self.constraints.append(msg)
             elif isinstance(msg, M.Image):
                 self.images.setdefault(key.rsplit("/", 1)[1], []).append(msg)
+            elif isinstance(msg, M.Pose):
+                self.poses.append(msg)
             elif isinstance(msg, M.Status) and msg.node == "sim":
                 self.status.append(msg)
             elif msg is None:
@@ -104,7 +115,7 @@ class Listener:
 
 
 def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float,
-             states: int = 0) -> None:
+             states: int = 0, others: tuple[Any, ...] = ()) -> None:
     """Run ``node`` until ``listener`` has ``frames`` rgb frames and ``states`` states (bounded).
 
     Then stop it and wait for its last status. (On a slow software renderer a
@@ -113,12 +124,16 @@ def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float,
     """
     node.start()
     try:
+        for other in others:
+            other.start()
         with listener:
             t_end = time.monotonic() + timeout_s
             while ((listener.count("rgb") < frames or len(listener.t_state) < states)
                    and time.monotonic() < t_end):
                 time.sleep(0.05)
             t_stop_ns = time.time_ns()
+            for other in others:
+                other.stop()
             node.stop()                     # publishes a last status
             t_end = time.monotonic() + 2.0
             while time.monotonic() < t_end and not (
@@ -137,9 +152,11 @@ def mujoco_run():
     ep = f"tcp/127.0.0.1:{free_port()}"
     node = build_node("sim", rig, BusSettings(listen=[ep]))
     node.status_period_s = 0.5
+    fpv = FpvConstraintNode(node.keys, FpvNodeSettings.from_mapping(node.sim.fpv_node_table()),
+                            rig.gains.group_names, BusSettings(connect=[ep]))
     listener = Listener(ep, node)
-    run_node(node, listener, frames=20, timeout_s=20.0, states=60)
-    return {"node": node, "listener": listener}
+    run_node(node, listener, frames=20, timeout_s=20.0, states=60, others=(fpv,))
+    return {"node": node, "listener": listener, "fpv": fpv}
 
 
 @pytest.mark.timeout(60)
@@ -171,8 +188,37 @@ def test_the_mujoco_sim_node_keeps_publishing_state_and_constraints(mujoco_run) 
     # cost every 4th: the frame rendered in step() raised before the state was published)
     ran = steps_run(mujoco_run["node"]) - lst.steps_at_first_state
     assert n_state - 1 >= 0.95 * ran, (n_state, ran)
-    assert len(lst.constraints) >= 5
+    assert len(lst.constraints) >= 5                  # from the FPV node
     assert lst.errors == []
+
+
+@pytest.mark.timeout(60)
+def test_the_mujoco_sim_publishes_frames_and_camera_pose_and_the_fpv_node_makes_the_rows(
+        mujoco_run) -> None:
+    lst, node, fpv = mujoco_run["listener"], mujoco_run["node"], mujoco_run["fpv"]
+    assert not node.publishes_rows and not node.sim.computes_rows
+    with pytest.raises(ValidationError, match="lfh run fpv"):
+        node.sim.constraints()
+    # every frame comes with the camera pose of the same stamp, on pose/fpv
+    pose_of = {p.stamp_ns: p for p in lst.poses}
+    depth = {f.stamp_ns: f for f in lst.images["depth"]}
+    inst = {f.stamp_ns: f for f in lst.images["instances"]}
+    assert set(depth) <= set(pose_of) and len(depth) >= 10
+    # the FPV node's rows (one per frame, stamped like it) equal the simulator's own
+    # in-process source on the same images and pose
+    source = FpvConstraintSource(node.sim.intrinsics, node.sim.fpv_settings())
+    checked = 0
+    for msg in lst.constraints:
+        st = msg.stamp_ns
+        assert st in depth and st in inst, st
+        want = source.constraints(depth[st].to_array(), inst[st].to_array(),
+                                  camera_pose(pose_of[st]))
+        np.testing.assert_array_equal(msg.constraints.h, want.h)
+        np.testing.assert_array_equal(msg.constraints.grad, want.grad)
+        np.testing.assert_array_equal(msg.constraints.group, want.group)
+        checked += want.m
+    assert checked > 0                               # some obstacle was in view
+    assert fpv.counters.get("dropped/frame/garbage") == 0
 
 
 @pytest.mark.timeout(60)
