@@ -286,12 +286,16 @@ def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
          "permission": "allow", "key_exprs": [everything]},
         {"id": "deliver", "messages": ["put", "delete"], "flows": ["egress"],
          "permission": "allow", "key_exprs": [everything]},
+        # the hosts' clock queries (lfh status's offsets; a wall-clock stamp, no command)
+        {"id": "clock", "messages": ["declare_queryable", "query", "reply"],
+         "flows": ["ingress", "egress"], "permission": "allow",
+         "key_exprs": [f"{Keys(robot).prefix}/clock/*"]},
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for host, nodes in hosts.items():
         keys = (everything,) if host == router else host_publications(robot, host, nodes)
-        rule_ids = ["subscribe", "deliver"]
+        rule_ids = ["subscribe", "deliver", "clock"]
         if keys:
             rules.append({"id": f"publish-{host}", "messages": ["put", "delete"],
                           "flows": ["ingress"], "permission": "allow", "key_exprs": list(keys)})
@@ -492,3 +496,12 @@ def write_rig_certs(hosts: Mapping[str, str], out: str | Path, *, force: bool = 
         _write_private(files[f"{host}_key"], private_pem(key))
         files[host].write_bytes(cert.public_bytes(pem))
     return files
+
+
+def markdown_table() -> str:
+    """Return the node -> publishable keys table as Markdown (the one in docs/rig.md)."""
+    lines = ["| node | may publish (under `lfh/<robot>/`) | and its status |", "|---|---|---|"]
+    for node, (keys, status) in NODE_PUBLISHES.items():
+        granted = ", ".join(f"`{k}`" for k in keys) or "—"
+        lines.append(f"| `{node}` | {granted} | {', '.join(f'`status/{s}`' for s in status)} |")
+    return "\n".join(lines) + "\n"

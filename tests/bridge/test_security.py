@@ -148,6 +148,13 @@ def test_every_rig_node_and_driver_has_an_entry_in_the_access_policy() -> None:
     assert not missing, f"add {sorted(missing)} to bridge.security.NODE_PUBLISHES"
 
 
+def test_docs_rig_md_holds_the_current_policy_table() -> None:
+    from tests.support import REPO_ROOT
+
+    text = (REPO_ROOT / "docs" / "rig.md").read_text(encoding="utf-8")
+    assert S.markdown_table() in text, "regenerate with bridge.security.markdown_table()"
+
+
 def test_the_policy_denies_by_default_and_names_hosts_by_certificate() -> None:
     acl = S.access_control(ROBOT, HOSTS, router="drone")
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
