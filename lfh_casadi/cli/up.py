@@ -598,7 +598,9 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
                 lines.append("address: " + ", ".join(addrs))
             rate = {"tello": 10.0, "mock": getattr(args, "state_rate", None),
                     "airsim": None, "mavlink": None}
-            if name in rate:
+            if name in rate and getattr(args, "no_state", False):
+                lines.append("publishes: no state (--no-state)")
+            elif name in rate:
                 publishes(name, "state", rate[name])
                 lines.append("publishes: state at " + (f"{rate[name]:g} Hz" if rate[name]
                                                        else "the vehicle's telemetry rate"))
@@ -621,9 +623,8 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
             continue
         if family == "state" and len(sources) > 1 and node == "haptic":
             warnings.append(f"state: published by {' and '.join(n for n, _ in sources)}; every "
-                            f"consumer sees both streams interleaved. The vehicle drivers have "
-                            f"no switch yet to keep their own state off the bus when "
-                            f"mocap-state provides it")
+                            f"consumer sees both streams interleaved; give the vehicle driver "
+                            f"--no-state where mocap-state provides it")
         if not timeout:
             continue
         if family == "state" and any(n == "mocap-state" for n, _ in sources):
