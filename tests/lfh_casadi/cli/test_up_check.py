@@ -48,7 +48,8 @@ def test_the_papers_rig_says_what_each_node_needs_and_starts_nothing(tmp_path) -
                    "constraints at 50 Hz", "touch:", f"library: {hd}",
                    "tello:", "tello = 192.168.10.1:8889", "record:", "lfh up --check: ok"):
         assert needed in text, needed
-    assert "warning: state: published by mocap-state and tello" in text
+    assert "warning: state:" not in text          # the Tello runs --no-state: one source
+    assert "publishes: no state (--no-state)" in text
     assert "lfh up: started" not in out.stderr
 
 
