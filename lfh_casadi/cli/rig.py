@@ -212,6 +212,21 @@ class Rig:
                                           f"{sorted(self.hosts)}")
         return self.hosts[name]
 
+    def bus_security(self, host: str) -> Any:
+        """Return ``host``'s :class:`bridge.security.BusSecurity` (``None`` without ``[security]``).
+
+        Its TLS files are ``[security] ca`` and ``<certs>/<host>.pem|.key``; the
+        access policy covers every host's nodes, the router host as ``router``.
+        """
+        if self.security is None:
+            return None
+        from bridge.security import BusSecurity, TlsFiles
+
+        self.host(host)
+        return BusSecurity(TlsFiles.for_host(self.security.ca, self.security.certs, host),
+                           self.robot, {h.name: h.nodes for h in self.hosts.values()},
+                           self.router)
+
     def hosts_of(self, node: str) -> tuple[str, ...]:
         """Return the hosts that run ``node`` (empty for a single-host rig)."""
         return tuple(h.name for h in self.hosts.values() if node in h.nodes)

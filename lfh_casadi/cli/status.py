@@ -172,7 +172,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"lfh status: error: {exc}", file=sys.stderr)
             return 2
     if not bus.connect and bus.mode != "router":
-        bus = dataclasses.replace(bus, connect=(endpoint,))
+        security = bus.security
+        if security is None and rig.security is not None:  # the rig's TLS, as that host
+            try:
+                security = rig.bus_security(args.host or rig.router)
+            except ValidationError as exc:
+                print(f"lfh status: error: {exc}", file=sys.stderr)
+                return 2
+        bus = dataclasses.replace(bus, connect=(endpoint,), security=security)
     seconds = args.seconds
     rounds = args.clock_rounds if rig.hosts else 0
     while True:

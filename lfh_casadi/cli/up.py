@@ -216,7 +216,25 @@ def router_settings(rig: Any, host: str) -> Any:
 
     h = rig.host(host)
     connect = () if host == rig.router else (rig.hosts[rig.router].endpoint,)
-    return BusSettings(mode="router", listen=(h.endpoint,), connect=connect)
+    return BusSettings(mode="router", listen=(h.endpoint,), connect=connect,
+                       security=rig.bus_security(host))
+
+
+def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -> list[str]:
+    """Return the command line of node ``name`` on ``host``: it connects to the host's router.
+
+    With ``[security]`` the node gets the host's TLS files and the rig's access
+    policy (``bridge.config.security_args``) and ``--robot``.
+    """
+    from bridge.config import security_args
+
+    cmd = node_command(name, rig, None, rig.host(host).endpoint, out)
+    security = rig.bus_security(host)
+    if security is not None:
+        if name not in rig.drivers:
+            cmd += ["--robot", rig.robot]
+        cmd += security_args(security)
+    return cmd
 
 
 def clock_reply(host: str, now_ns: int) -> bytes:
@@ -318,11 +336,11 @@ def run(args: argparse.Namespace) -> int:
                 failed = True
         for i, name in enumerate(names if not failed else ()):
             if host is not None:  # every node connects to its host's router
-                listen, connect = None, host.endpoint
+                commands[name] = host_node_command(name, rig, host.name, out)
             else:
                 listen = rig.endpoint if i == 0 else None
                 connect = None if i == 0 else rig.endpoint
-            commands[name] = node_command(name, rig, listen, connect, out)
+                commands[name] = node_command(name, rig, listen, connect, out)
             procs.start(name, commands[name])
             if host is None and i == 0 and not wait_for_port(rig.endpoint, 30.0):
                 print(f"lfh up: {name} does not listen on {rig.endpoint}", file=sys.stderr)
@@ -377,20 +395,18 @@ def supervise_once(procs: Rig, rig: Any, restarts: Restarts, commands: dict[str,
         if name == "record":
             n = restarts.count[name]
             base = out if out is not None else Path(rig.record.path_for(rig.robot))
-            cmd = node_command(name, rig, *_bus_flags(cmd), restart_folder(base, n))
+            folder = str(restart_folder(base, n))
+            i = 1 + cmd.index("lfh_casadi.cli.record")
+            if out is not None:    # lfh up's --out, replaced
+                cmd = [*cmd[:i], folder, *cmd[i + 1:]]
+            else:
+                cmd = [*cmd[:i], folder, *cmd[i:]]
         print(f"lfh up: restarting {name} ([supervise] {name} = \"restart\")",
               file=sys.stderr, flush=True)
         procs.start(name, cmd)
     if stop:
         return any(code != 0 for _, code in stop), True
     return False, False
-
-
-def _bus_flags(cmd: Sequence[str]) -> tuple[str | None, str | None]:
-    """Return the ``--listen`` and ``--connect`` values of a node command."""
-    def value(flag: str) -> str | None:
-        return cmd[cmd.index(flag) + 1] if flag in cmd else None
-    return value("--listen"), value("--connect")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
