@@ -252,7 +252,7 @@ def _check_hosts(hosts: Mapping[str, Sequence[str]]) -> dict[str, tuple[str, ...
 
 
 def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
-                   router: str | None = None) -> dict[str, Any]:
+                   router: str | None = None, local: str | None = None) -> dict[str, Any]:
     """Return Zenoh's ``access_control`` section for a rig's hosts (default deny).
 
     A session whose peer presents a certificate with common name ``H`` (a
@@ -275,11 +275,22 @@ def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
         session sees every key arrive from the router's certificate: the
         router host may publish every key of the robot (the router
         itself enforces the policy on what enters it).
+    local
+        The host this session runs on, if known (a key of ``hosts``). Its
+        own certificate on the other end of a link is its own host (a
+        host's router forwarding the rig's traffic to the host's nodes,
+        or a node of the same host), trusted like the router: what the
+        host's sessions publish is checked where it leaves the host, by
+        the session it connects to.
     """
     hosts = _check_hosts(hosts)
     if router is not None and router not in hosts:
         raise ValidationError("router", f"expected one of the hosts {sorted(hosts)}, got "
                                         f"{router!r}")
+    if local is not None and local not in hosts:
+        raise ValidationError("host", f"this host {local!r} is not one of the rig's hosts "
+                                      f"{sorted(hosts)}; give it a [hosts.{local}] table or "
+                                      f"use that host's certificate")
     everything = Keys(robot).all
     rules: list[dict[str, Any]] = [
         {"id": "subscribe", "messages": ["declare_subscriber"], "flows": ["ingress", "egress"],
@@ -294,7 +305,8 @@ def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for host, nodes in hosts.items():
-        keys = (everything,) if host == router else host_publications(robot, host, nodes)
+        trusted = host in (router, local)
+        keys = (everything,) if trusted else host_publications(robot, host, nodes)
         rule_ids = ["subscribe", "deliver", "clock"]
         if keys:
             rules.append({"id": f"publish-{host}", "messages": ["put", "delete"],
@@ -322,25 +334,52 @@ class BusSecurity:
         every host: each session enforces the whole policy on its links).
     router
         The host that runs the Zenoh router (see :func:`access_control`).
+    host
+        The host these sessions run on (see ``local`` in
+        :func:`access_control`); by default the common name of
+        ``tls.cert``.
     """
 
     tls: TlsFiles
     robot: str
     hosts: Mapping[str, Sequence[str]]
     router: str | None = None
+    host: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.tls, TlsFiles):
             raise ValidationError("tls", f"expected TlsFiles, got {self.tls!r}")
         Keys(self.robot)
         hosts = _check_hosts(self.hosts)
-        access_control(self.robot, hosts, self.router)  # raises on a bad node or router
+        host = self.host
+        if host is None and Path(self.tls.cert).is_file():
+            host = certificate_host(self.tls.cert)
+        access_control(self.robot, hosts, self.router, host)  # raises on a bad node or host
         object.__setattr__(self, "hosts", hosts)
+        object.__setattr__(self, "host", host)
 
     def zenoh_sections(self) -> dict[str, Any]:
         """Return ``{config path: value}`` for ``zenoh.Config.insert_json5``."""
         return {"transport/link/tls": tls_section(self.tls),
-                "access_control": access_control(self.robot, self.hosts, self.router)}
+                "access_control": access_control(self.robot, self.hosts, self.router,
+                                                 self.host)}
+
+
+def certificate_host(cert: str | Path) -> str:
+    """Return the common name of the certificate in PEM file ``cert`` (the host it names)."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    try:
+        names = x509.load_pem_x509_certificate(Path(cert).read_bytes()).subject \
+            .get_attributes_for_oid(NameOID.COMMON_NAME)
+    except (OSError, ValueError) as exc:
+        raise ValidationError("tls.cert", f"{str(cert)!r} is not a PEM certificate ({exc}); "
+                              f"make the rig's with `lfh certs RIG --out DIR`") from None
+    if not names:
+        raise ValidationError("tls.cert", f"{str(cert)!r} has no common name; the access "
+                                          f"policy names hosts by it")
+    return str(names[0].value)
 
 
 def parse_acl_flags(values: Sequence[str]) -> dict[str, tuple[str, ...]]:

@@ -272,6 +272,41 @@ def test_the_router_hosts_publications_reach_the_other_host(rig, bus) -> None:
     assert set(got.payloads(KEYS.state.key)) == {b"drone state"}
 
 
+@pytest.mark.timeout(90)
+def test_a_hosts_own_router_forwards_the_rig_to_its_nodes_and_the_rig_router_filters(
+        rig, bus) -> None:
+    # the operator host's router connects to the rig's router (on the drone host); the
+    # operator's node connects to its own router, so every key reaches it under the
+    # operator's own certificate, and what it publishes is checked at the drone's router
+    received = bus["received"]
+    port, local = rig["port"], free_tcp_port()
+    op_router = C.BusSettings(mode="router", listen=[f"tcp/127.0.0.1:{local}"],
+                              connect=[f"tcp/127.0.0.1:{port}"],
+                              security=security(rig["certs"], "operator"))
+    assert op_router.security.host == "operator"  # from the certificate's common name
+    got = Received()
+    with C.open_session(op_router), \
+            C.open_session(C.BusSettings(mode="client", router=f"127.0.0.1:{local}",
+                                         security=security(rig["certs"], "operator"))) as node:
+        sub = node.declare_subscriber(KEYS.all, got)
+        mark = b"operator via its router"
+
+        def publish() -> None:
+            bus["session"].put(KEYS.state.key, b"drone state")
+            node.put(KEYS.cmd_vel.key, mark)
+            node.put(KEYS.state.key, mark)  # not the operator's key: dropped at the rig router
+
+        assert wait_until(lambda: b"drone state" in got.payloads(KEYS.state.key)
+                          and mark in received.payloads(KEYS.cmd_vel.key), 30.0, 0.02,
+                          each=publish), "no traffic through the operator's router"
+        for _ in range(20):
+            publish()
+            time.sleep(0.01)
+        sub.undeclare()
+    assert b"drone state" in got.payloads(KEYS.state.key)
+    assert mark not in received.payloads(KEYS.state.key)
+
+
 def intruder_tls(rig, kind: str) -> dict:
     certs, other = rig["certs"], rig["other"]
     if kind == "no certificate":
