@@ -1,7 +1,26 @@
 """The haptic device as a bus node (``lfh run touch``, ``lfh run keyboard``).
 
-Wire format
------------
+Two loops (``--loop``):
+
+* ``servo`` (the default): the haptic loop closes in this process, in C.
+  The servo (:class:`lfh_casadi.loop.servo.Servo`, its law from the
+  ``[haptic]`` table of ``--rig``, its stylus mapping from the mapping
+  flags) runs in the device's own thread: for ``touch`` the OpenHaptics
+  scheduler calls it (:class:`drivers.devices.servo_device.ServoHapticsDevice`),
+  for ``keyboard`` a C timer thread at ``--rate``
+  (:class:`drivers.devices.servo_device.TimedServo`, fed the keyboard's
+  stylus by this node's thread). :class:`bridge.nodes.servo_loop.ServoLoop`
+  feeds it ``state``, ``constraints`` and ``gains`` from the bus and
+  publishes ``cmd_vel``, ``force``, ``sample`` and ``status/haptic`` per
+  servo tick (its module docstring has the wire format). No ``lfh run
+  haptic`` is needed; button 2 re-centres the servo's mapping, button 1
+  (``--ab-button``) switches the loop's blinded A/B set in this process.
+* ``remote``: the fallback for split hosts, described below: the device
+  publishes ``cmd_vel`` and renders the ``force`` that ``lfh run haptic``
+  computes elsewhere.
+
+Wire format (remote loop)
+-------------------------
 Publishes ``lfh/<robot>/cmd_vel`` (``VelocityCommand``: ``x_vd`` [m/s] in
 the world frame ``frame_id``, stamped with the wall clock) at ``rate_hz``
 (1 kHz by default, the haptic loop answers each one with a force) and
@@ -10,11 +29,15 @@ the world frame ``frame_id``, stamped with the wall clock) at ``rate_hz``
 OpenHaptics HD C API (:class:`drivers.devices.haptic.OpenHapticsDevice`) or the
 terminal (:class:`drivers.devices.keyboard.KeyboardDevice`).
 
+Both loops publish ``lfh/<robot>/status/device``.
+
 Address form
 ------------
-``--hd-lib PATH`` (default ``$LFH_HD_LIB`` or ``libHD.so`` on the loader's
-path) and ``--device NAME`` (default the default device) for ``touch``; the
-bus flags of :func:`bridge.config.add_bus_arguments` for both.
+``--rig RIG.toml`` (servo loop: the ``[haptic]`` and ``[gains]`` tables;
+default the bundled simulated rig), ``--hd-lib PATH`` (default
+``$LFH_HD_LIB`` or ``libHD.so`` on the loader's path) and ``--device NAME``
+(default the default device) for ``touch``; the bus flags of
+:func:`bridge.config.add_bus_arguments` for both.
 
 Frames and units
 ----------------
@@ -90,6 +113,8 @@ class DeviceNodeSettings:
     recentre_button: bool = True
     #: a press of button 1 asks the haptic loop to switch its blinded A/B gain set
     ab_button: bool = False
+    #: Python period of the servo loop's device thread work (buttons, keyboard) [s]
+    servo_poll_s: float = 0.005
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz)
@@ -120,12 +145,25 @@ class DeviceNode(Node):
         Bus session settings.
     name
         Node name (``status/<name>``).
+    loop
+        The servo loop (:class:`bridge.nodes.servo_loop.ServoLoop`; None: the
+        remote loop). Its servo is ticked by ``runner``.
+    runner
+        The servo's runner: the device itself (:class:`ServoHapticsDevice`)
+        or a :class:`TimedServo` fed the device's stylus by this node.
     """
 
-    def __init__(self, keys: Keys, device: HapticDevice,
+    def __init__(self, keys: Keys, device: Any,
                  settings: DeviceNodeSettings = DeviceNodeSettings(),
-                 bus: BusSettings | None = None, name: str = "device") -> None:
-        super().__init__(name, keys, bus, period_s=1.0 / settings.rate_hz)
+                 bus: BusSettings | None = None, name: str = "device", *,
+                 loop: Any = None, runner: Any = None) -> None:
+        if (loop is None) != (runner is None):
+            raise ValidationError("runner", "the servo loop needs its runner (and only it)")
+        period = 1.0 / settings.rate_hz
+        if loop is not None and runner is device:  # the device ticks the servo: buttons only
+            period = max(period, settings.servo_poll_s)
+        super().__init__(name, keys, bus, period_s=period)
+        self.loop, self.runner = loop, runner
         self.device = device
         self.settings = settings
         self.mapping = settings.mapping
@@ -151,13 +189,28 @@ class DeviceNode(Node):
             raise
 
     def _declare(self, session: Any) -> None:
+        self._next_t = time.monotonic()
+        if self.loop is not None:
+            self.loop.attach(self, session)
+            if self.runner is not self.device:
+                self.runner.start()
+            self.loop.start()
+            return
         self._cmd_pub = session.declare_publisher(self.keys.cmd_vel.key)
         if self.settings.ab_button:
             self._gains_pub = session.declare_publisher(self.keys.gains.key)
         self.subscribe(self.keys.force.key, self._on_force, "force")
-        self._next_t = time.monotonic()
 
     def _finish(self) -> None:
+        if self.loop is not None:
+            try:
+                if self.runner is not self.device:
+                    self.runner.stop()
+            finally:
+                self.device.stop()   # a servo device renders zero, then releases
+                self.loop.close()    # the last records, a zero cmd_vel and force
+                self.loop.servo.close()
+            return
         try:
             self.device.command_force(np.zeros(3))
             self._publish(np.zeros(3))
@@ -188,18 +241,28 @@ class DeviceNode(Node):
             self.counters.add("fault/device")
             log.error("%s: device fault: %s; sending a zero command and going silent",
                       self.name, exc)
-            self._publish(np.zeros(3))
+            if self.loop is not None:
+                self.loop.send_stop()
+            else:
+                self._publish(np.zeros(3))
             return
         s = self.settings
         if (self._first and s.recentre_on_start) or (
                 s.recentre_button and reading.buttons & HD_DEVICE_BUTTON_2):
             self.mapping = self.mapping.with_neutral(reading.pos_mm)
+            if self.loop is not None:
+                self.loop.servo.configure(self.loop.servo.settings, self.mapping)
             self.counters.add("recentre")
         self._first = False
         pressed = bool(reading.buttons & HD_DEVICE_BUTTON_1)
-        if pressed and not self._button_1 and self._gains_pub is not None:
+        if pressed and not self._button_1 and s.ab_button:
             self._request_switch()
         self._button_1 = pressed
+        if self.loop is not None:
+            if self.runner is not self.device:
+                self.runner.set_stylus(reading.pos_mm)
+            self.rates["cmd_vel"].tick()
+            return
         vel = stylus_to_velocity(reading.pos_mm, self.mapping)
         self.last_vel_m_s = vel
         self._publish(vel)
@@ -209,8 +272,13 @@ class DeviceNode(Node):
         """Ask the haptic loop for its other gain set (a label-free ``switch:toggle``)."""
         from bridge.nodes.haptic import switch_request
 
-        self._gains_pub.put(M.encode(switch_request("toggle", time.time_ns())))
         self.counters.add("ab/switch_requests")
+        if self.loop is not None:        # the loop is in this process
+            self.loop.loop_gains.switch("toggle")
+            return
+        if self._gains_pub is None:
+            return
+        self._gains_pub.put(M.encode(switch_request("toggle", time.time_ns())))
 
     # -------------------------------------------------------------- force
 
@@ -236,6 +304,13 @@ class DeviceNode(Node):
                 rates[k] = max(0.0, float(v))
         if self._fault is not None:
             return rates, M.WATCHDOG_TRIPPED, f"device fault: {self._fault}"
+        if self.loop is not None:
+            last = self.loop.last
+            if last is None:
+                return rates, M.WATCHDOG_WARN, "no servo tick yet"
+            v = last["x_vd"]
+            return rates, M.WATCHDOG_OK, (f"servo loop: x_vd ({v[0]:.2f}, {v[1]:.2f}, "
+                                          f"{v[2]:.2f}) m/s")
         age = now - self._last_force_rx
         if age > self.device.force_timeout_s:
             since = "ever" if math.isinf(age) else f"{age:.2f} s"
@@ -300,7 +375,16 @@ def build_parser(prog: str, keyboard: bool) -> argparse.ArgumentParser:
         p.add_argument("--ab-button", action="store_true",
                        help="button 1 switches the haptic loop's blinded A/B gain set")
     p.add_argument("--rate", type=float, default=1000.0 if not keyboard else 200.0,
-                   metavar="HZ", help="cmd_vel rate (default 1000; keyboard 200)")
+                   metavar="HZ", help="servo tick rate (keyboard's C timer; touch: the HD "
+                                      "scheduler's nominal rate) or, remote loop, cmd_vel "
+                                      "rate (default 1000; keyboard 200)")
+    p.add_argument("--loop", choices=("servo", "remote"), default="servo",
+                   help="servo: the haptic loop runs here, in C, in the device's thread "
+                        "(default); remote: publish cmd_vel and render the force of lfh run "
+                        "haptic elsewhere (split hosts)")
+    p.add_argument("--rig", metavar="RIG.toml",
+                   help="servo loop: the rig whose [haptic] and [gains] it uses (default: "
+                        "the bundled simulated rig)")
     add_run_arguments(p)  # the stylus mapping group comes before the bus flags
     _add_mapping_arguments(p)
     add_bus_arguments(p)
@@ -313,6 +397,12 @@ def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
 
     def build_node(args: argparse.Namespace, bus: BusSettings) -> DeviceNode:
         mapping = _mapping_from_args(args)
+        settings = DeviceNodeSettings(args.rate, mapping,
+                                      1.0 if keyboard else args.force_scale,
+                                      recentre_on_start=args.recentre,
+                                      ab_button=getattr(args, "ab_button", False))
+        if args.loop == "servo":
+            return servo_device_node(args, bus, settings, keyboard)
         device: HapticDevice
         if keyboard:
             from drivers.devices.keyboard import KeyboardDevice
@@ -323,14 +413,47 @@ def _run(argv: Sequence[str] | None, keyboard: bool) -> int:
 
             device = OpenHapticsDevice(args.hd_lib, args.device, args.max_force,
                                        args.force_timeout)
-        settings = DeviceNodeSettings(args.rate, mapping,
-                                      1.0 if keyboard else args.force_scale,
-                                      recentre_on_start=args.recentre,
-                                      ab_button=getattr(args, "ab_button", False))
         return DeviceNode(Keys(args.robot), device, settings, bus)
 
     return run_driver(args, build_node, (HapticDeviceError, ValidationError, OSError),
                       to_stderr(prog))
+
+
+def servo_device_node(args: argparse.Namespace, bus: BusSettings,
+                      settings: DeviceNodeSettings, keyboard: bool) -> DeviceNode:
+    """Return the device node of the servo loop (``--loop servo``; see the module docstring)."""
+    from bridge.nodes.servo_loop import ServoLoop, read_rig_loop, servo_settings
+    from drivers.devices.servo_device import ServoHapticsDevice, TimedServo
+    from lfh_casadi.loop.servo import Servo
+
+    if args.rig is None:
+        from importlib.resources import files
+
+        rig_path = str(files("lfh_casadi") / "data" / "sim-rig.toml")
+    else:
+        rig_path = args.rig
+    haptic, gains = read_rig_loop(rig_path)
+    if settings.mapping.dim != haptic.dim:
+        raise ValidationError("dim", f"--dim {settings.mapping.dim} differs from the rig's "
+                                     f"haptic.dim {haptic.dim}")
+    device_max = 3.0 if keyboard else args.max_force
+    servo = Servo(servo_settings(haptic, force_scale=settings.force_scale,
+                                 device_max_force_n=device_max, ring_capacity=1 << 14),
+                  settings.mapping)
+    try:
+        if keyboard:
+            from drivers.devices.keyboard import KeyboardDevice
+
+            device: Any = KeyboardDevice()
+            runner: Any = TimedServo(servo, settings.rate_hz)
+        else:
+            device = runner = ServoHapticsDevice(servo, args.hd_lib, args.device,
+                                                 rate_hz=settings.rate_hz)
+        loop = ServoLoop(Keys(args.robot), gains, haptic, servo, runner_stats=runner.stats)
+    except BaseException:
+        servo.close()
+        raise
+    return DeviceNode(Keys(args.robot), device, settings, bus, loop=loop, runner=runner)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
