@@ -15,8 +15,11 @@ explained there). The pose's ``stamp_ns`` is its capture time: the filter
 takes it as the sample time, and the published state is carried from it to
 the moment of publishing (latency compensation), which is the state's
 ``stamp_ns``. Stamps must be this machine's wall clock (``time.time_ns()``),
-as the mocap node's are. The orientation is the pose's; the angular
-velocity is not estimated (zero).
+as the mocap node's are. The orientation is the pose's; the body angular
+velocity comes from the quaternion stream
+(:class:`lfh_casadi.estimation.attitude.AngularRateEstimator`: the relative
+rotation between consecutive accepted poses over their stamps' interval,
+low-passed with ``ang_vel_tau_s``), restarted with every new track.
 
 Failsafes
 ---------
@@ -48,6 +51,7 @@ from bridge.config import BusSettings
 from bridge.keys import Keys, _check_name
 from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
+from lfh_casadi.estimation.attitude import AngularRateEstimator, AngularRateSettings
 from lfh_casadi.estimation.mocap import MocapFilter, MocapFilterSettings, Update
 
 
@@ -71,6 +75,10 @@ class MocapStateSettings:
     child_frame_id: str = "base_link"
     #: the filter
     filter: MocapFilterSettings = field(default_factory=MocapFilterSettings)
+    #: low-pass time constant of the angular velocity [s]
+    ang_vel_tau_s: float = 0.02
+    #: orientation changes faster than this are tracking glitches, skipped [rad/s]
+    max_ang_vel_rad_s: float = 35.0
 
     def __post_init__(self) -> None:
         _check_name("body", self.body)
@@ -80,6 +88,18 @@ class MocapStateSettings:
                                                    f"{self.mocap_rate_hz!r}")
         if not isinstance(self.filter, MocapFilterSettings):
             raise ValidationError("filter", "expected MocapFilterSettings")
+        self.rate_settings  # noqa: B018 - validates ang_vel_tau_s, max_ang_vel_rad_s
+
+    @property
+    def rate_settings(self) -> AngularRateSettings:
+        """The angular velocity estimator's settings (its gap limit is the filter's)."""
+        try:
+            return AngularRateSettings(self.ang_vel_tau_s, self.filter.max_gap_s,
+                                       self.max_ang_vel_rad_s)
+        except ValidationError as exc:
+            name = {"tau_s": "ang_vel_tau_s", "max_rate_rad_s": "max_ang_vel_rad_s"}.get(
+                exc.field, exc.field)
+            raise ValidationError(name, str(exc).split(": ", 1)[-1]) from None
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any]) -> MocapStateSettings:
@@ -118,6 +138,7 @@ class MocapStateNode(Node):
         super().__init__(name, keys, bus, period_s=0.005)
         self.settings = settings
         self.filter = MocapFilter(settings.filter)
+        self.rate = AngularRateEstimator(settings.rate_settings)
         self._lock = threading.Lock()
         self.rates = {"pose": RateMeter(), "state": RateMeter()}
         self.published = 0
@@ -139,6 +160,11 @@ class MocapStateNode(Node):
         self.rates["pose"].tick()
         with self._lock:
             result = self.filter.update(msg.pos_m, msg.stamp_ns)
+            if result is Update.STARTED or result is Update.LOST:
+                self.rate.reset()
+            if result is Update.STARTED or result is Update.ACCEPTED:
+                self.rate.update(msg.quat_xyzw, msg.stamp_ns)
+            ang_vel = self.rate.rate_rad_s
             now_ns = time.time_ns()
             est = self.filter.estimate(now_ns)
         if result is Update.OUTLIER:
@@ -153,7 +179,7 @@ class MocapStateNode(Node):
             self._was_ready = True
             if self._lost_once:
                 self.counters.add("tracking/recovered")
-        self._pub.put(M.encode(M.State(est.pos_m, est.vel_m_s, msg.quat_xyzw,
+        self._pub.put(M.encode(M.State(est.pos_m, est.vel_m_s, msg.quat_xyzw, ang_vel,
                                        stamp_ns=now_ns, frame_id=self.settings.frame_id,
                                        child_frame_id=self.settings.child_frame_id)))
         self._last_predicted_s = est.predicted_s

@@ -4,6 +4,7 @@ A scripted trajectory (a circle at 1 m/s, analytic velocity) is "captured"
 with 0.2 mm noise and published 3 ms after its capture stamp, as a mocap
 node would. Checked: the state's velocity against the analytic one, the
 latency compensation (the state holds for its own stamp, not the pose's),
+the angular velocity of the body's yaw (nose along the circle: 1 rad/s),
 outliers rejected, a dropout that goes stale (no state, TRIPPED status) and
 a recovery without a jump.
 """
@@ -60,11 +61,14 @@ class Mocap:
             if self.paused.is_set():
                 continue
             stamp = time.time_ns() - int(DELAY_S * 1e9)        # captured 3 ms ago
-            p, _ = truth((stamp - self.t0_ns) * 1e-9)
+            t = (stamp - self.t0_ns) * 1e-9
+            p, _ = truth(t)
             p = p + self.rng.normal(0.0, NOISE_M, 3)
+            yaw = t + np.pi / 2                                  # the nose along the circle
+            q = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]
             if k in self.outlier_at:
                 p = p + np.array([0.0, 0.0, 0.12])               # a reflection, 12 cm off
-            self.pub.put(M.encode(M.Pose(p, stamp_ns=stamp)))
+            self.pub.put(M.encode(M.Pose(p, q, stamp_ns=stamp)))
             self.sent += 1
 
 
@@ -93,6 +97,10 @@ def test_state_from_noisy_poses_tracks_the_truth_rejects_outliers_and_goes_stale
                        for st, tt, ok in zip(flight, t, keep, strict=True) if ok]
             rms = float(np.sqrt(np.mean(np.square(vel_err))))
             assert rms <= 0.05                                   # 5 % of 1 m/s
+            # the body turns at 1 rad/s about z (yaw rate = speed / radius)
+            w_err = [np.linalg.norm(st.ang_vel_rad_s - [0.0, 0.0, 1.0])
+                     for st, ok in zip(flight, keep, strict=True) if ok]
+            assert max(w_err) < 1e-3, max(w_err)
             # the state holds for its own stamp: the 3 ms (+ bus) delay is compensated
             pos_err = np.array([np.linalg.norm(st.pos_m - truth(tt)[0])
                                 for st, tt, ok in zip(flight, t, keep, strict=True) if ok])
@@ -103,7 +111,8 @@ def test_state_from_noisy_poses_tracks_the_truth_rejects_outliers_and_goes_stale
 
             # dropout: the drone is lost for 0.3 s
             mocap.paused.set()
-            assert wait_until(lambda: node.counters.get("tracking/lost") == 1, timeout_s=2.0)
+            assert wait_until(lambda: node.counters.get("tracking/lost") == 1, timeout_s=2.0), \
+                node.counters.snapshot()
             time.sleep(0.05)
             n_lost = len(states)
             assert wait_until(lambda: any(st.watchdog == M.WATCHDOG_TRIPPED
