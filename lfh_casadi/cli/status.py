@@ -179,7 +179,9 @@ def run(args: argparse.Namespace) -> int:
             except ValidationError as exc:
                 print(f"lfh status: error: {exc}", file=sys.stderr)
                 return 2
-        bus = dataclasses.replace(bus, connect=(endpoint,), security=security)
+        mode = "client" if rig.hosts else bus.mode   # through a host's router
+        bus = dataclasses.replace(bus, mode=mode, listen=None if mode == "client" else bus.listen,
+                                  connect=(endpoint,), security=security)
     seconds = args.seconds
     rounds = args.clock_rounds if rig.hosts else 0
     while True:

@@ -16,7 +16,7 @@ A rig that names ``[hosts]`` runs one part per machine: ``lfh up RIG
 --host NAME`` starts that host's Zenoh router (a child process, ``python -m
 lfh_casadi.cli.up --router RIG NAME``) on the host's ``endpoint`` (the
 rig's ``router`` host listens; every other host's router also connects to
-it), then the host's nodes, each connecting to its own host's router. The
+it), then the host's nodes, each a Zenoh client of its own host's router. The
 router answers clock queries on ``lfh/<robot>/clock/<host>`` (``lfh
 status`` measures each host's clock offset with them).
 
@@ -221,14 +221,16 @@ def router_settings(rig: Any, host: str) -> Any:
 
 
 def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -> list[str]:
-    """Return the command line of node ``name`` on ``host``: it connects to the host's router.
+    """Return the command line of node ``name`` on ``host``: a client of the host's router.
 
-    With ``[security]`` the node gets the host's TLS files and the rig's access
-    policy (``bridge.config.security_args``) and ``--robot``.
+    Clients, not peers: the router routes every message, so two nodes of one
+    host need no direct link (peers would gossip loopback locators whose TLS
+    name checks fail). With ``[security]`` the node gets the host's TLS files
+    and the rig's access policy (``bridge.config.security_args``) and ``--robot``.
     """
     from bridge.config import security_args
 
-    cmd = node_command(name, rig, None, rig.host(host).endpoint, out)
+    cmd = node_command(name, rig, None, rig.host(host).endpoint, out) + ["--mode", "client"]
     security = rig.bus_security(host)
     if security is not None:
         if name not in rig.drivers:
@@ -656,6 +658,12 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
     return needs, warnings, errors
 
 
+def _is_loopback(endpoint: str) -> bool:
+    from bridge.security import is_loopback
+
+    return is_loopback(endpoint)
+
+
 def _fmt_addr(value: Any) -> str:
     if isinstance(value, tuple) and len(value) == 2:
         return f"{value[0]}:{value[1]}"
@@ -667,8 +675,32 @@ def print_check(rig: Any) -> int:
     needs, warnings, errors = check_rig(rig)
     print(f"rig {rig.path}: robot {rig.robot}, endpoint {rig.endpoint}, nodes "
           f"{', '.join(rig.nodes)}")
-    for line in needs:
-        print(f"  {line}")
+    blocks: dict[str, list[str]] = {}
+    name = ""
+    for line in needs:  # "node:" then its indented lines
+        if not line.startswith(" "):
+            name = line.rstrip(":")
+        blocks.setdefault(name, []).append(line)
+    for h in rig.hosts.values():
+        role = "the rig's router" if h.name == rig.router else f"router -> {rig.router}"
+        print(f"host {h.name} ({h.endpoint}, {role}): lfh up RIG --host {h.name}")
+        for n in h.nodes:
+            for line in blocks.get(n, []):
+                print(f"    {line}")
+        if rig.security is not None:
+            files = (rig.security.cert(h.name), rig.security.key(h.name))
+            if h.name == rig.router:
+                files = (rig.security.ca, *files)
+            for f in files:
+                if not Path(f).is_file():
+                    errors.append(f"security: {h.name} needs {f} (not found): make the "
+                                  f"rig's certificates with `lfh certs RIG --out DIR`")
+        elif not all(_is_loopback(e) for e in (h.endpoint, rig.endpoint)):
+            errors.append(f"hosts.{h.name}.endpoint: {h.endpoint} is beyond loopback: the "
+                          f"bus there needs a [security] table (lfh certs RIG --out DIR)")
+    if not rig.hosts:
+        for line in needs:
+            print(f"  {line}")
     for w in warnings:
         print(f"warning: {w}")
     for e in errors:

@@ -169,7 +169,7 @@ def test_a_host_node_gets_the_hosts_certificate_and_the_rigs_policy(tmp_path) ->
     assert cmd[cmd.index("--robot") + 1] == "r1"
     assert cmd[cmd.index("--tls-cert") + 1] == str(tmp_path / "certs" / "drone.pem")
     assert cmd[cmd.index("--acl-router") + 1] == "drone"
-    assert "--listen" not in cmd
+    assert "--listen" not in cmd and cmd[cmd.index("--mode") + 1] == "client"
 
 
 @pytest.mark.parametrize("true_offset_ns, up_ns, down_ns", [
