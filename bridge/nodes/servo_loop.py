@@ -506,13 +506,17 @@ class ServoLoop:
     def stats(self) -> dict[str, int]:
         """Return the servo's counters for the status (``servo/*``)."""
         sv = self.servo
-        out = {"servo/ticks": sv.ticks, "servo/overflows": sv.overflows}
+        try:
+            out = {"servo/ticks": sv.ticks, "servo/overflows": sv.overflows}
+        except ValidationError:   # the servo is closed: its last counters
+            return dict(getattr(self, "_last_stats", {}))
         if self._runner_stats is not None:
             r = self._runner_stats()
             out.update({"servo/ticks": int(r.get("ticks", sv.ticks)),
                         "servo/missed": int(r.get("missed", 0)),
                         "servo/realtime": int(r.get("realtime", 0)),
                         "servo/max_period_ms": int(math.ceil(r.get("max_period_ms", 0.0)))})
+        self._last_stats = out
         return out
 
     def status(self) -> M.Status:
