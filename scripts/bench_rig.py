@@ -27,10 +27,16 @@ the bench's own).
   obstacles) and the grids' build time at start; then the same update
   without the bus (``scene``), to tell the computation from the process's
   other work (its Zenoh threads, the GIL).
+* **video** (the Tello's H.264 stream, ``scripts/bench_video.py``'s own
+  functions, loaded from that file): decode frames/s at 960x720 (scale 1
+  and 0.5; target >= 30 frames/s) and end-to-end frame latency, the
+  datagrams sent over UDP at 30 frames/s to the node's video feed and the
+  ``Image`` received by another Zenoh session. ``--no-video`` leaves it out
+  (PyAV missing: the rows say so).
 
 Usage::
 
-    python scripts/bench_rig.py [--seconds 5] [--json FILE]
+    python scripts/bench_rig.py [--seconds 5] [--no-video] [--json FILE]
 """
 
 from __future__ import annotations
@@ -256,6 +262,38 @@ def table(rows: list[dict[str, Any]], title: str) -> str:
     return "\n".join(lines)
 
 
+def bench_video_module() -> Any:
+    """Return ``scripts/bench_video.py`` as a module (its functions, not a copy)."""
+    import importlib.util
+
+    path = Path(__file__).with_name("bench_video.py")
+    spec = importlib.util.spec_from_file_location("bench_video", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def bench_video(seconds: float, frames: int = 90, fps: float = 30.0,
+                size: tuple[int, int] = (960, 720)) -> list[dict[str, Any]]:
+    """Decode rate and end-to-end frame latency of the Tello video (bench_video's rows)."""
+    try:
+        bv = bench_video_module()
+    except ModuleNotFoundError as exc:   # PyAV (the tello extra's av) missing
+        return [{"what": f"video skipped: {exc.name} is not installed"}]
+    clip = bv.clip_frames(frames, size[0], size[1])
+    units = [bv.datagrams(u) for u in bv.encode_clip(clip, int(round(fps)))]
+    rows = []
+    for what, scale in (("decode", 1.0), ("decode", 0.5)):
+        rows.append({"what": what, "scale": scale, **bv.decode_run(units, scale, False)})
+    rows.append({"what": "end-to-end", "scale": 1.0,
+                 **bv.end_to_end(units, fps, seconds, 1.0)})
+    return [{"what": r["what"], "size": f"{size[0]}x{size[1]}", "scale": r["scale"],
+             "frames": r["frames"], "frames_s": round(r["fps"], 1),
+             "p50_ms": round(r["p50_ms"], 2), "p99_ms": round(r["p99_ms"], 2),
+             "max_ms": round(r["max_ms"], 2), "errors": r["errors"]} for r in rows]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmarks, print the tables, optionally write them as JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -263,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.0002, help="pose noise [m] (0.0002)")
     p.add_argument("--speed", type=float, default=1.0, help="drone speed [m/s] (1.0)")
     p.add_argument("--sdf-rate", type=float, default=100.0, help="sdf rate_hz (100)")
+    p.add_argument("--no-video", action="store_true", help="leave the video rows out")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the results here")
     args = p.parse_args(argv)
     state = [bench_mocap_state(r, args.speed, args.noise, args.seconds, free_tcp_port())
@@ -278,9 +317,14 @@ def main(argv: list[str] | None = None) -> int:
     print(table(sdf, "sdf constraint node (target: update_ms_p99 <= 5 at 50 obstacles)"))
     print()
     print(table(scene, "the same update without the bus (poses applied, rows computed)"))
+    video = [] if args.no_video else bench_video(args.seconds)
+    if video:
+        print()
+        print(table(video, "Tello video, 960x720 H.264 (target: decode frames_s >= 30 at "
+                           "scale 1)"))
     if args.json:
         args.json.write_text(json.dumps({"mocap_state": state, "filter": filt, "sdf": sdf,
-                                         "scene": scene},
+                                         "scene": scene, "video": video},
                                         indent=2))
     return 0
 
