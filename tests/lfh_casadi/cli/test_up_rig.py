@@ -1,7 +1,8 @@
 """The whole simulated rig over Zenoh on 127.0.0.1, as separate processes.
 
-scripted stylus -> haptic loop -> simulated drone -> recorder -> ``lfh fit`` on
-the recording; ``lfh status`` while it runs; a subscriber written only with
+scripted stylus with the haptic loop in its process (the C servo on a C timer
+thread, ``--loop servo``) -> simulated drone -> recorder -> ``lfh fit`` on the
+recording; ``lfh status`` while it runs; a subscriber written only with
 eclipse-zenoh and rosbags decodes every key of the README's table; Ctrl-C
 (SIGINT) stops ``lfh up`` cleanly.
 """
@@ -126,8 +127,9 @@ def test_lfh_up_runs_every_node_and_ctrl_c_stops_it_cleanly(rig_run) -> None:
     log = "".join(rig_run["log"])
     assert rig_run["up_code"] == 0, log
     assert rig_run["stop_s"] < 15, log
-    for name in ("haptic", "sim", "stylus", "recorder"):
+    for name in ("sim", "stylus", "recorder"):
         assert f"lfh: {name} stopped" in log, log
+    assert "lfh: haptic" not in log, log     # no separate haptic-loop process: the servo loop
     assert (rig_run["out"] / "metadata.yaml").exists()       # closed, not killed
 
 
@@ -144,6 +146,10 @@ def test_lfh_status_shows_each_nodes_rate_faults_and_watchdog(rig_run) -> None:
     assert nodes["sim"]["rates_hz"]["step"] > 25
     assert nodes["haptic"]["watchdog"] in (0, 1, 2)
     assert "steps" in nodes["haptic"]["counters"]
+    # status/haptic comes from the servo loop in the stylus process: the C servo's counters
+    servo = nodes["haptic"]["counters"]
+    assert servo["servo/ticks"] > 300 and servo["servo/overflows"] == 0, servo
+    assert "servo/missed" in servo and "servo/realtime" in servo
 
 
 @pytest.mark.timeout(120)
