@@ -1,9 +1,10 @@
 """``lfh run NAME`` runs drivers as well as rig nodes; rig files start drivers; ``lfh up`` flies.
 
-The end-to-end test starts the shipped ``mavlink-rig.toml`` (haptic loop,
-scripted stylus, MAVLink driver, recorder) with ``lfh up`` against the
-pymavlink vehicle peer, all on 127.0.0.1 with explicit ports and multicast
-scouting off, and stops it with SIGINT.
+The end-to-end test starts the shipped ``mavlink-rig.toml`` (scripted
+stylus with the haptic loop's C servo in its process, MAVLink driver,
+recorder) with ``lfh up`` against the pymavlink vehicle peer, all on
+127.0.0.1 with explicit ports and multicast scouting off, and stops it with
+SIGINT.
 """
 
 from __future__ import annotations
@@ -244,7 +245,8 @@ def test_an_unknown_node_name_lists_the_drivers_too() -> None:
 
 def test_the_shipped_mavlink_rig_runs_the_loop_the_stylus_the_driver_and_the_recorder() -> None:
     rig = load_rig(MAVLINK_RIG)
-    assert rig.nodes == ("haptic", "stylus", "mavlink", "record")
+    assert rig.nodes == ("stylus", "mavlink", "record")
+    assert rig.stylus.loop == "servo"        # the haptic loop runs in the stylus process
     assert "--address" in rig.drivers["mavlink"].args
 
 
@@ -298,7 +300,7 @@ def test_lfh_up_of_the_mavlink_rig_flies_the_vehicle_and_stops_cleanly_on_sigint
     assert code == 0, text_log
     assert stop_s < 15, text_log
     assert "lfh: mavlink running on lfh/uptest/" in text_log, text_log
-    for name in ("haptic", "stylus", "mavlink", "recorder"):
+    for name in ("stylus", "mavlink", "recorder"):
         assert f"lfh: {name} stopped" in text_log, text_log
     assert last == (0.0, 0.0, 0.0)                 # the driver held the vehicle on its way out
     assert (out / "metadata.yaml").exists()         # the recorder closed its bag
