@@ -258,3 +258,11 @@ def test_a_failing_camera_is_counted_and_state_and_rows_keep_flowing() -> None:
     assert listener.images == {}
     c = node.counters.snapshot()
     assert c.get("fault/camera", 0) > 0 and c.get("fault/periodic", 0) == 0, c
+
+
+def test_the_bundled_mujoco_fpv_rig_runs_the_fpv_node_with_the_simulators_own_settings(
+        mujoco_run) -> None:
+    rig = load_rig(sim_rig_path().with_name("mujoco-fpv-rig.toml"))
+    assert rig.sim.simulator == "mujoco-fpv" and "fpv" in rig.nodes
+    assert rig.fpv == FpvNodeSettings.from_mapping(mujoco_run["node"].sim.fpv_node_table())
+    assert rig.fpv.source_settings(rig.gains.group_names) == mujoco_run["node"].sim.fpv_settings()
