@@ -116,6 +116,10 @@ class HapticSettings(LawSettings):
     ab_start: str = "A"
     #: frame of the published force
     frame_id: str = "world"
+    #: propagate each row to the tick with the latest state (lfh_servo.h; False: hold them)
+    propagate: bool = True
+    #: longest extrapolation of a state's position with its velocity [s]
+    propagate_max_s: float = 0.1
 
     def __post_init__(self) -> None:
         """Check every field (see :meth:`LawSettings.__post_init__`)."""

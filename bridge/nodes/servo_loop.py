@@ -103,12 +103,15 @@ def servo_settings(haptic: HapticSettings, **device: Any) -> ServoSettings:
     haptic
         The loop's settings (``dim``, ``m_max``, ``k_f``, ``f_max``,
         ``dt_ref``, ``stale_s``, ``ramp_s``, ``default_gains``: the same
-        fields ``lfh run haptic`` reads).
+        fields ``lfh run haptic`` reads) and its ``propagate``, ``propagate_max_s``.
     **device
         Fields of :class:`~lfh_casadi.loop.servo.ServoSettings` beyond the
         law's (``force_scale``, ``device_max_force_n``, ``propagate``, ...).
     """
     law = {f.name: getattr(haptic, f.name) for f in dataclasses.fields(LawSettings)}
+    for name in ("propagate", "propagate_max_s"):   # the rows' propagation, [haptic] too
+        if hasattr(haptic, name):
+            device.setdefault(name, getattr(haptic, name))
     return ServoSettings(**law, **device)
 
 
@@ -169,6 +172,101 @@ class _Used(NamedTuple):
     frame_id: str
 
 
+class TickSamples:
+    """The parts of a tick's ``Sample`` that come from its servo record (shared by both loops).
+
+    Keeps the rows sets handed to the servo by id, so a record's rows
+    (``rows_id``, each slot's ``index`` and propagated ``h``) become the
+    sample's rows, and advances the loop's gains table with the records so
+    the sample carries the gains of its tick.
+
+    Parameters
+    ----------
+    loop_gains
+        The loop's gains (its lock is held around :meth:`rows_and_gains`).
+    dim, frame_id
+        The loop's dimension and frame.
+    """
+
+    def __init__(self, loop_gains: LoopGains, dim: int, frame_id: str) -> None:
+        self.loop_gains, self.dim, self.frame_id = loop_gains, dim, frame_id
+        self._rows: OrderedDict[int, tuple[Any, ConstraintSet]] = OrderedDict()
+        #: the Python table ramps once the ticks use the gains set of this id
+        self.ramp_from_id = 0
+        self.unknown_rows = 0
+        empty = ConstraintSet.empty(dim)
+        self._empty = _Rows(empty.h, empty.grad, empty.hess, empty.group)
+
+    def remember(self, rows_id: int, msg: Any, rows: ConstraintSet) -> None:
+        """Keep the rows set ``rows_id`` (of message ``msg``) for the records that use it."""
+        self._rows[rows_id] = (msg, rows)
+        while len(self._rows) > _ROWS_KEPT:
+            self._rows.popitem(last=False)
+
+    def rows(self, rec: np.void) -> _Used:
+        """Return the rows message of a record: the rows its QP took, ``h`` propagated."""
+        n = int(rec["n_rows"])
+        entry = self._rows.get(int(rec["rows_id"]))
+        if entry is None and n:
+            self.unknown_rows += 1   # the rows set was dropped from memory
+        if entry is None or n == 0:
+            stamp = entry[0].stamp_ns if entry is not None else 0
+            return _Used(self._empty, stamp,
+                         self.frame_id if entry is None else entry[0].frame_id)
+        msg, rows = entry
+        slots = rec["rows"][:n]
+        idx = slots["index"]
+        return _Used(_Rows(slots["h"].copy(), rows.grad[idx], rows.hess[idx],
+                           rows.group[idx]), msg.stamp_ns, msg.frame_id)
+
+    def gains(self, rec: np.void, used: _Used) -> M.Gains:
+        """Return the gains message of a tick: the table advanced to the tick."""
+        lg = self.loop_gains
+        table = lg.table
+        if table.ramping and int(rec["gains_id"]) >= self.ramp_from_id:
+            table.advance(float(rec["t"]))   # starts at the tick that first used the set
+        if table.version != lg.version:
+            lg.rebuild(ramp_tick=True)
+        msg = lg.message
+        n = int(rec["n_rows"])
+        if table.ramping and n:
+            # the servo's own per-row gains of this tick (exactly what the QP used)
+            k1, k2 = msg.k1.copy(), msg.k2.copy()
+            slots = rec["rows"][:n]
+            k1[used.constraints.group] = slots["k1"]
+            k2[used.constraints.group] = slots["k2"]
+            out = object.__new__(M.Gains)
+            for name, value in (("group_names", msg.group_names), ("k1", k1), ("k2", k2),
+                                ("source", msg.source), ("stamp_ns", msg.stamp_ns)):
+                object.__setattr__(out, name, value)
+            msg = out
+        return msg
+
+
+def hand_rows(servo: Servo, msg: Any, loop_gains: LoopGains, lock: threading.Lock,
+              samples: TickSamples, fault: Callable[..., None], m_max: int,
+              stamp: float) -> None:
+    """Hand a received ``ConstraintArray`` to the servo (the closest rows if too many).
+
+    Rows past ``m_max`` are counted (``rows/truncated``: the servo's QP takes
+    the closest); groups the table does not have get the default gains
+    (``rows/unknown_group``), so the samples name them.
+    """
+    rows = msg.constraints
+    if rows.m > m_max:
+        fault("rows/truncated", f"{rows.m} rows; the QP takes the closest {m_max}")
+    if rows.m > servo.max_rows:
+        rows = closest_rows(rows, servo.max_rows)
+    if rows.m and int(rows.group.max()) >= len(loop_gains.table):
+        with lock:   # the samples name the default gains of these groups
+            added = loop_gains.table.ensure(int(rows.group.max()))
+            loop_gains.rebuild()
+        fault("rows/unknown_group", f"groups {added} get the default gains")
+    rid = servo.set_rows(rows, stamp)
+    with lock:
+        samples.remember(rid, msg, rows)
+
+
 class ServoLoop:
     """The servo's bus side inside a device node (see the module docstring).
 
@@ -217,12 +315,13 @@ class ServoLoop:
         self._warned: set[str] = set()
         self._lock = threading.Lock()
         self._gains_id = 0          # id of the gains set last handed to the servo
+        self.samples: TickSamples | None = None
         self.loop_gains = LoopGains(gains, settings, self._lock, self.fault, self.counters.add,
                                     on_change=self._push_gains, name=name)
         with self._lock:
             self._push_gains(self.loop_gains.table, 0.0)
-        self._ramp_from_id = self._gains_id  # the Python table ramps once the ticks use this
-        self._rows: OrderedDict[int, tuple[M.ConstraintArray, ConstraintSet]] = OrderedDict()
+        self.samples = TickSamples(self.loop_gains, servo.dim, settings.frame_id)
+        self.samples.ramp_from_id = self._gains_id
         self._state_rx = self._cons_rx = -math.inf
         self._stale = {"state": False, "constraints": False}
         self.rates = {k: RateMeter() for k in ("step", "state", "constraints")}
@@ -353,22 +452,8 @@ class ServoLoop:
                                             f"runs in {self.settings.dim}")
             return
         rx = time.monotonic()
-        rows = msg.constraints
-        if rows.m > self.servo.max_rows:
-            self.fault("rows/truncated", f"{rows.m} rows; the servo takes the closest "
-                                         f"{self.servo.max_rows}")
-            rows = closest_rows(rows, self.servo.max_rows)
-        if rows.m and int(rows.group.max()) >= len(self.loop_gains.table):
-            with self._lock:   # the samples name the default gains of these groups
-                added = self.loop_gains.table.ensure(int(rows.group.max()))
-                self.loop_gains.rebuild()
-            self.fault("rows/unknown_group", f"groups {added} get the default gains "
-                                             f"{self.settings.default_gains}")
-        rid = self.servo.set_rows(rows, self.to_servo_time(msg.stamp_ns, rx))
-        with self._lock:
-            self._rows[rid] = (msg, rows)
-            while len(self._rows) > _ROWS_KEPT:
-                self._rows.popitem(last=False)
+        hand_rows(self.servo, msg, self.loop_gains, self._lock, self.samples, self.fault,
+                  self.settings.m_max, self.to_servo_time(msg.stamp_ns, rx))
         self._cons_rx = rx
         self.rates["constraints"].tick()
 
@@ -380,7 +465,8 @@ class ServoLoop:
     def _push_gains(self, table: GainsTable, ramp_s: float) -> None:
         """Hand the table's target gains to the servo (called under ``_lock``)."""
         self._gains_id = self.servo.set_gains_table(table, ramp_s)
-        self._ramp_from_id = self._gains_id
+        if self.samples is not None:
+            self.samples.ramp_from_id = self._gains_id
 
     # ------------------------------------------------------------- outputs
 
@@ -409,46 +495,6 @@ class ServoLoop:
         self._watch(time.monotonic())
         return len(recs)
 
-    def _sample_rows(self, rec: np.void) -> _Used:
-        n = int(rec["n_rows"])
-        d = self.servo.dim
-        entry = self._rows.get(int(rec["rows_id"]))
-        if entry is None and n:
-            self.counters.add("sample/rows_unknown")   # the rows set was dropped from memory
-        if entry is None or n == 0:
-            empty = ConstraintSet.empty(d)
-            stamp = entry[0].stamp_ns if entry is not None else 0
-            return _Used(_Rows(empty.h, empty.grad, empty.hess, empty.group), stamp,
-                         self.settings.frame_id if entry is None else entry[0].frame_id)
-        msg, rows = entry
-        slots = rec["rows"][:n]
-        idx = slots["index"]
-        return _Used(_Rows(slots["h"].copy(), rows.grad[idx], rows.hess[idx],
-                           rows.group[idx]), msg.stamp_ns, msg.frame_id)
-
-    def _tick_gains(self, rec: np.void, used: _Used) -> M.Gains:
-        """Return the gains message of a tick: the table advanced to the tick (under ``_lock``)."""
-        lg = self.loop_gains
-        table = lg.table
-        if table.ramping and int(rec["gains_id"]) >= self._ramp_from_id:
-            table.advance(float(rec["t"]))   # starts at the tick that first used the set
-        if table.version != lg.version:
-            lg.rebuild(ramp_tick=True)
-        msg = lg.message
-        n = int(rec["n_rows"])
-        if table.ramping and n:
-            # the servo's own per-row gains of this tick (exactly what the QP used)
-            k1, k2 = msg.k1.copy(), msg.k2.copy()
-            slots = rec["rows"][:n]
-            k1[used.constraints.group] = slots["k1"]
-            k2[used.constraints.group] = slots["k2"]
-            msg = object.__new__(M.Gains)
-            for name, value in (("group_names", lg.message.group_names), ("k1", k1),
-                                ("k2", k2), ("source", lg.message.source),
-                                ("stamp_ns", lg.message.stamp_ns)):
-                object.__setattr__(msg, name, value)
-        return msg
-
     def _publish(self, rec: np.void) -> None:
         s = self.settings
         d = self.servo.dim
@@ -465,8 +511,8 @@ class ServoLoop:
         except Exception:  # noqa: BLE001
             self.fault("fault/publish", exc_info=True)
         with self._lock:
-            used = self._sample_rows(rec)
-            gains = self._tick_gains(rec, used)
+            used = self.samples.rows(rec)
+            gains = self.samples.gains(rec, used)
         seq = self.seq
         self.seq += 1
         self.rates["step"].tick()
@@ -523,6 +569,8 @@ class ServoLoop:
         """Return the loop's :class:`~bridge.messages.Status`."""
         rates, watchdog, message = self.health()
         counters = {**self.counters.snapshot(), **self.stats(), "steps": self.seq}
+        if self.samples.unknown_rows:
+            counters["sample/rows_unknown"] = self.samples.unknown_rows
         return M.Status(self.name, rates, counters, watchdog, message, time.time_ns())
 
     def publish_status(self) -> None:

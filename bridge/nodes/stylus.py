@@ -46,7 +46,7 @@ from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.loop.stylus import StylusMapping
+from lfh_casadi.loop.stylus import direct_mapping
 from lfh_casadi.scripted.operator import ScriptedOperator
 from lfh_casadi.scripted.operator import StylusSettings as OperatorSettings
 
@@ -84,11 +84,6 @@ class StylusSettings:
         from bridge.nodes.haptic import _from_mapping
 
         return _from_mapping(cls, table, "stylus")
-
-
-def direct_mapping(dim: int = 3) -> StylusMapping:
-    """Return the servo's stylus map for a scripted operator: ``x_vd`` [m/s] = stylus [mm]."""
-    return StylusMapping((0.0, 0.0, 0.0), 1.0, 0.0, 1e3, ("x", "y", "z"), dim)
 
 
 class StylusNode(Node):

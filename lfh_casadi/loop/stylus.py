@@ -110,6 +110,16 @@ class StylusMapping:
                              self.dead_band_mm, self.max_speed_m_s, self.axis_map, self.dim)
 
 
+def direct_mapping(dim: int = 3) -> StylusMapping:
+    """Return the servo's stylus map for a caller that has ``x_vd`` already.
+
+    World axes, no dead band, no offset, ``1 mm -> 1 m/s`` (limit 1000 m/s):
+    the stylus position handed to the servo [mm] is ``x_vd`` [m/s] (the
+    scripted operator, the remote loop's received ``cmd_vel``).
+    """
+    return StylusMapping((0.0, 0.0, 0.0), 1.0, 0.0, 1e3, ("x", "y", "z"), dim)
+
+
 def stylus_to_velocity(pos_mm: Sequence[float] | np.ndarray, mapping: StylusMapping) -> np.ndarray:
     r"""Return ``x_vd`` [m/s, world] of a stylus position [mm, device frame].
 
