@@ -14,13 +14,17 @@ fixtures call it in ``finally``.
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from tests.support import REPO_ROOT
+#: the repository (this file is loaded by path from scripts/bench_hosts.py too)
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def netns_unavailable() -> str | None:
@@ -137,3 +141,36 @@ class HostNet:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
+    """Write the bundled sim rig split over ``net``'s hosts ``operator`` and ``drone``.
+
+    The simulator runs on ``drone`` (the rig's router host, port 7447), the
+    rest on ``operator`` (port 7448), one recorder on each; the rig's
+    certificates (``lfh certs``' :func:`~bridge.security.write_rig_certs`)
+    go to ``tmp/certs``, named by its ``[security]`` table.
+    """
+    from bridge.security import write_rig_certs
+    from lfh_casadi.cli.rig import load_rig, sim_rig_path
+
+    text = sim_rig_path().read_text()
+    base = load_rig(sim_rig_path())
+    op_nodes = [n for n in base.nodes if n != "sim"]
+    if "record" not in op_nodes:
+        op_nodes.append("record")
+    text = text.replace('robot = "sim1"', f'robot = "{robot}"')
+    text = re.sub(r'(?m)^endpoint = .*$', 'router = "drone"', text)
+    text = re.sub(r'(?m)^nodes = .*$', "", text)
+    hosts = (f'\n[hosts.operator]\nendpoint = "{net.endpoint("operator", 7448)}"\n'
+             f"nodes = {json.dumps(op_nodes)}\n"
+             f'[hosts.drone]\nendpoint = "{net.endpoint("drone", 7447)}"\n'
+             f'nodes = ["sim", "record"]\n')
+    hosts += '\n[security]\nca = "certs/ca.pem"\ncerts = "certs"\n'
+    text = text.replace("\n[gains]", hosts + "\n[gains]", 1)
+    write_rig_certs({h: net.endpoint(h, 7447) for h in ("operator", "drone")}, tmp / "certs")
+    path = tmp / "two-host-rig.toml"
+    path.write_text(text)
+    rig = load_rig(path)
+    assert rig.router == "drone" and rig.hosts_of("sim") == ("drone",)
+    return path
