@@ -15,24 +15,33 @@ sample's ``stamp_ns`` are the ``cmd_vel`` stamp the step answers (a
 receiver matches them and measures the latency); ``Sample.t`` is the loop
 time since start.
 
+This is the remote loop, the fallback for split hosts (device on one host,
+the loop on another); a rig on one host runs the loop in the device process
+(:mod:`bridge.nodes.servo_loop`).
+
 Math
 ----
-The force law of :class:`lfh_casadi.loop.law.ForceLaw`:
-``u_ref = (x_vd - x_v) / dt_ref``; the generated C solver
-(:func:`lfh_casadi.qp.binding.load`) returns ``F = k_f (u_cbf - u_ref)`` with
-``|F| <= f_max``. Per-group gains become per-row gains through each row's
-group index. At most ``m_max`` rows enter the QP (the smallest ``h``). This
-node is the law's bus glue: it decodes the inputs, takes their receive times
-as their ages, calls the law once per ``cmd_vel`` and publishes its answer.
+The one control law, in C: each received ``cmd_vel`` is one tick of a
+:class:`lfh_casadi.loop.servo.Servo` (``Servo.tick``, the C code the device
+servo threads run), its stylus input ``x_vd`` itself
+(:func:`lfh_casadi.loop.stylus.direct_mapping`): ``u_ref = (x_vd - x_v) /
+dt_ref``, the rows propagated to the tick with the latest state (``h + g^T
+(x^_p(t) - x_p(t_r))``; ``propagate = false`` holds them), the ``m_max``
+rows of smallest ``h``, per-row gains from each row's group,
+``F = k_f (u_cbf - u_ref)`` with ``|F| <= f_max``, the stale ramp. State
+and rows go to the servo with their bus stamps on its clock (as
+:class:`~bridge.nodes.servo_loop.ServoLoop` converts them); the tick's time
+is the receive time of the ``cmd_vel``. The sample carries the rows the QP
+took (``h`` propagated), the gains of the tick and ``x_p`` extrapolated to it.
 
 Safety rules
 ------------
 * A step never raises and never publishes a non-finite force or one above
   ``f_max``: any failure gives ``F = 0`` and a counted fault.
 * **stale inputs**: when the last ``state`` or ``constraints`` is older than
-  ``stale_s`` (receive time; default 0.1 s), or none was received, the force
+  ``stale_s`` (its stamp; default 0.1 s), or none was received, the force
   ramps to zero over ``ramp_s`` (and back up when they are fresh again); the
-  sample then carries ``Status.WATCHDOG`` (the law's ramp).
+  sample then carries ``Status.WATCHDOG`` (the servo's ramp).
 * **device lost**: no ``cmd_vel`` for ``device_timeout_s`` -> a zero force and
   a stop command (zero ``cmd_vel``, which the drone driver executes; it is
   not delivered to this node's own subscriber), repeated every
@@ -83,9 +92,9 @@ from bridge.nodes.base import Node, RateMeter
 from bridge.nodes.loop_gains import AB_LABELS, AB_PREFIX, SWITCH_PREFIX, LoopGains
 from bridge.nodes.queued import QueuedPublisher
 from lfh_casadi.checks import require_positive
-from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
-from lfh_casadi.loop.law import ForceLaw, LawSettings
+from lfh_casadi.loop.law import LawSettings
+from lfh_casadi.qp.status import Status
 
 log = logging.getLogger(__name__)
 
@@ -289,6 +298,10 @@ class _Encoder:
                                      math.nan if f_max is None else f_max))
 
 
+_BAD_INPUT = int(Status.BAD_INPUT)
+_BAD = _BAD_INPUT | int(Status.SOLVER_FAILED)
+
+
 class HapticLoop(Node):
     """The haptic-loop node (see the module docstring).
 
@@ -302,34 +315,37 @@ class HapticLoop(Node):
         Loop settings.
     bus
         Session settings.
-    solver
-        A force solver with the interface of :func:`lfh_casadi.qp.binding.load`
-        (``set_rows`` / ``step``; default: loaded for ``(dim, m_max)``).
+    library
+        The servo's library (default: the cached build for ``(dim, m_max)``).
     """
 
     def __init__(self, keys: Keys, gains: M.Gains, settings: HapticSettings = HapticSettings(),
-                 bus: BusSettings | None = None, solver: Any = None,
+                 bus: BusSettings | None = None, library: Any = None,
                  status_period_s: float = 1.0) -> None:
         super().__init__("haptic", keys, bus, period_s=0.005, status_period_s=status_period_s)
         self.settings = settings
         self._lock = threading.Lock()
         #: the gains table, its hot reload and the blinded A/B sets
+        from bridge.nodes.servo_loop import TickSamples, servo_settings
+        from lfh_casadi.loop.servo import Servo
+        from lfh_casadi.loop.stylus import direct_mapping
+
+        #: the one law: a C servo ticked once per cmd_vel (ring of one: the last record)
+        self.servo = Servo(servo_settings(settings, ring_capacity=1),
+                           direct_mapping(settings.dim), library=library)
+        self._gains_id = 0
+        self.samples: Any = None
         self.loop_gains = LoopGains(gains, settings, self._lock, self.fault, self.counters.add,
-                                    name=self.name)
-        #: the force law (the node holds ``_lock`` around its steps and gains updates)
-        self.law = ForceLaw(settings, self.loop_gains.table, solver, fault=self.fault,
-                            count=self.counters.add)
-        self.solver = self.law.solver
+                                    on_change=self._push_gains, name=self.name)
+        self.samples = TickSamples(self.loop_gains, settings.dim, settings.frame_id)
+        self._push_gains(self.loop_gains.table, 0.0)
+        self._offset_ns = time.time_ns() - time.monotonic_ns()
+        self._scale = 0.0
+        self._stale = {"state": False, "constraints": False}
+        self._x_vd = np.zeros(3)
         d = settings.dim
-        self._empty_rows = M.ConstraintArray(ConstraintSet.empty(d), 0, settings.frame_id)
-        self._no_state = np.full(d, np.nan)
-        self._no_state.setflags(write=False)
-        self._state: M.State | None = None
         self._state_rx = -math.inf
-        self._cons: M.ConstraintArray = self._empty_rows
         self._cons_rx = -math.inf
-        #: (message, rows the law used, the message of those rows)
-        self._cons_used: tuple[M.ConstraintArray, ConstraintSet, M.ConstraintArray] | None = None
         self._last_cmd_rx: float | None = None
         self._device_lost = True
         self._next_stop = 0.0
@@ -362,14 +378,21 @@ class HapticLoop(Node):
     def _finish(self) -> None:
         self._samples.close()  # what the loop stepped before stop reaches the recorder
 
+    def close(self) -> None:
+        """Free the servo (after :meth:`stop`); idempotent."""
+        self.servo.close()
+
     # -------------------------------------------------------------- inputs
 
     def _on_state(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
         if msg is None:
             return
+        rx = time.monotonic()
+        d = self.settings.dim
+        self.servo.set_state(msg.pos_m[:d], msg.vel_m_s[:d], self._servo_time(msg.stamp_ns, rx))
         with self._lock:
-            self._state, self._state_rx = msg, time.monotonic()
+            self._state_rx = rx
             self.rates["state"].tick()
 
     def _on_constraints(self, sample: Any) -> None:
@@ -380,9 +403,30 @@ class HapticLoop(Node):
             self.fault("rows/dim_mismatch", f"constraints in {msg.dim} dimensions, the loop "
                                             f"runs in {self.settings.dim}")
             return
+        from bridge.nodes.servo_loop import hand_rows
+
+        rx = time.monotonic()
+        hand_rows(self.servo, msg, self.loop_gains, self._lock, self.samples, self.fault,
+                  self.settings.m_max, self._servo_time(msg.stamp_ns, rx))
         with self._lock:
-            self._cons, self._cons_rx = msg, time.monotonic()
+            self._cons_rx = rx
             self.rates["constraints"].tick()
+
+    def _servo_time(self, stamp_ns: int, rx: float) -> float:
+        """Return a bus stamp on the servo's clock (as :meth:`ServoLoop.to_servo_time`)."""
+        from bridge.nodes.servo_loop import FUTURE_STAMP_S
+
+        t = (stamp_ns - self._offset_ns) * 1e-9
+        if stamp_ns <= 0 or t > rx + FUTURE_STAMP_S:
+            self.counters.add("clock/stamp_replaced")
+            return rx
+        return t
+
+    def _push_gains(self, table: Any, ramp_s: float) -> None:
+        """Hand the table's target gains to the servo (under ``_lock``)."""
+        self._gains_id = self.servo.set_gains_table(table, ramp_s)
+        if self.samples is not None:
+            self.samples.ramp_from_id = self._gains_id
 
     def _on_gains(self, sample: Any) -> None:
         msg = self.decoder.decode(sample.key_expr, sample.payload)
@@ -438,34 +482,21 @@ class HapticLoop(Node):
             self._samples.put(functools.partial(smp, seq))
         self._step_us.append((time.perf_counter() - t_start) * 1e6)
 
-    def _used(self, cons: M.ConstraintArray, rows: ConstraintSet) -> M.ConstraintArray:
-        """Return the message of the rows the law used (``cons`` itself unless it cut them)."""
-        cached = self._cons_used
-        if cached is not None and cached[0] is cons and cached[1] is rows:
-            return cached[2]
-        used = cons if rows is cons.constraints else M.ConstraintArray(rows, cons.stamp_ns,
-                                                                        cons.frame_id)
-        self._cons_used = (cons, rows, used)
-        return used
-
     def _step(self, cmd: M.VelocityCommand, now: float) -> tuple[np.ndarray, Any]:
         s = self.settings
         d = s.dim
-        x_vd = cmd.vel_m_s[:d]
-        st = self._state
-        if st is None:
-            x_p = x_v = self._no_state
-        else:
-            x_p, x_v = st.pos_m[:d], st.vel_m_s[:d]
-        cons = self._cons
-        force, u_ref, status, rows = self.law.step(x_vd, x_v, cons.constraints, now,
-                                                   now - self._state_rx, now - self._cons_rx)
-        lg = self.loop_gains
-        if lg.table.version != lg.version:  # a ramp tick, or new groups
-            lg.rebuild(ramp_tick=True)
-        used = self._used(cons, rows)
-        gains = lg.message
+        self._x_vd[:d] = cmd.vel_m_s[:d]
+        self.servo.tick(now, self._x_vd)
+        rec = self.servo.last(copy=False)     # read before the next tick (under _lock)
+        status = int(rec["status"])
+        if status & _BAD:
+            self.counters.add("fault/bad_input" if status & _BAD_INPUT else "fault/solver_failed")
+        self._scale = float(rec["scale"])
+        used = self.samples.rows(rec)
+        gains = self.samples.gains(rec, used)
+        force = rec["force"][:d].copy()
         t = now - self.t0
+        x_p, x_v, x_vd, u_ref = (rec[k][:d].copy() for k in ("x_p", "x_v", "x_vd", "u_ref"))
 
         def sample(seq: int) -> bytes:
             return self._enc.sample(cmd.stamp_ns, t, x_p, x_v, x_vd, u_ref, used, gains, s.k_f,
@@ -477,6 +508,11 @@ class HapticLoop(Node):
 
     def _periodic(self, now: float) -> None:
         s = self.settings
+        for key, rx in (("state", self._state_rx), ("constraints", self._cons_rx)):
+            stale = now - rx > s.stale_s
+            if stale and not self._stale[key]:
+                self.fault(f"watchdog/{key}_stale", "the servo ramps the force to zero")
+            self._stale[key] = stale
         with self._lock:
             last = self._last_cmd_rx
             silent = last is None or now - last > s.device_timeout_s
@@ -505,7 +541,7 @@ class HapticLoop(Node):
         now = time.monotonic()
         with self._lock:
             rates = {k: r.rate(now) for k, r in self.rates.items()}
-            lost, scale = self._device_lost, self.law.scale
+            lost, scale = self._device_lost, self._scale
             ages = {"state": now - self._state_rx, "constraints": now - self._cons_rx}
             times, self._step_us = self._step_us, []
         if times:

@@ -194,6 +194,7 @@ class TickSamples:
         #: the Python table ramps once the ticks use the gains set of this id
         self.ramp_from_id = 0
         self.unknown_rows = 0
+        self._last: tuple[Any, _Used] | None = None
         empty = ConstraintSet.empty(dim)
         self._empty = _Rows(empty.h, empty.grad, empty.hess, empty.group)
 
@@ -215,9 +216,14 @@ class TickSamples:
                          self.frame_id if entry is None else entry[0].frame_id)
         msg, rows = entry
         slots = rec["rows"][:n]
+        key = (int(rec["rows_id"]), slots["index"].tobytes(), slots["h"].tobytes())
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]    # the same rows as the last tick: the encoder's cache hits
         idx = slots["index"]
-        return _Used(_Rows(slots["h"].copy(), rows.grad[idx], rows.hess[idx],
+        used = _Used(_Rows(slots["h"].copy(), rows.grad[idx], rows.hess[idx],
                            rows.group[idx]), msg.stamp_ns, msg.frame_id)
+        self._last = (key, used)
+        return used
 
     def gains(self, rec: np.void, used: _Used) -> M.Gains:
         """Return the gains message of a tick: the table advanced to the tick."""

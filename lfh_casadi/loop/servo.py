@@ -425,11 +425,14 @@ class Servo:
         status = self._lib.lfh_servo_tick(self._ok(), float(t), self._p_stylus, self._p_force)
         return self._force.copy(), BY_VALUE[status & 127]
 
-    def last(self) -> np.void:
-        """Return the record of the last tick (call from the ticking thread)."""
+    def last(self, copy: bool = True) -> np.void:
+        """Return the record of the last tick (call from the ticking thread).
+
+        ``copy=False``: a view of the servo's record buffer, valid until the next call.
+        """
         if self._lib.lfh_servo_last_record(self._ok(), self._rec.ctypes.data) != 0:
             raise ValidationError("servo", "no tick yet")
-        return self._rec[0].copy()
+        return self._rec[0].copy() if copy else self._rec[0]
 
     def drain(self, max_records: int | None = None) -> np.ndarray:
         """Take the queued records, oldest first (at most ``max_records``; default all)."""

@@ -27,8 +27,10 @@ KEYS = Keys("hl_test")
 GAINS = M.Gains(("person", "tree"), [1.0, 0.5], [2.0, 1.5], "nominal")
 # gains updates at once: the hot-reload tests check the new gains' force; the ramp
 # (default 0.2 s) has its own tests below and in tests/lfh_casadi/loop/test_gain_ramp.py
+# rows held as received (propagate=False): the peer's state below moves at X_V but keeps X_P,
+# so propagated rows would drift between state messages; the closed forms hold the rows
 SETTINGS = HapticSettings(dim=3, m_max=4, k_f=2.0, f_max=5.0, dt_ref=0.5, stale_s=0.1,
-                          ramp_s=0.1, device_timeout_s=0.05, gains_ramp_s=0.0)
+                          ramp_s=0.1, device_timeout_s=0.05, gains_ramp_s=0.0, propagate=False)
 X_P, X_V, X_VD = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([1.5, 0.3, 0.0])
 
 
@@ -486,9 +488,13 @@ def test_a_b_settings_are_checked_naming_the_field(tmp_path) -> None:
 def test_ramp_ticks_encode_samples_byte_for_byte_as_messages_encode(k) -> None:
     loop = HapticLoop(KEYS, GAINS, HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 1.0}))
     now = time.monotonic()
-    loop._cons, loop._cons_rx = M.ConstraintArray(wall(k=k), 7, "world"), now + 1e3
-    loop._state, loop._state_rx = M.State(X_P, X_V), now + 1e3
+    # the inputs as the subscribers hand them to the servo (stamps on its clock, fresh)
+    loop.servo.set_state(X_P, X_V, now + 0.002)
+    rows = wall(k=k)
+    rid = loop.servo.set_rows(rows, now + 0.002)
+    loop.samples.remember(rid, M.ConstraintArray(rows, 7, "world"), rows)
     cmd = M.VelocityCommand(X_VD, stamp_ns=11)
+    loop._step(cmd, now - 1e-3)       # a set taken by the very first tick applies at once
     loop.apply_gains({"person": (4.0, 3.0)}, "fit:long-source-name")
     seen = set()
     for i in range(4):
@@ -498,3 +504,4 @@ def test_ramp_ticks_encode_samples_byte_for_byte_as_messages_encode(k) -> None:
         assert M.encode(back) == data and back.gains.source.endswith("(ramping)")
         seen.add(float(back.gains.k1[0]))
     assert len(seen) == 4                                  # a new gain on every tick
+    loop.close()
