@@ -23,6 +23,7 @@ ignored) ramps to that set; the label is in the samples' gains source only
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -160,6 +161,12 @@ class LoopGains:
 
     def apply(self, gains: dict[str, tuple[float, float]], source: str) -> bool:
         """Ramp to ``gains`` for the groups they name; whether they were accepted."""
+        bad = {n: k for n, k in gains.items()
+               if not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in k)}
+        if bad:
+            self._fault("gains/rejected", f"from {source}: gains must be finite and > 0, "
+                                          f"got {bad}")
+            return False
         with self._lock:
             try:
                 self.table.update(gains, source, self.settings.gains_ramp_s)

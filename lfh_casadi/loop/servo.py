@@ -15,7 +15,7 @@ then the ``m_max`` rows of smallest ``h_i(t)``, each with its group's
 (ramped) gains, the CBF-QP, ``F = k_f (u_cbf - u_ref)`` with
 ``|F| <= f_max``, the stale-input ramp and ``F_dev = force_scale M^T F``
 (:mod:`lfh_casadi.loop.stylus` gives the stylus rule and ``M``;
-:mod:`lfh_casadi.loop.law` the cut, the guard and the ramp;
+:func:`lfh_casadi.loop.law.closest_rows` the cut's rule;
 :mod:`lfh_casadi.loop.gains` the gains ramp). ``lfh_servo.h`` documents what
 is propagated (``h``, first order, with ``\hat x_p(t)`` extrapolated from the
 last state with its velocity) and what is held (``g``, ``H``, groups,

@@ -1,7 +1,9 @@
 """Ramped gains updates: the table's interpolation and a gain switch's force over time.
 
-The force references are the interpreted CasADi force Function
-(``test_law.reference_force``), not the loop's generated C solver.
+The switch runs in the C servo (ticked as the remote loop ticks it,
+``test_law.ServoLaw``); the force references are the interpreted CasADi
+force Function (``test_law.reference_force``) with an independent
+interpolation of the gains, not the generated C code.
 """
 
 from __future__ import annotations
@@ -12,9 +14,7 @@ import pytest
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.gains import GainsTable
-from lfh_casadi.loop.law import ForceLaw
-from lfh_casadi.qp import binding
-from tests.lfh_casadi.loop.test_law import SETTINGS, CountingSolver, reference_force
+from tests.lfh_casadi.loop.test_law import SETTINGS, ServoLaw, reference_force
 
 OLD = {"near": (1.0, 2.0), "side": (0.5, 1.5)}
 NEW = {"near": (4.0, 0.6), "side": (2.0, 3.0)}
@@ -22,8 +22,10 @@ DT = 1e-3                                            # a 1 kHz loop
 
 
 @pytest.fixture(scope="module")
-def solver():
-    return binding.load(3, SETTINGS.m_max)
+def library():
+    from lfh_casadi.qp import backend_c
+
+    return backend_c.build_cached(3, SETTINGS.m_max)
 
 
 def table() -> GainsTable:
@@ -73,27 +75,32 @@ def rows() -> ConstraintSet:
     return ConstraintSet(np.array([0.25, 0.3]), g, np.zeros((2, 3, 3)), np.array([0, 1]))
 
 
-def flight(solver, ramp_s: float | None, n: int = 700, t_switch: float = 0.2):
+def flight(library, ramp_s: float | None, n: int = 700, t_switch: float = 0.2):
     """Forces of ``n`` ticks on a moving state; the gains switch at ``t_switch`` (None: never)."""
-    law = ForceLaw(SETTINGS, table(), solver)
+    law = ServoLaw(library, SETTINGS, list(OLD), [k[0] for k in OLD.values()],
+                   [k[1] for k in OLD.values()])
     r = rows()
     forces, used = [], []
     for i in range(n):
         now = i * DT
         if ramp_s is not None and abs(now - t_switch) < DT / 2:
-            law.gains.update(NEW, "switch", ramp_s=ramp_s)
+            law.table.update(NEW, "switch", ramp_s=ramp_s)
+            law.servo.set_gains_table(law.table, ramp_s)
         x_v = np.array([1.0 + 0.3 * np.sin(2 * np.pi * now), 0.4 * np.cos(3 * now), 0.0])
         x_vd = np.array([1.5, 0.3, 0.0])
-        tick = law.step(x_vd, x_v, r, now, 0.0, 0.0)
-        forces.append(tick.force)
-        used.append((now, x_v, (x_vd - x_v) / SETTINGS.dt_ref, law.gains.as_dict()))
+        rec = law.step(x_vd, x_v, r, now)
+        forces.append(rec["force"].copy())
+        slots = rec["rows"][:2]                         # the gains the tick's QP used, per row
+        gains = {g: (float(slots[j]["k1"]), float(slots[j]["k2"]))
+                 for j, g in enumerate(("near", "side"))}
+        used.append((now, x_v, (x_vd - x_v) / SETTINGS.dt_ref, gains))
     return np.array(forces), used
 
 
-def test_a_ramped_switch_has_no_force_step_and_an_immediate_one_does(solver):
-    calm, _ = flight(solver, None)
-    ramped, used = flight(solver, 0.2)
-    jumped, _ = flight(solver, 0.0)
+def test_a_ramped_switch_has_no_force_step_and_an_immediate_one_does(library):
+    calm, _ = flight(library, None)
+    ramped, used = flight(library, 0.2)
+    jumped, _ = flight(library, 0.0)
     step = lambda f: np.linalg.norm(np.diff(f, axis=0), axis=1)  # noqa: E731
     natural = step(calm).max()                          # per-tick change of the flight itself
     total = np.linalg.norm(force_with(NEW) - force_with(OLD))
@@ -124,17 +131,3 @@ def force_with(gains) -> np.ndarray:
     u_ref = (np.array([1.5, 0.3, 0.0]) - x_v) / SETTINGS.dt_ref
     return reference_force(x_v, u_ref, rows(), [gains["near"][0], gains["side"][0]],
                            [gains["near"][1], gains["side"][1]], SETTINGS)
-
-
-def test_rows_are_repacked_each_ramp_tick_and_not_after(solver):
-    spy = CountingSolver(solver)
-    law = ForceLaw(SETTINGS, table(), spy)
-    r = rows()
-    for i in range(5):
-        law.step(np.zeros(3), np.zeros(3), r, i * DT, 0.0, 0.0)
-    assert spy.packs == 1
-    law.gains.update(NEW, "x", ramp_s=0.0095)
-    for i in range(5, 40):
-        law.step(np.zeros(3), np.zeros(3), r, i * DT, 0.0, 0.0)
-    assert spy.packs == 1 + 11                         # ticks 5..15: the ramp, then none
-    assert law.gains.as_dict() == NEW

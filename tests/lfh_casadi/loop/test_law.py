@@ -1,12 +1,13 @@
-"""The force law of one tick: row cut, per-row gains, the force, its guard and the stale ramp.
+"""The force law of one tick, in C: row cut, per-row gains, the force, its guard, the stale ramp.
 
-References are independent of the loop's generated C solver: the
-interpreted CasADi force Function and OSQP.
+The law is the C servo (:class:`lfh_casadi.loop.servo.Servo`), ticked here
+from Python as the remote loop ticks it (the direct stylus map, rows held);
+:func:`lfh_casadi.loop.law.closest_rows` is the cut's rule for Python
+callers. References are independent of the generated C code: the
+interpreted CasADi force Function, a sort, and OSQP.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
@@ -16,8 +17,9 @@ from hypothesis import strategies as st
 from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.loop.gains import GainsTable
-from lfh_casadi.loop.law import ForceLaw, LawSettings, closest_rows
-from lfh_casadi.qp import binding
+from lfh_casadi.loop.law import LawSettings, closest_rows
+from lfh_casadi.loop.servo import Servo, ServoSettings
+from lfh_casadi.loop.stylus import direct_mapping
 from lfh_casadi.qp.cbf_qp import force_function
 from lfh_casadi.qp.status import Status
 from tests.support.problems import make_geometry, osqp_hard
@@ -29,49 +31,47 @@ K1, K2 = (1.0, 0.5, 3.0), (2.0, 1.5, 0.7)
 X_V, X_VD = np.array([1.0, 0.0, 0.0]), np.array([1.5, 0.3, 0.0])
 
 
-class Events:
-    """What a law reports, in order (``fault`` and ``count`` callables)."""
-
-    def __init__(self) -> None:
-        self.faults: list[tuple[str, str]] = []
-        self.counts: list[str] = []
-
-    def fault(self, counter: str, message: str) -> None:
-        self.faults.append((counter, message))
-
-    def count(self, counter: str) -> None:
-        self.counts.append(counter)
-
-    def names(self) -> list[str]:
-        return [c for c, _ in self.faults]
-
-
-class CountingSolver:
-    """The real generated solver, counting its ``set_rows`` calls."""
-
-    def __init__(self, solver) -> None:
-        self.inner = solver
-        self.dim, self.m_max = solver.dim, solver.m_max
-        self.packs = 0
-
-    def set_rows(self, *args, **kw) -> None:
-        self.packs += 1
-        self.inner.set_rows(*args, **kw)
-
-    def step(self, x_v, u_ref):
-        return self.inner.step(x_v, u_ref)
-
-
 @pytest.fixture(scope="module")
-def solver():
-    return binding.load(3, SETTINGS.m_max)
+def library():
+    from lfh_casadi.qp import backend_c
+
+    return backend_c.build_cached(3, SETTINGS.m_max)
 
 
-def make_law(solver, settings: LawSettings = SETTINGS, names=NAMES, k1=K1, k2=K2):
-    ev = Events()
-    law = ForceLaw(settings, GainsTable(names, k1, k2, "nominal", settings.default_gains),
-                   solver, fault=ev.fault, count=ev.count)
-    return law, ev
+class ServoLaw:
+    """The C servo ticked once per step, as ``lfh run haptic`` ticks it (rows held).
+
+    ``step(x_vd, x_v, rows, now, state_age, rows_age)`` hands the state and
+    the rows with stamps ``now - age`` and ticks at ``now``; it returns the
+    tick's record.
+    """
+
+    def __init__(self, library, settings: LawSettings = SETTINGS, names=NAMES, k1=K1, k2=K2):
+        law = {f: getattr(settings, f) for f in LawSettings.__dataclass_fields__}
+        self.settings = settings
+        self.servo = Servo(ServoSettings(**law, propagate=False), direct_mapping(settings.dim),
+                           library=library)
+        self.table = GainsTable(names, k1, k2, "nominal", settings.default_gains)
+        self.servo.set_gains_table(self.table)
+
+    def update(self, gains, source="test") -> None:
+        self.table.update(gains, source)
+        self.servo.set_gains_table(self.table)
+
+    def step(self, x_vd, x_v, rows, now, state_age=0.0, rows_age=0.0, state=True):
+        d = self.settings.dim
+        if state:
+            self.servo.set_state(np.zeros(d), x_v, now - state_age)
+        self.servo.set_rows(rows, now - rows_age)
+        p = np.zeros(3)
+        with np.errstate(all="ignore"):
+            p[:d] = x_vd
+        self.servo.tick(now, p)
+        return self.servo.last()
+
+
+def force(rec) -> np.ndarray:
+    return rec["force"][:3]
 
 
 def walls(h, group) -> ConstraintSet:
@@ -118,23 +118,25 @@ def test_the_row_cut_keeps_the_m_max_smallest_h_in_their_given_order(h, m_max) -
         assert used is rows
 
 
-def test_the_law_cuts_to_m_max_once_per_row_set_and_says_so(solver) -> None:
-    law, ev = make_law(solver)
+# ---------------------------------------------------------------- the cut in the servo
+
+
+def test_the_servo_cuts_to_m_max_keeping_the_closest_in_their_given_order(library) -> None:
+    law = ServoLaw(library)
     rows = walls([3.0, 0.2, 2.0, 1.0, 0.5, 4.0], [0, 0, 1, 1, 2, 0])
-    for _ in range(3):
-        tick = law.step(X_VD, X_V, rows, 0.0, 0.0, 0.0)
-    np.testing.assert_array_equal(tick.rows.h, [0.2, 2.0, 1.0, 0.5])
-    assert ev.names() == ["rows/truncated"]
-    assert ev.faults[0][1] == "6 rows, the QP takes 4"
-    law.step(X_VD, X_V, walls([1.0], [0]), 0.001, 0.0, 0.0)
-    assert ev.names() == ["rows/truncated"]              # 1 row: nothing to cut
+    rec = law.step(X_VD, X_V, rows, 1.0)
+    n = int(rec["n_rows"])
+    np.testing.assert_array_equal(rec["rows"][:n]["h"], [0.2, 2.0, 1.0, 0.5])
+    np.testing.assert_array_equal(rec["rows"][:n]["h"], closest_rows(rows, SETTINGS.m_max).h)
+    rec = law.step(X_VD, X_V, walls([1.0], [0]), 1.001)
+    assert int(rec["n_rows"]) == 1                        # 1 row: nothing to cut
 
 
 # ---------------------------------------------------------------- gains
 
 
-def test_per_row_gains_follow_the_rows_groups(solver) -> None:
-    law, _ = make_law(solver)
+def test_per_row_gains_follow_the_rows_groups(library) -> None:
+    law = ServoLaw(library)
     rows = ConstraintSet(np.array([0.3, 0.4, 0.2]),
                          np.array([[-1.0, 0.0, 0.0], [-0.6, -0.8, 0.0], [0.0, -1.0, 0.2]]),
                          np.zeros((3, 3, 3)), np.array([2, 0, 1]))
@@ -144,62 +146,43 @@ def test_per_row_gains_follow_the_rows_groups(solver) -> None:
     k2 = [by_name[NAMES[s]][1] for s in rows.group]
     want = reference_force(X_V, u_ref, rows, k1, k2, SETTINGS)
     assert np.linalg.norm(want) > 0.1                     # the rows are active
-    tick = law.step(X_VD, X_V, rows, 0.0, 0.0, 0.0)
-    np.testing.assert_allclose(tick.force, want, atol=1e-9)
+    np.testing.assert_allclose(force(law.step(X_VD, X_V, rows, 1.0)), want, atol=1e-9)
     # a hot reload of one group moves only that group's rows
-    law.gains.update({"person": (0.1, 0.1)}, "fit:test")    # row 1, the active one
+    law.update({"person": (0.1, 0.1)})                    # row 1, the active one
     k1[1], k2[1] = 0.1, 0.1
-    tick = law.step(X_VD, X_V, rows, 0.001, 0.0, 0.0)
-    np.testing.assert_allclose(tick.force, reference_force(X_V, u_ref, rows, k1, k2, SETTINGS),
-                               atol=1e-9)
-    assert not np.allclose(tick.force, want, atol=1e-6)  # and it did change the force
+    f = force(law.step(X_VD, X_V, rows, 1.001))
+    np.testing.assert_allclose(f, reference_force(X_V, u_ref, rows, k1, k2, SETTINGS), atol=1e-9)
+    assert not np.allclose(f, want, atol=1e-6)            # and it did change the force
 
 
-def test_a_row_of_an_unknown_group_gets_the_default_gains(solver) -> None:
-    law, ev = make_law(solver, names=("person",), k1=(5.0,), k2=(5.0,))
+def test_a_row_of_an_unknown_group_gets_the_default_gains(library) -> None:
+    law = ServoLaw(library, names=("person",), k1=(5.0,), k2=(5.0,))
     rows = walls([0.2, 0.25], [0, 3])
-    tick = law.step(X_VD, X_V, rows, 0.0, 0.0, 0.0)
-    assert law.gains.names == ["person", "group_1", "group_2", "group_3"]
-    assert law.gains.as_dict()["group_3"] == SETTINGS.default_gains
-    assert ev.names() == ["rows/unknown_group"] * 3
-    assert ev.faults[0][1] == "row group 3 has no gains; using (1.0, 2.0)"
+    rec = law.step(X_VD, X_V, rows, 1.0)
+    np.testing.assert_array_equal(rec["rows"][:2]["k1"], [5.0, SETTINGS.default_gains[0]])
     u_ref = (X_VD - X_V) / SETTINGS.dt_ref
     want = reference_force(X_V, u_ref, rows, [5.0, 1.0], [5.0, 2.0], SETTINGS)
-    np.testing.assert_allclose(tick.force, want, atol=1e-9)
+    np.testing.assert_allclose(force(rec), want, atol=1e-9)
 
 
-def test_rows_are_packed_into_the_solver_only_when_they_or_the_gains_change(solver) -> None:
-    spy = CountingSolver(solver)
-    law, _ = make_law(spy)
-    a, b = walls([0.2], [0]), walls([0.3], [1])
-    for i in range(5):
-        law.step(X_VD, X_V, a, i * 1e-3, 0.0, 0.0)
-    assert spy.packs == 1
-    law.step(X_VD, X_V, b, 0.01, 0.0, 0.0)
-    law.step(X_VD, X_V, b, 0.011, 0.0, 0.0)
-    assert spy.packs == 2
-    law.gains.update({"tree": (2.0, 2.0)}, "message")
-    law.step(X_VD, X_V, b, 0.012, 0.0, 0.0)
-    law.step(X_VD, X_V, b, 0.013, 0.0, 0.0)
-    assert spy.packs == 3
-
-
-def test_a_solver_of_another_size_is_refused(solver) -> None:
-    with pytest.raises(ValidationError, match="solver"):
-        make_law(solver, LawSettings(dim=3, m_max=8))
+def test_a_library_with_fewer_rows_than_m_max_is_refused(library) -> None:
+    with pytest.raises(ValidationError, match="library"):
+        ServoLaw(library, LawSettings(dim=3, m_max=8))
 
 
 # ---------------------------------------------------------------- the stale-input ramp
 
 
 @pytest.mark.parametrize("which", ["state", "constraints"])
-def test_stale_inputs_ramp_the_force_to_zero_in_ramp_s_and_back(solver, which) -> None:
-    law, ev = make_law(solver)
+def test_stale_inputs_ramp_the_force_to_zero_in_ramp_s_and_back(library, which) -> None:
+    law = ServoLaw(library)
     rows = walls([0.2], [0])
     dt, s = 1e-3, SETTINGS
-    full = law.step(X_VD, X_V, rows, 0.0, 0.0, 0.0).force
-    assert np.linalg.norm(full) > 0.1 and law.scale == 1.0
-    t, rx = 0.0, 0.0
+    t0 = 1.0
+    rec = law.step(X_VD, X_V, rows, t0)
+    full = force(rec).copy()
+    assert np.linalg.norm(full) > 0.1 and rec["scale"] == 1.0
+    t, rx = t0, t0
     scales, forces, stat = [], [], []
 
     def tick(fresh: bool) -> None:
@@ -210,9 +193,9 @@ def test_stale_inputs_ramp_the_force_to_zero_in_ramp_s_and_back(solver, which) -
         age = t - rx
         ages = (age, 0.0) if which == "state" else (0.0, age)
         r = law.step(X_VD, X_V, rows, t, *ages)
-        scales.append(law.scale)
-        forces.append(r.force)
-        stat.append(r.status)
+        scales.append(float(r["scale"]))
+        forces.append(force(r).copy())
+        stat.append(int(r["status"]))
 
     for _ in range(50):
         tick(True)
@@ -232,8 +215,6 @@ def test_stale_inputs_ramp_the_force_to_zero_in_ramp_s_and_back(solver, which) -
     for k in range(n_fresh + n_hold, len(scales)):
         np.testing.assert_allclose(forces[k], scales[k] * full, atol=1e-12)
         assert stat[k] & Status.WATCHDOG
-    assert ev.names() == [f"watchdog/{which}_stale"]                 # once per trip
-    assert ev.faults[0][1] == "force ramps to zero"
     n_back = len(scales)
     for _ in range(200):
         tick(True)
@@ -245,16 +226,13 @@ def test_stale_inputs_ramp_the_force_to_zero_in_ramp_s_and_back(solver, which) -
     np.testing.assert_allclose(forces[-1], full, atol=1e-12)
 
 
-def test_before_the_first_state_the_force_is_zero_and_counted_as_no_state(solver) -> None:
-    law, ev = make_law(solver)
-    nan = np.full(3, np.nan)
-    r = law.step(X_VD, nan, walls([0.2], [0]), 0.0, math.inf, 0.0)
-    assert np.array_equal(r.force, np.zeros(3))
-    assert r.status & Status.BAD_INPUT and r.status & Status.WATCHDOG
-    assert ev.counts == ["watchdog/no_state"]
-    # a state that arrives but is not finite is a fault, not the start-up
-    r = law.step(X_VD, nan, walls([0.2], [0]), 0.001, 0.0, 0.0)
-    assert ev.counts == ["watchdog/no_state", "fault/bad_input"]
+def test_before_the_first_state_the_force_is_zero_and_flagged(library) -> None:
+    law = ServoLaw(library)
+    rec = law.step(X_VD, X_V, walls([0.2], [0]), 1.0, state=False)
+    assert np.array_equal(force(rec), np.zeros(3)) and rec["status"] & Status.BAD_INPUT
+    # a state that arrives but is not finite: zero force, the same bit
+    rec = law.step(X_VD, np.full(3, np.nan), walls([0.2], [0]), 1.001)
+    assert np.array_equal(force(rec), np.zeros(3)) and rec["status"] & Status.BAD_INPUT
 
 
 # ---------------------------------------------------------------- the force
@@ -280,27 +258,26 @@ def row_sets(draw) -> ConstraintSet:
 @given(st.lists(st.tuples(vec | st.tuples(small, small, small).map(np.array),
                           vec | st.tuples(small, small, small).map(np.array),
                           row_sets(), st.floats(0.0, 0.3), st.floats(0.0, 0.3),
-                          st.none() | st.tuples(floats, floats)),
+                          st.none() | st.tuples(st.floats(0.01, 50), st.floats(0.01, 50))),
                 min_size=1, max_size=8))
-def test_the_force_is_finite_and_within_f_max_for_any_input(solver, ticks) -> None:
-    law, _ = make_law(solver)
-    now = 0.0
+def test_the_force_is_finite_and_within_f_max_for_any_input(library, ticks) -> None:
+    law = ServoLaw(library)
+    now = 1.0
     for x_vd, x_v, rows, state_age, rows_age, gains in ticks:
         if gains is not None:
-            law.gains.update({"tree": gains}, "hypothesis")
+            law.update({"tree": gains}, "hypothesis")
         now += 1e-3
-        with np.errstate(all="ignore"):          # inf - inf in u_ref is an input here
-            r = law.step(x_vd, x_v, rows, now, state_age, rows_age)
-        norm = float(np.linalg.norm(r.force))
-        assert r.force.shape == (3,) and np.isfinite(r.force).all()
-        assert norm <= SETTINGS.f_max * (1 + 1e-9)
-        assert bool(r.status & Status.WATCHDOG) == (law.scale < 1.0)
-        assert r.rows.m <= SETTINGS.m_max
+        rec = law.step(x_vd, x_v, rows, now, state_age, rows_age)
+        f = force(rec)
+        norm = float(np.linalg.norm(f))
+        assert np.isfinite(f).all() and norm <= SETTINGS.f_max * (1 + 1e-9)
+        assert bool(rec["status"] & Status.WATCHDOG) == (rec["scale"] < 1.0)
+        assert rec["n_rows"] <= SETTINGS.m_max
 
 
-def test_the_force_matches_the_interpreted_casadi_function_on_random_ticks(solver) -> None:
+def test_the_force_matches_the_interpreted_casadi_function_on_random_ticks(library) -> None:
     rng = np.random.default_rng(7)
-    law, _ = make_law(solver)
+    law = ServoLaw(library)
     s = SETTINGS
     active = 0
     for j in range(300):
@@ -311,36 +288,37 @@ def test_the_force_matches_the_interpreted_casadi_function_on_random_ticks(solve
                              rng.integers(0, 4, size=n))
         x_v, x_vd = rng.normal(size=3), rng.normal(scale=2.0, size=3)
         if j % 50 == 0:
-            law.gains.update({"person": tuple(rng.uniform(0.2, 5.0, size=2))}, "random")
-        r = law.step(x_vd, x_v, rows, j * 1e-3, 0.0, 0.0)
+            law.update({"person": tuple(rng.uniform(0.2, 5.0, size=2))}, "random")
+        rec = law.step(x_vd, x_v, rows, 1.0 + j * 1e-3)
         # independently: cut by a sort, look the gains up by name, solve interpreted
         keep = np.sort(np.argsort(rows.h, kind="stable")[:s.m_max])
         used = ConstraintSet(rows.h[keep], rows.grad[keep], rows.hess[keep], rows.group[keep])
-        table = law.gains.as_dict()
-        names = law.gains.names
-        k1 = [table[names[i]][0] for i in used.group]
-        k2 = [table[names[i]][1] for i in used.group]
+        table = law.table.as_dict()
+        names = law.table.names
+        k1 = [table[names[i]][0] if i < len(names) else s.default_gains[0] for i in used.group]
+        k2 = [table[names[i]][1] if i < len(names) else s.default_gains[1] for i in used.group]
         u_ref = (x_vd - x_v) / s.dt_ref
         want = reference_force(x_v, u_ref, used, k1, k2, s)
-        np.testing.assert_allclose(r.u_ref, u_ref, rtol=0, atol=0)
-        np.testing.assert_allclose(r.force, want, rtol=1e-7, atol=1e-8)
+        np.testing.assert_allclose(rec["u_ref"], u_ref, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(force(rec), want, rtol=1e-7, atol=1e-8)
         active += np.linalg.norm(want) > 1e-3
     assert active > 100                                    # not a test of zeros
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_on_feasible_ticks_the_force_is_the_projection_osqp_finds(solver, seed) -> None:
+def test_on_feasible_ticks_the_force_is_the_projection_osqp_finds(library, seed) -> None:
     geo = make_geometry(seed, 3, 4, garbage=False)
     s = LawSettings(dim=3, m_max=4, k_f=geo.k_f, f_max=1e6, dt_ref=0.5)
     # one group per row, in a shuffled order, so the gains reach the rows through the groups
     perm = np.random.default_rng(seed).permutation(4)
     names = [f"g{i}" for i in range(4)]
-    k1, k2 = np.zeros(4), np.zeros(4)
+    k1, k2 = np.zeros(4) + 1e-3, np.zeros(4) + 1e-3
     k1[perm], k2[perm] = geo.k1, geo.k2
-    law, _ = make_law(solver, s, names, k1, k2)
+    law = ServoLaw(library, s, names, k1, k2)
     rows = ConstraintSet(geo.h, geo.g, geo.H, perm)
     x_vd = geo.x_v + s.dt_ref * geo.u_ref
-    r = law.step(x_vd, geo.x_v, rows, 0.0, 0.0, 0.0)
-    u_osqp, _ = osqp_hard(geo.with_(u_ref=r.u_ref))
-    assert not r.status & (Status.RELAXED | Status.DEGENERATE | Status.SATURATED)
-    np.testing.assert_allclose(r.force, geo.k_f * (u_osqp - r.u_ref), atol=1e-6)
+    rec = law.step(x_vd, geo.x_v, rows, 1.0)
+    u_ref = rec["u_ref"][:3].copy()
+    u_osqp, _ = osqp_hard(geo.with_(u_ref=u_ref))
+    assert not rec["status"] & (Status.RELAXED | Status.DEGENERATE | Status.SATURATED)
+    np.testing.assert_allclose(force(rec), geo.k_f * (u_osqp - u_ref), atol=1e-6)

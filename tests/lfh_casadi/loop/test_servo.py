@@ -335,48 +335,6 @@ def test_the_c_tick_equals_the_python_reference_on_10k_random_ticks(library, d, 
     assert np.all(np.linalg.norm(rec["force_device"], axis=1) <= settings.device_max_force_n)
 
 
-def test_with_rows_held_the_servo_gives_the_forces_of_the_python_force_law(library):
-    """Rows held, identity device map: the C tick equals :class:`ForceLaw` (interpreted QP)."""
-    from lfh_casadi.loop.law import ForceLaw
-    from lfh_casadi.qp import binding
-
-    settings = replace(SETTINGS, propagate=False, force_scale=1.0,
-                       device_max_force_n=math.inf)
-    servo = make_servo(library, settings)
-    names = [f"g{i}" for i in range(NG)]
-    rng = np.random.default_rng(7)
-    table = GainsTable(names, rng.uniform(0.5, 5, NG), rng.uniform(0.5, 5, NG),
-                       default=settings.default_gains)
-    law = ForceLaw(settings, table, binding.load(D, M, backend="casadi"))
-    servo.set_gains_table(table)
-    state = rows = None
-    for k in range(600):
-        t = 1.0 + k * 1e-3
-        if k % 5 == 0 and not 200 <= k < 300:  # a stale stretch
-            state = (rng.normal(size=D), rng.normal(size=D), t)
-            servo.set_state(*state)
-        if k % 30 == 0:
-            n = int(rng.integers(0, 9))
-            rows = (ConstraintSet(rng.uniform(-0.3, 1.0, n), rng.normal(size=(n, D)),
-                                  0.2 * rng.normal(size=(n, D, D)), rng.integers(0, NG + 2, n)),
-                    t)
-            servo.set_rows(*rows)
-        if k == 400:
-            new = {n_: (float(a), float(b)) for n_, a, b in
-                   zip(names, rng.uniform(0.5, 5, NG), rng.uniform(0.5, 5, NG), strict=True)}
-            law.gains.update(new, "new", 0.05)
-            servo.set_gains_table(law.gains, 0.05)
-        stylus = np.asarray(MAPPING.neutral_mm) + rng.normal(size=3) * 30
-        F_dev, status = servo.tick(t, stylus)
-        x_v = state[1] if state else np.full(D, np.nan)
-        tick = law.step(stylus_to_velocity(stylus, MAPPING), x_v,
-                        rows[0] if rows else ConstraintSet.empty(D), t,
-                        t - state[2] if state else math.inf, t - rows[1] if rows else math.inf)
-        assert status == tick.status, k
-        np.testing.assert_allclose(servo.last()["force"], tick.force, rtol=0, atol=1e-7)
-        np.testing.assert_allclose(F_dev, MAPPING.matrix.T @ tick.force, rtol=0, atol=1e-7)
-
-
 def test_rows_are_propagated_to_the_tick_as_the_header_states(library):
     """Closed form: a wall 1 m ahead, the drone moving at 1 m/s along x."""
     servo = make_servo(library, ServoSettings(dim=D, m_max=M, stale_s=1.0, propagate_max_s=0.05))
