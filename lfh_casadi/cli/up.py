@@ -107,7 +107,11 @@ def node_command(name: str, rig: Any, listen: str | None, connect: str | None,
     if connect:
         cmd += ["--connect", connect]
     if name in rig.drivers:
-        cmd += list(rig.drivers[name].args)
+        args = list(rig.drivers[name].args)
+        if name in ("touch", "keyboard") and rig.path is not None and not any(
+                a.split("=", 1)[0] == "--rig" for a in args):
+            cmd += ["--rig", str(rig.path)]   # the servo loop's [haptic] and [gains]
+        cmd += args
     return cmd
 
 
@@ -522,6 +526,13 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
         elif name == "stylus":
             lines.append("device: none (a scripted operator)")
             publishes(name, "cmd_vel", rig.stylus.rate_hz)
+            if rig.stylus.loop == "servo":   # the haptic loop runs in this process
+                h = rig.haptic
+                lines.append(f"haptic loop: in this process (C servo at {rig.stylus.rate_hz:g} "
+                             f"Hz); waits for: state and constraints (stale_s = "
+                             f"{h.stale_s:g} s)")
+                waits += [(name, "state", f"haptic.stale_s={h.stale_s}"),
+                          (name, "constraints", f"haptic.stale_s={h.stale_s}")]
         elif name == "record":
             lines.append(f"folder: {rig.record.out} (a rosbag2 folder, MCAP storage)")
             for lib in ("rosbags", "mcap"):
