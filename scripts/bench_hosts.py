@@ -13,8 +13,11 @@ it measures for ``--seconds``, then cuts the link for ``--partition-s``:
 * ``state_hz`` / ``state_gap_p99_ms``: the drone's ``state`` arriving on
   the operator host, its rate and the p99 of the time between two (the
   probe has no send time of it);
+* ``watchdog_s``: from the cut to the first sample with the watchdog bit
+  (the loop saw its inputs go stale; expected about ``stale_s``);
 * ``force_zero_s``: from the cut to the last non-zero force of the
-  operator's loop (target: within ``stale_s`` + ``ramp_s``);
+  operator's loop (0 when the force was already zero; target: within
+  ``stale_s`` + ``ramp_s``);
 * ``healthy_s``: from the link's return to the first sample without the
   watchdog bit (inputs fresh again; target 2 s).
 
@@ -66,15 +69,18 @@ def analyse(probe: dict, windows: list[dict]) -> list[dict]:
         lat = [(t - s) * 1e3 for t, s in dr["cmd_vel"] if t0 <= t < t1]
         st = [t for t, _ in op["state"] if t0 <= t < t1]
         gaps = np.diff(st) * 1e3 if len(st) > 1 else []
-        nonzero = [t for t, f in op["force"] if tp <= t < th and f > 0.0]
-        after = [t for t, f in op["force"] if tp <= t < th]
-        fresh = [t for t, _seq, status in op["sample"] if t >= th and not status & 64]
+        # the loop's tick stamps, not arrival times: what the loop did when
+        nonzero = [st for _, f, st in op["force"] if tp <= st < th and f > 0.0]
+        after = [st for _, _f, st in op["force"] if tp <= st < th]
+        fresh = [st for _, _seq, status, st in op["sample"] if st >= th and not status & 64]
+        stale = [st for _, _seq, status, st in op["sample"] if tp <= st < th and status & 64]
         rows.append({
             "condition": w["name"],
             "cmd_n": len(lat),
             "cmd_p50_ms": _pct(lat, 50), "cmd_p99_ms": _pct(lat, 99),
             "state_hz": len(st) / (t1 - t0),
             "state_gap_p99_ms": _pct(gaps, 99),
+            "watchdog_s": (min(stale) - tp) if stale else float("nan"),
             "force_zero_s": (max(nonzero) - tp) if nonzero else 0.0,
             "force_msgs_in_cut": len(after),
             "healthy_s": (min(fresh) - th) if fresh else float("nan"),
@@ -98,6 +104,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     conditions = [("none", 0.0, 0.0), ("delay", args.delay_ms, 0.0),
                   ("loss", 0.0, args.loss_pct)]
+    no_netem = netns.netem_unavailable()
+    if no_netem:  # only the unimpaired link (and its cuts) can be measured here
+        print(f"bench_hosts: delay and loss left out: {no_netem}", file=sys.stderr)
+        skipped = [c[0] for c in conditions[1:]]
+        conditions = conditions[:1]
+    else:
+        skipped = []
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory() as d, netns.HostNet(["operator", "drone"]) as net:
         tmp = Path(d)
@@ -157,22 +170,31 @@ def main(argv: list[str] | None = None) -> int:
             probe = {h: json.loads(out[h][-1]) for h in out}
         finally:
             for proc in procs:
-                if proc.poll() is None:
+                if proc.poll() is None:  # lfh up stops its nodes on SIGINT
+                    proc.send_signal(signal.SIGINT)
+            for proc in procs:
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(10)
     rows = analyse(probe, windows)
     print(f"two hosts (network namespaces, mutual TLS), {args.seconds:g} s per condition, "
           f"{args.partition_s:g} s cuts; load average {os.getloadavg()[0]:.1f}")
     head = ("condition", "cmd p50 ms", "cmd p99 ms", "state Hz", "state gap p99 ms",
-            "force->0 s", "healthy s")
+            "stale s", "force->0 s", "healthy s")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
         print(f"| {r['condition']} | {r['cmd_p50_ms']:.2f} | {r['cmd_p99_ms']:.2f} | "
-              f"{r['state_hz']:.0f} | {r['state_gap_p99_ms']:.1f} | {r['force_zero_s']:.3f} | "
+              f"{r['state_hz']:.0f} | {r['state_gap_p99_ms']:.1f} | {r['watchdog_s']:.3f} | "
+              f"{r['force_zero_s']:.3f} | "
               f"{r['healthy_s']:.2f} |")
+    for name in skipped:
+        print(f"| {name} | n/a: {no_netem} | | | | | | |")
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "conditions": [
+        args.json.write_text(json.dumps({"rows": rows, "skipped": skipped,
+                                         "skipped_why": no_netem, "conditions": [
             {"name": n, "delay_ms": d, "loss_pct": lo} for n, d, lo in conditions]}, indent=1))
     return 0
 

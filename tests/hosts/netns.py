@@ -7,8 +7,8 @@ routed beyond the bridge: the addresses exist only inside these namespaces.
 
 Faults act on a host's ``eth0``: :meth:`HostNet.netem` (``tc qdisc ... netem
 delay/loss``), :meth:`HostNet.partition` / :meth:`HostNet.heal`
-(``ip link set down/up``). :meth:`HostNet.close` deletes every namespace
-(their veths go with them) and is safe to call twice; the ``hostnet``
+(``ip link set down/up``). :meth:`HostNet.close` kills what still runs in
+the namespaces and deletes them (their veths go with them), safe to call twice; the ``hostnet``
 fixtures call it in ``finally``.
 """
 
@@ -18,6 +18,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -45,6 +46,28 @@ def netns_unavailable() -> str | None:
     if r.returncode != 0:
         return f"tc does not run: {r.stderr.strip()}"
     return None
+
+
+def netem_unavailable() -> str | None:
+    """The reason ``tc netem`` (delay, loss) cannot be used here, or ``None`` when it can.
+
+    Some kernels (a minimal VM's) are built without ``sch_netem``.
+    """
+    probe = f"lfhnetem{os.getpid()}"
+    r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"ip netns add failed: {r.stderr.strip()}"
+    try:
+        _run("ip", "-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1")
+        r = subprocess.run(["ip", "netns", "exec", probe, "tc", "qdisc", "add", "dev", "v0",
+                            "root", "netem", "delay", "1ms"], capture_output=True, text=True)
+        if r.returncode != 0:
+            return f"tc netem is not available in this kernel ({r.stderr.strip()})"
+        return None
+    except RuntimeError as exc:
+        return str(exc)
+    finally:
+        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
 
 
 def _run(*cmd: str) -> None:
@@ -132,7 +155,14 @@ class HostNet:
         _run("ip", "-n", self.ns[host], "link", "set", "eth0", "up")
 
     def close(self) -> None:
-        """Delete every namespace made (processes inside should be stopped first)."""
+        """Kill whatever still runs in the namespaces made, then delete them."""
+        for ns in self._made:
+            r = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+            for pid in r.stdout.split():
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
         while self._made:
             subprocess.run(["ip", "netns", "del", self._made.pop()], capture_output=True)
 

@@ -4,12 +4,13 @@
 router (with its certificate when the rig has ``[security]``), prints
 ``ready`` once subscribed, then for SECONDS (or until
 stdin closes) logs what arrives with its wall-clock receive time, and
-prints one JSON object at the end:
+prints one JSON object at the end (times in s of the wall clock; a
+stamp is the loop tick's, so windows on it do not depend on delivery):
 
-- ``force``: ``[t_rx, |F|]`` of every ``force`` message (fast CDR reader);
+- ``force``: ``[t_rx, |F|, stamp]`` of every ``force`` message (fast CDR reader);
 - ``state``: ``[t_rx, |v|]`` of every ``state`` message;
 - ``cmd_vel``: ``[t_rx, stamp]`` of every ``cmd_vel`` [s] (the stylus stamps at sending);
-- ``sample``: ``[t_rx, seq, status]`` of every 10th ``sample`` (full decode);
+- ``sample``: ``[t_rx, seq, status, stamp]`` of every 10th ``sample`` (full decode);
 - ``status``: ``[t_rx, node, watchdog, counters]`` of every ``status/*``.
 """
 
@@ -42,7 +43,8 @@ def main(argv: list[str]) -> int:
         v = unpack_stamped_pair(s.payload.to_bytes())
         if v is not None:
             with lock:
-                log["force"].append([t, math.sqrt(sum(x * x for x in v[2][:3]))])
+                log["force"].append([t, math.sqrt(sum(x * x for x in v[2][:3])),
+                                     v[0] * 1e-9])
 
     def on_cmd(s) -> None:
         t = time.time()
@@ -66,7 +68,7 @@ def main(argv: list[str]) -> int:
         m = D.safe_decode("lfh_msgs/msg/Sample", s.payload.to_bytes())
         if m is not None:
             with lock:
-                log["sample"].append([t, int(m.seq), int(m.status)])
+                log["sample"].append([t, int(m.seq), int(m.status), m.stamp_ns * 1e-9])
 
     def on_status(s) -> None:
         t = time.time()

@@ -128,7 +128,12 @@ def faults(tmp_path_factory):
                "logs": {h: "".join(v) for h, v in logs.items()}, "status": st}
     finally:
         for p in procs:
-            if p.poll() is None:
+            if p.poll() is None:  # lfh up stops its nodes on SIGINT
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(10)
         net.close()
@@ -153,11 +158,12 @@ def test_state_crosses_the_link_and_force_ramps_to_zero_in_a_partition(faults) -
     during = [r for r in op["state"] if tp + 0.2 <= r[0] < th]
     assert len(during) <= 2, during[:5]
     # the loop keeps running on the operator host; its force is zero once stale + ramp
-    settle = rig.haptic.stale_s + rig.haptic.ramp_s + 0.2
-    forces = [f for t, f in op["force"] if tp + settle <= t < th]
+    # (windows on the loop's tick stamps: what the loop did then, however late it arrived)
+    settle = rig.haptic.stale_s + rig.haptic.ramp_s + 0.05
+    forces = [f for _, f, stamp in op["force"] if tp + settle <= stamp < th]
     assert len(forces) > 100, "the haptic loop stopped during the partition"
     assert max(forces) == 0.0, max(forces)
-    samples = [r for r in op["sample"] if tp + settle <= r[0] < th]
+    samples = [r for r in op["sample"] if tp + settle <= r[3] < th]
     assert samples and all(r[2] & 64 for r in samples), samples[:5]   # watchdog bit
 
 
@@ -167,7 +173,8 @@ def test_the_rig_is_healthy_again_after_the_link_returns(faults) -> None:
     th = m["t_heal"]
     t_state = _first_after(op["state"], th)
     assert t_state is not None and t_state - th < 8.0, t_state
-    t_fresh = _first_after(op["sample"], th, lambda r: not r[2] & 64)
+    t_fresh = _first_after([[r[3], *r[:3]] for r in op["sample"]], th,
+                           lambda r: not r[3] & 64)
     assert t_fresh is not None and t_fresh - th < 8.0, t_fresh
     # and after the router restart
     tk = m["t_router_kill"]
