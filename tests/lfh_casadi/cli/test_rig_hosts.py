@@ -183,3 +183,24 @@ def test_the_clock_offset_is_exact_on_symmetric_paths_and_within_half_the_round_
     assert rtt == up_ns + down_ns
     assert abs(offset - true_offset_ns) == abs(up_ns - down_ns) // 2
     assert abs(offset - true_offset_ns) <= rtt / 2
+
+
+def _up_args(rig, **kw):
+    import argparse
+
+    base = dict(rig=rig, only=None, no_record=False, out=None, seconds=0.0, grace=5.0,
+                check=False, host=None)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_lfh_up_asks_for_host_on_a_rig_with_hosts_and_refuses_it_on_one_without(
+        tmp_path, capsys) -> None:
+    from lfh_casadi.cli.rig import sim_rig_path
+    from lfh_casadi.cli.up import run
+
+    assert run(_up_args(EXAMPLE)) == 2
+    assert "--host NAME" in capsys.readouterr().err
+    assert run(_up_args(EXAMPLE, host="ground")) == 2
+    assert "unknown host 'ground'" in capsys.readouterr().err
+    assert run(_up_args(sim_rig_path(), host="drone")) == 2
+    assert "names no [hosts]" in capsys.readouterr().err
