@@ -635,6 +635,14 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
                                                        else "the vehicle's telemetry rate"))
             if name in ("touch", "keyboard"):
                 publishes(name, "cmd_vel", float(getattr(args, "rate", 1000.0)))
+                if getattr(args, "loop", "servo") == "servo":   # the haptic loop in the driver
+                    h = rig.haptic
+                    where = ("the OpenHaptics servo callback" if name == "touch"
+                             else "a C timer thread")
+                    lines.append(f"haptic loop: in this process (C servo in {where}); waits "
+                                 f"for: state and constraints (stale_s = {h.stale_s:g} s)")
+                    waits += [(name, "state", f"haptic.stale_s={h.stale_s}"),
+                              (name, "constraints", f"haptic.stale_s={h.stale_s}")]
             if name == "natnet":
                 publishes(name, "pose", None)
                 lines.append("publishes: pose/<body> at Motive's rate")
@@ -650,7 +658,8 @@ def check_rig(rig: Any) -> tuple[list[str], list[str], list[str]]:
             warnings.append(f"{node}: nothing in this rig publishes {key}; it must come from "
                             f"another machine on the bus")
             continue
-        if family == "state" and len(sources) > 1 and node == "haptic":
+        # (once, for the haptic loop: the remote one, or the servo of a device node)
+        if family == "state" and len(sources) > 1 and timeout.startswith("haptic."):
             warnings.append(f"state: published by {' and '.join(n for n, _ in sources)}; every "
                             f"consumer sees both streams interleaved; give the vehicle driver "
                             f"--no-state where mocap-state provides it")
