@@ -209,6 +209,14 @@ def test_each_recorder_keeps_what_it_received_and_counts_the_gaps(faults) -> Non
     gaps = [c.get("samples/gaps", 0) for t, n, _, c in faults["probe"]["drone"]["status"]
             if n == "recorder"]
     assert max(gaps) >= 1
+    # nothing it received is lost: every message it took is in the file (each host's)
+    for host in ("operator", "drone"):
+        log = faults["logs"][host]
+        m = re.search(r"recorder stopped;.*'received': (\d+), 'written': (\d+)", log)
+        assert m, log
+        received, written = int(m.group(1)), int(m.group(2))
+        in_file = sum(1 for _ in read_messages(tmp / f"{host}-flight"))
+        assert received == written == in_file, (host, received, written, in_file)
 
 
 @pytest.mark.timeout(600)
