@@ -139,8 +139,13 @@ class Rig:
         self.procs: list[tuple[str, subprocess.Popen[Any]]] = []
 
     def start(self, name: str, cmd: list[str]) -> subprocess.Popen[Any]:
-        """Start one node in its own process group (a restart replaces the ended one)."""
-        proc = subprocess.Popen(cmd, start_new_session=True)
+        """Start one node in its own process group (a restart replaces the ended one).
+
+        On Linux the node also gets SIGINT if ``lfh up`` itself dies without
+        stopping it (SIGKILL, a crash): its own clean stop runs (a driver's
+        hold, the recorder's footer) instead of a node left running alone.
+        """
+        proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_interrupt_with_parent)
         ended = [i for i, (n, p) in enumerate(self.procs) if n == name and p.poll() is not None]
         if ended:
             self.procs[ended[0]] = (name, proc)
@@ -152,7 +157,6 @@ class Rig:
     def exited(self) -> list[tuple[str, int]]:
         """Nodes that have ended, with their exit codes."""
         return [(n, p.returncode) for n, p in self.procs if p.poll() is not None]
-
 
     def stop(self, grace_s: float) -> dict[str, int]:
         """SIGINT every node (recorder, then router last), wait ``grace_s`` each, then kill."""
@@ -180,6 +184,19 @@ class Rig:
                         p.kill()
                         codes[name] = p.wait()
         return codes
+
+
+def _interrupt_with_parent() -> None:
+    """In the child, before exec: SIGINT when the parent dies (``PR_SET_PDEATHSIG``; Linux)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGINT), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):   # no prctl: the node outlives a killed lfh up
+        pass
 
 
 class Restarts:

@@ -98,3 +98,37 @@ def test_a_killed_recorder_restarts_into_a_new_folder_and_a_killed_sim_stops_the
         if up.poll() is None:
             up.kill()
             up.wait(10)
+
+
+@pytest.mark.timeout(200)
+def test_a_killed_lfh_up_leaves_no_node_running_and_the_recording_closed(tmp_path) -> None:
+    """SIGKILL of ``lfh up`` itself: each node gets SIGINT (PR_SET_PDEATHSIG) and stops cleanly."""
+    text = sim_rig_path().read_text()
+    text = text.replace('robot = "sim1"', 'robot = "supervise2"')
+    text = text.replace('endpoint = "tcp/127.0.0.1:7448"',
+                        f'endpoint = "{loopback_endpoint(free_tcp_port())}"')
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(text)
+    rig = load_rig(rig_file)
+    out = tmp_path / "flight"
+    up = subprocess.Popen([sys.executable, "-m", "lfh_casadi.cli.main", "up", str(rig_file),
+                           "--out", str(out)], cwd=tmp_path, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    log: list[str] = []
+    reader = threading.Thread(target=lambda: log.extend(up.stdout), daemon=True)
+    reader.start()
+    children: list[int] = []
+    try:
+        first = out / "flight.mcap"
+        assert wait_until(lambda: _size(first) > 0, 120, 0.2), "".join(log)
+        children = [_pid(log, n) for n in rig.nodes]
+        up.kill()
+        up.wait(10)
+        # orphans are reaped by init (or the container's reaper): gone, not zombies here
+        assert wait_until(lambda: not any(_alive(p) for p in children), 60, 0.2), \
+            [p for p in children if _alive(p)]
+        assert (out / "metadata.yaml").exists()    # the recorder closed its file itself
+    finally:
+        for p in children:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
