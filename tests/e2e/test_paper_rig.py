@@ -1,211 +1,187 @@
-"""The paper's rig end to end on 127.0.0.1, every device a peer speaking its real protocol.
+"""The paper's rig end to end on 127.0.0.1 (the rig: :mod:`tests.e2e.rig`).
 
-* **OptiTrack**: the NatNet server peer streams two rigid bodies at 120 Hz,
-  the Tello (wherever the Tello peer has flown) and a post (fixed);
-* **Tello**: the SDK peer receives the driver's ``rc`` commands over UDP and
-  integrates them; the driver runs ``--no-state`` (mocap is the state);
-* **Touch**: ``lfh run touch`` (a process, as ``lfh up`` starts it) on the
-  stand-in HD library, its stylus held 20 mm off the neutral point, so the
-  operator asks for 0.3 m/s towards the post; the haptic loop runs as
-  ``lfh run touch`` runs it;
-* the nodes of ``tello-touch-optitrack.toml``: natnet, mocap-state, sdf, the
-  Tello driver, the recorder (in this process, each its own Zenoh session).
-
-What a user wants to see: the drone flies towards the post, the force on the
-stylus rises as it nears it and points away from the post (against the
-motion), and the recording opens as ``lfh fit``'s input with samples that
-carry the post's rows.
+One flight, with the Tello peer streaming a real H.264 clip, feeds the first
+tests: the drone flies towards the post, the force on the stylus rises as it
+nears it and points away from the post (against the motion), the mocap state's
+velocity is the peer's, the video frames reach the recording and ``lfh
+annotate`` shows them, and ``lfh fit`` on that recording with edits lowers
+the MSE. The failsafe tests (tests/e2e/test_paper_rig_failsafes.py) each
+fly a rig of their own.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")
+pytest.importorskip("av")
 
-from bridge import messages as M  # noqa: E402
-from bridge.config import BusSettings, open_session  # noqa: E402
-from bridge.keys import Keys  # noqa: E402
-from bridge.nodes.mocap_state import MocapStateNode, MocapStateSettings  # noqa: E402
-from bridge.nodes.recorder import Recorder  # noqa: E402
-from bridge.nodes.sdf_constraints import SdfConstraintNode, SdfNodeSettings, load_world  # noqa: E402
-from drivers.mocap.node import NatNetNode, NatNetSettings  # noqa: E402
-from drivers.vehicles.tello_node import TelloNode, TelloSettings  # noqa: E402
 from lfh_casadi.cli.inputs import load_any  # noqa: E402
-from tests.support.fake_hd import build_fake_hd  # noqa: E402
-from tests.support.net import free_tcp_port, free_udp_port, wait_until  # noqa: E402
-from tests.support.peers.natnet_server import Body, NatNetServer  # noqa: E402
-from tests.support.peers.tello_peer import TelloPeer  # noqa: E402
+from tests.e2e.rig import D_SAFE, GROUPS, POST, RADIUS, PaperRig  # noqa: E402
+from tests.support.peers.tello_video_peer import clip_frames, encode_clip  # noqa: E402
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.timeout(90),
+              pytest.mark.skipif(sys.platform != "linux",
+                                 reason="the stand-in HD library is built for Linux")]
 
-ROBOT = "e2e"
-POST = np.array([1.6, 0.0, 0.8])       # world [m], the post's centre (sphere r = 0.3 m)
-RADIUS = 0.3
-GROUPS = ("person", "tree", "building")
-WORLD = f"""
-format = "lfh-world"
-version = 1
-spacing = 0.05
-
-[[obstacles]]
-name = "post"
-group = "tree"
-body = "post"
-shape = "sphere"
-radius = {RADIUS}
-"""
-RIG = """
-format = "lfh-rig"
-version = 1
-robot = "{robot}"
-endpoint = "{endpoint}"
-nodes = ["natnet", "mocap-state", "sdf", "touch", "tello", "record"]
-
-[gains]
-person = {{ k1 = 1.0, k2 = 2.0 }}
-tree = {{ k1 = 1.0, k2 = 2.0 }}
-building = {{ k1 = 1.0, k2 = 2.0 }}
-
-[haptic]
-dim = 3
-k_f = 1.0
-f_max = 3.0
-dt_ref = 0.5
-stale_s = 0.3
-device_timeout_s = 0.2
-"""
+W, H, FPS = 320, 240, 30
+#: |v_state - v_true| RMS away from the steps of the true velocity, relative to the speed
+VEL_RMS_TOL = 0.05
+SPEED_ASKED_M_S = 0.3
+SETTLE_S = 0.5       # the filter's settling after a step of the true velocity
 
 
-def world_to_mocap(p: np.ndarray) -> tuple[float, float, float]:
-    """Motive's y-up frame of a world (z up) point: the inverse of (x, -z, y)."""
-    return (float(p[0]), float(p[2]), float(-p[1]))
+@pytest.fixture(scope="module")
+def clip() -> tuple[list[np.ndarray], list[bytes]]:
+    """Two seconds of 320x240 at 30 frames/s, encoded with the driver's decoder's library."""
+    frames = clip_frames(2 * FPS, W, H)
+    return frames, encode_clip(frames, FPS)
 
 
-def tello_world(peer: TelloPeer) -> np.ndarray:
-    """The peer's position in the world (its takeoff frame is x forward, y right, z down)."""
-    x, y, z = peer.pos_m
-    return np.array([x, -y, -z])
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory, clip) -> dict[str, Any]:
+    """Fly the rig with video until the drone is 0.25 m from the post; keep what it carried."""
+    folder = tmp_path_factory.mktemp("paper_rig")
+    with PaperRig(folder, video_units=clip[1]) as rig:
+        rig.fly_until_near(0.25)
+        video_status = rig.tello_node.status()
+    recorder = rig.recorder              # stopped: everything it received is in the file
+    return {"rig": rig, "log": rig.log, "video_status": video_status,
+            "frames_published": rig.tello_node.video.rate.count,
+            "recorded_images": recorder.per_key.get(rig.keys.image("rgb").key, 0)}
 
 
-@pytest.mark.skipif(sys.platform != "linux", reason="the stand-in HD library is built for Linux")
-def test_the_force_rises_near_the_post_points_away_and_the_flight_is_recorded(
-        tmp_path: Path) -> None:
-    hd = build_fake_hd(tmp_path)
-    (tmp_path / "world.toml").write_text(WORLD)
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    rig = tmp_path / "rig.toml"
-    rig.write_text(RIG.format(robot=ROBOT, endpoint=endpoint))
-    keys = Keys(ROBOT)
-    listen, connect = BusSettings(listen=port), BusSettings(connect=(endpoint,))
-
-    natnet = NatNetServer([Body(1, "tello", world_to_mocap(np.zeros(3))),
-                           Body(2, "post", world_to_mocap(POST))],
-                          data_port=free_udp_port(), rate_hz=120.0)
-    tello = TelloPeer(state_port=free_udp_port())
-    stop = threading.Event()
-
-    def track() -> None:               # Motive sees the Tello where the peer has flown it
-        while not stop.is_set():
-            natnet.set_body(1, pos_m=world_to_mocap(tello_world(tello)))
-            stop.wait(0.004)
-
-    forces: list[tuple[float, M.Force]] = []
-    states: list[M.State] = []
-    out = tmp_path / "flight"
-    world = load_world(tmp_path / "world.toml", GROUPS)
-    env = {**os.environ, "LFH_HD_LIB": str(hd)}
-    touch = None
-    tracker = threading.Thread(target=track, daemon=True)
-    with natnet, tello, open_session(listen) as bus:
-        bus.declare_subscriber(keys.force.key, lambda s: forces.append(
-            (time.monotonic(), M.decode(keys.force.ros_type, s.payload.to_bytes()))))
-        bus.declare_subscriber(keys.state.key, lambda s: states.append(
-            M.decode_state(s.payload.to_bytes())))
-        tracker.start()
-        nodes = [
-            NatNetNode(keys, NatNetSettings(server=("127.0.0.1", natnet.port),
-                                            data_port=natnet.data_port,
-                                            body_names={1: "tello", 2: "post"}), connect),
-            MocapStateNode(keys, MocapStateSettings.from_mapping(
-                {"body": "tello", "max_gap_s": 0.1}), connect),
-            SdfConstraintNode(keys, world, SdfNodeSettings(world="world.toml", rate_hz=50.0,
-                                                           d_safe=0.2, activation_distance=1.5,
-                                                           state_stale_s=0.2), connect),
-            TelloNode(keys, TelloSettings(remote=tello.address, local=("127.0.0.1", 0),
-                                          state=("127.0.0.1", tello.state_port), takeoff=True,
-                                          full_scale_m_s=1.0, publish_state=False), connect),
-            Recorder(keys, out, bus=connect),
-        ]
-        try:
-            for node in nodes:
-                node.start()
-            # the stylus rests at the device's origin, 20 mm before the neutral point on the
-            # device's z: with the axis map world x <- -z that is 15 mm past the dead band,
-            # 0.3 m/s towards the post (+x)
-            touch = subprocess.Popen(
-                [sys.executable, "-m", "lfh_casadi.cli.run", "touch", "--robot", ROBOT,
-                 "--rig", str(rig), "--connect", endpoint, "--neutral", "0,0,20",
-                 "--max-force", "3.0"],
-                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            # it flies towards the post until 0.25 m from its surface
-            def near() -> bool:
-                return bool(states) and np.linalg.norm(states[-1].pos_m - POST) < RADIUS + 0.25
-
-            ok = wait_until(near, timeout_s=45.0, period_s=0.05)
-            assert ok, (touch.poll(), [n.status().message for n in nodes],
-                        tello_world(tello), len(states), len(forces))
-        finally:
-            if touch is not None:
-                touch.terminate()
-                try:
-                    log = touch.communicate(timeout=10)[0]
-                except subprocess.TimeoutExpired:
-                    touch.kill()
-                    log = touch.communicate()[0]
-            for node in reversed(nodes):
-                node.stop()
-            stop.set()
-            tracker.join(2.0)
-
+def test_the_force_rises_near_the_post_points_away_and_the_flight_is_recorded(flight) -> None:
+    rig, log = flight["rig"], flight["log"]
+    states = rig.states.msgs
     # the mocap state is the only state (the Tello driver ran --no-state) and it moved +x
     assert all(s.frame_id == "world" for s in states)
     assert states[-1].pos_m[0] > 0.8, states[-1].pos_m
     # the force against the drone's distance to the post: it rises as the drone nears the
     # post and points away from it
-    got = [(np.linalg.norm(f.force_n), f.force_n) for _, f in forces]
+    got = [(np.linalg.norm(f.force_n), f.force_n) for f in rig.forces.msgs]
     assert got, log
     mags = np.array([g[0] for g in got])
     assert mags.max() > 0.3, (mags.max(), log)
     strong = [f for m, f in got if m > 0.1]
     assert all(f[0] < 0 for f in strong)                         # away from the post (-x)
     third = len(mags) // 3
-    print(f"paper rig: {len(states)} states, {len(forces)} forces; |F| median first third "
+    print(f"paper rig: {len(states)} states, {len(got)} forces; |F| median first third "
           f"{np.median(mags[:third]):.3f} N, last third {np.median(mags[-third:]):.3f} N, "
           f"max {mags.max():.3f} N; drone at {np.round(states[-1].pos_m, 3)}")
     assert np.median(mags[-third:]) > 2 * np.median(mags[:third]) + 0.05, \
         (np.median(mags[:third]), np.median(mags[-third:]))
 
     # the recording opens as lfh fit's input: samples with the post's rows
-    session = load_any(out)
+    session = load_any(rig.out)
     assert session.t.size > 100
     active = session.group >= 0
     assert active.any() and set(session.group[active].tolist()) == {GROUPS.index("tree")}
     i = int(np.argmax(active.any(axis=1) * np.arange(session.t.size)))   # the last active
-    d = np.linalg.norm(session.x_p[i] - POST) - RADIUS - 0.2
+    d = np.linalg.norm(session.x_p[i] - POST) - RADIUS - D_SAFE
     j = int(np.flatnonzero(active[i])[0])
     print(f"paper rig: {session.t.size} samples, last h {session.h[i, j]:.4f} m, analytic "
           f"{d:.4f} m")
     assert session.h[i, j] == pytest.approx(d, abs=0.05)         # h: the analytic distance
     assert math.isfinite(session.k_f)
+
+
+def test_the_mocap_state_velocity_is_the_peers_within_five_percent_of_the_speed(
+        flight) -> None:
+    """The peer integrates ``rc`` exactly: its velocity when a state arrives is the truth.
+
+    Tolerance: away from the steps of the true velocity (takeoff, the first ``rc``, the
+    hover at the end) and from the starts of new tracks (a gap in the states: a
+    starved interpreter can hold poses back past ``max_gap_s``), ``SETTLE_S`` after
+    each, the RMS error is at most 5 % of the 0.3 m/s asked (the issue's target for
+    the filter) and no state is off by more than 10 %.
+    """
+    rig = flight["rig"]
+    n = min(len(rig.states.t), len(rig.truth_vel))
+    t = np.array(rig.states.t[:n])
+    est = np.array([s.vel_m_s for s in rig.states.msgs[:n]])
+    truth = np.array(rig.truth_vel[:n])
+    steps = t[1:][np.linalg.norm(np.diff(truth, axis=0), axis=1) > 0.02]
+    tracks = t[1:][np.diff(t) > 0.05]
+    settled = np.ones(n, dtype=bool)
+    for ts in np.concatenate([steps, tracks]):
+        settled &= ~((t >= ts - 0.01) & (t < ts + SETTLE_S))
+    moving = np.abs(truth[:, 0]) > 0.15
+    keep = settled & moving
+    assert keep.sum() >= 30, (keep.sum(), steps, tracks)         # 0.25 s at 120 Hz at least
+    err = np.linalg.norm(est - truth, axis=1)[keep]
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    print(f"paper rig: state velocity vs the peer's over {keep.sum()} of {n} states "
+          f"({steps.size} steps of the truth, {tracks.size} new tracks left out): RMS error "
+          f"{rms:.4f} m/s "
+          f"({100 * rms / SPEED_ASKED_M_S:.1f} % of {SPEED_ASKED_M_S} m/s), max "
+          f"{err.max():.4f} m/s, mean vx {est[keep, 0].mean():.4f} vs "
+          f"{truth[keep, 0].mean():.4f} m/s")
+    assert rms <= VEL_RMS_TOL * SPEED_ASKED_M_S, rms
+    assert err.max() <= 2 * VEL_RMS_TOL * SPEED_ASKED_M_S, err.max()
+
+
+def test_the_video_frames_reach_the_recording_and_lfh_annotate_shows_them(
+        flight, clip, tmp_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bridge import recording as R
+    from lfh_casadi.cli.annotate import recorded_frames
+    from lfh_casadi.cli.main import main as lfh_main
+
+    rig = flight["rig"]
+    published = flight["frames_published"]
+    assert published > FPS, (published, flight["video_status"])   # over a second of video
+    assert len(rig.images) >= published - 5
+    # image/rgb messages in the recording: every one the recorder got, as annotate finds them
+    assert flight["recorded_images"] >= published - 5, (flight["recorded_images"], published)
+    found = recorded_frames(rig.out, None)
+    assert (found.robot, found.camera, found.encoding) == (rig.keys.robot, "rgb", "rgb8")
+    assert len(found) == flight["recorded_images"]
+    frames, _ = clip
+    img = found(float(found.t[len(found) // 2]))
+    assert img.shape == (H, W, 3)
+    psnr = max(10 * np.log10(255.0 ** 2 / max(np.mean((img.astype(float) - f) ** 2), 1e-12))
+               for f in frames)
+    assert psnr > 30.0, psnr                                      # a frame of the clip
+    # lfh annotate opens the recording headless and shows the frame at the cursor
+    session_t = R.load_session(rig.out).t
+    t_mid = float(session_t[session_t.size // 2])
+    before = set(plt.get_fignums())
+    code = lfh_main(["annotate", str(rig.out), "--out", str(tmp_path / "e.toml"), "--refit",
+                     "off", "--screenshot", str(tmp_path / "shot.png"), "--at", str(t_mid)])
+    assert code == 0 and (tmp_path / "shot.png").stat().st_size > 0
+    shown = None
+    for k in set(plt.get_fignums()) - before:
+        fig = plt.figure(k)
+        ax = next(a for a in fig.axes if a.get_title() == "FPV camera")
+        shown = np.asarray(ax.images[0].get_array()) if ax.images else None
+        plt.close(fig)
+    assert shown is not None, "the FPV panel shows no frame"
+    np.testing.assert_array_equal(shown, found.image(found.index(t_mid)))
+
+
+def test_lfh_fit_on_the_recording_with_edits_reduces_the_mse(flight, tmp_path: Path) -> None:
+    from tests.support.fitting import assert_the_fit_reduced_the_mse, edits_at_force_peaks, lfh_fit
+
+    rig = flight["rig"]
+    session = load_any(rig.out)
+    # the operator asks for more push at the force peaks near the post: every sample of the
+    # flight has h > 0, so a smaller k1 pushes harder, and the fit must find it
+    edits = edits_at_force_peaks(session, (1.6, 1.4, 1.5))
+    assert edits.m >= 2, edits
+    metrics = lfh_fit(rig.out, edits, tmp_path / "fit", variant="global", method="diffqp")
+    v = metrics["variants"]
+    print(f"paper rig: lfh fit MSE nominal {v['nominal']['mse']:.4g}, global "
+          f"{v['global']['mse']:.4g} ({v['global']['mse_reduction_pct']:.1f} % less)")
+    assert_the_fit_reduced_the_mse(metrics, "global")

@@ -27,7 +27,9 @@ exercises the real wire format:
   in :attr:`NatNetServer.exposure_wall_ns` by frame number.
 
 ``pause()`` stops answering and streaming (a server that vanishes),
-``send_raw()`` injects arbitrary datagrams on the data port.
+``send_raw()`` injects arbitrary datagrams on the data port, ``follow()``
+makes a body's position a function of its frame's mid-exposure time (a
+moving body seen exactly when the frame is exposed).
 
 Run alone: ``python tests/support/peers/natnet_server.py --port 1510`` streams a
 body circling the origin (``--version 4.1 --multicast`` for Motive 3's default).
@@ -42,6 +44,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from tests.support.peers.threaded import ThreadedPeer
@@ -128,6 +131,7 @@ class NatNetServer(ThreadedPeer):
         self.keepalives = 0
         self.connects = 0
         self.paused = False
+        self._followers: dict[int, Callable[[float], tuple[float, float, float]]] = {}
         self._lock = threading.Lock()
         super().__init__("natnet-server")
 
@@ -159,6 +163,19 @@ class NatNetServer(ThreadedPeer):
         with self._lock:
             for k, v in kw.items():
                 setattr(self.bodies[rb_id], k, v)
+
+    def follow(self, rb_id: int,
+               where: Callable[[float], tuple[float, float, float]] | None) -> None:
+        """Stream body ``rb_id`` at ``where(t)``, ``t`` its frame's mid-exposure.
+
+        ``t`` is ``time.monotonic``, the position Motive's frame; ``where`` None: the
+        body is back at its fixed ``pos_m``.
+        """
+        with self._lock:
+            if where is None:
+                self._followers.pop(rb_id, None)
+            else:
+                self._followers[rb_id] = where
 
     def send_raw(self, data: bytes) -> None:
         """One datagram to the client's data port or the group (malformed-packet tests)."""
@@ -209,7 +226,10 @@ class NatNetServer(ThreadedPeer):
         out.append(self._section(1, _cstr("all") + struct.pack("<i", 2)
                                  + struct.pack("<6f", 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)))  # marker set
         out.append(self._section(1, struct.pack("<3f", 9.0, 9.0, 9.0)))        # other markers
+        t_exposure = time.monotonic() - self.latency_s
         with self._lock:
+            for rb_id, where in self._followers.items():
+                self.bodies[rb_id].pos_m = where(t_exposure)
             bodies = list(self.bodies.values())
             out.append(self._section(len(bodies), b"".join(
                 struct.pack("<i3f4ffh", b.id, *b.pos_m, *b.quat_xyzw, b.mean_error_m,

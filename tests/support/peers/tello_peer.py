@@ -11,6 +11,11 @@ y right, z down) and ``yaw`` clockwise, as the driver assumes.
 
 Everything a test checks is logged with ``time.monotonic`` stamps:
 :attr:`TelloPeer.commands` (every datagram) and :attr:`TelloPeer.rc_log`.
+
+:meth:`TelloPeer.vanish` makes the drone drop off the link as a Tello out of
+WiFi range does: no reply, no state packet, no ICMP error (its socket stays
+open); it hovers where it is. What the client sends meanwhile is logged in
+:attr:`TelloPeer.unheard`, not acted on; :meth:`TelloPeer.reappear` ends it.
 """
 
 from __future__ import annotations
@@ -69,7 +74,12 @@ class TelloPeer(ThreadedPeer):
         self.pos_m = [0.0, 0.0, 0.0]   # takeoff frame x forward, y right, z down
         self.vel_m_s = [0.0, 0.0, 0.0]
         self.yaw_deg = 0.0
+        #: (time.monotonic, position, velocity) after each integration step
+        self._kinematics = (time.monotonic(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         self.extra_packets: list[bytes] = []   # sent once, before the next state packet
+        #: datagrams that arrived while vanished (``time.monotonic``, text), never acted on
+        self.unheard: list[tuple[float, str]] = []
+        self.vanished = False
         self._client: tuple[str, int] | None = None
         self._pending: list[tuple[float, str, tuple[str, int]]] = []
         self._seen: dict[str, int] = {}
@@ -84,6 +94,33 @@ class TelloPeer(ThreadedPeer):
         """First word of every received command, in order."""
         with self._lock:
             return [c.split(" ", 1)[0] for _, c in self.commands]
+
+    def vanish(self) -> None:
+        """Drop off the link: silent from now on, hovering (see the module docstring)."""
+        with self._lock:
+            self.vanished = True
+            self.rc = (0, 0, 0, 0)
+            self._pending.clear()
+
+    def reappear(self) -> None:
+        """Come back on the link: answer commands and stream state again."""
+        with self._lock:
+            self.vanished = False
+
+    def pos_at(self, t: float) -> tuple[float, float, float]:
+        """The position (takeoff frame) at ``time.monotonic`` ``t``.
+
+        The last integrated position carried at that step's velocity: exact between
+        two ``rc`` commands.
+        """
+        t0, p, v = self._kinematics
+        dt = t - t0
+        return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt)
+
+    def heard_after(self, t: float) -> list[str]:
+        """First word of every datagram received after ``t``, vanished or not."""
+        with self._lock:
+            return [c.split(" ", 1)[0] for ti, c in self.commands + self.unheard if ti > t]
 
     # ------------------------------------------------------------ internals
 
@@ -103,6 +140,7 @@ class TelloPeer(ThreadedPeer):
                 now = time.monotonic()
                 self._integrate(now - last)
                 last = now
+                self._kinematics = (now, tuple(self.pos_m), tuple(self.vel_m_s))
                 for item in [p for p in self._pending if p[0] <= now]:
                     self._pending.remove(item)
                     self.sock.sendto(item[1].encode(), item[2])
@@ -119,6 +157,9 @@ class TelloPeer(ThreadedPeer):
         now = time.monotonic()
         word, _, rest = text.partition(" ")
         with self._lock:
+            if self.vanished:
+                self.unheard.append((now, text))
+                return
             self.commands.append((now, text))
             n = self._seen.get(word, 0)
             self._seen[word] = n + 1
@@ -187,7 +228,7 @@ class TelloPeer(ThreadedPeer):
             self.pos_m[i] += self.vel_m_s[i] * dt
 
     def _send_state(self) -> None:
-        if self._client is None:
+        if self._client is None or self.vanished:
             return
         for extra in self.extra_packets:
             self.out.sendto(extra, self._client)
