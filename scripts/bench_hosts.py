@@ -66,14 +66,14 @@ def analyse(probe: dict, windows: list[dict]) -> list[dict]:
     op, dr = probe["operator"], probe["drone"]
     for w in windows:
         t0, t1, tp, th = w["t_measure"], w["t_partition"], w["t_partition"], w["t_heal"]
-        lat = [(t - s) * 1e3 for t, s in dr["cmd_vel"] if t0 <= t < t1]
+        lat = [(t - s) * 1e3 for t, s, *_ in dr["cmd_vel"] if t0 <= t < t1]
         st = [t for t, _ in op["state"] if t0 <= t < t1]
         gaps = np.diff(st) * 1e3 if len(st) > 1 else []
         # the loop's tick stamps, not arrival times: what the loop did when
         nonzero = [st for _, f, st in op["force"] if tp <= st < th and f > 0.0]
         after = [st for _, _f, st in op["force"] if tp <= st < th]
-        fresh = [st for _, _seq, status, st in op["sample"] if st >= th and not status & 64]
-        stale = [st for _, _seq, status, st in op["sample"] if tp <= st < th and status & 64]
+        fresh = [st for _, _seq, status, st, *_ in op["sample"] if st >= th and not status & 64]
+        stale = [st for _, _seq, status, st, *_ in op["sample"] if tp <= st < th and status & 64]
         rows.append({
             "condition": w["name"],
             "cmd_n": len(lat),

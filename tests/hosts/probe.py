@@ -9,8 +9,10 @@ stamp is the loop tick's, so windows on it do not depend on delivery):
 
 - ``force``: ``[t_rx, |F|, stamp]`` of every ``force`` message (fast CDR reader);
 - ``state``: ``[t_rx, |v|]`` of every ``state`` message;
-- ``cmd_vel``: ``[t_rx, stamp]`` of every ``cmd_vel`` [s] (the stylus stamps at sending);
-- ``sample``: ``[t_rx, seq, status, stamp]`` of every 10th ``sample`` (full decode);
+- ``cmd_vel``: ``[t_rx, stamp, vx, vy, vz]`` of every ``cmd_vel`` [s, m/s] (the stylus
+  stamps at sending);
+- ``sample``: ``[t_rx, seq, status, stamp, k1]`` of every 10th ``sample`` (full decode;
+  ``k1`` the gains the tick used, per group);
 - ``status``: ``[t_rx, node, watchdog, counters]`` of every ``status/*``.
 """
 
@@ -51,7 +53,7 @@ def main(argv: list[str]) -> int:
         v = unpack_stamped_pair(s.payload.to_bytes())
         if v is not None:
             with lock:
-                log["cmd_vel"].append([t, v[0] * 1e-9])
+                log["cmd_vel"].append([t, v[0] * 1e-9, *v[2][:3]])
 
     def on_state(s) -> None:
         t = time.time()
@@ -68,7 +70,8 @@ def main(argv: list[str]) -> int:
         m = D.safe_decode("lfh_msgs/msg/Sample", s.payload.to_bytes())
         if m is not None:
             with lock:
-                log["sample"].append([t, int(m.seq), int(m.status), m.stamp_ns * 1e-9])
+                log["sample"].append([t, int(m.seq), int(m.status), m.stamp_ns * 1e-9,
+                                      [float(k) for k in m.gains.k1]])
 
     def on_status(s) -> None:
         t = time.time()
