@@ -39,9 +39,10 @@ The generic vehicle node (:mod:`drivers.vehicles.node`) runs them around a
   below ``min_battery_pct``, or ``rc`` sends failing ``max_send_faults``
   times in a row (each counted as ``fault/rc_send``).
 * **Tello silent**: no state packet for ``state_timeout_s`` → watchdog
-  TRIPPED with the message ``"no state from the Tello for X s"``; hover
-  commands keep going out (the driver never blocks on the link), and the
-  land on exit is bounded by ``land_timeout_s``.
+  TRIPPED with the message ``"no state from the Tello for X s"``, counter
+  ``link/lost`` (once per loss); ``rc`` keeps going out (the operator's
+  commands, or hover without them: the driver never blocks on the link), and
+  the land on exit is bounded by ``land_timeout_s`` per attempt.
 
 Status: rates ``cmd_vel_hz``, ``rc_hz``, ``state_hz``; the link's packet
 counters as ``tello/<key>`` (:attr:`drivers.vehicles.tello.TelloClient.counts`).

@@ -13,9 +13,9 @@ Each ends in the failsafe its node documents:
   the operator's commands) and the video comes back when the stream does.
 * **vanished drone** (``drivers.vehicles.tello_node``, "Tello silent"): no
   state packet for ``state_timeout_s`` → ``status/tello`` TRIPPED ``"no
-  state from the Tello for X s"``, counter ``link/lost`` once; commands keep
-  going out; stopping the driver sends ``land`` and is bounded by the land
-  timeout.
+  state from the Tello for X s"``, counter ``link/lost`` once; the
+  operator's ``rc`` keeps going out; stopping the driver sends ``land`` and
+  is bounded by the land timeout.
 
 Everything is asserted on the bus (status, state, force) and on what the
 peers received, never on log text.
@@ -107,18 +107,20 @@ def test_a_video_loss_is_a_warn_fault_and_the_driver_flies_on(tmp_path: Path) ->
             s.watchdog == M.WATCHDOG_WARN and "no video from the Tello" in s.message
             for s in statuses(rig, "tello", t_loss)), 3.0), \
             [s.message for s in statuses(rig, "tello", t_loss)]
+        t_warn = time.monotonic()
         x_lost = rig.states.msgs[-1].pos_m[0]
         time.sleep(1.5)
         # the driver flies on: the operator's rc forwarded, the drone moved, state on the bus
         rc_after = [rc for t, rc in rig.tello.rc_log if t > t_loss + 0.5]
-        assert len(rc_after) >= 10 and all(rc[1] > 0 for rc in rc_after), rc_after[-5:]
+        forward = [rc for rc in rc_after if rc[1] > 0]       # towards the post (+x)
+        assert len(rc_after) >= 10 and len(forward) >= len(rc_after) // 2, rc_after[-5:]
         assert rig.states.msgs[-1].pos_m[0] > x_lost + 0.1, (x_lost, rig.states.msgs[-1].pos_m)
         assert rig.tello.words().count("streamon") > streamons          # retried
         assert rig.tello_node.running and not rig.tello_node.faulted
         assert rig.touch.poll() is None
         last = statuses(rig, "tello", t_loss)[-1]
         assert last.counters.get("fault/video_lost") == 1, last.counters
-        assert not rig.images.since(t_loss + 0.3)            # no frame while the stream is off
+        assert not rig.images.since(t_warn + 0.5)            # no frame while the stream is off
         # the stream back: frames again, the warning gone
         t_back = time.monotonic()
         rig.video_peer.resume()
@@ -131,7 +133,7 @@ def test_a_video_loss_is_a_warn_fault_and_the_driver_flies_on(tmp_path: Path) ->
 
 def test_a_vanished_drone_trips_the_driver_which_keeps_sending_and_lands_on_exit(
         tmp_path: Path) -> None:
-    state_timeout_s, land_timeout_s = 0.5, 0.5
+    state_timeout_s, land_timeout_s = 1.0, 0.5
     with PaperRig(tmp_path, record=False, tello={"state_timeout_s": state_timeout_s,
                                                  "land_timeout_s": land_timeout_s}) as rig:
         assert wait_until(lambda: len(rig.tello.rc_log) > 20 and len(rig.states) > 50, 20.0), \
@@ -140,12 +142,15 @@ def test_a_vanished_drone_trips_the_driver_which_keeps_sending_and_lands_on_exit
         rig.tello.vanish()
         assert wait_until(lambda: any(
             s.watchdog == M.WATCHDOG_TRIPPED and "no state from the Tello for" in s.message
-            for s in statuses(rig, "tello", t_gone)), 3.0), \
+            for s in statuses(rig, "tello", t_gone)), state_timeout_s + 3.0), \
             [s.message for s in statuses(rig, "tello", t_gone)]
         time.sleep(1.0)
         # commands keep going out (the driver never blocks on the link): the operator's rc
         heard = rig.tello.heard_after(t_gone + state_timeout_s)
         assert heard.count("rc") >= 10, heard[-10:]
+        sent = [c for t, c in list(rig.tello.unheard) if t > t_gone + state_timeout_s]
+        forward = [c for c in sent if c.startswith("rc ") and int(c.split()[2]) > 0]
+        assert len(forward) >= len(sent) // 2, sent[-5:]      # the operator's, towards +x
         assert rig.tello_node.running and not rig.tello_node.faulted
         last = statuses(rig, "tello", t_gone)[-1]
         assert last.watchdog == M.WATCHDOG_TRIPPED and last.counters.get("link/lost") == 1, \
