@@ -179,7 +179,9 @@ def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
     The simulator runs on ``drone`` (the rig's router host, port 7447), the
     rest on ``operator`` (port 7448), one recorder on each; the rig's
     certificates (``lfh certs``' :func:`~bridge.security.write_rig_certs`)
-    go to ``tmp/certs``, named by its ``[security]`` table.
+    go to ``tmp/certs``, named by its ``[security]`` table (with one for
+    every other host of ``net``, a certificate of the rig's CA that the rig
+    does not name).
     """
     from bridge.security import write_rig_certs
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
@@ -198,9 +200,112 @@ def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
              f'nodes = ["sim", "record"]\n')
     hosts += '\n[security]\nca = "certs/ca.pem"\ncerts = "certs"\n'
     text = text.replace("\n[gains]", hosts + "\n[gains]", 1)
-    write_rig_certs({h: net.endpoint(h, 7447) for h in ("operator", "drone")}, tmp / "certs")
+    # every host of net gets a rig-CA certificate (one the rig does not name: an intruder's)
+    write_rig_certs({h: net.endpoint(h, 7447) for h in net.addr}, tmp / "certs")
     path = tmp / "two-host-rig.toml"
     path.write_text(text)
     rig = load_rig(path)
     assert rig.router == "drone" and rig.hosts_of("sim") == ("drone",)
+    return path
+
+
+#: the post near the MAVLink vehicle's start (world frame, ENU [m]) and its radius [m]
+MAVLINK_POST_M = (0.45, 0.0, 1.0)
+MAVLINK_POST_RADIUS_M = 0.2
+#: the vehicle's start, local NED [m] (world (0, 0, 1): 0.25 m from the post's surface)
+MAVLINK_START_NED_M = (0.0, 0.0, -1.0)
+
+_MAVLINK_RIG = """\
+format = "lfh-rig"
+version = 1
+robot = "{robot}"
+router = "operator"
+
+[hosts.operator]
+endpoint = "{operator}"
+nodes = ["stylus", "record"]
+
+[hosts.drone]
+endpoint = "{drone}"
+nodes = ["mavlink", "sdf", "record"]
+
+[security]
+ca = "certs/ca.pem"
+certs = "certs"
+
+[supervise]
+record = "restart"
+
+[drivers.mavlink]
+args = ["--address", "udpin:127.0.0.1:14540", "--max-speed", "5.0"]
+
+[gains]
+person = {{ k1 = 1.0, k2 = 2.0 }}
+car = {{ k1 = 1.0, k2 = 2.0 }}
+tree = {{ k1 = 1.0, k2 = 2.0 }}
+building = {{ k1 = 1.0, k2 = 2.0 }}
+
+[haptic]
+dim = 3
+k_f = 1.0
+f_max = 10.0
+dt_ref = 0.5
+stale_s = 0.1
+ramp_s = 0.1
+device_timeout_s = 0.05
+
+[sdf]
+world = "post-world.toml"
+rate_hz = 50.0
+d_safe = 0.3
+activation_distance = 1.5
+state_stale_s = 0.3
+
+[stylus]
+rate_hz = 1000.0
+seed = 0
+loop = "servo"
+
+[record]
+flush_s = 0.1
+"""
+
+_POST_WORLD = """\
+format = "lfh-world"
+version = 1
+spacing = 0.05
+
+[[obstacles]]
+name = "post"
+group = "tree"
+shape = "sphere"
+radius = {radius}
+position = [{x}, {y}, {z}]
+"""
+
+
+def mavlink_two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
+    """Write the MAVLink rig split over ``net``'s hosts ``operator`` and ``drone``.
+
+    ``operator`` (the rig's router, port 7447): the scripted stylus with its
+    servo loop, a recorder. ``drone`` (port 7448): the MAVLink driver
+    (``udpin:127.0.0.1:14540`` inside the drone's namespace, where
+    ``tests/hosts/mavpeer.py`` plays the autopilot), the SDF constraint node
+    on a world with one post (:data:`MAVLINK_POST_M`) near the vehicle's
+    start, a recorder. Certificates (``tmp/certs``) for both hosts and for
+    every other host of ``net`` (a rig-CA certificate the rig does not name).
+    """
+    from bridge.security import write_rig_certs
+    from lfh_casadi.cli.rig import load_rig
+
+    x, y, z = MAVLINK_POST_M
+    (tmp / "post-world.toml").write_text(_POST_WORLD.format(radius=MAVLINK_POST_RADIUS_M,
+                                                             x=x, y=y, z=z))
+    path = tmp / "two-host-mavlink-rig.toml"
+    path.write_text(_MAVLINK_RIG.format(robot=robot, operator=net.endpoint("operator", 7447),
+                                        drone=net.endpoint("drone", 7448)))
+    ports = {"operator": 7447, "drone": 7448}
+    write_rig_certs({h: net.endpoint(h, ports.get(h, 7449)) for h in net.addr}, tmp / "certs")
+    rig = load_rig(path)
+    assert rig.router == "operator" and rig.hosts_of("mavlink") == ("drone",)
     return path
