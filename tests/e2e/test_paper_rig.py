@@ -11,6 +11,7 @@ fly a rig of their own.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -21,7 +22,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")
-pytest.importorskip("av")
+HAVE_AV = importlib.util.find_spec("av") is not None     # without PyAV: the flight, no video
 
 from lfh_casadi.cli.inputs import load_any  # noqa: E402
 from tests.e2e.rig import D_SAFE, GROUPS, POST, RADIUS, PaperRig  # noqa: E402
@@ -31,16 +32,19 @@ pytestmark = [pytest.mark.timeout(90),
               pytest.mark.skipif(sys.platform != "linux",
                                  reason="the stand-in HD library is built for Linux")]
 
-W, H, FPS = 320, 240, 30
+W, H, FPS = 160, 120, 30
 #: |v_state - v_true| RMS away from the steps of the true velocity, relative to the speed
 VEL_RMS_TOL = 0.05
 SPEED_ASKED_M_S = 0.3
 SETTLE_S = 0.5       # the filter's settling after a step of the true velocity
+TRACK_SETTLE_S = 0.25  # ... and after a new track (warmed up before its first state)
 
 
 @pytest.fixture(scope="module")
-def clip() -> tuple[list[np.ndarray], list[bytes]]:
-    """Two seconds of 320x240 at 30 frames/s, encoded with the driver's decoder's library."""
+def clip() -> tuple[list[np.ndarray], list[bytes]] | None:
+    """Two seconds of 160x120 at 30 frames/s, encoded with the driver's decoder's library."""
+    if not HAVE_AV:
+        return None
     frames = clip_frames(2 * FPS, W, H)
     return frames, encode_clip(frames, FPS)
 
@@ -49,12 +53,13 @@ def clip() -> tuple[list[np.ndarray], list[bytes]]:
 def flight(tmp_path_factory: pytest.TempPathFactory, clip) -> dict[str, Any]:
     """Fly the rig with video until the drone is 0.25 m from the post; keep what it carried."""
     folder = tmp_path_factory.mktemp("paper_rig")
-    with PaperRig(folder, video_units=clip[1]) as rig:
+    with PaperRig(folder, video_units=clip[1] if clip else None) as rig:
         rig.fly_until_near(0.25)
         video_status = rig.tello_node.status()
     recorder = rig.recorder              # stopped: everything it received is in the file
+    video = rig.tello_node.video
     return {"rig": rig, "log": rig.log, "video_status": video_status,
-            "frames_published": rig.tello_node.video.rate.count,
+            "frames_published": video.rate.count if video is not None else 0,
             "recorded_images": recorder.per_key.get(rig.keys.image("rgb").key, 0)}
 
 
@@ -98,10 +103,10 @@ def test_the_mocap_state_velocity_is_the_peers_within_five_percent_of_the_speed(
     """The peer integrates ``rc`` exactly: its velocity when a state arrives is the truth.
 
     Tolerance: away from the steps of the true velocity (takeoff, the first ``rc``, the
-    hover at the end) and from the starts of new tracks (a gap in the states: a
-    starved interpreter can hold poses back past ``max_gap_s``), ``SETTLE_S`` after
-    each, the RMS error is at most 5 % of the 0.3 m/s asked (the issue's target for
-    the filter) and no state is off by more than 10 %.
+    hover at the end; ``SETTLE_S`` after each) and from the starts of new tracks (a gap
+    in the states: a starved interpreter can hold poses back past ``max_gap_s``;
+    ``TRACK_SETTLE_S`` after each), the RMS error is at most 5 % of the 0.3 m/s asked
+    (the issue's target for the filter) and no state is off by more than 10 %.
     """
     rig = flight["rig"]
     n = min(len(rig.states.t), len(rig.truth_vel))
@@ -111,8 +116,8 @@ def test_the_mocap_state_velocity_is_the_peers_within_five_percent_of_the_speed(
     steps = t[1:][np.linalg.norm(np.diff(truth, axis=0), axis=1) > 0.02]
     tracks = t[1:][np.diff(t) > 0.05]
     settled = np.ones(n, dtype=bool)
-    for ts in np.concatenate([steps, tracks]):
-        settled &= ~((t >= ts - 0.01) & (t < ts + SETTLE_S))
+    for ts, settle_s in [(x, SETTLE_S) for x in steps] + [(x, TRACK_SETTLE_S) for x in tracks]:
+        settled &= ~((t >= ts - 0.01) & (t < ts + settle_s))
     moving = np.abs(truth[:, 0]) > 0.15
     keep = settled & moving
     assert keep.sum() >= 30, (keep.sum(), steps, tracks)         # 0.25 s at 120 Hz at least
@@ -128,6 +133,7 @@ def test_the_mocap_state_velocity_is_the_peers_within_five_percent_of_the_speed(
     assert err.max() <= 2 * VEL_RMS_TOL * SPEED_ASKED_M_S, err.max()
 
 
+@pytest.mark.skipif(not HAVE_AV, reason="the Tello video needs PyAV (extra 'tello')")
 def test_the_video_frames_reach_the_recording_and_lfh_annotate_shows_them(
         flight, clip, tmp_path: Path) -> None:
     import matplotlib

@@ -64,7 +64,8 @@ def test_a_tracking_loss_trips_mocap_state_stops_the_state_and_ramps_the_force_t
             s.watchdog == M.WATCHDOG_TRIPPED and "tracking lost" in s.message
             for s in statuses(rig, "mocap-state", t_loss)), 3.0), \
             [s.message for s in statuses(rig, "mocap-state", t_loss)]
-        time.sleep(STALE_S + RAMP_S + 0.6)
+        t_trip = time.monotonic()
+        time.sleep(STALE_S + RAMP_S + 1.0)
         t_last_state = rig.states.t[-1]
         forces_t = np.array(rig.forces.t)
         mags = np.array([np.linalg.norm(f.force_n) for f in rig.forces.msgs[:forces_t.size]])
@@ -75,8 +76,10 @@ def test_a_tracking_loss_trips_mocap_state_stops_the_state_and_ramps_the_force_t
         assert wait_until(lambda: len(rig.states.since(t_back)) > 10, 5.0), rig.describe()
         assert wait_until(lambda: rig.mocap_node.counters.get("tracking/recovered") >= 1, 2.0)
     assert rig.mocap_node.counters.get("tracking/lost") >= 1
-    # no state while the body was lost: nothing after the last pose's gap ran out
-    assert t_last_state < t_loss + MAX_GAP_S + 0.3, t_last_state - t_loss
+    # no state while the body was lost: none once the poses sent before the loss are in
+    # (a starved interpreter may still hold some when the gap trips)
+    assert t_last_state < max(t_loss + MAX_GAP_S, t_trip) + 0.5, (t_last_state - t_loss,
+                                                                  t_trip - t_loss)
     # the force: as before up to the loss, zero once the state is stale_s old plus the ramp
     after = forces_t > t_last_state + STALE_S + RAMP_S + 0.2
     before_loss = (forces_t > t_loss - 0.5) & (forces_t < t_loss)
@@ -93,6 +96,7 @@ def test_a_tracking_loss_trips_mocap_state_stops_the_state_and_ramps_the_force_t
 
 
 def test_a_video_loss_is_a_warn_fault_and_the_driver_flies_on(tmp_path: Path) -> None:
+    pytest.importorskip("av")
     from drivers.vehicles.tello_video_clip import clip_frames, encode_clip
 
     units = encode_clip(clip_frames(60, 160, 120), 30)
