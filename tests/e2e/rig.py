@@ -10,8 +10,9 @@
   stand-in HD library, its stylus held 20 mm off the neutral point, so the
   operator asks for 0.3 m/s towards the post; the haptic loop runs as
   ``lfh run touch`` runs it;
-* the nodes of ``tello-touch-optitrack.toml``: natnet, mocap-state, sdf, the
-  Tello driver, the recorder (in this process, each its own Zenoh session).
+* the nodes of ``tello-touch-optitrack.toml``: natnet, mocap-state, sdf and the
+  Tello driver in this process, each its own Zenoh session, and ``lfh record``
+  (a process, as ``lfh up`` starts it).
 
 :class:`PaperRig` starts all of it (``with PaperRig(...) as rig:``) and keeps
 what the bus carried, with receive times (``time.monotonic``), for the tests
@@ -35,7 +36,6 @@ from bridge import messages as M
 from bridge.config import BusSettings, open_session
 from bridge.keys import Keys
 from bridge.nodes.mocap_state import MocapStateNode, MocapStateSettings
-from bridge.nodes.recorder import Recorder
 from bridge.nodes.sdf_constraints import SdfConstraintNode, SdfNodeSettings, load_world
 from drivers.mocap.node import NatNetNode, NatNetSettings
 from drivers.vehicles.tello_node import TelloNode, TelloSettings
@@ -167,8 +167,11 @@ class PaperRig:
         #: the peer's true world velocity when each state arrived, in step with ``states``
         self.truth_vel: list[np.ndarray] = []
         #: ``status/<node>`` by node name
-        self.status: dict[str, Stream] = {n: Stream() for n in ("mocap-state", "tello")}
+        self.status: dict[str, Stream] = {n: Stream() for n in ("mocap-state", "tello", "recorder")}
         self.log = ""
+        #: ``lfh record``'s output (once stopped)
+        self.record_log = ""
+        self.recorder: subprocess.Popen[str] | None = None
         self._stack = contextlib.ExitStack()
 
     # ------------------------------------------------------------------ start
@@ -225,10 +228,19 @@ class PaperRig:
             status_period_s=0.2)
         self.mocap_node = MocapStateNode(keys, MocapStateSettings.from_mapping(
             self._mocap_changes), connect)
-        # the recorder first (and stopped last): it records everything the others publish
-        self.recorder = Recorder(keys, self.out, bus=connect) if self.out is not None else None
-        self.nodes: list[Any] = [self.recorder] if self.recorder is not None else []
-        self.nodes += [
+        # the recorder first (and stopped last): it records everything the others publish;
+        # a process of its own, as lfh up runs it (it writes 1 kHz samples and the video)
+        if self.out is not None:
+            self.recorder = subprocess.Popen(
+                [sys.executable, "-m", "lfh_casadi.cli.main", "record", str(self.out),
+                 "--robot", ROBOT, "--rig", str(rig), "--connect", self.endpoint],
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            self._stack.callback(self._stop_recorder)
+            assert wait_until(lambda: len(self.status["recorder"]) > 0
+                              or self.recorder.poll() is not None, 30.0, 0.05), \
+                "lfh record sent no status"
+            assert self.recorder.poll() is None, self._stop_recorder()
+        self.nodes: list[Any] = [
             NatNetNode(keys, NatNetSettings(server=("127.0.0.1", self.natnet.port),
                                             data_port=self.natnet.data_port,
                                             body_names={TELLO_BODY: "tello",
@@ -259,6 +271,17 @@ class PaperRig:
         truth = tello_world_vel(self.tello)
         self.truth_vel.append(truth)
         self.states.add(M.decode_state(sample.payload.to_bytes()))
+
+    def _stop_recorder(self) -> str:
+        proc = self.recorder
+        if proc is not None and proc.returncode is None:
+            proc.terminate()
+            try:
+                self.record_log = proc.communicate(timeout=20)[0]
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                self.record_log = proc.communicate()[0]
+        return self.record_log
 
     def _stop_touch(self) -> None:
         if self.touch.returncode is not None:

@@ -56,11 +56,10 @@ def flight(tmp_path_factory: pytest.TempPathFactory, clip) -> dict[str, Any]:
     with PaperRig(folder, video_units=clip[1] if clip else None) as rig:
         rig.fly_until_near(0.25)
         video_status = rig.tello_node.status()
-    recorder = rig.recorder              # stopped: everything it received is in the file
     video = rig.tello_node.video
+    assert rig.recorder is not None and rig.recorder.returncode == 0, rig.record_log
     return {"rig": rig, "log": rig.log, "video_status": video_status,
-            "frames_published": video.rate.count if video is not None else 0,
-            "recorded_images": recorder.per_key.get(rig.keys.image("rgb").key, 0)}
+            "frames_published": video.rate.count if video is not None else 0}
 
 
 def test_the_force_rises_near_the_post_points_away_and_the_flight_is_recorded(flight) -> None:
@@ -149,11 +148,12 @@ def test_the_video_frames_reach_the_recording_and_lfh_annotate_shows_them(
     published = flight["frames_published"]
     assert published > FPS, (published, flight["video_status"])   # over a second of video
     assert len(rig.images) >= published - 5
-    # image/rgb messages in the recording: every one the recorder got, as annotate finds them
-    assert flight["recorded_images"] >= published - 5, (flight["recorded_images"], published)
+    # image/rgb messages in the recording (the recorder ran first and stopped last), as
+    # annotate finds them
     found = recorded_frames(rig.out, None)
+    assert found is not None, rig.record_log
     assert (found.robot, found.camera, found.encoding) == (rig.keys.robot, "rgb", "rgb8")
-    assert len(found) == flight["recorded_images"]
+    assert published - 5 <= len(found) <= published, (len(found), published)
     frames, _ = clip
     img = found(float(found.t[len(found) // 2]))
     assert img.shape == (H, W, 3)
