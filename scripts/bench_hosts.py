@@ -21,6 +21,17 @@ it measures for ``--seconds``, then cuts the link for ``--partition-s``:
 * ``healthy_s``: from the link's return to the first sample without the
   watchdog bit (inputs fresh again; target 2 s).
 
+During the first condition's measuring time, intruders in a third namespace
+(``tests/hosts/intruder.py``: no certificate; a rig-CA certificate of a host
+the rig does not name, at each router) publish ``cmd_vel`` and ``gains``
+and subscribe to every key; ``intruder_accepted`` counts what of theirs
+arrived anywhere (their ``cmd_vel`` on the drone host, their gains in the
+operator's loop, any rig message they received; target 0). Then, with the
+rig stopped and only the two routers running, ``tests/hosts/latency.py``
+measures ``cmd_vel`` one-way latency between the same namespaces through
+the routers and peer-to-peer (``--latency-s``; target: routed p99 at most
+0.5 ms above direct p99).
+
 Every namespace shares the kernel's clock, so the cross-host latencies need
 no offset. Needs root (``ip netns``); run from the repository root::
 
@@ -47,10 +58,10 @@ ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "bench1"
 
 
-def _netns_module():
-    """Load ``tests/hosts/netns.py`` by path (the tests are not an installed package)."""
-    spec = importlib.util.spec_from_file_location("lfh_bench_netns",
-                                                  ROOT / "tests" / "hosts" / "netns.py")
+def _netns_module(name: str = "netns"):
+    """Load ``tests/hosts/<name>.py`` by path (the tests are not an installed package)."""
+    spec = importlib.util.spec_from_file_location(f"lfh_bench_{name}",
+                                                  ROOT / "tests" / "hosts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -88,6 +99,71 @@ def analyse(probe: dict, windows: list[dict]) -> list[dict]:
     return rows
 
 
+def _intruders(net, tmp: Path, seconds: float) -> dict[str, dict]:
+    """Run the intruders (in ``intruder``'s namespace) for ``seconds``; their reports."""
+    ca = str(tmp / "certs" / "ca.pem")
+    unnamed = ["--cert", str(tmp / "certs" / "intruder.pem"),
+               "--key", str(tmp / "certs" / "intruder.key")]
+    who = {"no-cert@drone": ("drone", []), "unnamed-cert@drone": ("drone", unnamed),
+           "unnamed-cert@operator": ("operator", unnamed)}
+    port = {"drone": 7447, "operator": 7448}     # the routers of netns.two_host_rig
+    procs = {k: net.popen("intruder", [sys.executable, "-m", "tests.hosts.intruder",
+                                       f"tls/{net.addr[h]}:{port[h]}", ROBOT, f"{seconds:g}",
+                                       "--ca", ca, *extra],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for k, (h, extra) in who.items()}
+    out = {}
+    for k, proc in procs.items():
+        proc.stdout.readline()
+        out[k] = json.loads(proc.stdout.read().splitlines()[-1])
+        proc.wait(30)
+    return out
+
+
+def intruder_accepted(probe: dict, intruded: dict[str, dict]) -> int:
+    """Messages of the intruders that reached the rig, or rig messages that reached them."""
+    intruder = _netns_module("intruder")
+    stamp_s, k1_bad = intruder.INTRUDER_STAMP_NS * 1e-9, intruder.INTRUDER_K1
+    cmd = sum(1 for h in probe.values() for _t, stamp, *_ in h["cmd_vel"]
+              if abs(stamp - stamp_s) < 1e-9)
+    gains = sum(1 for *_, k1 in probe["operator"]["sample"] if k1_bad in k1)
+    received = sum(sum(v["received"].values()) for v in intruded.values())
+    return cmd + gains + received
+
+
+def _latency(net, rig_file: Path, seconds: float, procs: list) -> dict[str, list[float]]:
+    """``cmd_vel`` latencies [ms], operator -> drone, through the two routers and direct."""
+    routers = {}
+    for host in ("drone", "operator"):    # the rig's router host first
+        routers[host] = net.popen(host, [sys.executable, "-m", "lfh_casadi.cli.up", "--router",
+                                         str(rig_file), host],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs.append(routers[host])
+    time.sleep(3.0)
+    out = {}
+    direct = f"tcp/{net.addr['drone']}:7460"
+    for mode, extra in (("routed", []), ("direct", [direct])):
+        sub = net.popen("drone", [sys.executable, "-m", "tests.hosts.latency", "sub",
+                                  str(rig_file), "drone", mode, *extra],
+                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        procs.append(sub)
+        sub.stdout.readline()
+        time.sleep(1.0)
+        pub = net.popen("operator", [sys.executable, "-m", "tests.hosts.latency", "pub",
+                                     str(rig_file), "operator", mode, *extra,
+                                     f"{seconds:g}", "200"])
+        procs.append(pub)
+        pub.wait(seconds + 90)
+        sub.stdin.close()
+        out[mode] = json.loads(sub.stdout.read().splitlines()[-1])
+        sub.wait(30)
+    for r in routers.values():
+        r.send_signal(signal.SIGINT)
+    for r in routers.values():
+        r.wait(30)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -95,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--partition-s", type=float, default=2.0, help="length of each cut [s]")
     p.add_argument("--delay-ms", type=float, default=20.0, help="netem delay of 'delay'")
     p.add_argument("--loss-pct", type=float, default=5.0, help="netem loss of 'loss'")
+    p.add_argument("--latency-s", type=float, default=10.0,
+                   help="routed-vs-direct latency: seconds per path (0: leave it out)")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
     netns = _netns_module()
@@ -112,10 +190,16 @@ def main(argv: list[str] | None = None) -> int:
     else:
         skipped = []
     procs: list[subprocess.Popen] = []
-    with tempfile.TemporaryDirectory() as d, netns.HostNet(["operator", "drone"]) as net:
+    intruded: dict[str, dict] = {}
+    latency: dict[str, list[float]] = {}
+    with tempfile.TemporaryDirectory() as d, \
+            netns.HostNet(["operator", "drone", "intruder"]) as net:
         tmp = Path(d)
         try:
             rig_file = netns.two_host_rig(tmp, net, ROBOT)
+            from lfh_casadi.cli.rig import load_rig
+
+            rig_haptic = load_rig(rig_file).haptic
             logs = {h: [] for h in ("operator", "drone")}
             ups = {}
             for host in ("drone", "operator"):
@@ -149,7 +233,10 @@ def main(argv: list[str] | None = None) -> int:
                     net.netem(host, delay, loss)
                 time.sleep(2.0)
                 w = {"name": name, "t_measure": time.time()}
-                time.sleep(args.seconds)
+                if not windows:
+                    intruded = _intruders(net, tmp, args.seconds)
+                else:
+                    time.sleep(args.seconds)
                 w["t_partition"] = time.time()
                 net.partition("drone")
                 time.sleep(args.partition_s)
@@ -168,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                 ups[host].wait(90)
             time.sleep(0.5)
             probe = {h: json.loads(out[h][-1]) for h in out}
+            if args.latency_s > 0:
+                latency = _latency(net, rig_file, args.latency_s, procs)
         finally:
             for proc in procs:
                 if proc.poll() is None:  # lfh up stops its nodes on SIGINT
@@ -179,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                     proc.kill()
                     proc.wait(10)
     rows = analyse(probe, windows)
+    accepted = intruder_accepted(probe, intruded)
     print(f"two hosts (network namespaces, mutual TLS), {args.seconds:g} s per condition, "
           f"{args.partition_s:g} s cuts; load average {os.getloadavg()[0]:.1f}")
     head = ("condition", "cmd p50 ms", "cmd p99 ms", "state Hz", "state gap p99 ms",
@@ -192,8 +282,26 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['healthy_s']:.2f} |")
     for name in skipped:
         print(f"| {name} | n/a: {no_netem} | | | | | | |")
+    h = rig_haptic
+    print(f"| target | | | | | ~{h.stale_s:g} (stale_s) | <= {h.stale_s + h.ramp_s:g} "
+          f"(stale_s + ramp_s) | <= 2 |")
+    print()
+    print("| measure | value | target |")
+    print("|---|---|---|")
+    tries = ", ".join(f"{k}: {v['attempts']} opens, {v['refused']} refused, {v['puts']} puts"
+                      for k, v in intruded.items())
+    print(f"| messages accepted from the intruders ({tries}) | {accepted} | 0 |")
+    lat = {k: (_pct(v, 50), _pct(v, 99), len(v)) for k, v in latency.items()}
+    for k, (p50, p99, n) in lat.items():
+        print(f"| cmd_vel {k}, p50 / p99 ms (n={n}) | {p50:.3f} / {p99:.3f} | |")
+    if {"routed", "direct"} <= set(lat):
+        print(f"| routed p99 - direct p99 ms | {lat['routed'][1] - lat['direct'][1]:.3f} "
+              f"| <= 0.5 |")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "skipped": skipped,
+                                         "intruder_accepted": accepted, "intruders": intruded,
+                                         "latency_ms": {k: {"p50": a, "p99": b, "n": n}
+                                                        for k, (a, b, n) in lat.items()},
                                          "skipped_why": no_netem, "conditions": [
             {"name": n, "delay_ms": d, "loss_pct": lo} for n, d, lo in conditions]}, indent=1))
     return 0
