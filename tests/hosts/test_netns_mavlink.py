@@ -243,7 +243,7 @@ def test_the_operators_force_is_non_zero_near_the_post(mav) -> None:
     assert min(h) < 0.5, min(h)        # near the post
     forces = [f for t, f, _ in op["force"] if t0 <= t < t1]
     assert forces and max(forces) > 0.05, max(forces or [0.0])
-    # far from everything (the partition: constraints stale) it is zero
+    # in the partition (state and rows stale) it is exactly zero
     tp, th = m["t_partition"], m["t_heal"]
     settle = rig.haptic.stale_s + rig.haptic.ramp_s + 0.05
     cut = [f for _, f, stamp in op["force"] if tp + settle <= stamp < th]
