@@ -164,8 +164,10 @@ class PaperRig:
         self._mocap_changes = {"body": "tello", "max_gap_s": MAX_GAP_S, **(mocap or {})}
         #: ``force`` (Force), ``state`` (State), ``image`` (Image receive times only)
         self.forces, self.states, self.images = Stream(), Stream(), Stream()
-        #: the peer's true world velocity when each state arrived, in step with ``states``
-        self.truth_vel: list[np.ndarray] = []
+        #: the peer's true world velocity at each NatNet frame's exposure (time.monotonic)
+        self.truth: list[tuple[float, np.ndarray]] = []
+        #: time.time() - time.monotonic() on this host (state stamps are wall clock)
+        self.wall_minus_monotonic_s = time.time() - time.monotonic()
         #: ``status/<node>`` by node name
         self.status: dict[str, Stream] = {n: Stream() for n in ("mocap-state", "tello", "recorder")}
         self.log = ""
@@ -218,7 +220,7 @@ class PaperRig:
             bus.declare_subscriber(keys.status(name).key, lambda s, st=stream: st.add(
                 M.decode_status(s.payload.to_bytes())))
         # Motive sees the Tello where the peer has flown it, at each frame's exposure
-        self.natnet.follow(TELLO_BODY, lambda t: world_to_mocap(tello_world_at(self.tello, t)))
+        self.natnet.follow(TELLO_BODY, self._exposed)
 
         world = load_world(tmp / "world.toml", GROUPS)
         self.tello_node = TelloNode(keys, TelloSettings(
@@ -267,9 +269,20 @@ class PaperRig:
         self._stack.callback(self._stop_touch)
         self.t_touch = time.monotonic()
 
+    def _exposed(self, t: float) -> tuple[float, float, float]:
+        """The Tello's position in Motive's frame at exposure ``t``; keeps the true velocity."""
+        self.truth.append((t, tello_world_vel(self.tello)))
+        return world_to_mocap(tello_world_at(self.tello, t))
+
+    def truth_vel_at(self, stamp_ns: np.ndarray) -> np.ndarray:
+        """The peer's true world velocity at wall-clock stamps (the last frame's before each)."""
+        n = len(self.truth)
+        t = np.array([x[0] for x in self.truth[:n]])
+        v = np.array([x[1] for x in self.truth[:n]])
+        k = np.searchsorted(t, np.asarray(stamp_ns) * 1e-9 - self.wall_minus_monotonic_s)
+        return v[np.clip(k - 1, 0, n - 1)]
+
     def _on_state(self, sample: Any) -> None:
-        truth = tello_world_vel(self.tello)
-        self.truth_vel.append(truth)
         self.states.add(M.decode_state(sample.payload.to_bytes()))
 
     def _stop_recorder(self) -> str:
