@@ -268,8 +268,8 @@ def hand_rows(servo: Servo, msg: Any, loop_gains: LoopGains, lock: threading.Loc
             added = loop_gains.table.ensure(int(rows.group.max()))
             loop_gains.rebuild()
         fault("rows/unknown_group", f"groups {added} get the default gains")
-    rid = servo.set_rows(rows, stamp)
-    with lock:
+    with lock:   # handed over and remembered at once: no tick's record names an unknown set
+        rid = servo.set_rows(rows, stamp)
         samples.remember(rid, msg, rows)
 
 

@@ -327,7 +327,9 @@ SET_B = {"person": (3.0, 2.5), "tree": (1.2, 0.9)}
 
 
 def test_a_gains_message_ramps_the_samples_gains_over_gains_ramp_s() -> None:
-    settings = HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 0.1})
+    # (stale_s 2 s: a state publisher starved on a loaded machine must not trip the stale
+    # ramp, which scales the force, while the gains ramp is checked)
+    settings = HapticSettings(**{**SETTINGS.__dict__, "gains_ramp_s": 0.1, "stale_s": 2.0})
     with Rig(settings) as rig:
         time.sleep(0.2)
         rig.put(KEYS.gains.key, M.encode(M.Gains(("person",), [4.0], [3.0], "fit:test")))
@@ -341,10 +343,18 @@ def test_a_gains_message_ramps_the_samples_gains_over_gains_ramp_s() -> None:
     k1 = [s.gains.k1[0] for s in ramp]
     assert np.all(np.diff(k1) >= -1e-12) and 1.0 <= k1[0] < k1[-1] < 4.0   # 1 -> 4, monotone
     assert all(s.gains.as_dict()["person"] == (4.0, 3.0) for s in after)    # ends exactly
-    for s in ramp[::20]:                                   # each sample: the force of its gains
+    # each sample: the force of its rows and gains (every sample names the rows its QP took;
+    # a sample of the stale ramp, which scales the force, is skipped)
+    checked = 0
+    for s in ramp:
         rows = s.constraints.constraints
+        assert rows.m == 1, (s.seq, s.status)
+        if s.status & Status.WATCHDOG:
+            continue
         np.testing.assert_allclose(s.force_n, expected_force(rows, s.gains.k1, s.gains.k2),
-                                   atol=1e-9)
+                                   atol=1e-9, err_msg=f"status {s.status} seq {s.seq}")
+        checked += 1
+    assert checked > len(ramp) // 2, (checked, len(ramp))
 
 
 class ScriptedStylus:

@@ -203,6 +203,9 @@ def test_a_gains_message_ramps_the_rendered_force_without_a_step(peer: Peer) -> 
     # linear in tick time: each tick moves by at most the jump over gains_ramp_s times its period
     assert np.all(steps <= jump * dt / HAPTIC.gains_ramp_s * 1.05 + 1e-9), steps.max()
     assert t[arrived[0]] - t[moving[0]] == pytest.approx(HAPTIC.gains_ramp_s, abs=0.03)
+    # the samples come over the bus after the drain thread: on a loaded machine later than
+    # the device's own log
+    assert wait_until(lambda: peer.samples[-1].gains.source == "fit:test", 5.0)
     with peer.lock:
         ramping = [s for s in peer.samples if s.gains.source == "fit:test (ramping)"]
         last = peer.samples[-1]
