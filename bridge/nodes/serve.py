@@ -9,11 +9,14 @@ children start fast.
 from __future__ import annotations
 
 import gc
+import logging
 import signal
 import sys
 import threading
 import time
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 
 def serve(node: Any, seconds: float = 0.0) -> int:
@@ -77,6 +80,10 @@ def serve(node: Any, seconds: float = 0.0) -> int:
                     signal.signal(sig, while_stopping)
             st = node.status()
             node.stop()
+            try:   # the final counters: a recorder has drained and written everything by now
+                st = node.status()
+            except Exception:  # noqa: BLE001 - a node that cannot report once stopped
+                log.debug("%s: no status after stop; printing the last one", node.name)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
