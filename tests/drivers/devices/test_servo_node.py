@@ -200,8 +200,12 @@ def test_a_gains_message_ramps_the_rendered_force_without_a_step(peer: Peer) -> 
     assert len(ramp) > 20, len(ramp)                        # many ticks in between, not a step
     steps = np.linalg.norm(np.diff(f[moving[0] - 1: arrived[0] + 1], axis=0), axis=1)
     dt = np.diff(t[moving[0] - 1: arrived[0] + 1])
-    # linear in tick time: each tick moves by at most the jump over gains_ramp_s times its period
-    assert np.all(steps <= jump * dt / HAPTIC.gains_ramp_s * 1.05 + 1e-9), steps.max()
+    # linear in tick time: each tick moves by at most the jump over gains_ramp_s times its
+    # period (the device log's times, which may differ from the servo's by a preempted
+    # scheduler thread's delay between the two clock reads: 5 ms of slack), and no tick
+    # takes more than 5 % of the jump
+    assert np.all(steps <= jump * (dt + 5e-3) / HAPTIC.gains_ramp_s * 1.05 + 1e-9), steps.max()
+    assert steps.max() <= 0.05 * jump, (steps.max(), jump)
     assert t[arrived[0]] - t[moving[0]] == pytest.approx(HAPTIC.gains_ramp_s, abs=0.03)
     # the samples come over the bus after the drain thread: on a loaded machine later than
     # the device's own log
