@@ -1,7 +1,7 @@
 """What the live view costs the rig: the sim rig with and without ``lfh run foxglove`` attached.
 
-Starts the bundled simulated rig (``lfh up``: haptic loop, simulator,
-scripted stylus at 1 kHz, recorder; own loopback port and robot id) and
+Starts the bundled simulated rig (``lfh up``: simulator, scripted stylus
+with the servo loop at 1 kHz, recorder; own loopback port and robot id) and
 alternates windows of ``--seconds`` without the viewer and with it: ``lfh run
 foxglove`` as its own process plus a WebSocket client (``websockets``, the
 Foxglove protocol) subscribed to every channel it advertises, as Foxglove
@@ -11,7 +11,10 @@ of a shared machine's load fall on both. Per window:
 * ``step_hz``: the haptic loop's steps per second (``status/haptic`` rate
   ``step``, one force per step), mean over the window;
 * ``step_p99_us``: the loop step's p99 [µs] (``status/haptic`` counter
-  ``timing/step_us_p99``), median over the window;
+  ``timing/step_us_p99`` of the remote loop), median over the window; nan
+  for the servo loop, whose ticks are counted instead:
+* ``servo_missed``: ticks the servo's timer missed in the window
+  (``status/haptic`` counter ``servo/missed``; nan for the remote loop);
 * ``recorded_samples_hz``: ``sample`` messages in the recording whose log
   time falls in the window, per second;
 * ``samples_missing``: samples lost before the recorder (``status/recorder``
@@ -168,10 +171,12 @@ def measure(status: StatusLog, t0: int, t1: int) -> dict:
     rec = status.window("recorder", t0, t1)
     fox = status.window("foxglove", t0, t1)
     steps = [m.rates_hz.get("step", 0.0) for m in hap[1:]]  # the first rate spans the edge
-    p99 = [m.counters.get("timing/step_us_p99", 0) for m in hap]
+    p99 = [m.counters["timing/step_us_p99"] for m in hap if "timing/step_us_p99" in m.counters]
+    missed = [m.counters["servo/missed"] for m in hap if "servo/missed" in m.counters]
     missing = [m.counters.get("samples/missing", 0) for m in rec]
     return {"step_hz": statistics.fmean(steps) if steps else float("nan"),
             "step_p99_us": statistics.median(p99) if p99 else float("nan"),
+            "servo_missed": (missed[-1] - missed[0]) if len(missed) > 1 else float("nan"),
             "samples_missing": (missing[-1] - missing[0]) if len(missing) > 1 else 0,
             "viewer_frames_hz": statistics.fmean([m.rates_hz.get("frames", 0.0)
                                                   for m in fox[1:]]) if len(fox) > 1 else 0.0}
@@ -251,7 +256,7 @@ def main() -> int:
     rates = recorded_rate(out, [(w[1], w[2]) for w in windows])
     for row, rate in zip(rows, rates, strict=True):
         row["recorded_samples_hz"] = rate
-    cols = ("step_hz", "step_p99_us", "recorded_samples_hz", "samples_missing",
+    cols = ("step_hz", "step_p99_us", "servo_missed", "recorded_samples_hz", "samples_missing",
             "viewer_frames_hz", "client_msgs_hz", "viewer_cpu_pct")
     mean = {k: {c: statistics.fmean([r.get(c, 0.0) for r in rows if r["kind"] == k])
                 for c in cols} for k in ("off", "on")}
