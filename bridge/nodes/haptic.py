@@ -414,10 +414,10 @@ class HapticLoop(Node):
 
     def _servo_time(self, stamp_ns: int, rx: float) -> float:
         """Return a bus stamp on the servo's clock (as :meth:`ServoLoop.to_servo_time`)."""
-        from bridge.nodes.servo_loop import FUTURE_STAMP_S
+        from bridge.nodes.servo_loop import servo_time
 
-        t = (stamp_ns - self._offset_ns) * 1e-9
-        if stamp_ns <= 0 or t > rx + FUTURE_STAMP_S:
+        t = servo_time(stamp_ns, rx, self._offset_ns)
+        if t is None:
             self.counters.add("clock/stamp_replaced")
             return rx
         return t

@@ -172,6 +172,19 @@ class _Used(NamedTuple):
     frame_id: str
 
 
+def servo_time(stamp_ns: int, rx: float, offset_ns: int) -> float | None:
+    """Return a bus stamp [wall ns] on the servo's clock [s]; None if it cannot be used.
+
+    ``offset_ns`` is wall minus servo clock; ``rx`` the receive time on the
+    servo's clock. A zero stamp, or one more than :data:`FUTURE_STAMP_S` after
+    ``rx``, is unusable (the caller takes ``rx`` and counts it).
+    """
+    t = (stamp_ns - offset_ns) * 1e-9
+    if stamp_ns <= 0 or t > rx + FUTURE_STAMP_S:
+        return None
+    return t
+
+
 class TickSamples:
     """The parts of a tick's ``Sample`` that come from its servo record (shared by both loops).
 
@@ -423,13 +436,11 @@ class ServoLoop:
 
     def to_servo_time(self, stamp_ns: int, rx: float) -> float:
         """Return a bus stamp [wall ns] on the servo's clock [s] (see the module docstring)."""
-        if stamp_ns <= 0:
-            self.counters.add("clock/stamp_replaced")
-            return rx
-        t = (stamp_ns - self._offset_ns) * 1e-9
-        if t > rx + FUTURE_STAMP_S:
-            self.fault("clock/stamp_replaced", f"a stamp {t - rx:.3f} s in the future: another "
-                                               "host's clock? the receive time is used")
+        t = servo_time(stamp_ns, rx, self._offset_ns)
+        if t is None:
+            self.fault("clock/stamp_replaced", "a zero stamp, or one more than "
+                                               f"{FUTURE_STAMP_S:g} s in the future (another "
+                                               "host's clock?): the receive time is used")
             return rx
         return t
 
