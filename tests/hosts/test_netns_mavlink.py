@@ -205,11 +205,18 @@ def test_both_hosts_stop_cleanly_after_the_router_and_recorder_restarts(mav) -> 
 
 @pytest.mark.timeout(600)
 def test_the_vehicle_receives_setpoints_that_follow_the_operators_command(mav) -> None:
-    m, op = mav["marks"], mav["probe"]["operator"]
+    m = mav["marks"]
     t0, t1 = m["t_up"] + 1.0, m["t_partition"]
-    # what the stylus sent, by its stamp (its wall clock at sending; the probe's own
-    # receive times are load-dominated), in NED as the driver maps it
-    sent = sorted((c[1], *_ned(c[2:5])) for c in op["cmd_vel"])
+    from bridge import messages as M
+    from bridge.recording import read_messages
+
+    # what the stylus sent, by its stamp (its wall clock at sending; receive times are
+    # load-dominated), in NED as the driver maps it: from the operator host's recording,
+    # which keeps every command (the probe, a Python subscriber, hears only part of the
+    # 1 kHz stream on a loaded machine)
+    recorded = read_messages(mav["tmp"] / "operator-flight", topics=[f"/lfh/{ROBOT}/cmd_vel"])
+    sent = sorted((c.stamp_ns * 1e-9, *_ned(c.vel_m_s))
+                  for c in (M.decode_cmd_vel(x.data) for x in recorded))
     sent_t = np.array([r[0] for r in sent])
     sent_v = np.array([r[1:] for r in sent])
     setpoints = [s for s in mav["vehicle"]["setpoints"] if t0 <= s[0] < t1]
