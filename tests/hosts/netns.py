@@ -7,8 +7,13 @@ routed beyond the bridge: the addresses exist only inside these namespaces.
 
 Faults act on a host's ``eth0``: :meth:`HostNet.netem` (``tc qdisc ... netem
 delay/loss``), :meth:`HostNet.partition` / :meth:`HostNet.heal`
-(``ip link set down/up``). :meth:`HostNet.close` kills what still runs in
-the namespaces and deletes them (their veths go with them), safe to call twice; the ``hostnet``
+(``ip link set down/up``). With ``link="emulator"`` (or ``"auto"`` on a
+kernel without ``sch_netem``) there is no bridge: the user-space link
+emulator (:mod:`tests.hosts.linkemu`) joins the hosts through a TUN device
+in each (``lfhtun0``, holding the host's address), and delay, loss and
+partitions are its settings (:attr:`HostNet.impair` says which is in use).
+:meth:`HostNet.close` kills what still runs in the namespaces (and the
+emulator) and deletes them (their veths go with them), safe to call twice; the ``hostnet``
 fixtures call it in ``finally``.
 """
 
@@ -24,6 +29,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+#: the device the link emulator makes in each host (``tests.hosts.linkemu.TUN_NAME``)
+TUN_NAME = "lfhtun0"
 #: the repository (this file is loaded by path from scripts/bench_hosts.py too)
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -85,20 +92,72 @@ class HostNet:
         Host names, in address order: the first is ``10.<net>.0.1``.
     net
         Second octet of the hosts' subnet.
+    link
+        ``"bridge"`` (veths on a Linux bridge; faults by ``tc netem`` and
+        ``ip link``), ``"emulator"`` (the user-space link emulator) or
+        ``"auto"`` (the bridge where ``tc netem`` exists, else the emulator).
+
+    Attributes
+    ----------
+    impair
+        What delays and drops packets: ``"tc netem"`` or ``"linkemu"``.
     """
 
-    def __init__(self, hosts: Sequence[str], net: int = 77) -> None:
+    def __init__(self, hosts: Sequence[str], net: int = 77, link: str = "bridge") -> None:
+        if link not in ("bridge", "emulator", "auto"):
+            raise ValueError(f"link: expected 'bridge', 'emulator' or 'auto', got {link!r}")
+        if link == "auto":
+            link = "bridge" if netem_unavailable() is None else "emulator"
+        self.link = link
+        self.impair = "tc netem" if link == "bridge" else "linkemu"
         tag = f"{os.getpid() % 100000}"
         self.tag = tag
         self.hub = f"lfhhub{tag}"
         self.ns = {h: f"lfh{h[:6]}{tag}" for h in hosts}
         self.addr = {h: f"10.{net}.0.{i + 1}" for i, h in enumerate(hosts)}
         self._made: list[str] = []
+        self._emu: subprocess.Popen | None = None
         try:
-            self._build(hosts)
+            if link == "bridge":
+                self._build(hosts)
+            else:
+                self._build_emulated(hosts)
         except BaseException:
             self.close()
             raise
+
+    def _build_emulated(self, hosts: Sequence[str]) -> None:
+        for h in hosts:
+            _run("ip", "netns", "add", self.ns[h])
+            self._made.append(self.ns[h])
+            _run("ip", "-n", self.ns[h], "link", "set", "lo", "up")
+        self._emu = subprocess.Popen(
+            [sys.executable, "-m", "tests.hosts.linkemu",
+             *(f"{self.ns[h]}={self.addr[h]}" for h in hosts)],
+            cwd=REPO_ROOT, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        line = self._emu.stdout.readline().strip()
+        if line != "ready":
+            raise RuntimeError(f"the link emulator did not start (said {line!r})")
+        for h in hosts:
+            ns = self.ns[h]
+            _run("ip", "-n", ns, "addr", "add", f"{self.addr[h]}/24", "dev", TUN_NAME)
+            _run("ip", "-n", ns, "link", "set", TUN_NAME, "up")
+
+    def emulator(self, line: str) -> str:
+        """Send one command line to the link emulator (``link="emulator"``); its answer."""
+        if self._emu is None or self._emu.poll() is not None:
+            raise RuntimeError("no link emulator runs (HostNet(link='emulator') starts one)")
+        self._emu.stdin.write(line + "\n")
+        self._emu.stdin.flush()
+        answer = self._emu.stdout.readline().strip()
+        if answer.startswith("error") or not answer:
+            raise RuntimeError(f"link emulator: {answer or 'no answer'}")
+        return answer
+
+    def emulator_stats(self) -> dict:
+        """The link emulator's counters, CPU time [s] and own latency (``late_us`` p50, p99)."""
+        return json.loads(self.emulator("stats"))
 
     def _build(self, hosts: Sequence[str]) -> None:
         _run("ip", "netns", "add", self.hub)
@@ -132,8 +191,17 @@ class HostNet:
         return subprocess.Popen([*self.exec_prefix(host), *cmd], cwd=kw.pop("cwd", REPO_ROOT),
                                 env=env, **kw)
 
-    def netem(self, host: str, delay_ms: float = 0.0, loss_pct: float = 0.0) -> None:
-        """Delay and/or drop packets leaving ``host`` (``tc netem``); zeros remove it."""
+    def netem(self, host: str, delay_ms: float = 0.0, loss_pct: float = 0.0,
+              jitter_ms: float = 0.0) -> None:
+        """Delay and/or drop packets leaving ``host``; zeros remove it.
+
+        ``tc netem`` on the bridge, the link emulator's settings otherwise
+        (see :attr:`impair`). ``jitter_ms``: the delay varies uniformly by
+        that much either way.
+        """
+        if self._emu is not None:
+            self.emulator(f"set {self.addr[host]} {delay_ms:g} {jitter_ms:g} {loss_pct:g}")
+            return
         ns = self.ns[host]
         subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", "eth0", "root"],
                        capture_output=True)
@@ -142,20 +210,38 @@ class HostNet:
         cmd = ["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", "eth0", "root", "netem"]
         if delay_ms > 0:
             cmd += ["delay", f"{delay_ms:g}ms"]
+            if jitter_ms > 0:
+                cmd += [f"{jitter_ms:g}ms", "distribution", "uniform"]
         if loss_pct > 0:
             cmd += ["loss", f"{loss_pct:g}%"]
         _run(*cmd)
 
     def partition(self, host: str) -> None:
-        """Cut ``host`` off the others (its ``eth0`` down)."""
+        """Cut ``host`` off the others.
+
+        On the bridge its ``eth0`` goes down (the host's sends fail at once);
+        with the emulator every packet from or to it is dropped (its device
+        stays up, as with a cable pulled at a switch).
+        """
+        if self._emu is not None:
+            self.emulator(f"partition {self.addr[host]}")
+            return
         _run("ip", "-n", self.ns[host], "link", "set", "eth0", "down")
 
     def heal(self, host: str) -> None:
-        """Join ``host`` again (its ``eth0`` up)."""
+        """Join ``host`` again."""
+        if self._emu is not None:
+            self.emulator(f"heal {self.addr[host]}")
+            return
         _run("ip", "-n", self.ns[host], "link", "set", "eth0", "up")
 
     def close(self) -> None:
-        """Kill whatever still runs in the namespaces made, then delete them."""
+        """Kill whatever still runs in the namespaces made (and the emulator), then delete them."""
+        if self._emu is not None:
+            if self._emu.poll() is None:
+                self._emu.kill()
+            self._emu.wait(10)
+            self._emu = None
         for ns in self._made:
             r = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
             for pid in r.stdout.split():
