@@ -18,7 +18,16 @@ command, no force) and 25 mm towards a wall (0.95 N back) every 0.1 s.
   with ``force``; this script publishes the state and the wall to it.
 
 * ``scheduler_only`` (a reference row): the fake scheduler with no
-  callback, i.e. what this machine's timer wake-ups allow any 1 kHz thread.
+  callback, i.e. what the scheduler's timing allows any 1 kHz callback.
+* ``scheduler_sleep`` (a reference row): the same, sleeping through the
+  whole period: what this machine's timer wake-ups allow a thread that
+  sleeps until each deadline.
+
+The stand-in scheduler sleeps until ``--spin-us`` (500 us) before each tick
+and busy-waits the rest, as a scheduler paced by its device does not
+depend on how fast an idle CPU wakes up: on this virtual machine a thread
+asleep through the period wakes up to ~1 ms late on some ticks (the
+hypervisor halts the idle vCPU), which the ``scheduler_sleep`` row shows.
 
 Conditions: ``idle``; ``cpu_load`` (two CPU-bound processes on this machine);
 ``gil_held`` (a Python thread of the device process holds the GIL:
@@ -44,7 +53,7 @@ Measured from the fake scheduler's log:
 
 Usage::
 
-    python scripts/bench_servo.py [--seconds 8] [--json FILE]
+    python scripts/bench_servo.py [--seconds 8] [--spin-us 500] [--json FILE]
 
 Targets: tick p99 <= 15 us in every condition; 0 missed ticks (over 20 s)
 in ``idle`` and ``gil_held``; stylus-to-force <= 1 ms. The machine may be
@@ -76,6 +85,11 @@ CONDITIONS = ("idle", "cpu_load", "gil_held")
 PATHS = ("servo", "bus_path")
 #: the fake scheduler alone (no callback): what this machine's timer wake-ups allow
 BASELINE = "scheduler_only"
+#: the same with the scheduler sleeping through the whole period (no busy tail)
+SLEEP_BASELINE = "scheduler_sleep"
+BASELINES = (BASELINE, SLEEP_BASELINE)
+#: the stand-in scheduler's default busy tail before each tick [us] (--spin-us)
+SPIN_US = 500.0
 STALE_S = 5.0
 STYLUS_A = (0.0, 0.0, 0.0)        # neutral: no command, no force
 STYLUS_B = (0.0, 0.0, -30.0)      # 25 mm past the dead band, towards the wall
@@ -83,6 +97,8 @@ HALF_PERIOD_S = 0.1
 FORCE_B_N = 0.95                  # k_f (u_ref - k1 h) = 1 * (0.5 / 0.5 - 0.05)
 LOG_FIELDS = 12
 PERIOD_S = 1e-3
+#: this device process's busy tail [s] (set by --spin-us before the device runs)
+_SPIN_S = [SPIN_US * 1e-6]
 
 
 # ---------------------------------------------------------------- the device process
@@ -90,6 +106,8 @@ PERIOD_S = 1e-3
 
 def _fake(path: Path, capacity: int) -> ctypes.CDLL:
     fake = ctypes.CDLL(str(path))
+    fake.fake_hd_set_spin.argtypes = [ctypes.c_double]
+    fake.fake_hd_set_spin(_SPIN_S[0])
     d3 = ctypes.c_double * 3
     fake.fake_hd_square.argtypes = [d3, d3, ctypes.c_double]
     fake.fake_hd_set_realtime.argtypes = [ctypes.c_int]
@@ -345,7 +363,8 @@ def _free_port() -> int:
 # ---------------------------------------------------------------- the benchmark
 
 
-def run_one(path: str, cond: str, seconds: float, fake: Path, tmp: Path) -> dict[str, Any]:
+def run_one(path: str, cond: str, seconds: float, fake: Path, tmp: Path,
+            spin_us: float = SPIN_US) -> dict[str, Any]:
     """One (path, condition): its device process, and for the bus path the loop and source."""
     py, env = sys.executable, {**os.environ, "PYTHONUNBUFFERED": "1"}
     hogs = []
@@ -365,7 +384,9 @@ def run_one(path: str, cond: str, seconds: float, fake: Path, tmp: Path) -> dict
         out = tmp / f"{path}-{cond}.npz"
         subprocess.run([py, __file__, "--role", "device", "--path", path, "--cond", cond,
                         "--seconds", str(seconds), "--fake", str(fake), "--endpoint", endpoint,
-                        "--out", str(out)], env=env, check=True, timeout=seconds + 120)
+                        "--out", str(out),
+                        "--spin-us", str(0.0 if path == SLEEP_BASELINE else spin_us)],
+                       env=env, check=True, timeout=seconds + 120)
     finally:
         if source is not None:
             source.stop()
@@ -390,7 +411,7 @@ def table(result: dict[str, Any]) -> str:
     rows = [f"{'path':14} {'condition':9} {'tick p50/p99/max us':>26} {'compute p99':>11} "
             f"{'jitter p99 us':>13} {'missed/ticks':>13} {'stylus->force p50/p99 ms':>25}  "
             "targets"]
-    for path in (*PATHS, BASELINE):
+    for path in (*PATHS, *BASELINES):
         for cond in CONDITIONS:
             r = result[path].get(cond)
             if r is None:
@@ -400,7 +421,7 @@ def table(result: dict[str, Any]) -> str:
             ok_miss = cond == "cpu_load" or r["missed_ticks"] == 0
             ok_lat = s["p99"] is not None and s["p99"] <= 1.0 and s["unanswered"] == 0
             checks = (("tick", ok_tick), ("missed", ok_miss), ("latency", ok_lat))
-            if path == BASELINE:
+            if path in BASELINES:
                 checks = (("missed", ok_miss),)
             marks = " ".join(f"{n}:{'ok' if ok else 'MISS'}" for n, ok in checks)
             un = f" ({s['unanswered']} unanswered)" if s["unanswered"] else ""
@@ -423,7 +444,11 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"comma-separated subset of {','.join(CONDITIONS)}")
     p.add_argument("--role", choices=["bench", "device", "haptic"], default="bench",
                    help=argparse.SUPPRESS)
-    p.add_argument("--path", choices=(*PATHS, BASELINE), help=argparse.SUPPRESS)
+    p.add_argument("--spin-us", type=float, default=SPIN_US,
+                   help="the stand-in scheduler sleeps until this long before each tick and "
+                        f"busy-waits the rest (default {SPIN_US:g}; 0: sleeps the whole period; "
+                        f"the {SLEEP_BASELINE} row always uses 0)")
+    p.add_argument("--path", choices=(*PATHS, *BASELINES), help=argparse.SUPPRESS)
     p.add_argument("--cond", choices=CONDITIONS, help=argparse.SUPPRESS)
     p.add_argument("--fake", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -432,9 +457,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "haptic":
         return haptic_loop(args.endpoint)
     if args.role == "device":
+        _SPIN_S[0] = args.spin_us * 1e-6
         if args.path == "servo":
             d = device_servo(args.fake, args.cond, args.seconds)
-        elif args.path == BASELINE:
+        elif args.path in BASELINES:
             d = device_baseline(args.fake, args.cond, args.seconds)
         else:
             d = device_bus(args.fake, args.cond, args.seconds, args.endpoint)
@@ -448,6 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [c for c in conds if c not in CONDITIONS]
     if bad:
         p.error(f"--conditions: unknown {bad}; expected a subset of {','.join(CONDITIONS)}")
+    if not (0.0 <= args.spin_us < 1000.0):
+        p.error(f"--spin-us: expected 0 <= spin < 1000 us (one period), got {args.spin_us}")
     if not (args.seconds > 0):
         p.error(f"--seconds: expected a duration > 0, got {args.seconds}")
     cc = shutil.which("cc") or shutil.which("gcc")
@@ -458,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
     from lfh_casadi.qp import backend_c
 
     backend_c.build_cached(3, 16)  # built once, before any timing
-    result: dict[str, Any] = {"servo": {}, "bus_path": {}, BASELINE: {}}
+    result: dict[str, Any] = {"servo": {}, "bus_path": {}, BASELINE: {}, SLEEP_BASELINE: {}}
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="lfh-bench-servo-") as tmp:
         tmp_p = Path(tmp)
@@ -466,18 +494,22 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run([cc, "-shared", "-fPIC", "-O2", "-pthread", "-o", str(fake),
                         str(FAKE_HD_C), "-lm"], check=True)
         for cond in conds:
-            for path in (*PATHS, BASELINE):
+            for path in (*PATHS, *BASELINES):
                 print(f"bench_servo: {path} / {cond} ({args.seconds:g} s) ...", file=sys.stderr)
-                result[path][cond] = run_one(path, cond, args.seconds, fake, tmp_p)
+                result[path][cond] = run_one(path, cond, args.seconds, fake, tmp_p,
+                                             args.spin_us)
     load1 = os.getloadavg()
     result["machine"] = {"cpus": os.cpu_count(),
                          "loadavg_1m_start_end": [round(load0[0], 2), round(load1[0], 2)],
-                         "seconds_per_run": args.seconds, "stale_s": STALE_S}
+                         "seconds_per_run": args.seconds, "stale_s": STALE_S,
+                         "scheduler_spin_us": args.spin_us}
     print(table(result))
     print(f"load average (1 min) {load0[0]:.2f} -> {load1[0]:.2f} on {os.cpu_count()} CPUs; "
           f"scheduler SCHED_FIFO: "
           f"{all(r.get('scheduler_realtime') for p_ in PATHS for r in result[p_].values())}; "
-          f"{BASELINE}: the fake scheduler with no callback (the machine's timer wake-ups); "
+          f"{BASELINE}: the fake scheduler with no callback; {SLEEP_BASELINE}: the same "
+          f"sleeping through each period (the machine's own timer wake-ups); the others "
+          f"busy-wait the last {args.spin_us:g} us before each tick; "
           "tick = the servo callback's duration (incl. the GIL wait on today's path); "
           "compute = the C servo's own tick_ns")
     if args.json:

@@ -348,18 +348,32 @@ class TimedServo(_Runner):
     initial_mm
         (3,) stylus before the first :meth:`set_stylus` [mm, device frame]
         (default: the mapping's neutral point, i.e. no command).
+    spin_us
+        Busy-wait the last ``spin_us`` microseconds before each tick instead
+        of sleeping (0, the default: sleep the whole period). A thread that
+        sleeps through the period wakes up late by the idle CPU's exit
+        latency, on a virtual machine sometimes by a whole period (a missed
+        tick); the tail keeps the CPU awake for the deadline at the cost of
+        ``spin_us * rate_hz * 1e-6`` of a CPU. At most one period.
     """
 
     _prefix = "lfh_servo_timer"
 
     def __init__(self, servo: Servo, rate_hz: float = 1000.0, rt_priority: int = 80,
-                 initial_mm: Any = None) -> None:
+                 initial_mm: Any = None, spin_us: float = 0.0) -> None:
         super().__init__(servo)
         self.rate_hz = _rate(rate_hz)
         if not (isinstance(rt_priority, int) and 0 <= rt_priority <= 99):
             raise ValidationError("rt_priority", f"expected 0 (none) or 1..99, "
                                                  f"got {rt_priority!r}")
         self.rt_priority = rt_priority
+        period_us = 1e6 / self.rate_hz
+        if not (isinstance(spin_us, (int, float)) and math.isfinite(spin_us)
+                and 0.0 <= spin_us <= period_us):
+            raise ValidationError("spin_us", f"expected a busy tail in [0, {period_us:g}] us "
+                                             f"(one period at {self.rate_hz:g} Hz), "
+                                             f"got {spin_us!r}")
+        self.spin_us = float(spin_us)
         p = servo.mapping.neutral_mm if initial_mm is None else initial_mm
         self._initial = _stylus(p)
         self._stylus = np.zeros(3)
@@ -372,9 +386,12 @@ class TimedServo(_Runner):
         lib.lfh_servo_timer_set_stylus.argtypes = [_PTR, _PTR]
         lib.lfh_servo_timer_stop.restype = None
         lib.lfh_servo_timer_stop.argtypes = [_PTR]
+        lib.lfh_servo_timer_set_spin.restype = ctypes.c_int
+        lib.lfh_servo_timer_set_spin.argtypes = [_PTR, ctypes.c_double]
 
     def __repr__(self) -> str:
-        return f"TimedServo(rate_hz={self.rate_hz}, rt_priority={self.rt_priority})"
+        return (f"TimedServo(rate_hz={self.rate_hz}, rt_priority={self.rt_priority}, "
+                f"spin_us={self.spin_us})")
 
     def start(self) -> None:
         """Start the timer thread (idempotent).
@@ -393,6 +410,10 @@ class TimedServo(_Runner):
             field, _, msg = err.value.decode(errors="replace").partition(": ")
             raise ValidationError(field or "timer", msg)
         self._h = h
+        if self.spin_us > 0 and self._lib.lfh_servo_timer_set_spin(h, self.spin_us * 1e-6):
+            self.stop()
+            raise ValidationError("spin_us", f"the timer refused a busy tail of "
+                                             f"{self.spin_us:g} us")
 
     def stop(self) -> None:
         """Stop and join the timer thread (idempotent)."""

@@ -371,6 +371,7 @@ struct lfh_servo_timer {
   pthread_t thread;
   _Atomic int stop;
   int rt_priority;
+  _Atomic long spin_ns; /* the last spin_ns of each period is busy-waited */
   tbuf in_tb;
   double stylus[3][3];
   io_common io;
@@ -381,6 +382,43 @@ static void add_ns(struct timespec *ts, long ns) {
   while (ts->tv_nsec >= 1000000000L) {
     ts->tv_sec++;
     ts->tv_nsec -= 1000000000L;
+  }
+}
+
+static void cpu_relax(void) {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_pause();
+#elif defined(__aarch64__) || defined(__arm__)
+  __asm__ __volatile__("yield");
+#endif
+}
+
+/* Sleep until the absolute CLOCK_MONOTONIC deadline; with spin_ns > 0, sleep
+ * until spin_ns before it and busy-wait the rest.  A thread asleep through the
+ * whole period can wake up late by the idle CPU's exit latency (up to ~1 ms
+ * on a virtual machine whose idle vCPU the hypervisor halts); the busy tail
+ * keeps the CPU awake for the deadline.  No system call but clock_gettime
+ * (vDSO) in the tail. */
+static void sleep_until(const struct timespec *deadline, long spin_ns) {
+  struct timespec wake = *deadline;
+  if (spin_ns > 0) {
+    wake.tv_sec -= spin_ns / 1000000000L;
+    wake.tv_nsec -= spin_ns % 1000000000L;
+    if (wake.tv_nsec < 0) {
+      wake.tv_sec--;
+      wake.tv_nsec += 1000000000L;
+    }
+  }
+  while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake, NULL) == EINTR) {
+  }
+  if (spin_ns <= 0) return;
+  for (;;) {
+    struct timespec now;
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    if (now.tv_sec > deadline->tv_sec ||
+        (now.tv_sec == deadline->tv_sec && now.tv_nsec >= deadline->tv_nsec))
+      return;
+    cpu_relax();
   }
 }
 
@@ -405,8 +443,7 @@ static void *timer_main(void *arg) {
     clock_gettime(CLOCK_MONOTONIC, &now);
     double behind = (double)(now.tv_sec - next.tv_sec) + 1e-9 * (double)(now.tv_nsec - next.tv_nsec);
     if (behind > 10 * tm->io.period_s) next = now; /* fell far behind: no burst of ticks */
-    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL) == EINTR) {
-    }
+    sleep_until(&next, atomic_load_explicit(&tm->spin_ns, memory_order_relaxed));
   }
   return NULL;
 }
@@ -433,6 +470,7 @@ lfh_servo_timer *lfh_servo_timer_start(lfh_servo *servo, double rate_hz, int rt_
   tm->servo = servo;
   tm->rt_priority = rt_priority;
   atomic_init(&tm->stop, 0);
+  atomic_init(&tm->spin_ns, 0L);
   tb_init(&tm->in_tb);
   for (int i = 0; i < 3; i++)
     for (int k = 0; k < 3; k++) tm->stylus[i][k] = initial_mm ? initial_mm[k] : 0.0;
@@ -452,6 +490,12 @@ void lfh_servo_timer_set_stylus(lfh_servo_timer *tm, const double *stylus_mm) {
   memcpy(tm->stylus[tm->in_tb.back], stylus_mm, 3 * sizeof(double));
   tb_publish(&tm->in_tb);
   spin_unlock(&tm->in_tb.writer_busy);
+}
+
+int lfh_servo_timer_set_spin(lfh_servo_timer *tm, double spin_s) {
+  if (!tm || !(isfinite(spin_s) && spin_s >= 0.0 && spin_s <= tm->io.period_s)) return -1;
+  atomic_store_explicit(&tm->spin_ns, (long)(spin_s * 1e9 + 0.5), memory_order_relaxed);
+  return 0;
 }
 
 void lfh_servo_timer_stop(lfh_servo_timer *tm) {

@@ -20,7 +20,8 @@
  *                    counted and the loop goes on; any other error ends the
  *                    callback (HD_CALLBACK_DONE) and is kept as the fault.
  *   lfh_servo_timer  a POSIX thread at a fixed rate (absolute-deadline
- *                    clock_nanosleep on CLOCK_MONOTONIC, SCHED_FIFO when the
+ *                    clock_nanosleep on CLOCK_MONOTONIC, optionally a busy
+ *                    tail before each deadline, SCHED_FIFO when the
  *                    process may use it) for stylus sources without a
  *                    scheduler of their own (keyboard, scripted stylus,
  *                    simulators): the stylus comes from
@@ -125,6 +126,16 @@ LFH_API lfh_servo_timer *lfh_servo_timer_start(lfh_servo *servo, double rate_hz,
 /** Hand the stylus position [mm, device frame] to the timer thread (any thread;
  *  calls from several threads are serialised among themselves). */
 LFH_API void lfh_servo_timer_set_stylus(lfh_servo_timer *timer, const double *stylus_mm);
+/**
+ * Busy-wait the last spin_s seconds before each tick instead of sleeping
+ * (0 <= spin_s <= one period; 0, the default, sleeps the whole period).  A
+ * thread that sleeps through the period wakes up late by the idle CPU's exit
+ * latency, on a virtual machine often enough to miss ticks (scripts/
+ * bench_servo.py measures it); the tail costs spin_s * rate_hz of a CPU.
+ * Any thread, takes effect from the next period.  0 on success, -1 for a
+ * NULL timer or a spin outside [0, period].
+ */
+LFH_API int lfh_servo_timer_set_spin(lfh_servo_timer *timer, double spin_s);
 /** Stop the thread (joins it) and free (NULL is ignored). */
 LFH_API void lfh_servo_timer_stop(lfh_servo_timer *timer);
 /** Copy the counters (any thread). */

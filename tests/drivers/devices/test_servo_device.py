@@ -291,6 +291,31 @@ def test_the_timer_thread_ticks_at_its_rate_with_the_stylus_python_hands_it(
         tm.set_stylus([0.0, 0.0, 0.0])
 
 
+def test_the_timer_threads_busy_tail_spins_before_each_tick_and_keeps_the_rate(
+        library: Path) -> None:
+    """A busy tail costs CPU (the thread does spin) and changes nothing else."""
+    def run(spin_us: float) -> tuple[float, float]:
+        with Servo(SETTINGS, MAPPING, library=library) as servo:
+            with TimedServo(servo, rate_hz=1000.0, rt_priority=0, spin_us=spin_us) as tm:
+                time.sleep(0.05)
+                c0, t0, n0 = time.process_time(), time.monotonic(), tm.runner_stats().ticks
+                time.sleep(0.5)
+                cpu = (time.process_time() - c0) / (time.monotonic() - t0)
+                rate = (tm.runner_stats().ticks - n0) / (time.monotonic() - t0)
+            servo.drain()
+        return cpu, rate
+
+    cpu0, rate0 = run(0.0)
+    cpu1, rate1 = run(600.0)
+    assert 900 < rate0 < 1100 and 900 < rate1 < 1100
+    assert cpu1 > 0.25 and cpu1 > 2 * cpu0          # 60 % of a CPU asked, a sleeper uses little
+    with Servo(SETTINGS, MAPPING, library=library) as servo:
+        for bad in (-1.0, 1000.5, float("nan")):
+            with pytest.raises(ValidationError, match="spin_us"):
+                TimedServo(servo, rate_hz=1000.0, spin_us=bad)
+        assert "spin_us=0.0" in repr(TimedServo(servo, rate_hz=1000.0))
+
+
 def test_the_runners_hand_offs_are_race_free_under_tsan(library: Path, tmp_path: Path) -> None:
     from lfh_casadi.qp import codegen
 

@@ -21,15 +21,18 @@
  *
  * Test-only calls: fake_hd_script, fake_hd_set_position, fake_hd_set_buttons,
  * fake_hd_force, fake_hd_stats, fake_hd_inject_error, fake_hd_fail_init,
- * fake_hd_square, fake_hd_set_realtime, fake_hd_realtime, fake_hd_log_start,
- * fake_hd_log_read, fake_hd_log_stop.
+ * fake_hd_square, fake_hd_set_realtime, fake_hd_set_spin, fake_hd_realtime,
+ * fake_hd_log_start, fake_hd_log_read, fake_hd_log_stop.
  *
  * fake_hd_square(a, b, half_period_s): the stylus jumps between a and b every
  * half period (by this library's clock; for step-response latencies).
  * fake_hd_set_realtime(prio): the next hdStartScheduler runs its thread
  * SCHED_FIFO at prio (as the real scheduler runs) when the process may;
  * fake_hd_realtime() says whether it does (1), does not (0), or has not
- * started (-1).  fake_hd_log_start(capacity): every scheduler tick from now
+ * started (-1).  fake_hd_set_spin(s): the scheduler sleeps until s
+ * (0 <= s < 1 ms) before each tick and busy-waits the rest (0: sleeps the
+ * whole period), like a scheduler paced by the device rather than by an
+ * idle CPU's wake-up.  fake_hd_log_start(capacity): every scheduler tick from now
  * on (up to capacity) is logged by the scheduler thread as FAKE_HD_LOG_FIELDS
  * doubles: tick start, tick end (after the callbacks), the last position
  * read's time and value (3), the last force set's time and value (3), the
@@ -109,6 +112,7 @@ static double g_sq_a[3], g_sq_b[3], g_sq_half_s = 1.0;
 
 /* real-time scheduler thread (fake_hd_set_realtime) */
 static int g_rt_prio = 0;
+static _Atomic long g_spin_ns = 0;   /* fake_hd_set_spin */
 static volatile int g_rt_state = -1;
 
 /* per-tick log (fake_hd_log_start), written by the scheduler thread */
@@ -312,7 +316,17 @@ static void *scheduler_main(void *arg) {
         log_tick(t_start);
         g_ticks++;
         g_in_frame = 0;   /* a callback that forgot hdEndFrame does not poison the next tick */
-        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL);
+        long spin = atomic_load_explicit(&g_spin_ns, memory_order_relaxed);
+        struct timespec wake = next;
+        wake.tv_nsec -= spin;
+        while (wake.tv_nsec < 0) { wake.tv_sec--; wake.tv_nsec += 1000000000L; }
+        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &wake, NULL);
+        while (spin > 0) {   /* busy tail: on time however late the idle CPU wakes */
+            struct timespec now;
+            clock_gettime(CLOCK_MONOTONIC, &now);
+            if (now.tv_sec > next.tv_sec
+                || (now.tv_sec == next.tv_sec && now.tv_nsec >= next.tv_nsec)) break;
+        }
     }
     return NULL;
 }
@@ -384,6 +398,9 @@ void fake_hd_square(const double a[3], const double b[3], double half_period_s) 
 }
 
 void fake_hd_set_realtime(int prio) { g_rt_prio = prio; }
+void fake_hd_set_spin(double seconds) {
+    atomic_store(&g_spin_ns, seconds > 0 && seconds < 1e-3 ? (long)(seconds * 1e9) : 0L);
+}
 
 int fake_hd_realtime(void) { return g_rt_state; }
 
