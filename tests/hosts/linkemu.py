@@ -28,11 +28,14 @@ on stdin and answers each with one line (``ok``, or a JSON object for
     set ADDR DELAY_MS JITTER_MS LOSS_PCT
     partition ADDR
     heal ADDR
-    stats        # {"forwarded", "lost", "cut", "unroutable", "cpu_s", "late_us": [p50, p99]}
+    stats        # {"forwarded", "lost", "cut", "unroutable", "cpu_s", "late_us", "realtime"}
 
 ``late_us`` is how long after its due time (read time + the host's delay)
 each packet was written, the emulator's own added latency (p50, p99 over
-the last 100 000 packets). It ends when stdin closes.
+the last 100 000 packets). The process asks for real-time scheduling
+(``SCHED_FIFO`` priority 1; ``realtime`` says whether it got it), as a
+switch does not wait for a core behind the hosts' processes; it sleeps
+in ``select`` between packets. It ends when stdin closes.
 
 ``python -m tests.hosts.linkemu echo PORT`` and ``python -m tests.hosts.linkemu
 ping ADDR PORT COUNT RATE_HZ`` are a UDP echo server and client (run in the
@@ -114,6 +117,7 @@ class Link:
         self.seq = 0
         self.counts = {"forwarded": 0, "lost": 0, "cut": 0, "unroutable": 0}
         self.late_us: deque[float] = deque(maxlen=100_000)
+        self.realtime = False
 
     def receive(self, fd: int, now: float) -> None:
         """Take every packet waiting on ``fd``: drop, queue or write each."""
@@ -189,7 +193,7 @@ class Link:
                 pct = [late[min(len(late) - 1, int(q * len(late)))] if late else float("nan")
                        for q in (0.5, 0.99)]
                 return json.dumps({**self.counts, "cpu_s": time.process_time(),
-                                   "late_us": pct})
+                                   "late_us": pct, "realtime": self.realtime})
             else:
                 raise ValueError(f"unknown command {op!r} (set, partition, heal, stats)")
         except (IndexError, ValueError) as exc:
@@ -206,6 +210,11 @@ def serve(pairs: list[tuple[str, str]], seed: int = 0) -> int:
     """Open the devices of ``(netns, address)`` pairs and forward until stdin closes."""
     fds = {addr: open_tun(ns) for ns, addr in pairs}
     link = Link(fds, seed)
+    try:   # a switch does not wait for a core: wake before the hosts' processes do
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        link.realtime = True
+    except (OSError, AttributeError):
+        pass
     print("ready", flush=True)
     stdin = sys.stdin.fileno()
     buf = b""
