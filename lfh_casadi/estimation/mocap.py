@@ -1,4 +1,4 @@
-r"""Drone position and velocity from motion-capture positions: a constant-velocity Kalman filter.
+r"""Drone position and velocity from motion-capture positions: a Kalman filter.
 
 Why this filter
 ---------------
@@ -6,12 +6,13 @@ Motion capture gives positions at 120-240 Hz with sub-millimetre noise
 (OptiTrack: about 0.1-0.5 mm) and no velocity.  Differencing two frames
 gives a velocity noise of ``sqrt(2) sigma / dt``: 34 mm/s at 120 Hz for
 ``sigma = 0.2 mm``, and it doubles at 240 Hz.  The filter here models each
-axis as a double integrator driven by white acceleration of spectral density
-``q`` (the *constant-velocity* model, Bar-Shalom's "continuous white noise
-acceleration")::
+axis as a triple integrator driven by white jerk of spectral density
+``q_j`` (the *constant-acceleration* model, Bar-Shalom's "continuous Wiener
+process acceleration")::
 
-    x = (p, v),  F = [[1, dt], [0, 1]],
-    Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]],  R = sigma^2,
+    x = (p, v, a),  F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]],
+    Q = q_j [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]],
+    R = sigma^2,
 
 the optimal linear estimator for that model.  Compared with the
 alternatives (Savitzky-Golay / fixed-window differentiators, a low-pass
@@ -25,19 +26,52 @@ filter after differencing) it
 * predicts, which is the latency compensation: the estimate is carried from
   the capture time of the last pose to the instant it is published.
 
-Its cost is a lag under acceleration (the model expects none): at steady
-state the velocity error under a constant acceleration ``a`` is about
-``a / omega`` with ``omega = (q / sigma^2)^(1/4)`` the filter's bandwidth
-[rad/s].  The default ``q = 0.1 m^2/s^3`` with ``sigma = 0.2 mm``
-(:class:`MocapFilterSettings`; ``omega`` about 40 rad/s) was chosen on
-simulated flights of a hand-flown drone (circles at 0.3-2 m/s, 3 m/s^2
-stop-and-go): RMS velocity error about 3 % of 1 m/s and under 0.06 m/s at
-the jerks of the stop-and-go, at 120 and at 240 Hz; a larger ``q``
-lets more noise through (q = 1: 5.4 % at 1 m/s) without a smaller peak
-error there.  The measured errors are in ``docs/rig.md``
-(``scripts/bench_rig.py``).
+Why constant acceleration, and ``q_j``
+--------------------------------------
+A filter's bandwidth ``omega`` trades noise for lag.  Its velocity noise
+grows with the bandwidth (about ``sigma omega^(3/2) sqrt(dt)``) and is the
+same at every speed, so it is the whole error of a slow flight; its lag is
+the error a manoeuvre leaves.  The constant-velocity model (white
+acceleration ``q``, :attr:`MocapFilterSettings.model` ``"constant-velocity"``,
+``omega = (q / (sigma^2 dt))^(1/4)``) lags by about ``sqrt(2) a / omega``
+under any sustained acceleration ``a``, so it needs a wide band (``q = 0.1
+m^2/s^3``: ``omega`` about 130 rad/s at 120 Hz) and lets 27 mm/s of noise
+through at 120 Hz and 0.2 mm: 9 % of a 0.3 m/s flight.  The
+constant-acceleration model has no lag under a constant acceleration; it
+lags only while the acceleration changes, by about ``2 j / omega^2`` under
+a sustained jerk ``j`` (``omega = (q_j / (sigma^2 dt))^(1/6)``).  A drone's
+jerk is bounded by its attitude dynamics: its acceleration (at most about
+10 m/s^2 for a small quadrotor) changes no faster than it tilts, in about
+0.1 s, so ``j <= 100 m/s^3``.  ``q_j = 5 m^2/s^5`` (``omega`` about 50
+rad/s at 120 Hz and 0.2 mm) was chosen so that
 
-The three axes share one 2x2 covariance (same noise and same ``dt`` on
+* the noise stays under 5 % of 0.3 m/s: RMS velocity error 4.1 / 1.2 /
+  0.7 % of 0.3 / 1 / 2 m/s on a 1 m circle at 120 Hz (3.6 / 1.1 / 0.6 % at
+  240 Hz), against 8.9 / 2.8 / 2.0 % for the constant-velocity model;
+* no manoeuvre whose jerk is within that bound lags more than with the
+  constant-velocity model: peak velocity error (no noise) of a start to
+  1 m/s at 1 / 3 / 10 m/s^2 with the acceleration built up in 0.1 s:
+  7 / 22 / 82 mm/s at 120 Hz and 6 / 19 / 70 mm/s at 240 Hz, against
+  8 / 23 / 74 and 7 / 22 / 71 mm/s (at 10 m/s^2 and 120 Hz, 11 % more: the
+  jerk is at the bound);
+* only an acceleration that jumps within one frame (a collision, a jerk of
+  thousands of m/s^3) overshoots more: 0.16 m/s against 0.08 m/s at
+  10 m/s^2; a velocity step (0 to 1 m/s in one frame) is within 0.1 m/s
+  after 0.1 s.
+
+A larger ``q_j`` lags less and lets more noise through (``q_j = 10``: 4.9 %
+at 0.3 m/s, 120 Hz).  These numbers are checked by
+``tests/lfh_casadi/estimation/test_mocap_filter.py`` and printed by
+``scripts/bench_rig.py`` (the measured errors are in ``docs/rig.md``).
+
+A new track knows its velocity after a few poses and its acceleration after
+more (its prior: zero, standard deviation :data:`ACCEL_PRIOR_M_S2`): the
+estimate is published after ``warmup_poses`` poses spanning at least
+``warmup_s`` (0.05 s: 7 poses at 120 Hz, 13 at 240 Hz), when its velocity
+error (about 28 mm/s RMS at 0.2 mm) is no larger than the
+constant-velocity model's after its 5 poses.
+
+The three axes share one 3x3 covariance (same noise and same ``dt`` on
 every axis), so an update costs a few dozen flops.
 
 Outliers, dropouts, tracking loss
@@ -48,7 +82,8 @@ Outliers, dropouts, tracking loss
   ``max_gap_s`` (checked by :meth:`MocapFilter.check_gap`), mean the
   track is lost (:attr:`Update.LOST`): the filter forgets its state and
   :meth:`MocapFilter.estimate` returns ``None`` until a new track has
-  taken ``warmup_poses`` poses (its covariance has converged by then).
+  taken ``warmup_poses`` poses over ``warmup_s`` (its covariance has
+  converged by then).
   A new track starts at the new position with an unknown velocity, so it
   never carries the old state's prediction into the new one (no jump).
 * A pose whose stamp is not after the last one is dropped
@@ -85,14 +120,27 @@ class Update(enum.Enum):
     OUT_OF_ORDER = "out_of_order"
 
 
+#: the models :attr:`MocapFilterSettings.model` names
+MODELS = ("constant-acceleration", "constant-velocity")
+
+#: standard deviation of a new track's acceleration prior (mean zero) [m/s^2]
+ACCEL_PRIOR_M_S2 = 5.0
+
+
 @dataclass(frozen=True)
 class MocapFilterSettings:
     """Settings of :class:`MocapFilter` (the ``[mocap-state]`` table of a rig file)."""
 
     #: standard deviation of the pose's position noise [m] (OptiTrack: 0.1-0.5 mm)
     pos_noise_m: float = 0.0002
-    #: spectral density ``q`` of the white acceleration of the model [m^2/s^3]; larger
-    #: follows accelerations faster and lets more noise through
+    #: the motion model: ``"constant-acceleration"`` (white jerk ``jerk_psd_m2_s5``)
+    #: or ``"constant-velocity"`` (white acceleration ``accel_psd_m2_s3``)
+    model: str = "constant-acceleration"
+    #: spectral density ``q_j`` of the white jerk of the constant-acceleration model
+    #: [m^2/s^5]; larger follows changes of acceleration faster and lets more noise through
+    jerk_psd_m2_s5: float = 5.0
+    #: spectral density ``q`` of the white acceleration of the constant-velocity model
+    #: [m^2/s^3]; larger follows accelerations faster and lets more noise through
     accel_psd_m2_s3: float = 0.1
     #: a pose farther than this many predicted standard deviations from its prediction ...
     gate_sigma: float = 8.0
@@ -104,18 +152,28 @@ class MocapFilterSettings:
     max_gap_s: float = 0.05
     #: estimates are carried forward at most this far past the last pose [s]
     max_predict_s: float = 0.05
-    #: a new track is published after this many accepted poses (its covariance has
-    #: converged within 3 at 120-240 Hz with the defaults)
+    #: a new track is published after this many accepted poses ...
     warmup_poses: int = 5
+    #: ... spanning at least this long [s] (with the defaults the velocity error is then
+    #: within twice its steady state at 120-240 Hz)
+    warmup_s: float = 0.05
 
     def __post_init__(self) -> None:
-        require_positive(self, "pos_noise_m", "accel_psd_m2_s3", "gate_sigma", "max_gap_s",
-                         "max_predict_s")
-        require_positive(self, "gate_min_m", allow_zero=True)
+        require_positive(self, "pos_noise_m", "jerk_psd_m2_s5", "accel_psd_m2_s3",
+                         "gate_sigma", "max_gap_s", "max_predict_s")
+        require_positive(self, "gate_min_m", "warmup_s", allow_zero=True)
+        if self.model not in MODELS:
+            raise ValidationError("model", f"expected one of {list(MODELS)}, got "
+                                           f"{self.model!r}")
         for name in ("max_rejects", "warmup_poses"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValidationError(name, f"expected an integer >= 1, got {v!r}")
+
+    @property
+    def order(self) -> int:
+        """Number of states per axis: 3 (position, velocity, acceleration) or 2."""
+        return 3 if self.model == "constant-acceleration" else 2
 
 
 @dataclass(frozen=True)
@@ -142,12 +200,12 @@ class Estimate:
 
 
 class MocapFilter:
-    """Constant-velocity Kalman filter of mocap positions (see the module docstring).
+    """Kalman filter of mocap positions (see the module docstring).
 
     Parameters
     ----------
     settings
-        Noise model, gate, loss and warm-up thresholds.
+        Model, noise, gate, loss and warm-up thresholds.
     """
 
     def __init__(self, settings: MocapFilterSettings = MocapFilterSettings()) -> None:
@@ -156,14 +214,19 @@ class MocapFilter:
                                               f"{type(settings).__name__}")
         self.settings = settings
         self._r = settings.pos_noise_m ** 2
+        self._n = settings.order
+        self._q = (settings.jerk_psd_m2_s5 if self._n == 3 else settings.accel_psd_m2_s3)
+        # new track: position measured, velocity unknown (100 m/s, wider than any
+        # flight), acceleration near zero (a drone starts a track flying or hovering)
+        self._cov0 = np.diag([self._r, 1e4, ACCEL_PRIOR_M_S2 ** 2][:self._n])
         self.reset()
 
     def reset(self) -> None:
         """Forget the track (the next pose starts a new one)."""
-        self._p = np.zeros(3)
-        self._v = np.zeros(3)
-        self._cov = np.zeros((2, 2))
+        self._x = np.zeros((self._n, 3))       # rows: position, velocity[, acceleration]
+        self._cov = np.zeros((self._n, self._n))
         self._t_ns: int | None = None
+        self._t0_ns = 0
         self._rejects = 0
         self._accepted = 0
 
@@ -175,7 +238,9 @@ class MocapFilter:
     @property
     def ready(self) -> bool:
         """Whether the track has converged (:meth:`estimate` returns a value)."""
-        return self._t_ns is not None and self._accepted >= self.settings.warmup_poses
+        s = self.settings
+        return (self._t_ns is not None and self._accepted >= s.warmup_poses
+                and (self._t_ns - self._t0_ns) * 1e-9 >= s.warmup_s - 1e-9)
 
     @property
     def last_stamp_ns(self) -> int | None:
@@ -187,13 +252,18 @@ class MocapFilter:
         """Standard deviation of each velocity component [m/s] (inf without a track)."""
         return math.sqrt(self._cov[1, 1]) if self._t_ns is not None else math.inf
 
-    def _predicted_cov(self, dt: float) -> np.ndarray:
-        q = self.settings.accel_psd_m2_s3
-        c = self._cov
-        p00 = c[0, 0] + 2 * dt * c[0, 1] + dt * dt * c[1, 1] + q * dt ** 3 / 3
-        p01 = c[0, 1] + dt * c[1, 1] + q * dt * dt / 2
-        p11 = c[1, 1] + q * dt
-        return np.array([[p00, p01], [p01, p11]])
+    def _transition(self, dt: float) -> np.ndarray:
+        if self._n == 2:
+            return np.array([[1.0, dt], [0.0, 1.0]])
+        return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+
+    def _process_noise(self, dt: float) -> np.ndarray:
+        q = self._q
+        if self._n == 2:
+            return q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+        return q * np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6],
+                             [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
+                             [dt ** 3 / 6, dt ** 2 / 2, dt]])
 
     def update(self, pos_m: np.ndarray, stamp_ns: int) -> Update:
         """Take one pose's position [m] captured at ``stamp_ns``.
@@ -208,17 +278,19 @@ class MocapFilter:
             raise ValidationError("pos_m", f"expected 3 finite numbers [m], got {pos_m!r}")
         s = self.settings
         if self._t_ns is None:
-            self._p, self._v = z.copy(), np.zeros(3)
-            # unknown velocity: a prior far wider than any flight (100 m/s)
-            self._cov = np.array([[self._r, 0.0], [0.0, 1e4]])
+            self._x = np.zeros((self._n, 3))
+            self._x[0] = z
+            self._cov = self._cov0.copy()
             self._t_ns, self._rejects, self._accepted = int(stamp_ns), 0, 1
+            self._t0_ns = int(stamp_ns)
             return Update.STARTED
         if stamp_ns <= self._t_ns:
             return Update.OUT_OF_ORDER
         dt = (stamp_ns - self._t_ns) * 1e-9
-        cov = self._predicted_cov(dt)
-        p_pred = self._p + dt * self._v
-        innov = z - p_pred
+        f = self._transition(dt)
+        cov = f @ self._cov @ f.T + self._process_noise(dt)
+        x_pred = f @ self._x
+        innov = z - x_pred[0]
         spread = cov[0, 0] + self._r
         dist = float(np.sqrt(innov @ innov))
         if dist > s.gate_min_m and dist * dist > s.gate_sigma ** 2 * spread:
@@ -227,11 +299,10 @@ class MocapFilter:
                 self.reset()
                 return Update.LOST
             return Update.OUTLIER
-        k0, k1 = cov[0, 0] / spread, cov[0, 1] / spread
-        self._p = p_pred + k0 * innov
-        self._v = self._v + k1 * innov
-        self._cov = np.array([[(1 - k0) * cov[0, 0], (1 - k0) * cov[0, 1]],
-                              [(1 - k0) * cov[0, 1], cov[1, 1] - k1 * cov[0, 1]]])
+        gain = cov[:, 0] / spread
+        self._x = x_pred + np.outer(gain, innov)
+        cov = cov - np.outer(gain, cov[0])
+        self._cov = 0.5 * (cov + cov.T)
         self._t_ns, self._rejects = int(stamp_ns), 0
         self._accepted += 1
         return Update.ACCEPTED
@@ -249,10 +320,13 @@ class MocapFilter:
         Returns ``None`` without a converged track (see :attr:`ready`). The
         prediction horizon is clamped to ``[0, max_predict_s]``: a stamp from
         the future (clock offset) is not extrapolated backwards, and a stale
-        pose is not extrapolated far.
+        pose is not extrapolated far. The prediction is the model's (with
+        the constant-acceleration model: ``p + v tau + a tau^2 / 2``,
+        ``v + a tau``).
         """
         if not self.ready:
             return None
         assert self._t_ns is not None
         ahead = min(max((at_ns - self._t_ns) * 1e-9, 0.0), self.settings.max_predict_s)
-        return Estimate(self._p + ahead * self._v, self._v.copy(), int(at_ns), ahead)
+        x = self._transition(ahead)[:2] @ self._x
+        return Estimate(x[0], x[1], int(at_ns), ahead)
