@@ -71,30 +71,47 @@ def _pct(values, q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
+def _worst(values: list[float]) -> float:
+    """Return the largest of ``values``, NaN (never happened) when any is."""
+    return float("nan") if any(np.isnan(values)) else float(max(values))
+
+
+def _cut(op: dict, tp: float, th: float) -> dict:
+    """Return the times of one cut (``tp`` to ``th``) from the operator's probe log."""
+    # the loop's tick stamps, not arrival times: what the loop did when
+    nonzero = [st for _, f, st in op["force"] if tp <= st < th and f > 0.0]
+    after = [st for _, _f, st in op["force"] if tp <= st < th]
+    fresh = [st for _, _seq, status, st, *_ in op["sample"] if st >= th and not status & 64]
+    stale = [st for _, _seq, status, st, *_ in op["sample"] if tp <= st < th and status & 64]
+    return {"watchdog_s": (min(stale) - tp) if stale else float("nan"),
+            "force_zero_s": (max(nonzero) - tp) if nonzero else 0.0,
+            "force_msgs_in_cut": len(after),
+            "healthy_s": (min(fresh) - th) if fresh else float("nan")}
+
+
 def analyse(probe: dict, windows: list[dict]) -> list[dict]:
-    """Return one result row per condition from the probes' logs and the phase times."""
+    """Return one result row per condition from the probes' logs and the phase times.
+
+    A condition's cut times are the worst over its cuts (``cuts`` has each).
+    """
     rows = []
     op, dr = probe["operator"], probe["drone"]
     for w in windows:
-        t0, t1, tp, th = w["t_measure"], w["t_partition"], w["t_partition"], w["t_heal"]
+        t0, t1 = w["t_measure"], w["t_partition"]
         lat = [(t - s) * 1e3 for t, s, *_ in dr["cmd_vel"] if t0 <= t < t1]
         st = [t for t, _ in op["state"] if t0 <= t < t1]
         gaps = np.diff(st) * 1e3 if len(st) > 1 else []
-        # the loop's tick stamps, not arrival times: what the loop did when
-        nonzero = [st for _, f, st in op["force"] if tp <= st < th and f > 0.0]
-        after = [st for _, _f, st in op["force"] if tp <= st < th]
-        fresh = [st for _, _seq, status, st, *_ in op["sample"] if st >= th and not status & 64]
-        stale = [st for _, _seq, status, st, *_ in op["sample"] if tp <= st < th and status & 64]
+        cuts = [_cut(op, tp, th) for tp, th in w["cuts"]]
         rows.append({
             "condition": w["name"],
             "cmd_n": len(lat),
             "cmd_p50_ms": _pct(lat, 50), "cmd_p99_ms": _pct(lat, 99),
             "state_hz": len(st) / (t1 - t0),
             "state_gap_p99_ms": _pct(gaps, 99),
-            "watchdog_s": (min(stale) - tp) if stale else float("nan"),
-            "force_zero_s": (max(nonzero) - tp) if nonzero else 0.0,
-            "force_msgs_in_cut": len(after),
-            "healthy_s": (min(fresh) - th) if fresh else float("nan"),
+            **{k: _worst([c[k] for c in cuts]) for k in ("watchdog_s", "force_zero_s",
+                                                          "healthy_s")},
+            "force_msgs_in_cut": min(c["force_msgs_in_cut"] for c in cuts),
+            "cuts": cuts,
         })
     return rows
 
@@ -131,8 +148,9 @@ def intruder_accepted(probe: dict, intruded: dict[str, dict]) -> int:
     return cmd + gains + received
 
 
-def _latency(net, rig_file: Path, seconds: float, procs: list) -> dict[str, list[float]]:
-    """``cmd_vel`` latencies [ms], operator -> drone, through the two routers and direct."""
+def _latency(net, rig_file: Path, seconds: float, delays_ms: list[float],
+             procs: list) -> dict[float, dict[str, list[float]]]:
+    """``cmd_vel`` latencies [ms], operator -> drone, routed and direct, per added delay."""
     routers = {}
     for host in ("drone", "operator"):    # the rig's router host first
         routers[host] = net.popen(host, [sys.executable, "-m", "lfh_casadi.cli.up", "--router",
@@ -140,23 +158,30 @@ def _latency(net, rig_file: Path, seconds: float, procs: list) -> dict[str, list
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         procs.append(routers[host])
     time.sleep(3.0)
-    out = {}
+    out: dict[float, dict[str, list[float]]] = {}
     direct = f"tcp/{net.addr['drone']}:7460"
-    for mode, extra in (("routed", []), ("direct", [direct])):
-        sub = net.popen("drone", [sys.executable, "-m", "tests.hosts.latency", "sub",
-                                  str(rig_file), "drone", mode, *extra],
-                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        procs.append(sub)
-        sub.stdout.readline()
-        time.sleep(1.0)
-        pub = net.popen("operator", [sys.executable, "-m", "tests.hosts.latency", "pub",
-                                     str(rig_file), "operator", mode, *extra,
-                                     f"{seconds:g}", "200"])
-        procs.append(pub)
-        pub.wait(seconds + 90)
-        sub.stdin.close()
-        out[mode] = json.loads(sub.stdout.read().splitlines()[-1])
-        sub.wait(30)
+    for delay in delays_ms:
+        for host in ("operator", "drone"):
+            net.netem(host, delay)
+        out[delay] = {}
+        # routed and direct in turn, twice, so that the machine's load falls on both alike
+        for mode, extra in (("routed", []), ("direct", [direct])) * 2:
+            sub = net.popen("drone", [sys.executable, "-m", "tests.hosts.latency", "sub",
+                                      str(rig_file), "drone", mode, *extra],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            procs.append(sub)
+            sub.stdout.readline()
+            time.sleep(1.0)
+            pub = net.popen("operator", [sys.executable, "-m", "tests.hosts.latency", "pub",
+                                         str(rig_file), "operator", mode, *extra,
+                                         f"{seconds / 2:g}", "200"])
+            procs.append(pub)
+            pub.wait(seconds + 90)
+            sub.stdin.close()
+            out[delay].setdefault(mode, []).extend(json.loads(sub.stdout.read().splitlines()[-1]))
+            sub.wait(30)
+    for host in ("operator", "drone"):
+        net.netem(host)
     for r in routers.values():
         r.send_signal(signal.SIGINT)
     for r in routers.values():
@@ -164,15 +189,33 @@ def _latency(net, rig_file: Path, seconds: float, procs: list) -> dict[str, list
     return out
 
 
+def _link_cost(net, before: dict, t_before: float) -> dict:
+    """Return the link emulator's CPU and own latency since ``before`` (its stats then)."""
+    now = net.emulator_stats()
+    packets = now["forwarded"] - before["forwarded"]
+    cpu = now["cpu_s"] - before["cpu_s"]
+    return {"packets": packets, "cpu_s": cpu, "wall_s": time.time() - t_before,
+            "cpu_share": cpu / max(1e-9, time.time() - t_before),
+            "cpu_us_per_packet": cpu / max(1, packets) * 1e6,
+            "late_us_p50": now["late_us"][0], "late_us_p99": now["late_us"][1],
+            "realtime": now["realtime"], "lost": now["lost"], "cut": now["cut"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0, help="measuring time per condition")
     p.add_argument("--partition-s", type=float, default=2.0, help="length of each cut [s]")
-    p.add_argument("--delay-ms", type=float, default=20.0, help="netem delay of 'delay'")
-    p.add_argument("--loss-pct", type=float, default=5.0, help="netem loss of 'loss'")
+    p.add_argument("--cuts", type=int, default=3, help="cuts per condition")
+    p.add_argument("--delay-ms", type=float, default=20.0, help="added delay of 'delay'")
+    p.add_argument("--loss-pct", type=float, default=5.0, help="added loss of 'loss'")
     p.add_argument("--latency-s", type=float, default=10.0,
-                   help="routed-vs-direct latency: seconds per path (0: leave it out)")
+                   help="routed-vs-direct latency: seconds per path and delay (0: leave it out)")
+    p.add_argument("--latency-delays", default="0,1,10",
+                   help="added delays [ms] of the routed-vs-direct rows, comma-separated")
+    p.add_argument("--link", choices=("auto", "bridge", "emulator"), default="auto",
+                   help="the hosts' link: a bridge with tc netem, the user-space link "
+                        "emulator, or the bridge where the kernel has netem (auto)")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
     netns = _netns_module()
@@ -180,21 +223,23 @@ def main(argv: list[str] | None = None) -> int:
     if reason:
         print(f"bench_hosts: {reason}", file=sys.stderr)
         return 2
+    try:
+        delays = [float(x) for x in args.latency_delays.split(",") if x.strip()]
+    except ValueError:
+        p.error(f"--latency-delays: expected comma-separated numbers [ms], got "
+                f"{args.latency_delays!r}")
+    if args.cuts < 1:
+        p.error("--cuts: expected at least 1")
     conditions = [("none", 0.0, 0.0), ("delay", args.delay_ms, 0.0),
                   ("loss", 0.0, args.loss_pct)]
-    no_netem = netns.netem_unavailable()
-    if no_netem:  # only the unimpaired link (and its cuts) can be measured here
-        print(f"bench_hosts: delay and loss left out: {no_netem}", file=sys.stderr)
-        skipped = [c[0] for c in conditions[1:]]
-        conditions = conditions[:1]
-    else:
-        skipped = []
     procs: list[subprocess.Popen] = []
     intruded: dict[str, dict] = {}
-    latency: dict[str, list[float]] = {}
+    latency: dict[float, dict[str, list[float]]] = {}
+    link_cost: dict = {}
     with tempfile.TemporaryDirectory() as d, \
-            netns.HostNet(["operator", "drone", "intruder"]) as net:
+            netns.HostNet(["operator", "drone", "intruder"], link=args.link) as net:
         tmp = Path(d)
+        emulated = net.impair == "linkemu"
         try:
             rig_file = netns.two_host_rig(tmp, net, ROBOT)
             from lfh_casadi.cli.rig import load_rig
@@ -232,17 +277,22 @@ def main(argv: list[str] | None = None) -> int:
                 for host in ("operator", "drone"):
                     net.netem(host, delay, loss)
                 time.sleep(2.0)
-                w = {"name": name, "t_measure": time.time()}
+                w = {"name": name, "t_measure": time.time(), "cuts": []}
                 if not windows:
+                    t_cost, cost0 = time.time(), net.emulator_stats() if emulated else {}
                     intruded = _intruders(net, tmp, args.seconds)
+                    if emulated:    # the emulator under the rig's traffic, unimpaired
+                        link_cost = _link_cost(net, cost0, t_cost)
                 else:
                     time.sleep(args.seconds)
                 w["t_partition"] = time.time()
-                net.partition("drone")
-                time.sleep(args.partition_s)
-                net.heal("drone")
-                w["t_heal"] = time.time()
-                time.sleep(6.0)
+                for _ in range(args.cuts):
+                    tp = time.time()
+                    net.partition("drone")
+                    time.sleep(args.partition_s)
+                    net.heal("drone")
+                    w["cuts"].append((tp, time.time()))
+                    time.sleep(6.0)
                 windows.append(w)
             for host in ("operator", "drone"):
                 net.netem(host)
@@ -256,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.5)
             probe = {h: json.loads(out[h][-1]) for h in out}
             if args.latency_s > 0:
-                latency = _latency(net, rig_file, args.latency_s, procs)
+                latency = _latency(net, rig_file, args.latency_s, delays, procs)
         finally:
             for proc in procs:
                 if proc.poll() is None:  # lfh up stops its nodes on SIGINT
@@ -267,21 +317,23 @@ def main(argv: list[str] | None = None) -> int:
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(10)
+        impair = net.impair
     rows = analyse(probe, windows)
     accepted = intruder_accepted(probe, intruded)
-    print(f"two hosts (network namespaces, mutual TLS), {args.seconds:g} s per condition, "
-          f"{args.partition_s:g} s cuts; load average {os.getloadavg()[0]:.1f}")
+    print(f"two hosts (network namespaces, mutual TLS; delay, loss and cuts by {impair}), "
+          f"{args.seconds:g} s per condition, {args.cuts} cuts of {args.partition_s:g} s each; "
+          f"load average {os.getloadavg()[0]:.1f}")
     head = ("condition", "cmd p50 ms", "cmd p99 ms", "state Hz", "state gap p99 ms",
-            "stale s", "force->0 s", "healthy s")
+            "stale s", "force->0 s", "healthy s (each cut)")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
+    label = {"none": "none", "delay": f"{args.delay_ms:g} ms delay",
+             "loss": f"{args.loss_pct:g} % loss"}
     for r in rows:
-        print(f"| {r['condition']} | {r['cmd_p50_ms']:.2f} | {r['cmd_p99_ms']:.2f} | "
+        each = ", ".join(f"{c['healthy_s']:.2f}" for c in r["cuts"])
+        print(f"| {label[r['condition']]} | {r['cmd_p50_ms']:.2f} | {r['cmd_p99_ms']:.2f} | "
               f"{r['state_hz']:.0f} | {r['state_gap_p99_ms']:.1f} | {r['watchdog_s']:.3f} | "
-              f"{r['force_zero_s']:.3f} | "
-              f"{r['healthy_s']:.2f} |")
-    for name in skipped:
-        print(f"| {name} | n/a: {no_netem} | | | | | | |")
+              f"{r['force_zero_s']:.3f} | {r['healthy_s']:.2f} ({each}) |")
     h = rig_haptic
     print(f"| target | | | | | ~{h.stale_s:g} (stale_s) | <= {h.stale_s + h.ramp_s:g} "
           f"(stale_s + ramp_s) | <= 2 |")
@@ -291,19 +343,35 @@ def main(argv: list[str] | None = None) -> int:
     tries = ", ".join(f"{k}: {v['attempts']} opens, {v['refused']} refused, {v['puts']} puts"
                       for k, v in intruded.items())
     print(f"| messages accepted from the intruders ({tries}) | {accepted} | 0 |")
-    lat = {k: (_pct(v, 50), _pct(v, 99), len(v)) for k, v in latency.items()}
-    for k, (p50, p99, n) in lat.items():
-        print(f"| cmd_vel {k}, p50 / p99 ms (n={n}) | {p50:.3f} / {p99:.3f} | |")
-    if {"routed", "direct"} <= set(lat):
-        print(f"| routed p99 - direct p99 ms | {lat['routed'][1] - lat['direct'][1]:.3f} "
-              f"| <= 0.5 |")
+    if link_cost:
+        c = link_cost
+        print(f"| link emulator, the rig's traffic unimpaired: CPU share of one core "
+              f"({c['packets']} packets in {c['wall_s']:.0f} s) | {100 * c['cpu_share']:.1f} % "
+              f"({c['cpu_us_per_packet']:.0f} us/packet) | |")
+        print(f"| link emulator's own latency p50 / p99 us (whole run; real-time "
+              f"{'on' if c['realtime'] else 'off'}) | {c['late_us_p50']:.0f} / "
+              f"{c['late_us_p99']:.0f} | << 1000 |")
+    lat = {d: {k: (_pct(v, 50), _pct(v, 99), len(v)) for k, v in by.items()}
+           for d, by in latency.items()}
+    if lat:
+        print()
+        print("| added delay ms | routed p50 / p99 ms | direct p50 / p99 ms | "
+              "routed - direct p99 ms | target |")
+        print("|---|---|---|---|---|")
+        for d, by in lat.items():
+            (rp50, rp99, rn), (dp50, dp99, dn) = by["routed"], by["direct"]
+            target = "<= 0.5" if d == 0 else ""
+            print(f"| {d:g} | {rp50:.3f} / {rp99:.3f} (n={rn}) | {dp50:.3f} / {dp99:.3f} "
+                  f"(n={dn}) | {rp99 - dp99:.3f} | {target} |")
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "skipped": skipped,
-                                         "intruder_accepted": accepted, "intruders": intruded,
-                                         "latency_ms": {k: {"p50": a, "p99": b, "n": n}
-                                                        for k, (a, b, n) in lat.items()},
-                                         "skipped_why": no_netem, "conditions": [
-            {"name": n, "delay_ms": d, "loss_pct": lo} for n, d, lo in conditions]}, indent=1))
+        args.json.write_text(json.dumps({
+            "impair": impair, "rows": rows, "intruder_accepted": accepted,
+            "intruders": intruded, "link_emulator": link_cost,
+            "latency_ms": [{"delay_ms": d, **{k: {"p50": a, "p99": b, "n": n}
+                                              for k, (a, b, n) in by.items()}}
+                           for d, by in lat.items()],
+            "conditions": [{"name": n, "delay_ms": dl, "loss_pct": lo}
+                           for n, dl, lo in conditions]}, indent=1))
     return 0
 
 
