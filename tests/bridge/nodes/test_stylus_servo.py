@@ -154,3 +154,61 @@ def test_the_remote_fallback_stylus_publishes_cmd_vel_that_the_haptic_loop_answe
     assert fresh
     for s in fresh:    # the remote loop holds the rows as received: the same closed form
         np.testing.assert_allclose(s.force_n, closed_form_force(s.x_vd), atol=1e-9)
+
+
+def test_a_blinded_a_b_switch_in_the_servo_loop_ramps_and_is_recorded_in_the_samples(
+        tmp_path) -> None:
+    """The servo loop in the device process holds sets A and B and switches on a bus request.
+
+    Before the switch every fresh sample's force is set A's closed form, after
+    the ramp set B's; during the ramp the force moves by small steps (no jump
+    of the size A -> B); the label is in the samples' gains source only.
+    """
+    from bridge.nodes.haptic import switch_request
+    from lfh_casadi.session.files import save_gains
+
+    sets = {"A": (0.5, 2.0), "B": (3.0, 1.0)}          # k1 0.5 -> 3: F_x moves by 0.25 N
+    files = {}
+    for label, gains in sets.items():
+        files[label] = tmp_path / f"gains-{label}.toml"
+        save_gains(files[label], ["person"], np.array([gains]), variant="grouped")
+    haptic = dataclasses.replace(HAPTIC, gains_ramp_s=0.2, gains_a_file=str(files["A"]),
+                                 gains_b_file=str(files["B"]))
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    node = StylusNode(KEYS, WAYPOINTS, StylusSettings(rate_hz=500.0), BusSettings(listen=[ep]),
+                      OPERATOR, haptic=haptic, gains=GAINS,
+                      runner=lambda sv, rate: TimedServo(sv, rate, rt_priority=0))
+    with node, World(ep) as world:
+        assert wait_until(lambda: len(world.got["sample"]) > 200
+                          and world.got["sample"][-1][1].status == 0, 20.0)
+        with open_session(BusSettings(connect=[ep])) as s:
+            pub = s.declare_publisher(KEYS.gains.key)
+            time.sleep(0.2)
+            pub.put(M.encode(switch_request("toggle")))
+            assert wait_until(lambda: any(m.gains.source == "ab:B" for _, m in
+                                          list(world.got["sample"])[-50:]), 10.0)
+            time.sleep(0.3)
+        with world.lock:
+            samples = sorted((m for _, m in world.got["sample"]), key=lambda m: m.seq)
+
+    def k1_force(x_vd: np.ndarray, k1: float) -> np.ndarray:
+        u_ref = x_vd / HAPTIC.dt_ref
+        u = u_ref.copy()
+        u[0] = min(u[0], k1 * H)
+        return HAPTIC.k_f * (u - u_ref)
+
+    labels = [m.gains.source for m in samples]
+    assert {"ab:A", "ab:B", "ab:B (ramping)"} <= set(labels)
+    fresh = [m for m in samples if m.status == 0]
+    for m in fresh:
+        if m.gains.source in ("ab:A", "ab:B"):
+            k1 = sets[m.gains.source[-1]][0]
+            np.testing.assert_allclose(m.force_n, k1_force(m.x_vd, k1), atol=1e-9)
+    # continuity: over the switch the force moves by small steps per tick, not one jump
+    i0 = labels.index("ab:B (ramping)")
+    i1 = labels.index("ab:B")
+    window = [m for m in samples[i0 - 5:i1 + 5] if m.status == 0]
+    jump = abs(k1_force(window[0].x_vd, 3.0)[0] - k1_force(window[0].x_vd, 0.5)[0])
+    steps = np.abs(np.diff([m.force_n[0] for m in window]))
+    assert jump > 0.2 and steps.max() < 0.2 * jump
+    assert 0.1 <= (samples[i1].stamp_ns - samples[i0].stamp_ns) / 1e9 <= 0.4
