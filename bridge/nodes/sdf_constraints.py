@@ -49,7 +49,7 @@ from bridge.config import BusSettings
 from bridge.keys import Keys
 from bridge.nodes.base import Node, RateMeter
 from lfh_casadi.constraints.sdf import SdfSceneSettings
-from lfh_casadi.constraints.world import World, WorldScene, body_pose, parse_world
+from lfh_casadi.constraints.world import World, WorldScene, parse_world
 from lfh_casadi.errors import ValidationError
 from lfh_casadi.session.files import read_toml
 
@@ -112,6 +112,54 @@ def load_world(path: str | Path, groups: Sequence[str]) -> World:
     return parse_world(doc, groups, load_array, str(path))
 
 
+class PoseTails:
+    """Read many ``Pose`` payloads of one frame at once (the SDF node's mocap fast path).
+
+    A ``Pose`` (``PoseStamped``) in frame ``frame_id`` encoded canonically
+    (as :func:`bridge.messages.encode` and ``rosbags`` write it) always has
+    the same length and the same bytes but for the stamp (bytes 4-12) and
+    the seven ``float64`` of the pose, which end it: position ``x, y, z``,
+    quaternion ``x, y, z, w``. The template is taken from an encoded
+    ``Pose``, so this class knows no layout of its own. :meth:`read`
+    applies the checks of the message (finite numbers, a quaternion of
+    norm 1 within 1e-3, a valid stamp) to all rows at once.
+
+    Parameters
+    ----------
+    frame_id
+        The frame the payloads must be in.
+    """
+
+    #: bytes of the seven float64 that end a canonical ``Pose``
+    TAIL = 56
+
+    def __init__(self, frame_id: str) -> None:
+        t = M.encode(M.Pose(np.zeros(3), frame_id=frame_id))
+        self.size = len(t)
+        self.head = t[:4]
+        self.frame = t[12:-self.TAIL]
+
+    def matches(self, raw: bytes) -> bool:
+        """Whether ``raw`` has the layout of a canonical ``Pose`` in the frame."""
+        return (len(raw) == self.size and raw[:4] == self.head
+                and raw[12:-self.TAIL] == self.frame)
+
+    def read(self, raws: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(pose7, ok)`` of payloads that :meth:`matches`.
+
+        ``pose7`` (n, 7) holds position and quaternion (x, y, z, w); ``ok``
+        (n,) whether each passes the message's checks (the others are for
+        the decoder to refuse).
+        """
+        buf = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), self.size)
+        pose7 = np.ascontiguousarray(buf[:, -self.TAIL:]).view("<f8").astype(float, copy=False)
+        stamp = np.ascontiguousarray(buf[:, 4:12]).view("<u4")
+        norm = np.sqrt(np.sum(pose7[:, 3:] ** 2, axis=1))
+        ok = (np.isfinite(pose7).all(axis=1) & (np.abs(norm - 1.0) <= 1e-3)
+              & (stamp[:, 0] < 2**31) & (stamp[:, 1] < 1_000_000_000))
+        return pose7, ok
+
+
 class SdfConstraintNode(Node):
     """World-file obstacles + poses + state -> ``constraints`` (see the module docstring).
 
@@ -141,6 +189,9 @@ class SdfConstraintNode(Node):
         self._state_rx = -math.inf
         self._body_rx: dict[str, float] = {}
         self._rings: list[tuple[str, Any]] = []
+        self._tails = PoseTails(world.frame_id)
+        #: the pose bytes (position, quaternion) each body sent last
+        self._last_tail: dict[str, bytes] = {}
         self._next_tick = 0.0
         self.rates = {"constraints": RateMeter(), "state": RateMeter(), "pose": RateMeter()}
         #: seconds per update: the new body poses applied, the rows computed (last 4096)
@@ -170,7 +221,18 @@ class SdfConstraintNode(Node):
             self.rates["state"].tick()
 
     def _drain_poses(self) -> None:
-        """Apply the latest pose of every body that sent one since the last update."""
+        """Apply the latest pose of every body that sent one since the last update.
+
+        The poses are applied together (:meth:`WorldScene.set_body_poses`); a
+        body whose pose bytes are those it last sent is not moved again.
+        Payloads in the canonical layout of a ``Pose`` in the world's frame
+        are read by :class:`PoseTails` (one array read for all of them);
+        any other payload goes through the decoder, which checks, counts
+        and drops it as for any node.
+        """
+        now = time.monotonic()
+        fast: list[tuple[str, bytes, Any]] = []
+        slow: list[tuple[str, Any]] = []
         for body, sub in self._rings:
             try:
                 sample = sub.try_recv()
@@ -178,12 +240,43 @@ class SdfConstraintNode(Node):
                 sample = None
             if sample is None:
                 continue
+            raw = sample.payload.to_bytes()
+            if self._tails.matches(raw):
+                fast.append((body, raw, sample))
+            else:
+                slow.append((body, sample))
+        bodies: list[str] = []
+        quat: list[np.ndarray] = []
+        pos: list[np.ndarray] = []
+        taken = 0
+        if fast:
+            pose7, ok = self._tails.read([raw for _, raw, _ in fast])
+            for (body, raw, sample), good, p7 in zip(fast, ok.tolist(), pose7, strict=True):
+                if not good:                  # a non-finite number, a bad stamp or norm
+                    slow.append((body, sample))
+                    continue
+                self._body_rx[body] = now
+                taken += 1
+                tail = raw[-PoseTails.TAIL:]
+                if self._last_tail.get(body) == tail:
+                    continue                  # the same pose again: nothing moves
+                self._last_tail[body] = tail
+                bodies.append(body)
+                quat.append(p7[3:])
+                pos.append(p7[:3])
+        for body, sample in slow:
             msg = self.decode_in_frame(sample, self.world.frame_id, "pose")
             if msg is None:
                 continue
-            self.scene.set_body_pose(body, body_pose(msg.quat_xyzw, msg.pos_m))
-            self._body_rx[body] = time.monotonic()
-            self.rates["pose"].tick()
+            self._body_rx[body] = now
+            taken += 1
+            self._last_tail.pop(body, None)
+            bodies.append(body)
+            quat.append(msg.quat_xyzw)
+            pos.append(msg.pos_m)
+        self.rates["pose"].tick(taken)
+        if bodies:
+            self.scene.set_body_poses(bodies, np.array(quat), np.array(pos))
 
     def _next_delay(self, now: float) -> float:
         return self._next_tick - now

@@ -112,6 +112,16 @@ class SdfSceneSettings:
                 f"{self.activation_distance!r}; rows inside the safety margin would be dropped")
 
 
+def _trusted_pose(rotation: np.ndarray, translation: np.ndarray) -> RigidPose:
+    """Return the ``RigidPose`` of a rotation known to be proper (no SVD check, no copy)."""
+    rotation.setflags(write=False)
+    translation.setflags(write=False)
+    pose = object.__new__(RigidPose)
+    object.__setattr__(pose, "rotation", rotation)
+    object.__setattr__(pose, "translation", translation)
+    return pose
+
+
 class _Batch:
     """Every obstacle of a scene stacked for one vectorized evaluation (see the module docstring).
 
@@ -131,10 +141,13 @@ class _Batch:
         self.top = np.array([i.top for i in ix])                          # (n, d)
         self.strides = np.array([i.strides for i in ix])                  # (n, d)
         self.corner_bits = ix[0].corner_bits                              # (2^d, d)
+        self.bits = [ix[0].corner_bits[:, k].astype(np.int64) for k in range(d)]
         self.corner_flat = np.array([i.corner_flat for i in ix])          # (n, 2^d)
         self.iu, self.ju = ix[0].iu, ix[0].ju
         self.rot = np.array([ob.pose.rotation for ob in obstacles])       # (n, d, d)
         self.trans = np.array([ob.pose.translation for ob in obstacles])  # (n, d)
+        self.group = np.array([ob.group for ob in obstacles], dtype=np.int64)
+        self.names = tuple(ob.name for ob in obstacles)
 
     def set_pose(self, k: int, pose: RigidPose) -> None:
         self.rot[k] = pose.rotation
@@ -150,8 +163,14 @@ class _Batch:
         i0 = np.minimum(np.maximum(np.floor(s).astype(np.int64), 0), self.top - 1)
         t = np.minimum(np.maximum(s - i0, 0.0), 1.0)
         flat = np.sum(i0 * self.strides, axis=1)[:, None] + self.corner_flat
-        w = np.where(self.corner_bits[None], t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)
-        corners = np.stack([f[c] for f, c in zip(self.fields, flat, strict=True)])
+        # corner weights: the product over the axes of t or 1 - t (axis 0 first)
+        tw = np.stack([1.0 - t, t], axis=2)                               # (n, d, 2)
+        w = tw[:, 0, self.bits[0]]
+        for k in range(1, d):
+            w = w * tw[:, k, self.bits[k]]
+        # one take per grid (ndarray.take: a third of the cost of fancy indexing)
+        corners = np.concatenate([f.take(c, 0) for f, c in zip(self.fields, flat, strict=True)]
+                                 ).reshape(flat.shape[0], flat.shape[1], -1)
         out = np.einsum("nc,ncf->nf", w, corners)
         out[~inside] = np.nan
         value = out[:, 0]
@@ -180,9 +199,13 @@ class SdfScene:
                 "settings", f"expected SdfSceneSettings, got {type(settings).__name__}")
         self._settings = settings
         self._obstacles: dict[str, SdfObstacle] = {}
+        #: row order of each obstacle
+        self._index: dict[str, int] = {}
         self._d: int | None = None
         #: the stacked obstacles (None: to be rebuilt after an add)
         self._batch: _Batch | None = None
+        #: obstacles moved by :meth:`set_pose_arrays` whose ``SdfObstacle`` is not rebuilt yet
+        self._moved: set[int] = set()
         for ob in obstacles:
             self.add(ob)
 
@@ -221,23 +244,72 @@ class SdfScene:
                 f"activation_distance = {act} m, "
                 "so an active row could fall off the grid; rebuild it with a margin of at least "
                 "the activation distance")
+        self._sync()
+        self._index[obstacle.name] = len(self._obstacles)
         self._obstacles[obstacle.name] = obstacle
         self._d = obstacle.grid.d
         self._batch = None
 
     def obstacle(self, name: str) -> SdfObstacle:
-        """Return the obstacle called ``name``."""
+        """Return the obstacle called ``name`` (at its current pose)."""
         try:
-            return self._obstacles[name]
+            k = self._index[name]
         except KeyError:
             raise ValidationError(
                 "name", f"no obstacle {name!r}; the scene has {list(self._obstacles)}") from None
+        if k in self._moved:
+            self._sync()
+        return self._obstacles[name]
+
+    def _sync(self) -> None:
+        """Rebuild the ``SdfObstacle`` of the obstacles moved by :meth:`set_pose_arrays`."""
+        if not self._moved or self._batch is None:
+            return
+        b = self._batch
+        for k in self._moved:
+            name = b.names[k]
+            self._obstacles[name] = self._obstacles[name].with_pose(
+                _trusted_pose(b.rot[k].copy(), b.trans[k].copy()))
+        self._moved.clear()
+
+    def index(self, name: str) -> int:
+        """Row order of obstacle ``name`` (its place in :attr:`names`)."""
+        self.obstacle(name)   # raises naming the scene's obstacles
+        return self._index[name]
 
     def set_pose(self, name: str, pose: RigidPose) -> None:
         """Move obstacle ``name`` (e.g. on a motion-capture update); no recomputation."""
-        self._obstacles[name] = self.obstacle(name).with_pose(pose)
+        k = self.index(name)
+        self._moved.discard(k)
+        self._obstacles[name] = self._obstacles[name].with_pose(pose)
         if self._batch is not None:
-            self._batch.set_pose(list(self._obstacles).index(name), self._obstacles[name].pose)
+            self._batch.set_pose(k, self._obstacles[name].pose)
+
+    def set_pose_arrays(self, index: np.ndarray, rotation: np.ndarray,
+                        translation: np.ndarray) -> None:
+        """Move several obstacles at once from stacked poses (the mocap update's fast path).
+
+        Parameters
+        ----------
+        index
+            (k,) row order of the obstacles (:meth:`index`), no repeats.
+        rotation
+            (k, d, d) obstacle-to-world rotations; proper rotations, **not
+            validated** (build them from unit quaternions, as
+            :func:`~lfh_casadi.constraints.world.body_rotations` does).
+        translation
+            (k, d) obstacle origins in the world [m], finite.
+
+        The same result as :meth:`set_pose` per obstacle, without a
+        ``RigidPose`` each: the poses go straight into the stacked arrays
+        the rows are computed from (:meth:`obstacle` still returns the
+        moved obstacle).
+        """
+        if self._batch is None:
+            self._batch = _Batch(list(self._obstacles.values()))
+        self._batch.rot[index] = rotation
+        self._batch.trans[index] = translation
+        self._moved.update(np.asarray(index).tolist())
 
     def set_poses(self, poses: Mapping[str, RigidPose]) -> None:
         """Move several obstacles at once."""
@@ -268,15 +340,15 @@ class SdfScene:
             return ConstraintSet.empty(d), ()
         if self._batch is None:
             self._batch = _Batch(list(self._obstacles.values()))
-        value, grad, hess = self._batch.evaluate(p)
+        b = self._batch
+        value, grad, hess = b.evaluate(p)
         # off the grid (NaN) means farther than boundary_min >= act
         keep = np.flatnonzero(np.isfinite(value) & (value <= act))
         if not keep.size:
             return ConstraintSet.empty(d), ()
-        obs = list(self._obstacles.values())
+        names = b.names if keep.size == len(b.names) else tuple(b.names[k] for k in keep)
         return (ConstraintSet(value[keep] - self._settings.d_safe, grad[keep], hess[keep],
-                              np.array([obs[k].group for k in keep], dtype=np.int64)),
-                tuple(obs[k].name for k in keep))
+                              b.group[keep]), names)
 
     def constraints(self, x_p: np.ndarray) -> ConstraintSet:
         """Constraint rows at drone position ``x_p`` (see :meth:`rows`)."""

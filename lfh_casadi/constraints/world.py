@@ -43,8 +43,10 @@ world, or, for an obstacle with a ``body``, place it in the body's frame
 :func:`parse_world` checks a parsed document (no file is read here: an
 occupancy ``file`` is loaded by the ``load_array`` the caller passes).
 :meth:`World.build` computes each grid once; :class:`WorldScene` then
-moves the body-bound obstacles with :meth:`WorldScene.set_body_pose`,
-which only replaces their poses (the grids are shared, never recomputed).
+moves the body-bound obstacles with :meth:`WorldScene.set_body_pose`
+(one body) or :meth:`WorldScene.set_body_poses` (every body of a mocap
+update at once, vectorised), which only replace their poses (the grids
+are shared, never recomputed).
 An obstacle whose body has not been seen yet has no place and yields no
 row (:attr:`WorldScene.unplaced` names them).
 """
@@ -61,7 +63,7 @@ import numpy as np
 from lfh_casadi.constraints.primitives import Box, Cylinder, Sphere
 from lfh_casadi.constraints.rigid import RigidPose
 from lfh_casadi.constraints.rows import ConstraintSet
-from lfh_casadi.constraints.sdf import SdfObstacle, SdfScene, SdfSceneSettings
+from lfh_casadi.constraints.sdf import SdfObstacle, SdfScene, SdfSceneSettings, _trusted_pose
 from lfh_casadi.constraints.sdf_grid import SdfGrid
 from lfh_casadi.errors import ValidationError
 
@@ -166,12 +168,31 @@ def body_pose(quat_xyzw: np.ndarray, pos_m: np.ndarray) -> RigidPose:
     t = np.array(pos_m, dtype=float).reshape(3)
     if not np.isfinite(t).all():
         raise ValidationError("pos_m", f"expected 3 finite numbers, got {pos_m!r}")
-    r.setflags(write=False)
-    t.setflags(write=False)
-    pose = object.__new__(RigidPose)
-    object.__setattr__(pose, "rotation", r)
-    object.__setattr__(pose, "translation", t)
-    return pose
+    return _trusted_pose(r, t)
+
+
+def body_rotations(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Return the (n, 3, 3) rotations of (n, 4) quaternions ``(x, y, z, w)``, vectorised.
+
+    Each is the rotation of ``q / |q|``, by the formula and in the operation
+    order of :func:`body_pose` (the same bits for the same quaternion). The
+    quaternions must be finite with a norm near 1 (a bus ``Pose``'s are);
+    that is not checked here.
+    """
+    q = np.asarray(quat_xyzw, dtype=float)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    s = 2.0 / (x * x + y * y + z * z + w * w)
+    r = np.empty((q.shape[0], 3, 3))
+    r[:, 0, 0] = 1 - s * (y * y + z * z)
+    r[:, 0, 1] = s * (x * y - w * z)
+    r[:, 0, 2] = s * (x * z + w * y)
+    r[:, 1, 0] = s * (x * y + w * z)
+    r[:, 1, 1] = 1 - s * (x * x + z * z)
+    r[:, 1, 2] = s * (y * z - w * x)
+    r[:, 2, 0] = s * (x * z - w * y)
+    r[:, 2, 1] = s * (y * z + w * x)
+    r[:, 2, 2] = 1 - s * (x * x + y * y)
+    return r
 
 
 def _vector(where: str, value: Any, n: int) -> np.ndarray:
@@ -359,12 +380,18 @@ class WorldScene:
     _scene: SdfScene | None = field(init=False, repr=False, default=None)
     _carried: dict[str, list[WorldObstacle]] = field(init=False, repr=False)
     _at_body: set[str] = field(init=False, repr=False)
+    _body_slot: dict[str, int] = field(init=False, repr=False)
+    _carry: tuple[np.ndarray, ...] | None = field(init=False, repr=False, default=None)
+    #: per set of bodies (a mocap update's), the rows their poses move (see ``_plan``)
+    _plans: dict[tuple[str, ...], tuple[Any, ...]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._obstacles = {}
         self._placed = set()
         self._carried = {}
         self._at_body = set()   # obstacles at the identity pose in their body's frame
+        self._body_slot = {b: i for i, b in enumerate(self.world.bodies)}
+        self._plans = {}
         eye = np.eye(3)
         for o in self.world.obstacles:
             if o.body is not None:
@@ -383,7 +410,18 @@ class WorldScene:
 
     def obstacle(self, name: str) -> SdfObstacle:
         """Return the obstacle ``name`` as currently placed."""
+        if self._scene is not None and name in self._placed:
+            return self._scene.obstacle(name)
         return self._obstacles[name]
+
+    def _drop_scene(self) -> None:
+        """Forget the scene (rebuilt at the next rows) after taking its obstacles' poses."""
+        if self._scene is not None:
+            for name in self._scene.names:
+                self._obstacles[name] = self._scene.obstacle(name)
+        self._scene = None
+        self._carry = None
+        self._plans.clear()
 
     def set_body_pose(self, body: str, pose: RigidPose) -> int:
         """Move every obstacle carried by ``body`` to ``pose``; the number moved.
@@ -396,14 +434,98 @@ class WorldScene:
             world_pose = pose if o.name in self._at_body else pose.compose(o.pose)
             if self._scene is not None and o.name in self._placed:
                 self._scene.set_pose(o.name, world_pose)
-                self._obstacles[o.name] = self._scene.obstacle(o.name)
             else:
                 self._obstacles[o.name] = self._obstacles[o.name].with_pose(world_pose)
                 if o.name not in self._placed:
+                    self._drop_scene()
                     self._placed.add(o.name)
-                    self._scene = None
             moved += 1
         return moved
+
+    def set_body_poses(self, bodies: Sequence[str], quat_xyzw: np.ndarray,
+                       pos_m: np.ndarray) -> int:
+        """Move the obstacles of several bodies at once; the number moved.
+
+        Parameters
+        ----------
+        bodies
+            Body names, no repeats (a body the world does not name moves nothing).
+        quat_xyzw
+            (n, 4) their orientations, unit quaternions ``(x, y, z, w)``, finite.
+        pos_m
+            (n, 3) their positions [m], finite.
+
+        The same poses as :meth:`set_body_pose` per body (``body pose ∘
+        offset``), computed for all obstacles in a few array operations
+        (:func:`body_rotations`, one batched product) and written straight
+        into the scene's stacked arrays (:meth:`SdfScene.set_pose_arrays`).
+        A body whose obstacles are not placed yet goes through
+        :meth:`set_body_pose` (the scene is rebuilt once for it).
+        """
+        rot = body_rotations(quat_xyzw)
+        pos = np.asarray(pos_m, dtype=float).reshape(-1, 3)
+        key = tuple(bodies)
+        plan = self._plans.get(key) if self._scene is not None else None
+        if plan is None:
+            moved = 0
+            fast = []
+            for i, body in enumerate(bodies):
+                carried = self._carried.get(body, ())
+                if self._scene is not None and all(o.name in self._placed for o in carried):
+                    fast.append(i)
+                elif carried:
+                    moved += self.set_body_pose(body, _trusted_pose(rot[i], pos[i].copy()))
+            if self._scene is None:   # none yet, or dropped for a new body: no stacked arrays
+                for i in fast:
+                    moved += self.set_body_pose(bodies[i], _trusted_pose(rot[i], pos[i].copy()))
+                return moved
+            if len(fast) < len(bodies):   # some went the slow way: no plan for this set
+                return moved + self._apply(self._plan([bodies[i] for i in fast]),
+                                           rot[fast], pos[fast])
+            if len(self._plans) >= 64:    # bodies that come and go: forget old sets
+                self._plans.clear()
+            plan = self._plans[key] = self._plan(list(bodies))
+        return self._apply(plan, rot, pos)
+
+    def _plan(self, bodies: list[str]) -> tuple[Any, ...]:
+        """Which scene rows the poses of ``bodies`` (in that order) move, and their offsets."""
+        if self._carry is None:
+            assert self._scene is not None
+            self._carry = self._carry_arrays(self._scene)
+        index, body_of, off_rot, off_trans = self._carry
+        slot = np.full(len(self._body_slot), -1)
+        slot[[self._body_slot[b] for b in bodies]] = np.arange(len(bodies))
+        k = slot[body_of]
+        sel = np.flatnonzero(k >= 0)
+        eye = bool(np.array_equal(off_rot[sel], np.broadcast_to(np.eye(3), off_rot[sel].shape))
+                   and not off_trans[sel].any())
+        return k[sel], index[sel], None if eye else off_rot[sel], None if eye else off_trans[sel]
+
+    def _apply(self, plan: tuple[Any, ...], rot: np.ndarray, pos: np.ndarray) -> int:
+        """Write the world poses of the planned rows: ``body pose ∘ offset``."""
+        kk, rows, off_rot, off_trans = plan
+        if not rows.size:
+            return 0
+        assert self._scene is not None
+        rb, tb = rot[kk], pos[kk]
+        if off_rot is None:        # every obstacle at its body's origin: the body's pose
+            self._scene.set_pose_arrays(rows, rb, tb)
+        else:
+            self._scene.set_pose_arrays(rows, np.matmul(rb, off_rot),
+                                        np.einsum("nij,nj->ni", rb, off_trans) + tb)
+        return int(rows.size)
+
+    def _carry_arrays(self, scene: SdfScene) -> tuple[np.ndarray, ...]:
+        """Scene row, body slot and offset pose of every carried obstacle in ``scene``."""
+        carried = [o for o in self.world.obstacles if o.body is not None and o.name in
+                   self._placed]
+        eye = np.eye(3)
+        return (np.array([scene.index(o.name) for o in carried], dtype=np.int64),
+                np.array([self._body_slot[o.body] for o in carried], dtype=np.int64),
+                np.array([eye if o.name in self._at_body else o.pose.rotation
+                          for o in carried]).reshape(-1, 3, 3),
+                np.array([np.zeros(3) if o.name in self._at_body else o.pose.translation
+                          for o in carried]).reshape(-1, 3))
 
     def rows(self, x_p: np.ndarray) -> tuple[ConstraintSet, tuple[str, ...]]:
         """Rows at the drone position ``x_p`` of the placed obstacles, and their names."""

@@ -18,7 +18,12 @@ zenoh = pytest.importorskip("zenoh")
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from bridge.nodes.sdf_constraints import SdfConstraintNode, SdfNodeSettings, load_world  # noqa: E402
+from bridge.nodes.sdf_constraints import (  # noqa: E402
+    PoseTails,
+    SdfConstraintNode,
+    SdfNodeSettings,
+    load_world,
+)
 from lfh_casadi.constraints import sdf_grid  # noqa: E402
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from tests.support.net import free_tcp_port, wait_until  # noqa: E402
@@ -77,6 +82,15 @@ def test_rows_of_a_fixed_and_a_moving_obstacle_at_the_set_rate(tmp_path, monkeyp
         assert c.h[0] == pytest.approx(0.9 - 0.4 - 0.2, abs=2e-3)
         assert node.status().watchdog == M.WATCHDOG_WARN and "crate" in node.status().message
 
+        # a pose in another frame, bytes that are no Pose: dropped and counted, no crate
+        crate_pub.put(M.encode(M.Pose(np.array([1.5, 0.0, 1.0]), frame_id="map")))
+        assert wait_until(lambda: node.counters.get("dropped/pose/frame") == 1, 3.0,
+                          each=send_state)
+        crate_pub.put(b"\x00\x01\x00\x00" + bytes(80))
+        assert wait_until(lambda: node.decoder.dropped(keys.pose("crate").key) == 1, 3.0,
+                          each=send_state)
+        assert rows[-1][1].constraints.m == 1 and node.scene.unplaced == ("crate",)
+
         # the crate arrives 0.6 m beyond the drone along +x (face at 1.25 m: 0.35 m away)
         crate_pub.put(M.encode(M.Pose(np.array([1.5, 0.0, 1.0]))))
         assert wait_until(lambda: rows[-1][1].constraints.m == 2, 3.0, each=send_state)
@@ -119,3 +133,35 @@ def test_a_bad_world_or_setting_names_the_field(tmp_path) -> None:
         SdfNodeSettings.from_mapping({"rate_hz": 0})
     with pytest.raises(ValidationError, match="sdf.colour"):
         SdfNodeSettings.from_mapping({"colour": 1})
+
+
+def test_pose_tails_read_what_the_decoder_reads_and_refuse_what_it_refuses() -> None:
+    rng = np.random.default_rng(7)
+    tails = PoseTails("world")
+    raws, truth = [], []
+    for k in range(40):
+        q = rng.normal(size=4)
+        msg = M.Pose(rng.normal(size=3), q / np.linalg.norm(q), stamp_ns=k * 7_919_000_123)
+        raws.append(M.encode(msg))
+        truth.append(M.decode(M.Pose.ros_type, raws[-1]))
+    assert all(tails.matches(r) for r in raws)
+    pose7, ok = tails.read(raws)
+    assert ok.all()
+    for p7, msg in zip(pose7, truth, strict=True):
+        np.testing.assert_array_equal(p7[:3], msg.pos_m)
+        np.testing.assert_allclose(p7[3:], msg.quat_xyzw, rtol=0, atol=1e-15)
+    # another frame or layout: left to the decoder
+    assert not tails.matches(M.encode(M.Pose(np.zeros(3), frame_id="map")))
+    assert not tails.matches(raws[0][:-8])
+    assert not tails.matches(raws[0] + b"\x00")
+    # numbers the message refuses: refused here too (the decoder then counts them)
+    good = bytearray(raws[0])
+    bad_nan, bad_norm, bad_stamp = bytearray(good), bytearray(good), bytearray(good)
+    bad_nan[-56:-48] = np.float64(np.nan).tobytes()
+    bad_norm[-8:] = np.float64(3.0).tobytes()                # w = 3: norm far from 1
+    bad_stamp[8:12] = (1_500_000_000).to_bytes(4, "little")  # nanosec >= 1e9
+    _, ok = tails.read([bytes(good), bytes(bad_nan), bytes(bad_norm), bytes(bad_stamp)])
+    assert ok.tolist() == [True, False, False, False]
+    for raw in (bad_nan, bad_norm, bad_stamp):
+        with pytest.raises(Exception):  # noqa: B017 - the codec's own error types
+            M.decode(M.Pose.ros_type, bytes(raw))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from lfh_casadi.constraints import sdf_grid
-from lfh_casadi.constraints.rigid import RigidPose
+from lfh_casadi.constraints.rigid import RigidPose, quaternion_to_matrix
 from lfh_casadi.constraints.sdf import SdfSceneSettings
-from lfh_casadi.constraints.world import parse_world
+from lfh_casadi.constraints.world import body_pose, body_rotations, parse_world
 from lfh_casadi.errors import ValidationError
 
 GROUPS = ("person", "tree", "building")
@@ -128,3 +128,84 @@ def test_the_fast_body_pose_is_the_checked_one() -> None:
     for bad in ([0.0, 0.0, 0.0, 0.0], [0.0, np.nan, 0.0, 1.0]):
         with pytest.raises(ValidationError, match="quaternion"):
             body_pose(np.array(bad), np.zeros(3))
+
+
+def many_bodies_doc() -> dict:
+    """Five bodies: four carry one obstacle at their origin, one two with offsets; a post."""
+    obstacles = [{"name": "post", "group": "tree", "shape": "sphere", "radius": 0.3,
+                  "position": [0.0, 0.0, 0.0]}]
+    for i in range(4):
+        obstacles.append({"name": f"ball{i}", "group": GROUPS[i % 3], "body": f"b{i}",
+                          "shape": ("sphere", "box")[i % 2],
+                          **({"radius": 0.2} if i % 2 == 0 else {"half": [0.1, 0.2, 0.3]})})
+    obstacles.append({"name": "arm", "group": "person", "body": "b4", "shape": "cylinder",
+                      "radius": 0.1, "half_height": 0.3, "position": [0.2, 0.0, 0.1],
+                      "yaw_deg": 30.0})
+    obstacles.append({"name": "head", "group": "person", "body": "b4", "shape": "box",
+                      "half": [0.1, 0.1, 0.1], "center": [0.0, 0.0, 0.3],
+                      "quat_xyzw": [0.0, 0.3826834, 0.0, 0.9238795]})
+    return {"spacing": 0.05, "obstacles": obstacles}
+
+
+def random_body_poses(rng: np.random.Generator, bodies: list[str]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    q = rng.normal(size=(len(bodies), 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    return q, rng.uniform(-0.6, 0.6, (len(bodies), 3))
+
+
+def test_moving_all_bodies_at_once_gives_the_rows_of_moving_them_one_by_one() -> None:
+    world = parse_world(many_bodies_doc(), GROUPS)
+    settings = SdfSceneSettings(d_safe=0.1, activation_distance=0.8)
+    fast, slow = world.build(settings), world.build(settings)
+    rng = np.random.default_rng(4)
+    bodies = list(world.bodies)
+    for k in range(40):
+        # some updates carry a subset of the bodies (in another order), the first a new body
+        some = bodies if k % 3 else [b for b in reversed(bodies) if rng.random() < 0.6]
+        if k == 0:
+            some = ["b2"]
+        q, p = random_body_poses(rng, some)
+        assert fast.set_body_poses(some, q, p) == sum(2 if b == "b4" else 1 for b in some)
+        for b, qb, pb in zip(some, q, p, strict=True):
+            slow.set_body_pose(b, body_pose(qb, pb))
+        assert fast.unplaced == slow.unplaced
+        for x in rng.uniform(-0.7, 0.7, (5, 3)):
+            (rf, nf), (rs, ns) = fast.rows(x), slow.rows(x)
+            assert nf == ns
+            # bodies at their origin: the same bits; offsets: one batched product
+            np.testing.assert_allclose(rf.h, rs.h, rtol=0, atol=1e-14)
+            np.testing.assert_allclose(rf.grad, rs.grad, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(rf.hess, rs.hess, rtol=0, atol=1e-10)
+            np.testing.assert_array_equal(rf.group, rs.group)
+            at_origin = [i for i, n in enumerate(nf) if n.startswith("ball") or n == "post"]
+            np.testing.assert_array_equal(rf.h[at_origin], rs.h[at_origin])
+        for name in ("ball1", "arm", "head"):              # the obstacles report their pose
+            if name not in fast.unplaced:
+                np.testing.assert_allclose(fast.obstacle(name).pose.rotation,
+                                           slow.obstacle(name).pose.rotation, atol=1e-15)
+                np.testing.assert_allclose(fast.obstacle(name).pose.translation,
+                                           slow.obstacle(name).pose.translation, atol=1e-15)
+
+
+def test_a_moving_sphere_has_its_analytic_distance_after_a_batched_move() -> None:
+    world = parse_world(many_bodies_doc(), GROUPS)
+    scene = world.build(SdfSceneSettings(d_safe=0.1, activation_distance=0.8))
+    bodies = list(world.bodies)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        q, p = random_body_poses(rng, bodies)
+        scene.set_body_poses(bodies, q, p)
+        x = p[0] + np.array([0.0, 0.45, 0.0])                # 0.45 m from ball0's centre
+        rows, names = scene.rows(x)
+        assert rows.h[names.index("ball0")] == pytest.approx(0.45 - 0.2 - 0.1, abs=2e-3)
+
+
+def test_body_rotations_are_the_bits_of_body_pose() -> None:
+    rng = np.random.default_rng(6)
+    q = rng.normal(size=(30, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    r = body_rotations(q)
+    for qk, rk in zip(q, r, strict=True):
+        np.testing.assert_array_equal(rk, body_pose(qk, np.zeros(3)).rotation)
+        np.testing.assert_allclose(rk, quaternion_to_matrix(qk, "xyzw"), atol=1e-15)
