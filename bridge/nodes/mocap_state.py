@@ -9,28 +9,34 @@ Subscribes ``lfh/<robot>/pose/<body>`` (``Pose``, the drone's rigid body, as
 
 Estimate
 --------
-Position and velocity come from the constant-velocity Kalman filter of
-:mod:`lfh_casadi.estimation.mocap` (why that filter, and its defaults, are
-explained there). The pose's ``stamp_ns`` is its capture time: the filter
-takes it as the sample time, and the published state is carried from it to
-the moment of publishing (latency compensation), which is the state's
-``stamp_ns``. Stamps must be this machine's wall clock (``time.time_ns()``),
-as the mocap node's are. The orientation is the pose's; the body angular
-velocity comes from the quaternion stream
-(:class:`lfh_casadi.estimation.attitude.AngularRateEstimator`: the relative
-rotation between consecutive accepted poses over their stamps' interval,
-low-passed with ``ang_vel_tau_s``), restarted with every new track.
+Position and velocity come from the Kalman filter of
+:mod:`lfh_casadi.estimation.mocap` (constant-acceleration model by default;
+why that filter, and its defaults, are explained there). The pose's
+``stamp_ns`` is its capture time: the filter takes it as the sample time,
+and the published state is carried from it to the moment of publishing
+(latency compensation), which is the state's ``stamp_ns``. Stamps must be
+this machine's wall clock (``time.time_ns()``), as the mocap node's are.
+The orientation is the pose's; the body angular velocity comes from the
+quaternion stream (:class:`lfh_casadi.estimation.attitude.AngularRateEstimator`:
+the relative rotation between consecutive accepted poses over their stamps'
+interval, low-passed with ``ang_vel_tau_s``), restarted with every new track.
 
 Failsafes
 ---------
 * **outlier** (a marker swap, a reflection): rejected by the filter's gate,
   counted (``pose/outlier``); the state is the track's prediction.
-* **tracking loss** (no pose for ``max_gap_s``, or ``max_rejects`` outliers
-  in a row): the track is dropped, counted (``tracking/lost``), a status
+* **tracking loss** (no accepted pose *arrives* for ``max_gap_s``, a gap of
+  more than ``max_gap_s`` between the *stamps* of two poses, or
+  ``max_rejects`` outliers in a row): counted (``tracking/lost``), a status
   with watchdog TRIPPED goes out at once, and **no state is published**, so
   consumers (the haptic loop's ``stale_s``) see it go stale; never a jump.
-* **recovery**: a new track starts at the new pose and is published only
-  after ``warmup_poses`` poses (``tracking/recovered``), so no velocity of
+* **late poses** (a loaded machine, a backlog on the network): the silence
+  is reported as above, but poses that then arrive with stamps that continue
+  the track (no gap in the capture) are the same track: states resume at
+  once from them (``tracking/recovered``), with no new warm-up.
+* **recovery** after a gap in the stamps or a run of outliers: a new track
+  starts at the new pose and is published only after ``warmup_poses``
+  poses spanning ``warmup_s`` (``tracking/recovered``), so no velocity of
   the old track leaks into it.
 * a pose stamped at or before the previous one is dropped
   (``pose/out_of_order``); a pose in another frame is dropped
@@ -40,6 +46,7 @@ Failsafes
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections import deque
@@ -60,9 +67,9 @@ class MocapStateSettings:
     """Settings of the mocap-state node (the ``[mocap-state]`` table of a rig file).
 
     The filter's settings (:class:`~lfh_casadi.estimation.mocap.MocapFilterSettings`:
-    ``pos_noise_m``, ``accel_psd_m2_s3``, ``gate_sigma``, ``gate_min_m``,
-    ``max_rejects``, ``max_gap_s``, ``max_predict_s``, ``warmup_poses``) sit
-    in the same table.
+    ``pos_noise_m``, ``model``, ``jerk_psd_m2_s5``, ``accel_psd_m2_s3``,
+    ``gate_sigma``, ``gate_min_m``, ``max_rejects``, ``max_gap_s``,
+    ``max_predict_s``, ``warmup_poses``, ``warmup_s``) sit in the same table.
     """
 
     #: the drone's rigid body (``pose/<body>``)
@@ -147,6 +154,10 @@ class MocapStateNode(Node):
         self._lost_once = False
         self._was_ready = False
         self._last_predicted_s = 0.0
+        #: time.monotonic() of the last accepted pose's arrival
+        self._accepted_rx = -math.inf
+        #: no accepted pose has arrived for max_gap_s: no state until one does
+        self._silent = False
 
     def _declare(self, session: Any) -> None:
         self._pub = session.declare_publisher(self.keys.state.key, express=True)
@@ -158,21 +169,29 @@ class MocapStateNode(Node):
         if msg is None:
             return
         self.rates["pose"].tick()
+        lost = ""
         with self._lock:
             result = self.filter.update(msg.pos_m, msg.stamp_ns)
-            if result is Update.STARTED or result is Update.LOST:
+            if result in (Update.STARTED, Update.RESTARTED, Update.LOST):
                 self.rate.reset()
-            if result is Update.STARTED or result is Update.ACCEPTED:
+            if result in (Update.STARTED, Update.RESTARTED, Update.ACCEPTED):
                 self.rate.update(msg.quat_xyzw, msg.stamp_ns)
+                self._accepted_rx = time.monotonic()
+                if result is Update.RESTARTED and not self._silent:
+                    lost = (f"a gap of more than {self.settings.filter.max_gap_s:g} s in the "
+                            f"stamps of {self.settings.body!r}")
+                self._silent = False
             ang_vel = self.rate.rate_rad_s
             now_ns = time.time_ns()
-            est = self.filter.estimate(now_ns)
+            est = None if self._silent else self.filter.estimate(now_ns)
         if result is Update.OUTLIER:
             self.counters.add("pose/outlier")
         elif result is Update.OUT_OF_ORDER:
             self.counters.add("pose/out_of_order")
         elif result is Update.LOST:
             self._lose("tracking lost: a run of outlier poses")
+        if lost:
+            self._lose(lost)
         if est is None:
             return
         if not self._was_ready:
@@ -194,9 +213,15 @@ class MocapStateNode(Node):
         self.publish_status()  # the fault is seen now, not at the next status period
 
     def _periodic(self, now: float) -> None:
+        # the watchdog counts from the arrival of the last accepted pose, not from its
+        # stamp: a pose delivered late (a loaded machine, a backlog) is still a pose of the
+        # track; the filter itself restarts the track when the stamps show a gap
         with self._lock:
-            dropped = self.filter.check_gap(time.time_ns())
-        if dropped:
+            silent = (self.filter.tracking and not self._silent
+                      and now - self._accepted_rx > self.settings.filter.max_gap_s)
+            if silent:
+                self._silent = True
+        if silent:
             self._lose(f"no pose of {self.settings.body!r} for "
                        f"{self.settings.filter.max_gap_s:g} s")
 
@@ -205,8 +230,8 @@ class MocapStateNode(Node):
         rates = {f"{k}_hz": r.rate() for k, r in self.rates.items()}
         body = self.settings.body
         with self._lock:
-            ready, tracking = self.filter.ready, self.filter.tracking
-        if not tracking:
+            ready, tracking, silent = self.filter.ready, self.filter.tracking, self._silent
+        if not tracking or silent:
             what = "tracking lost" if self._lost_once else "no pose yet"
             return rates, M.WATCHDOG_TRIPPED, f"{what} of {body!r}: no state published"
         if not ready:

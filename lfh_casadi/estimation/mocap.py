@@ -79,7 +79,9 @@ Outliers, dropouts, tracking loss
 * A pose whose innovation exceeds both ``gate_min_m`` and ``gate_sigma``
   standard deviations of its prediction is rejected (:attr:`Update.OUTLIER`).
 * ``max_rejects`` rejections in a row, or no accepted pose for
-  ``max_gap_s`` (checked by :meth:`MocapFilter.check_gap`), mean the
+  ``max_gap_s`` (checked by :meth:`MocapFilter.check_gap` against a clock,
+  and by :meth:`MocapFilter.update` against the next pose's stamp:
+  :attr:`Update.RESTARTED`), mean the
   track is lost (:attr:`Update.LOST`): the filter forgets its state and
   :meth:`MocapFilter.estimate` returns ``None`` until a new track has
   taken ``warmup_poses`` poses over ``warmup_s`` (its covariance has
@@ -118,6 +120,9 @@ class Update(enum.Enum):
     LOST = "lost"
     #: its stamp is not after the last pose's: dropped
     OUT_OF_ORDER = "out_of_order"
+    #: its stamp is more than ``max_gap_s`` after the last accepted pose's (a gap in the
+    #: capture): the old track is dropped and this pose starts a new one
+    RESTARTED = "restarted"
 
 
 #: the models :attr:`MocapFilterSettings.model` names
@@ -287,6 +292,10 @@ class MocapFilter:
         if stamp_ns <= self._t_ns:
             return Update.OUT_OF_ORDER
         dt = (stamp_ns - self._t_ns) * 1e-9
+        if dt > s.max_gap_s:
+            self.reset()
+            self.update(z, stamp_ns)
+            return Update.RESTARTED
         f = self._transition(dt)
         cov = f @ self._cov @ f.T + self._process_noise(dt)
         x_pred = f @ self._x

@@ -47,6 +47,10 @@ class Mocap:
         self.rng = np.random.default_rng(3)
         self.paused = threading.Event()
         self.outlier_at: set[int] = set()
+        #: set: poses are captured (stamped) but held back, sent in a burst when cleared
+        self.held = threading.Event()
+        self._backlog: list[bytes] = []
+        self.bursts: list[int] = []
         self.stop = threading.Event()
         self.sent = 0
         self.thread = threading.Thread(target=self.run, daemon=True)
@@ -68,7 +72,17 @@ class Mocap:
             q = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]
             if k in self.outlier_at:
                 p = p + np.array([0.0, 0.0, 0.12])               # a reflection, 12 cm off
-            self.pub.put(M.encode(M.Pose(p, q, stamp_ns=stamp)))
+            payload = M.encode(M.Pose(p, q, stamp_ns=stamp))
+            if self.held.is_set():
+                self._backlog.append(payload)
+                continue
+            if self._backlog:
+                self.bursts.append(len(self._backlog))
+            for late in self._backlog:                           # delivered late, in order
+                self.pub.put(late)
+                self.sent += 1
+            self._backlog.clear()
+            self.pub.put(payload)
             self.sent += 1
 
 
@@ -144,3 +158,46 @@ def test_rig_table_settings_name_an_unknown_or_bad_key() -> None:
         MocapStateSettings.from_mapping({"max_gap_s": -1})
     with pytest.raises(ValidationError, match="body"):
         MocapStateSettings(body="drone 1")
+
+
+def test_poses_delivered_late_continue_the_track_without_a_new_warm_up() -> None:
+    # a loaded machine: the poses are captured on time but reach the node 0.15 s late, in
+    # a burst. The node reports the silence (no pose for max_gap_s), then takes the late
+    # poses as what they are, the same track (their stamps have no gap): a state at once,
+    # no new warm-up, no jump; only a gap in the stamps starts a new track
+    keys = Keys("ms-late")
+    port = free_tcp_port()
+    states: list[tuple[float, M.State]] = []
+    node = MocapStateNode(keys, MocapStateSettings(), BusSettings(listen=port))
+    with node, open_session(BusSettings(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+        s.declare_subscriber(keys.state.key, lambda x: states.append(
+            (time.monotonic(), M.decode_state(x.payload.to_bytes()))))
+        t0 = time.time_ns()
+        mocap = Mocap(s, keys, t0)
+        mocap.thread.start()
+        try:
+            assert wait_until(lambda: len(states) > 100, timeout_s=10.0)
+            mocap.held.set()
+            assert wait_until(lambda: node.counters.get("tracking/lost") == 1, timeout_s=2.0)
+            assert node.status().watchdog == M.WATCHDOG_TRIPPED
+            n_held = len(states)
+            time.sleep(0.1)
+            t_release = time.monotonic()
+            mocap.held.clear()
+            assert wait_until(lambda: node.counters.get("tracking/recovered") == 1, 2.0)
+            assert wait_until(lambda: len(states) > n_held + 40, timeout_s=3.0)
+            after = [st for rx, st in states[n_held:]]
+            # the late poses gave states at once: one per pose of the burst (a new track
+            # would have taken 7 of them to warm up)
+            assert mocap.bursts and mocap.bursts[0] >= 12, mocap.bursts
+            burst = [rx for rx, _ in states[n_held:] if rx < t_release + 0.03]
+            assert len(burst) >= mocap.bursts[0] - 1, (len(burst), mocap.bursts)
+            for a, b in zip(after, after[1:], strict=False):
+                assert np.linalg.norm(a.vel_m_s - b.vel_m_s) < 0.1
+            st = after[0]
+            assert np.linalg.norm(st.vel_m_s - truth((st.stamp_ns - t0) * 1e-9)[1]) < 0.1
+            assert node.counters.get("tracking/lost") == 1
+            assert node.status().watchdog == M.WATCHDOG_OK
+        finally:
+            mocap.stop.set()
+            mocap.thread.join(2.0)

@@ -277,6 +277,23 @@ def test_a_gap_drops_the_track_and_a_new_one_is_published_only_after_warm_up() -
     np.testing.assert_allclose(e.pos_m, p0 + v2 * 6 / 120, atol=1e-9)
 
 
+def test_a_gap_in_the_stamps_restarts_the_track_however_late_the_pose_arrives() -> None:
+    s = MocapFilterSettings(max_gap_s=0.05, warmup_s=0.05)
+    f = MocapFilter(s)
+    v = np.array([0.8, 0.0, 0.0])
+    for k in range(60):
+        assert f.update(v * k / 120, int(k / 120 * NS)) in (Update.STARTED, Update.ACCEPTED)
+    # the next pose 49 ms of capture time later continues the track (no clock is read:
+    # when it arrives does not matter) ...
+    t = 59 / 120 + 0.049
+    assert f.update(v * t, int(t * NS)) is Update.ACCEPTED
+    np.testing.assert_allclose(f.estimate(int(t * NS)).vel_m_s, v, atol=1e-6)
+    # ... one captured 51 ms after it starts a new track, published after its warm-up
+    t2 = t + 0.051
+    assert f.update(v * t2, int(t2 * NS)) is Update.RESTARTED
+    assert f.tracking and f.estimate(int(t2 * NS)) is None and f.vel_std_m_s == 100.0
+
+
 def test_stale_and_repeated_stamps_are_dropped() -> None:
     f = MocapFilter()
     f.update(np.zeros(3), 10 * NS)
