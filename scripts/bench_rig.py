@@ -13,9 +13,11 @@ the bench's own).
   bench's pose ``put`` to the state's arrival at the bench (``bus_ms``),
   and the RMS velocity error against the circle's analytic velocity (the
   truth), in percent of the speed (``vel_rms_pct``, target <= 5 % at
-  120 Hz and 0.2 mm), after a 0.5 s warm-up.
+  120 Hz and 0.2 mm), after a 0.5 s warm-up; at 120 and 240 Hz and
+  ``--speed``, and at 120 Hz and 0.3 m/s (``met``: both targets).
 * the filter alone (:class:`lfh_casadi.estimation.mocap.MocapFilter`, no
-  bus) over more rates and speeds: ``vel_rms_pct``.
+  bus) over more rates and speeds: ``vel_rms_pct`` against the 5 % target
+  at every one of them.
 * **sdf** (:class:`bridge.nodes.sdf_constraints.SdfConstraintNode`) for 1,
   10 and 50 obstacles (spheres, boxes and cylinders; every second one
   carried by a mocap body whose pose streams at 120 Hz), all within the
@@ -24,9 +26,10 @@ the bench's own).
   nodes of a rig): the rows' rate at the bench (``rate_hz``, set ``--sdf-rate``), the
   time of one update, the bodies' new poses applied and the rows computed
   (``update_ms`` p50/p99, target <= 5 ms at 50
-  obstacles) and the grids' build time at start; then the same update
-  without the bus (``scene``), to tell the computation from the process's
-  other work (its Zenoh threads, the GIL).
+  obstacles; ``met``) and the grids' build time at start; then the same
+  update without the bus (``scene``: the node's own steps on the encoded
+  poses), to tell the computation from the process's other work (its Zenoh
+  threads, the GIL).
 * **video** (the Tello's H.264 stream, ``scripts/bench_video.py``'s own
   functions, loaded from that file): decode frames/s at 960x720 (scale 1
   and 0.5; target >= 30 frames/s) and end-to-end frame latency, the
@@ -52,6 +55,12 @@ from typing import Any
 import numpy as np
 
 NS = 1_000_000_000
+#: velocity RMS error target [% of the speed] (issue: at 120 Hz and 0.2 mm; held at every row)
+VEL_TARGET_PCT = 5.0
+#: mocap-state node latency target, p99 [ms]
+STATE_TARGET_MS = 2.0
+#: SDF update target at 50 obstacles, p99 [ms]
+SDF_TARGET_MS = 5.0
 
 
 def circle(t: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -111,11 +120,14 @@ def bench_mocap_state(rate_hz: float, speed: float, noise_m: float, seconds: flo
               if 0 <= i + offset < len(poses)]
     errs = [float(np.linalg.norm(st.vel_m_s - circle((st.stamp_ns - t0) / NS, speed)[1]))
             for _, st in arrivals if (st.stamp_ns - t0) / NS > 0.5]
+    rms = 100 * float(np.sqrt(np.mean(np.square(errs)))) / speed
     return {"rate_hz": rate_hz, "speed_m_s": speed, "noise_mm": 1e3 * noise_m,
             "poses": len(poses), "states": len(arrivals),
             "node_ms_p50": pct(node_ms, 50), "node_ms_p99": pct(node_ms, 99),
             "bus_ms_p50": pct(bus_ms, 50), "bus_ms_p99": pct(bus_ms, 99),
-            "vel_rms_pct": 100 * float(np.sqrt(np.mean(np.square(errs)))) / speed}
+            "vel_rms_pct": rms,
+            "met": "yes" if (pct(node_ms, 99) <= STATE_TARGET_MS
+                             and rms <= VEL_TARGET_PCT) else "NO"}
 
 
 def bench_filter(rate_hz: float, speed: float, noise_m: float, seconds: float = 20.0
@@ -133,8 +145,10 @@ def bench_filter(rate_hz: float, speed: float, noise_m: float, seconds: float = 
         e = f.estimate(int(t * NS))
         if e is not None and t > 0.5:
             errs.append(float(np.linalg.norm(e.vel_m_s - v)))
+    rms_pct = 100 * float(np.sqrt(np.mean(np.square(errs)))) / speed
     return {"rate_hz": rate_hz, "speed_m_s": speed, "noise_mm": 1e3 * noise_m,
-            "vel_rms_pct": 100 * float(np.sqrt(np.mean(np.square(errs)))) / speed}
+            "vel_rms_pct": rms_pct, "target_pct": VEL_TARGET_PCT,
+            "met": "yes" if rms_pct <= VEL_TARGET_PCT else "NO"}
 
 
 def world_doc(n: int) -> dict[str, Any]:
@@ -223,28 +237,42 @@ def bench_sdf(n: int, rate_hz: float, seconds: float, port: int) -> dict[str, An
         proc.join(5.0)
     upd = [1e3 * x for x in node.update_times_s]
     m = M.decode(keys.constraints.ros_type, last[-1]).constraints.m if last else 0
+    p99 = pct(upd, 99)
     return {"obstacles": n, "rows": m, "set_rate_hz": rate_hz,
             "rate_hz": (n1 - n0) / (t1 - t0), "update_ms_p50": pct(upd, 50),
-            "update_ms_p99": pct(upd, 99), "update_ms_max": max(upd) if upd else float("nan"),
-            "build_s": build_s}
+            "update_ms_p99": p99, "update_ms_max": max(upd) if upd else float("nan"),
+            "build_s": build_s,
+            "target_ms_p99": SDF_TARGET_MS if n == 50 else "-",
+            "met": ("yes" if p99 <= SDF_TARGET_MS else "NO") if n == 50 else "-"}
 
 
 def bench_scene(n: int, repeat: int = 200) -> dict[str, Any]:
-    """Time the same update without the bus: every body's pose applied, then the rows."""
+    """Time the same update without the bus: every body's pose read and applied, the rows.
+
+    The node's own steps (:class:`bridge.nodes.sdf_constraints.PoseTails` on the
+    pose payloads, ``WorldScene.set_body_poses``, ``WorldScene.rows``); the
+    payloads are encoded outside the timed section, as the bus delivers them.
+    """
+    from bridge import messages as M
+    from bridge.nodes.sdf_constraints import PoseTails
     from lfh_casadi.constraints.sdf import SdfSceneSettings
-    from lfh_casadi.constraints.world import body_pose, parse_world
+    from lfh_casadi.constraints.world import parse_world
 
     doc = world_doc(n)
     scene = parse_world(doc, ("person", "tree", "building")).build(SdfSceneSettings(0.1, 1.2))
     bodies = [o["body"] for o in doc["obstacles"] if "body" in o]
+    tails = PoseTails("world")
     x = np.array([0.0, 0.0, 1.0])
     times = []
     for k in range(repeat):
-        t0 = time.perf_counter()
+        raws = []
         for b in bodies:
             a = 2 * np.pi * int(b[4:]) / n + 0.05 * np.sin(k / 120.0)
-            scene.set_body_pose(b, body_pose(np.array([0.0, 0.0, 0.0, 1.0]),
-                                             np.array([np.cos(a), np.sin(a), 1.0])))
+            raws.append(M.encode(M.Pose(np.array([np.cos(a), np.sin(a), 1.0]))))
+        t0 = time.perf_counter()
+        if raws:
+            pose7, _ = tails.read(raws)
+            scene.set_body_poses(bodies, pose7[:, 3:], pose7[:, :3])
         rows, _ = scene.rows(x)
         times.append(1e3 * (time.perf_counter() - t0))
     return {"obstacles": n, "rows": rows.m, "update_ms_p50": pct(times, 50),
@@ -304,19 +332,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-video", action="store_true", help="leave the video rows out")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the results here")
     args = p.parse_args(argv)
-    state = [bench_mocap_state(r, args.speed, args.noise, args.seconds, free_tcp_port())
-             for r in (120.0, 240.0)]
+    state = [bench_mocap_state(r, v, args.noise, args.seconds, free_tcp_port())
+             for r, v in ((120.0, args.speed), (240.0, args.speed), (120.0, 0.3))]
     filt = [bench_filter(r, v, args.noise) for r in (120.0, 240.0) for v in (0.3, 1.0, 2.0)]
     sdf = [bench_sdf(n, args.sdf_rate, args.seconds, free_tcp_port()) for n in (1, 10, 50)]
     scene = [bench_scene(n) for n in (1, 10, 50)]
     print(table(state, "mocap pose -> state over the bus (targets: node_ms_p99 <= 2, "
                        "vel_rms_pct <= 5 at 120 Hz, 0.2 mm)"))
     print()
-    print(table(filt, "the filter alone, 20 s circles"))
+    print(table(filt, "the filter alone, 20 s circles (target: vel_rms_pct <= 5 at every "
+                      "speed and rate)"))
     print()
     print(table(sdf, "sdf constraint node (target: update_ms_p99 <= 5 at 50 obstacles)"))
     print()
-    print(table(scene, "the same update without the bus (poses applied, rows computed)"))
+    print(table(scene, "the same update without the bus (poses read and applied, rows "
+                       "computed)"))
     video = [] if args.no_video else bench_video(args.seconds)
     if video:
         print()
