@@ -216,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--link", choices=("auto", "bridge", "emulator"), default="auto",
                    help="the hosts' link: a bridge with tc netem, the user-space link "
                         "emulator, or the bridge where the kernel has netem (auto)")
+    p.add_argument("--tcp-rto-max-ms", type=int, default=None, metavar="MS",
+                   help="the hosts' net.ipv4.tcp_rto_max_ms (Linux 6.15+; default: the "
+                        "kernel's, 120000): bounds TCP's retransmission backoff in a cut")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     args = p.parse_args(argv)
     netns = _netns_module()
@@ -237,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     latency: dict[float, dict[str, list[float]]] = {}
     link_cost: dict = {}
     with tempfile.TemporaryDirectory() as d, \
-            netns.HostNet(["operator", "drone", "intruder"], link=args.link) as net:
+            netns.HostNet(["operator", "drone", "intruder"], link=args.link,
+                          tcp_rto_max_ms=args.tcp_rto_max_ms) as net:
         tmp = Path(d)
         emulated = net.impair == "linkemu"
         try:
@@ -322,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     accepted = intruder_accepted(probe, intruded)
     print(f"two hosts (network namespaces, mutual TLS; delay, loss and cuts by {impair}), "
           f"{args.seconds:g} s per condition, {args.cuts} cuts of {args.partition_s:g} s each; "
+          f"tcp_rto_max_ms {args.tcp_rto_max_ms or 'kernel default'}; "
           f"load average {os.getloadavg()[0]:.1f}")
     head = ("condition", "cmd p50 ms", "cmd p99 ms", "state Hz", "state gap p99 ms",
             "stale s", "force->0 s", "healthy s (each cut)")
@@ -365,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"(n={dn}) | {rp99 - dp99:.3f} | {target} |")
     if args.json:
         args.json.write_text(json.dumps({
-            "impair": impair, "rows": rows, "intruder_accepted": accepted,
+            "impair": impair, "tcp_rto_max_ms": args.tcp_rto_max_ms, "rows": rows, "intruder_accepted": accepted,
             "intruders": intruded, "link_emulator": link_cost,
             "latency_ms": [{"delay_ms": d, **{k: {"p50": a, "p99": b, "n": n}
                                               for k, (a, b, n) in by.items()}}

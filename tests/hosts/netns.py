@@ -31,6 +31,8 @@ from pathlib import Path
 
 #: the device the link emulator makes in each host (``tests.hosts.linkemu.TUN_NAME``)
 TUN_NAME = "lfhtun0"
+#: the sysctl that bounds TCP's retransmission backoff (per network namespace)
+RTO_MAX_SYSCTL = "/proc/sys/net/ipv4/tcp_rto_max_ms"
 #: the repository (this file is loaded by path from scripts/bench_hosts.py too)
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -96,6 +98,11 @@ class HostNet:
         ``"bridge"`` (veths on a Linux bridge; faults by ``tc netem`` and
         ``ip link``), ``"emulator"`` (the user-space link emulator) or
         ``"auto"`` (the bridge where ``tc netem`` exists, else the emulator).
+    tcp_rto_max_ms
+        The hosts' ``net.ipv4.tcp_rto_max_ms`` (Linux 6.15 and later; the
+        kernel's default is 120000): the longest a TCP connection waits
+        between two retransmissions, so how long after a partition heals a
+        connection carries data again. ``None`` leaves the kernel's default.
 
     Attributes
     ----------
@@ -103,7 +110,8 @@ class HostNet:
         What delays and drops packets: ``"tc netem"`` or ``"linkemu"``.
     """
 
-    def __init__(self, hosts: Sequence[str], net: int = 77, link: str = "bridge") -> None:
+    def __init__(self, hosts: Sequence[str], net: int = 77, link: str = "bridge",
+                 tcp_rto_max_ms: int | None = None) -> None:
         if link not in ("bridge", "emulator", "auto"):
             raise ValueError(f"link: expected 'bridge', 'emulator' or 'auto', got {link!r}")
         if link == "auto":
@@ -122,6 +130,13 @@ class HostNet:
                 self._build(hosts)
             else:
                 self._build_emulated(hosts)
+            if tcp_rto_max_ms is not None:
+                if not Path(RTO_MAX_SYSCTL).exists():
+                    raise RuntimeError(f"tcp_rto_max_ms: this kernel has no {RTO_MAX_SYSCTL} "
+                                       f"(Linux 6.15 and later)")
+                for h in hosts:
+                    _run(*self.exec_prefix(h), "sysctl", "-qw",
+                         f"net.ipv4.tcp_rto_max_ms={int(tcp_rto_max_ms)}")
         except BaseException:
             self.close()
             raise
