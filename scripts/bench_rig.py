@@ -10,11 +10,13 @@ the bench's own).
   the mocap rate, each 3 ms after its capture stamp. Reported: the node's
   own latency, from the pose's arrival in its callback to the state handed
   to Zenoh (``node_ms``, target p99 <= 2 ms), the bus latency from the
-  bench's pose ``put`` to the state's arrival at the bench (``bus_ms``),
-  and the RMS velocity error against the circle's analytic velocity (the
-  truth), in percent of the speed (``vel_rms_pct``, target <= 5 % at
-  120 Hz and 0.2 mm), after a 0.5 s warm-up; at 120 and 240 Hz and
-  ``--speed``, and at 120 Hz and 0.3 m/s (``met``: both targets).
+  bench's pose ``put`` to the state's arrival at the bench (``bus_ms``;
+  NaN when states were dropped, ``dropped``: poses without a state beyond
+  the warm-up, so that no pose can be matched to its state), and the RMS
+  velocity error against the circle's analytic velocity (the truth), in
+  percent of the speed (``vel_rms_pct``, target <= 5 % at 120 Hz and
+  0.2 mm), after a 0.5 s warm-up; at 120 and 240 Hz and ``--speed``, and at
+  120 Hz and 0.3 m/s (``met``: both targets).
 * the filter alone (:class:`lfh_casadi.estimation.mocap.MocapFilter`, no
   bus) over more rates and speeds: ``vel_rms_pct`` against the 5 % target
   at every one of them.
@@ -114,15 +116,20 @@ def bench_mocap_state(rate_hz: float, speed: float, noise_m: float, seconds: flo
             poses.append(stamp)
         time.sleep(0.2)
     node_ms = [1e3 * x for x in node.latencies_s]
-    # the n-th state answers the n-th pose after the warm-up (none is dropped here)
+    # the n-th state answers the n-th pose after the warm-up, unless states were dropped
+    # (a tracking loss on a loaded machine): then no pose can be matched to its state
+    f = settings.filter
+    warmup = max(f.warmup_poses, int(np.ceil(f.warmup_s * rate_hz - 1e-9)) + 1) - 1
     offset = len(poses) - len(arrivals)
-    bus_ms = [(rx - sent[poses[i + offset]]) / 1e6 for i, (rx, _) in enumerate(arrivals)
-              if 0 <= i + offset < len(poses)]
+    dropped = max(0, offset - warmup)
+    bus_ms = [] if dropped else [(rx - sent[poses[i + offset]]) / 1e6
+                                 for i, (rx, _) in enumerate(arrivals)
+                                 if 0 <= i + offset < len(poses)]
     errs = [float(np.linalg.norm(st.vel_m_s - circle((st.stamp_ns - t0) / NS, speed)[1]))
             for _, st in arrivals if (st.stamp_ns - t0) / NS > 0.5]
     rms = 100 * float(np.sqrt(np.mean(np.square(errs)))) / speed
     return {"rate_hz": rate_hz, "speed_m_s": speed, "noise_mm": 1e3 * noise_m,
-            "poses": len(poses), "states": len(arrivals),
+            "poses": len(poses), "states": len(arrivals), "dropped": dropped,
             "node_ms_p50": pct(node_ms, 50), "node_ms_p99": pct(node_ms, 99),
             "bus_ms_p50": pct(bus_ms, 50), "bus_ms_p99": pct(bus_ms, 99),
             "vel_rms_pct": rms,
