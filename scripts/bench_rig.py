@@ -25,13 +25,14 @@ the bench's own).
   carried by a mocap body whose pose streams at 120 Hz), all within the
   activation distance of the drone (every obstacle yields a row: the worst
   case; the state and poses come from another process, as from the mocap
-  nodes of a rig): the rows' rate at the bench (``rate_hz``, set ``--sdf-rate``), the
-  time of one update, the bodies' new poses applied and the rows computed
-  (``update_ms`` p50/p99, target <= 5 ms at 50
-  obstacles; ``met``) and the grids' build time at start; then the same
-  update without the bus (``scene``: the node's own steps on the encoded
-  poses), to tell the computation from the process's other work (its Zenoh
-  threads, the GIL).
+  nodes of a rig): the rows' rate at the bench (``rate_hz``, set
+  ``--sdf-rate``), the time of one update, the bodies' new poses read and
+  applied and the rows computed (``update_ms`` p50/p99, target <= 5 ms at
+  50 obstacles; ``met``), the CPU time the node's thread spent in it
+  (``cpu_ms``: the rest of the wall-clock time is preemption and the GIL)
+  and the grids' build time at start; then the same update without the bus
+  (``scene``: the node's own steps on the encoded poses), to tell the
+  computation from the process's other work (its Zenoh threads, the GIL).
 * **video** (the Tello's H.264 stream, ``scripts/bench_video.py``'s own
   functions, loaded from that file): decode frames/s at 960x720 (scale 1
   and 0.5; target >= 30 frames/s) and end-to-end frame latency, the
@@ -237,17 +238,20 @@ def bench_sdf(n: int, rate_hz: float, seconds: float, port: int) -> dict[str, An
             time.sleep(0.05)
         time.sleep(0.5)
         node.update_times_s.clear()
+        node.update_cpu_s.clear()
         n0, t0 = len(got), time.monotonic()
         time.sleep(seconds)
         n1, t1 = len(got), time.monotonic()
         stop.set()
         proc.join(5.0)
     upd = [1e3 * x for x in node.update_times_s]
+    cpu = [1e3 * x for x in node.update_cpu_s]
     m = M.decode(keys.constraints.ros_type, last[-1]).constraints.m if last else 0
     p99 = pct(upd, 99)
     return {"obstacles": n, "rows": m, "set_rate_hz": rate_hz,
             "rate_hz": (n1 - n0) / (t1 - t0), "update_ms_p50": pct(upd, 50),
             "update_ms_p99": p99, "update_ms_max": max(upd) if upd else float("nan"),
+            "cpu_ms_p50": pct(cpu, 50), "cpu_ms_p99": pct(cpu, 99),
             "build_s": build_s,
             "target_ms_p99": SDF_TARGET_MS if n == 50 else "-",
             "met": ("yes" if p99 <= SDF_TARGET_MS else "NO") if n == 50 else "-"}

@@ -196,6 +196,8 @@ class SdfConstraintNode(Node):
         self.rates = {"constraints": RateMeter(), "state": RateMeter(), "pose": RateMeter()}
         #: seconds per update: the new body poses applied, the rows computed (last 4096)
         self.update_times_s: deque[float] = deque(maxlen=4096)
+        #: the same updates' CPU time in this thread [s] (the rest: preemption, the GIL)
+        self.update_cpu_s: deque[float] = deque(maxlen=4096)
         self.published = 0
         self.last_rows: tuple[Any, tuple[str, ...]] | None = None
 
@@ -291,14 +293,15 @@ class SdfConstraintNode(Node):
             self._next_tick = now + self.period_s
             self.counters.add("overrun")
         with self._lock:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             self._drain_poses()
             if self._x_p is None or now - self._state_rx > self.settings.state_stale_s:
                 return
             rows, names = self.scene.rows(self._x_p[:3])
-            dt = time.perf_counter() - t0
+            dt, cpu = time.perf_counter() - t0, time.thread_time() - c0
             stamp = self._state_stamp
         self.update_times_s.append(dt)
+        self.update_cpu_s.append(cpu)
         dim = rows.d
         if dim != 3:  # pragma: no cover - world files are 3-D
             return
