@@ -120,7 +120,8 @@ def bench_mocap_state(rate_hz: float, speed: float, noise_m: float, seconds: flo
     # the n-th state answers the n-th pose after the warm-up, unless states were dropped
     # (a tracking loss on a loaded machine): then no pose can be matched to its state
     f = settings.filter
-    warmup = max(f.warmup_poses, int(np.ceil(f.warmup_s * rate_hz - 1e-9)) + 1) - 1
+    # (the warm-up: warmup_poses spanning warmup_s; one pose more when the stamps jitter)
+    warmup = max(f.warmup_poses, int(np.ceil(f.warmup_s * rate_hz - 1e-9)) + 1)
     offset = len(poses) - len(arrivals)
     dropped = max(0, offset - warmup)
     bus_ms = [] if dropped else [(rx - sent[poses[i + offset]]) / 1e6
