@@ -5,7 +5,9 @@ reference), a UDP echo on each second host; the round trips and counts of
 ``linkemu ping`` (its own clock, not the emulator's) check the delay, the
 loss rate, a partition and the emulator's own added latency; a TCP
 transfer through loss checks that the kernels' retransmission carries the
-data whole.
+data whole, and a TCP stream through a cut shows how long the kernel's
+retransmission backoff holds it after the heal (and ``tcp_rto_max_ms``
+bounding it).
 
 Skipped (with the reason) unless namespaces can be made (root, iproute2).
 """
@@ -16,13 +18,17 @@ import hashlib
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.hosts.netns import REPO_ROOT, HostNet, netns_unavailable
+from tests.hosts.netns import REPO_ROOT, RTO_MAX_SYSCTL, HostNet, netns_unavailable
 
 PORT = 9000
+#: the cut of the retransmission-backoff test [s]
+CUT_S = 4.0
 
 
 @pytest.fixture(scope="module")
@@ -180,3 +186,67 @@ def test_tcp_carries_data_whole_through_loss_and_delay(nets) -> None:
         server.kill()
         server.wait(10)
         _clear(emu)
+
+
+_TICKS_SERVER = """
+import socket, sys, time
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(("0.0.0.0", int(sys.argv[1]))); s.listen(1); print("ready", flush=True)
+c, _ = s.accept(); got = []
+while (b := c.recv(65536)):
+    got.append(time.time())
+print(" ".join(f"{t:.4f}" for t in got), flush=True)
+"""
+
+_TICKS_CLIENT = """
+import socket, sys, time
+c = socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=60)
+c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+t_end = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < t_end:
+    c.send(b"x"); time.sleep(0.01)
+c.close()
+"""
+
+
+def _resumed_after_heal(net: HostNet, cut_s: float, port: int) -> float:
+    """Seconds from a cut's end to the first byte of a 100 Hz TCP stream across it."""
+    a, b = list(net.addr)
+    server = net.popen(b, [sys.executable, "-c", _TICKS_SERVER, str(port)],
+                       stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout.readline().strip() == "ready"
+        client = net.popen(a, [sys.executable, "-c", _TICKS_CLIENT, net.addr[b], str(port),
+                               str(cut_s + 8.0)])
+        time.sleep(1.5)
+        net.partition(b)
+        time.sleep(cut_s)
+        net.heal(b)
+        t_heal = time.time()
+        client.wait(60)
+        got = [float(t) for t in server.stdout.readline().split()]
+        return min(t for t in got if t >= t_heal) - t_heal
+    finally:
+        server.kill()
+        server.wait(10)
+
+
+@pytest.mark.timeout(300)
+def test_tcp_rto_max_bounds_how_long_a_connection_waits_after_a_cut(nets) -> None:
+    # a 4 s cut: TCP's retransmission backoff (0.2 s doubling: 0.2, 0.6, 1.4, 3.0,
+    # 6.2 s after the first lost segment) next tries about 6.2 s after the cut began,
+    # 2.2 s after it ends; with tcp_rto_max_ms = 1000 it tries every second from
+    # 1.4 s on, so the stream resumes within about 1 s of the heal
+    emu, _ = nets
+    default = _resumed_after_heal(emu, CUT_S, 9200)
+    if not Path(RTO_MAX_SYSCTL).exists():
+        pytest.skip(f"this kernel has no {RTO_MAX_SYSCTL} (Linux 6.15 and later)")
+    bounded_net = HostNet(("ra", "rb"), net=79, link="emulator", tcp_rto_max_ms=1000)
+    try:
+        bounded = _resumed_after_heal(bounded_net, CUT_S, 9200)
+    finally:
+        bounded_net.close()
+    print(f"a {CUT_S:g} s cut: the TCP stream resumed {default:.2f} s after the heal with the "
+          f"kernel's backoff, {bounded:.2f} s with tcp_rto_max_ms 1000")
+    assert default > 1.5, default
+    assert bounded < 1.3, bounded
