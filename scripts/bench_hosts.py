@@ -5,37 +5,46 @@ Runs the two-host simulated rig of the tests (``tests/hosts/netns.py``:
 the simulator, a recorder and the rig's router; mutual TLS and the rig's
 access policy on every link) and a probe on each host. For each condition
 (``none``, ``delay`` = ``--delay-ms`` on both directions, ``loss`` =
-``--loss-pct`` on both directions; ``tc netem`` on each host's interface)
-it measures for ``--seconds``, then cuts the link for ``--partition-s``:
+``--loss-pct`` on both directions; ``tc netem`` on each host's interface,
+or the user-space link emulator ``tests/hosts/linkemu.py`` where the kernel
+has no netem: ``--link``) it measures for ``--seconds``, then cuts the link
+``--cuts`` times for ``--partition-s`` each:
 
 * ``cmd_p50_ms`` / ``cmd_p99_ms``: ``cmd_vel`` stamp (the stylus's wall
   clock at sending) to its arrival on the drone host, through both routers;
 * ``state_hz`` / ``state_gap_p99_ms``: the drone's ``state`` arriving on
   the operator host, its rate and the p99 of the time between two (the
   probe has no send time of it);
-* ``watchdog_s``: from the cut to the first sample with the watchdog bit
+* per cut (the row shows the worst, ``cuts`` in the JSON each):
+  ``watchdog_s``, from the cut to the first sample with the watchdog bit
   (the loop saw its inputs go stale; expected about ``stale_s``);
-* ``force_zero_s``: from the cut to the last non-zero force of the
+  ``force_zero_s``, from the cut to the last non-zero force of the
   operator's loop (0 when the force was already zero; target: within
-  ``stale_s`` + ``ramp_s``);
-* ``healthy_s``: from the link's return to the first sample without the
-  watchdog bit (inputs fresh again; target 2 s).
+  ``stale_s`` + ``ramp_s``); ``healthy_s``, from the link's return to the
+  first sample without the watchdog bit (inputs fresh again; target 2 s).
 
 During the first condition's measuring time, intruders in a third namespace
 (``tests/hosts/intruder.py``: no certificate; a rig-CA certificate of a host
 the rig does not name, at each router) publish ``cmd_vel`` and ``gains``
 and subscribe to every key; ``intruder_accepted`` counts what of theirs
 arrived anywhere (their ``cmd_vel`` on the drone host, their gains in the
-operator's loop, any rig message they received; target 0). Then, with the
-rig stopped and only the two routers running, ``tests/hosts/latency.py``
-measures ``cmd_vel`` one-way latency between the same namespaces through
-the routers and peer-to-peer (``--latency-s``; target: routed p99 at most
-0.5 ms above direct p99).
+operator's loop, any rig message they received; target 0). With the
+emulator, its CPU share and own latency under the rig's traffic (that
+window, unimpaired) are a row. Then, with the rig stopped and only the two
+routers running, ``tests/hosts/latency.py`` measures ``cmd_vel`` one-way
+latency between the same namespaces through the routers and peer-to-peer
+(``--latency-s`` per path, in two turns each) with each of
+``--latency-delays`` (0, 1 and 10 ms) added on both directions (target:
+routed p99 at most 0.5 ms above direct p99 at 0 ms).
+
+``--tcp-rto-max-ms`` sets the hosts' ``net.ipv4.tcp_rto_max_ms`` (Linux
+6.15+): the routers' TCP retransmission backoff sets the healthy-again time
+(docs/rig.md, "Faults across hosts").
 
 Every namespace shares the kernel's clock, so the cross-host latencies need
 no offset. Needs root (``ip netns``); run from the repository root::
 
-    python scripts/bench_hosts.py [--seconds 10] [--json FILE]
+    python scripts/bench_hosts.py [--seconds 10] [--cuts 3] [--json FILE]
 """
 
 from __future__ import annotations
@@ -370,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"(n={dn}) | {rp99 - dp99:.3f} | {target} |")
     if args.json:
         args.json.write_text(json.dumps({
-            "impair": impair, "tcp_rto_max_ms": args.tcp_rto_max_ms, "rows": rows, "intruder_accepted": accepted,
+            "impair": impair, "tcp_rto_max_ms": args.tcp_rto_max_ms, "rows": rows,
+            "intruder_accepted": accepted,
             "intruders": intruded, "link_emulator": link_cost,
             "latency_ms": [{"delay_ms": d, **{k: {"p50": a, "p99": b, "n": n}
                                               for k, (a, b, n) in by.items()}}
