@@ -309,6 +309,38 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     print(f"lfh: router {host} stopped", file=sys.stderr, flush=True)
     return 0
 
+#: where Linux (6.15 and later) keeps the ceiling of TCP's retransmission timeout
+TCP_RTO_MAX_SYSCTL = Path("/proc/sys/net/ipv4/tcp_rto_max_ms")
+#: the ceiling a host of a multi-host rig should have [ms] (the sysctl's own minimum)
+TCP_RTO_MAX_WANT_MS = 1000
+
+
+def tcp_rto_advice(path: Path = TCP_RTO_MAX_SYSCTL) -> str | None:
+    """Return a warning when this host's TCP would keep a rig's link silent long after it heals.
+
+    After a cut, TCP resends only when its retransmission timeout expires,
+    and the timeout doubles per attempt (0.2, 0.4, ... 120 s by default), so
+    a link that heals after 2 s can stay silent for another second or more
+    (docs/rig.md, "Faults across hosts"). ``None`` when the ceiling is at
+    most :data:`TCP_RTO_MAX_WANT_MS`.
+    """
+    try:
+        value = int(path.read_text().split()[0])
+    except FileNotFoundError:
+        return (f"this kernel has no {path} (Linux 6.15 and later): after a link cut, "
+                "the bus between hosts can stay silent for seconds after the link returns "
+                "(TCP retransmission backoff)")
+    except (OSError, ValueError, IndexError):
+        return None
+    if value <= TCP_RTO_MAX_WANT_MS:
+        return None
+    return (f"net.ipv4.tcp_rto_max_ms is {value}: after a link cut the bus between hosts "
+            f"stays silent until TCP's next retransmission, up to {value / 1000:g} s after "
+            f"the link returns; set it with 'sysctl -w net.ipv4.tcp_rto_max_ms="
+            f"{TCP_RTO_MAX_WANT_MS}' on every host of the rig (it applies to connections "
+            "opened afterwards)")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh up``."""
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
@@ -328,6 +360,8 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"lfh up: error: {exc}", file=sys.stderr)
         return 2
+    if host is not None and (advice := tcp_rto_advice()) is not None:
+        print(f"lfh up: warning: {advice}", file=sys.stderr)
     nodes = host.nodes if host is not None else rig.nodes
     names = [n for n in nodes if (not args.only or n in args.only)
              and not (args.no_record and n == "record")]

@@ -93,3 +93,20 @@ def test_timeouts_that_disagree_with_a_rate_and_bad_references_are_errors(tmp_pa
     rig = load_rig(rig_copy(tmp_path, "tello-touch-optitrack.toml", change))
     _, _, errors = check_rig(rig)
     assert any(message in e for e in errors), errors
+
+
+def test_a_hosts_tcp_retransmission_ceiling_is_checked_before_its_part_of_a_rig_starts(
+        tmp_path: Path) -> None:
+    from lfh_casadi.cli.up import tcp_rto_advice
+
+    sysctl = tmp_path / "tcp_rto_max_ms"
+    sysctl.write_text("120000\n")                     # the kernel's default
+    advice = tcp_rto_advice(sysctl)
+    assert advice is not None and "120 s" in advice
+    assert "sysctl -w net.ipv4.tcp_rto_max_ms=1000" in advice
+    sysctl.write_text("1000\n")
+    assert tcp_rto_advice(sysctl) is None
+    advice = tcp_rto_advice(tmp_path / "absent")      # a kernel before 6.15
+    assert advice is not None and "6.15" in advice
+    sysctl.write_text("not a number\n")
+    assert tcp_rto_advice(sysctl) is None             # unreadable: no advice, no crash
