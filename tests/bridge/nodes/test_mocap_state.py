@@ -22,7 +22,11 @@ zenoh = pytest.importorskip("zenoh")
 from bridge import messages as M  # noqa: E402
 from bridge.config import BusSettings, open_session  # noqa: E402
 from bridge.keys import Keys  # noqa: E402
-from bridge.nodes.mocap_state import MocapStateNode, MocapStateSettings  # noqa: E402
+from bridge.nodes.mocap_state import (  # noqa: E402
+    MocapStateNode,
+    MocapStateSettings,
+    settings_replace,
+)
 from lfh_casadi.errors import ValidationError  # noqa: E402
 from tests.support.net import free_tcp_port, wait_until  # noqa: E402
 
@@ -161,17 +165,19 @@ def test_rig_table_settings_name_an_unknown_or_bad_key() -> None:
 
 
 def test_poses_delivered_late_continue_the_track_without_a_new_warm_up() -> None:
-    # a loaded machine: the poses are captured on time but reach the node 0.15 s late, in
+    # a loaded machine: the poses are captured on time but reach the node 0.25 s late, in
     # a burst. The node reports the silence (no pose for max_gap_s), then takes the late
-    # poses as what they are, the same track (their stamps have no gap): a state at once,
-    # no new warm-up, no jump; only a gap in the stamps starts a new track
+    # poses as what they are, the same track (their stamps have no gap): a state for each
+    # of them, no new warm-up, no jump; only a gap in the stamps starts a new track
     keys = Keys("ms-late")
     port = free_tcp_port()
-    states: list[tuple[float, M.State]] = []
-    node = MocapStateNode(keys, MocapStateSettings(), BusSettings(listen=port))
+    states: list[M.State] = []
+    # 0.1 s: a starved publisher thread in this test must not make a gap in the stamps
+    settings = settings_replace(MocapStateSettings(), max_gap_s=0.1)
+    node = MocapStateNode(keys, settings, BusSettings(listen=port))
     with node, open_session(BusSettings(connect=(f"tcp/127.0.0.1:{port}",))) as s:
-        s.declare_subscriber(keys.state.key, lambda x: states.append(
-            (time.monotonic(), M.decode_state(x.payload.to_bytes()))))
+        s.declare_subscriber(keys.state.key,
+                             lambda x: states.append(M.decode_state(x.payload.to_bytes())))
         t0 = time.time_ns()
         mocap = Mocap(s, keys, t0)
         mocap.thread.start()
@@ -180,23 +186,27 @@ def test_poses_delivered_late_continue_the_track_without_a_new_warm_up() -> None
             mocap.held.set()
             assert wait_until(lambda: node.counters.get("tracking/lost") == 1, timeout_s=2.0)
             assert node.status().watchdog == M.WATCHDOG_TRIPPED
-            n_held = len(states)
-            time.sleep(0.1)
-            t_release = time.monotonic()
+            time.sleep(0.15)
+            n_states, n_published, n_sent = len(states), node.published, mocap.sent
             mocap.held.clear()
+            assert wait_until(lambda: mocap.sent > n_sent + 60, timeout_s=5.0)
             assert wait_until(lambda: node.counters.get("tracking/recovered") == 1, 2.0)
-            assert wait_until(lambda: len(states) > n_held + 40, timeout_s=3.0)
-            after = [st for rx, st in states[n_held:]]
-            # the late poses gave states at once: one per pose of the burst (a new track
-            # would have taken 7 of them to warm up)
-            assert mocap.bursts and mocap.bursts[0] >= 12, mocap.bursts
-            burst = [rx for rx, _ in states[n_held:] if rx < t_release + 0.03]
-            assert len(burst) >= mocap.bursts[0] - 1, (len(burst), mocap.bursts)
+            time.sleep(0.1)                                       # the last ones delivered
+            sent = mocap.sent - n_sent                            # the burst, then on time
+            assert mocap.bursts and mocap.bursts[0] >= 20, mocap.bursts
+            # every late pose gave a state (a new track would have taken 7 to warm up)
+            assert node.published - n_published >= sent - 2, (node.published - n_published,
+                                                               sent, mocap.bursts)
+            assert node.counters.get("tracking/lost") == 1        # no restart
+            after = states[n_states:]
             for a, b in zip(after, after[1:], strict=False):
                 assert np.linalg.norm(a.vel_m_s - b.vel_m_s) < 0.1
+            # the first late state holds the velocity the drone had when its pose was
+            # captured (up to 0.25 s before the state's stamp: the prediction is clamped)
             st = after[0]
-            assert np.linalg.norm(st.vel_m_s - truth((st.stamp_ns - t0) * 1e-9)[1]) < 0.1
-            assert node.counters.get("tracking/lost") == 1
+            t_st = (st.stamp_ns - t0) * 1e-9
+            assert min(np.linalg.norm(st.vel_m_s - truth(t_st - lag)[1])
+                       for lag in np.arange(0.0, 0.5, 0.005)) < 0.05
             assert node.status().watchdog == M.WATCHDOG_OK
         finally:
             mocap.stop.set()

@@ -120,7 +120,10 @@ def test_rows_of_a_fixed_and_a_moving_obstacle_at_the_set_rate(tmp_path, monkeyp
         assert len(rows) == n
         assert node.status().watchdog == M.WATCHDOG_TRIPPED
     assert built == []                                           # grids moved, never recomputed
-    assert node.update_times_s and max(node.update_times_s) < 0.05
+    # an update is ~1 ms; its CPU time bounds the computation, the wall-clock time also
+    # counts the preemption of a loaded machine
+    assert node.update_times_s and np.median(node.update_times_s) < 0.01
+    assert max(node.update_cpu_s) < 0.05
 
 
 def test_a_bad_world_or_setting_names_the_field(tmp_path) -> None:
