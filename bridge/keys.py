@@ -13,6 +13,7 @@ force           ``geometry_msgs/msg/WrenchStamped``         haptic force to the 
 sample          ``lfh_msgs/msg/Sample``                     one haptic-loop step, all QP inputs
 gains           ``lfh_msgs/msg/Gains``                      CBF gains per group (on change)
 replay          ``lfh_msgs/msg/Replay``                     a replayed edit (rho_hat, F0, F)
+clock_offsets   ``lfh_msgs/msg/ClockOffsets``               hosts' clock offsets (recordings only)
 image/<camera>  ``sensor_msgs/msg/Image``                   camera frames (depth, labels, rgb)
 pose/<body>     ``geometry_msgs/msg/PoseStamped``           motion-capture body poses
 status/<node>   ``lfh_msgs/msg/Status``                     node health, rates, fault counters
@@ -201,6 +202,12 @@ _SPECS: dict[str, tuple[str, str, float, int, str, str, str]] = {
         "a replayed edit: sample time, the editor's scale rho_hat, F0 and rho_hat F0 [N] "
         "(at the recorded rate while a replay plays)",
     ),
+    "clock_offsets": (
+        "clock_offsets", "lfh_msgs/msg/ClockOffsets", 0.1, 64 * KiB,
+        "recorder (into its own recording, never on the bus)", "readers of the recording",
+        "the hosts' clock offsets to the recorder's clock [ns] and the round trips they were "
+        "measured with (every clock_period_s of the [record] table)",
+    ),
     "image": (
         "image/<camera>", "sensor_msgs/msg/Image", 30.0, 64 * MiB,
         "sim / camera driver", "perception, recorder",
@@ -251,6 +258,7 @@ class Keys:
         self.sample = self._spec("sample")
         self.gains = self._spec("gains")
         self.replay = self._spec("replay")
+        self.clock_offsets = self._spec("clock_offsets")
 
     def __repr__(self) -> str:
         return f"Keys({self.robot!r})"

@@ -63,6 +63,7 @@ from bridge.messages.lfh import (
     WATCHDOG_OK,
     WATCHDOG_TRIPPED,
     WATCHDOG_WARN,
+    ClockOffsets,
     ConstraintArray,
     Gains,
     Replay,
@@ -74,12 +75,14 @@ from lfh_casadi.constraints.rows import ConstraintSet
 from lfh_casadi.errors import ValidationError
 
 __all__ = [
-    "ConstraintArray", "Force", "Gains", "IMAGE_ENCODINGS", "Image", "LFH_TYPES",
+    "ClockOffsets", "ConstraintArray", "Force", "Gains", "IMAGE_ENCODINGS", "Image", "LFH_TYPES",
     "MESSAGE_TYPES", "MSG_PACKAGE_DIR", "Message", "Pose", "ROS_STORE", "Replay", "Sample", "State",
     "Status", "VelocityCommand", "WATCHDOG_OK", "WATCHDOG_TRIPPED", "WATCHDOG_WARN", "decode",
-    "decode_cmd_vel", "decode_constraints", "decode_force", "decode_gains", "decode_image",
+    "decode_clock_offsets", "decode_cmd_vel", "decode_constraints", "decode_force",
+    "decode_gains", "decode_image",
     "decode_pose", "decode_replay", "decode_sample", "decode_state", "decode_status", "encode",
-    "encode_cmd_vel", "encode_constraints", "encode_force", "encode_gains", "encode_image",
+    "encode_clock_offsets", "encode_cmd_vel", "encode_constraints", "encode_force",
+    "encode_gains", "encode_image",
     "encode_pose", "encode_replay", "encode_sample", "encode_state", "encode_status", "examples",
     "msg_definitions", "typestore", "warm_up", "SAMPLE_V1",
 ]
@@ -87,13 +90,13 @@ __all__ = [
 # ---------------------------------------------------------------- encode / decode
 
 Message = (VelocityCommand | State | ConstraintArray | Force | Sample | Gains | Image | Pose
-           | Status | Replay)
+           | Status | Replay | ClockOffsets)
 
 #: Python message class of each ROS 2 type on the bus.
 MESSAGE_TYPES: dict[str, type] = {
     cls.ros_type: cls
     for cls in (VelocityCommand, State, ConstraintArray, Force, Sample, Gains, Image, Pose,
-                Status, Replay)
+                Status, Replay, ClockOffsets)
 }
 
 
@@ -205,6 +208,7 @@ encode_image, decode_image = _pair(Image)
 encode_pose, decode_pose = _pair(Pose)
 encode_status, decode_status = _pair(Status)
 encode_replay, decode_replay = _pair(Replay)
+encode_clock_offsets, decode_clock_offsets = _pair(ClockOffsets)
 
 
 def examples() -> list[Message]:
@@ -215,7 +219,7 @@ def examples() -> list[Message]:
     return [VelocityCommand(v), State(v, v), rows, Force(v),
             Sample(0, 0.0, v, v, v, v, rows, gains, 1.0, 0.5, v), gains,
             Image(1, 1, "mono8", np.zeros(1, dtype=np.uint8)), Pose(v), Status("warmup"),
-            Replay(0.0, 1.0, v, v)]
+            Replay(0.0, 1.0, v, v), ClockOffsets({"h": (0, 0)})]
 
 
 def warm_up() -> None:

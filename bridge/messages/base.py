@@ -30,6 +30,7 @@ ROS_STORE = Stores.ROS2_JAZZY
 SAMPLE_V1 = "lfh_msgs/msg/SampleV1"
 #: The project's own message types, in dependency order.
 LFH_TYPES = (
+    "lfh_msgs/msg/ClockOffsets",
     "lfh_msgs/msg/ConstraintArray",
     "lfh_msgs/msg/Gains",
     "lfh_msgs/msg/Replay",

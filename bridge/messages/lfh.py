@@ -344,6 +344,62 @@ class Replay:
         return cls(float(m.t), float(m.rho_hat), m.force0, m.force, stamp_ns, frame_id)
 
 
+@dataclass(frozen=True, eq=False)
+class ClockOffsets:
+    """The hosts' clock offsets to a recorder's clock (``clock_offsets``, recordings only).
+
+    Attributes
+    ----------
+    offsets
+        ``{host: (offset_ns, rtt_ns)}``: the host's clock was ``offset_ns``
+        ahead of the recorder's (a stamp ``t`` from that host is
+        ``t - offset_ns`` on the recording's clock), measured with a round
+        trip of ``rtt_ns`` (the offset's error is at most half of it).
+    stamp_ns
+        The recorder's wall clock at the measurement [ns].
+    """
+
+    ros_type: ClassVar[str] = "lfh_msgs/msg/ClockOffsets"
+
+    offsets: dict[str, tuple[int, int]]
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.offsets, dict):
+            raise ValidationError("offsets", f"expected {{host: (offset_ns, rtt_ns)}}, "
+                                             f"got {type(self.offsets).__name__}")
+        clean: dict[str, tuple[int, int]] = {}
+        for host, pair in self.offsets.items():
+            _str("offsets", host)
+            try:
+                offset, rtt = (int(v) for v in pair)
+            except (TypeError, ValueError):
+                raise ValidationError(f"offsets[{host}]", f"expected (offset_ns, rtt_ns) "
+                                                          f"integers, got {pair!r}") from None
+            if not (-2**63 <= offset < 2**63) or not (0 <= rtt < 2**63):
+                raise ValidationError(f"offsets[{host}]", "expected an int64 offset and a "
+                                                          f"round trip >= 0, got {pair!r}")
+            clean[host] = (offset, rtt)
+        object.__setattr__(self, "offsets", clean)
+        object.__setattr__(self, "stamp_ns", _stamp(self.stamp_ns))
+
+    def _to_ros(self) -> Any:
+        hosts = list(self.offsets)
+        return _t(self.ros_type)(
+            header=_header(self.stamp_ns, ""), hosts=hosts,
+            offset_ns=np.array([self.offsets[h][0] for h in hosts], dtype=np.int64),
+            rtt_ns=np.array([self.offsets[h][1] for h in hosts], dtype=np.int64))
+
+    @classmethod
+    def _from_ros(cls, m: Any) -> ClockOffsets:
+        stamp_ns, _ = _from_header(m.header)
+        if not (len(m.hosts) == len(m.offset_ns) == len(m.rtt_ns)):
+            raise ValidationError("hosts", "hosts, offset_ns and rtt_ns differ in length")
+        return cls({str(h): (int(o), int(r)) for h, o, r in zip(m.hosts, m.offset_ns,
+                                                                m.rtt_ns, strict=True)},
+                   stamp_ns)
+
+
 #: Watchdog states of :class:`Status` (``WATCHDOG_*`` in Status.msg).
 WATCHDOG_OK, WATCHDOG_WARN, WATCHDOG_TRIPPED = 0, 1, 2
 

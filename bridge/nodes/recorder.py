@@ -35,11 +35,23 @@ every payload the recorder receives is written (``received == written``
 unless something was dropped and counted above). A recording cut by a kill
 is made whole again by ``lfh record --recover DIR``
 (:func:`bridge.recording.recover`).
+
+Clocks: on a rig across hosts (each host's router answers clock queries,
+``lfh up --host``) the recorder measures every host's clock offset to its
+own clock (:func:`bridge.clocks.measure_clocks`) one second after it starts
+and then every ``clock_period_s``, and writes each measurement into its own
+recording as a ``lfh_msgs/msg/ClockOffsets`` on ``lfh/<robot>/clock_offsets``
+(handed to the writer thread as a session-local put, never sent to the
+bus; a payload on that key from the bus is dropped and counted as
+``dropped/<key>/not_local``). A stamp ``t`` from host ``h`` is ``t -
+offset_ns[h]`` on the recording's clock. With no host answering, nothing
+is written (``clock/unanswered`` counts the rounds).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import secrets
 import threading
 import time
@@ -70,11 +82,17 @@ class RecorderSettings:
     channel_capacity: int = 16384
     #: chunk compression: ``"lz4"``, ``"zstd"`` or ``"none"``
     compression: str = DEFAULT_COMPRESSION
+    #: measure the hosts' clock offsets this often [s] (0: never)
+    clock_period_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.compression not in COMPRESSIONS:
             raise ValidationError("compression", f"expected one of {', '.join(COMPRESSIONS)}, "
                                                  f"got {self.compression!r}")
+        if not (isinstance(self.clock_period_s, (int, float))
+                and math.isfinite(self.clock_period_s) and self.clock_period_s >= 0):
+            raise ValidationError("clock_period_s", f"expected a period >= 0 s (0: never), "
+                                                    f"got {self.clock_period_s!r}")
         if not isinstance(self.out, str) or not self.out:
             raise ValidationError("out", f"expected a folder name, got {self.out!r}")
         if not (isinstance(self.channel_capacity, int) and self.channel_capacity > 0):
@@ -125,6 +143,10 @@ class Recorder(Node):
         #: samples missing between the ``seq`` of consecutive received samples
         self.samples_missing = 0
         self._last_seq: int | None = None
+        self._clock_thread: threading.Thread | None = None
+        self._clock_stop = threading.Event()
+        #: clock measurements written (each a ClockOffsets of the hosts that answered)
+        self.clock_records = 0
 
     @property
     def received(self) -> int:
@@ -141,13 +163,37 @@ class Recorder(Node):
         self._writer_thread = threading.Thread(target=self._write_loop, name="lfh-recorder-io",
                                                daemon=True)
         self._writer_thread.start()
+        if self.settings.clock_period_s > 0:
+            self._clock_thread = threading.Thread(target=self._clock_loop,
+                                                  name="lfh-recorder-clock", daemon=True)
+            self._clock_thread.start()
 
-    def _marker(self, what: bytes) -> None:
-        """Put a flush (``b"flush"``) or stop (``b"stop"``) marker to this session only."""
+    def _marker(self, what: bytes, key: str | None = None, payload: bytes = b"") -> None:
+        """Put a marker to this session only: flush (``b"flush"``), stop, or clock offsets."""
         import zenoh
 
-        self.session.put(self.keys.status(self.name).key, b"", attachment=self._token + what,
+        self.session.put(key or self.keys.status(self.name).key, payload,
+                         attachment=self._token + what,
                          allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def _clock_loop(self) -> None:
+        """Measure the hosts' clocks after 1 s and every ``clock_period_s``; hand them on."""
+        from bridge.clocks import measure_clocks
+
+        wait = 1.0
+        while not self._clock_stop.wait(wait):
+            wait = self.settings.clock_period_s
+            try:
+                offsets = measure_clocks(self.session, self.keys, rounds=4, timeout_s=0.5)
+                if not offsets:
+                    self.counters.add("clock/unanswered")
+                    continue
+                msg = M.ClockOffsets(offsets, time.time_ns())
+                self._marker(b"clock", self.keys.clock_offsets.key, M.encode(msg))
+            except Exception:  # noqa: BLE001 - a failed measurement must not stop recording
+                if self._clock_stop.is_set():
+                    return
+                self.fault("fault/clock", exc_info=True)
 
     def _periodic(self, now: float) -> None:
         if self.settings.flush_s:
@@ -164,6 +210,9 @@ class Recorder(Node):
             if att is not None and (mark := att.to_bytes()).startswith(token):
                 if mark == token + b"stop":
                     return
+                if mark == token + b"clock":
+                    self._write_local(sample)
+                    continue
                 try:
                     w.flush_due()
                 except Exception:  # noqa: BLE001
@@ -177,9 +226,23 @@ class Recorder(Node):
             if w.flush_s and self.written % 64 == 0:
                 w.flush_due()
 
+    def _write_local(self, sample: Any) -> None:
+        """Write this recorder's own clock measurement (a session-local put)."""
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        try:
+            if self.writer.write(key, self.keys.clock_offsets.ros_type, time.time_ns(), data):
+                self.clock_records += 1
+                self.per_key[key] = self.per_key.get(key, 0) + 1
+        except Exception:  # noqa: BLE001
+            self.fault("fault/write", key, exc_info=True)
+
     def _write(self, sample: Any) -> None:
         t_ns = time.time_ns()
         key = str(sample.key_expr)
+        if key == self.keys.clock_offsets.key:
+            self.fault(f"dropped/{key}/not_local", "clock offsets on the bus: only the "
+                                                   "recorder's own measurements are written")
+            return
         route = self.decoder.route(key)
         if route is None:
             self.fault("dropped/unknown_key", key)
@@ -210,6 +273,9 @@ class Recorder(Node):
                                        "the recorder (the sender's queue drops under load)")
 
     def _finish(self) -> None:
+        self._clock_stop.set()
+        if self._clock_thread is not None:
+            self._clock_thread.join(5.0)
         if self._sub is not None:
             if self._writer_thread is not None:
                 try:

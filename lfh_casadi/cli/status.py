@@ -24,6 +24,8 @@ import threading
 import time
 from typing import Any
 
+from bridge.clocks import clock_offset, measure_clocks  # noqa: F401 - also lfh status's names
+
 WATCHDOG_NAMES = {0: "ok", 1: "WARN", 2: "TRIPPED"}
 
 
@@ -60,45 +62,6 @@ def format_status(st: Any, age_s: float) -> str:
     if other:
         lines.append(f"{'':<10} counters: " + ", ".join(f"{k}={v}" for k, v in other.items()))
     return "\n".join(lines)
-
-
-def clock_offset(t0_ns: int, t_host_ns: int, t1_ns: int) -> tuple[int, int]:
-    """Return ``(offset_ns, rtt_ns)`` of one exchange (NTP-style, symmetric paths assumed).
-
-    ``t0_ns`` / ``t1_ns``: this host's clock when the query left and the reply
-    arrived; ``t_host_ns``: the other host's clock when it answered.
-    """
-    return t_host_ns - (t0_ns + t1_ns) // 2, t1_ns - t0_ns
-
-
-def measure_clocks(session: Any, keys: Any, rounds: int = 8, timeout_s: float = 1.0,
-                   clock: Any = time.time_ns) -> dict[str, tuple[int, int]]:
-    """Clock offset of every host that answers on ``lfh/<robot>/clock/*``.
-
-    Returns
-    -------
-    dict
-        ``{host: (offset_ns, rtt_ns)}`` of each host's exchange with the
-        shortest round trip (the offset's error is at most half of it).
-    """
-    from bridge import decoding as D
-    from bridge import messages as M
-
-    best: dict[str, tuple[int, int]] = {}
-    for _ in range(max(0, int(rounds))):
-        t0 = clock()
-        for reply in session.get(f"{keys.prefix}/clock/*", timeout=timeout_s):
-            t1 = clock()
-            ok = getattr(reply, "ok", None)
-            if ok is None:
-                continue
-            st = D.safe_decode("lfh_msgs/msg/Status", ok.payload.to_bytes())
-            if not isinstance(st, M.Status):
-                continue
-            offset, rtt = clock_offset(t0, st.stamp_ns, t1)
-            if st.node not in best or rtt < best[st.node][1]:
-                best[st.node] = (offset, rtt)
-    return best
 
 
 def format_clock(host: str, clock: tuple[int, int] | None) -> str:

@@ -83,7 +83,7 @@ def test_key_table_has_one_row_per_key_with_type_and_rate() -> None:
     table = K.Keys("r1").table()
     names = [row["name"] for row in table]
     assert names == ["cmd_vel", "state", "constraints", "force", "sample", "gains", "replay",
-                     "image", "pose", "status"]
+                     "clock_offsets", "image", "pose", "status"]
     for row in table:
         assert str(row["ros_type"]).count("/msg/") == 1
         assert float(row["rate_hz"]) >= 0 and int(row["max_bytes"]) > 0

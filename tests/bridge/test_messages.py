@@ -66,6 +66,7 @@ def examples() -> list:
                  {"dropped/lfh/r1/cmd_vel/malformed": 3, "relaxed": 2**40},
                  M.WATCHDOG_WARN, "late state", 11),
         M.Replay(3.25, 0.6, [1.0, -2.0, 0.0], [0.6, -1.2, 0.0], 3_250_000_000, "world"),
+        M.ClockOffsets({"operator": (-1_250_000, 310_000), "drone": (2**40, 0)}, 99),
     ]
 
 
@@ -234,6 +235,9 @@ def test_standard_types_decode_with_rosbags_own_standard_typestore(store) -> Non
     (lambda: M.Status("bad name"), "node"),
     (lambda: M.Status("n", counters={"c": -1}), "counters[c]"),
     (lambda: M.Status("n", watchdog=7), "watchdog"),
+    (lambda: M.ClockOffsets({"h": (1, -1)}), "offsets[h]"),
+    (lambda: M.ClockOffsets({"h": "near"}), "offsets[h]"),
+    (lambda: M.ClockOffsets([("h", 1, 1)]), "offsets"),
     (lambda: M.Replay(1.0, np.nan, [0, 0, 0], [0, 0, 0]), "rho_hat"),
     (lambda: M.Replay(1.0, 1.0, [0, 0], [0, 0, 0]), "force0_n"),
     (lambda: M.Replay(1.0, 1.0, [0, 0, 0], [0, np.inf, 0]), "force_n"),

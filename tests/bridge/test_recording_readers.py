@@ -421,3 +421,45 @@ def test_recover_refuses_a_recording_whose_writer_still_runs(tmp_path) -> None:
     assert w.mcap_path.stat().st_size == size and not (tmp_path / "bag" / "bag.mcap.cut").exists()
     w.close()                                   # the lock goes with the writer
     assert not R.recover(tmp_path / "bag").needed
+
+
+@pytest.mark.timeout(60)
+def test_the_recorder_writes_the_hosts_clock_offsets_that_both_readers_decode(tmp_path) -> None:
+    """Two hosts answer clock queries, one 5 s ahead: the recording holds both offsets.
+
+    The hosts here are queryables on ``lfh/<robot>/clock/<host>`` as ``lfh up
+    --host`` serves them (``clock_reply``); the offsets are read back with
+    rosbags and mcap, and checked against the 5 s put into the far host's
+    clock, within half the round trip each measurement reports.
+    """
+    pytest.importorskip("zenoh")
+    from bridge.config import BusSettings, open_session
+    from bridge.nodes.recorder import Recorder, RecorderSettings
+    from lfh_casadi.cli.up import clock_reply
+
+    ahead = {"near": 0, "far": 5_000_000_000}
+    ep = loopback_endpoint()
+    with open_session(BusSettings(listen=[ep])) as s:
+        queryables = [s.declare_queryable(
+            KEYS.clock(host),
+            lambda q, host=host: q.reply(KEYS.clock(host),
+                                         clock_reply(host, time.time_ns() + ahead[host])))
+            for host in ahead]
+        settings = RecorderSettings(clock_period_s=0.3)
+        with Recorder(KEYS, tmp_path / "bag", settings, bus=BusSettings(connect=[ep])) as rec:
+            assert wait_until(lambda: rec.clock_records >= 3, 20.0)
+            # offsets put on the bus by anyone else are not written
+            s.put(KEYS.clock_offsets.key, M.encode(M.ClockOffsets({"near": (7, 1)})))
+            assert wait_until(lambda: rec.status().counters.get(
+                f"dropped/{KEYS.clock_offsets.key}/not_local", 0) == 1, 10.0)
+        for q in queryables:
+            q.undeclare()
+    topic = "/" + KEYS.clock_offsets.key.replace("lfh/", "lfh/", 1)
+    for read in (anyreader_messages, mcap_messages):
+        got = [m for t, _, m in read(tmp_path / "bag") if t.endswith("/clock_offsets")]
+        assert len(got) >= 3, (read.__name__, topic)
+        for m in got:
+            assert sorted(m.hosts) == ["far", "near"]
+            for host, off, rtt in zip(m.hosts, m.offset_ns, m.rtt_ns, strict=True):
+                assert 0 < rtt < 1_000_000_000
+                assert abs(int(off) - ahead[host]) <= rtt // 2 + 1_000_000, (host, off, rtt)
