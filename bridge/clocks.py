@@ -26,8 +26,13 @@ def clock_offset(t0_ns: int, t_host_ns: int, t1_ns: int) -> tuple[int, int]:
 
 
 def measure_clocks(session: Any, keys: Any, rounds: int = 8, timeout_s: float = 1.0,
-                   clock: Any = time.time_ns) -> dict[str, tuple[int, int]]:
+                   clock: Any = time.time_ns,
+                   replies: dict[str, Any] | None = None) -> dict[str, tuple[int, int]]:
     """Clock offset of every host that answers on ``lfh/<robot>/clock/*``.
+
+    ``replies``, when given, receives each host's last reply (a
+    :class:`~bridge.messages.Status`; a secured router's carries what it
+    refused, :mod:`bridge.audit`).
 
     Returns
     -------
@@ -49,6 +54,8 @@ def measure_clocks(session: Any, keys: Any, rounds: int = 8, timeout_s: float = 
             st = D.safe_decode("lfh_msgs/msg/Status", ok.payload.to_bytes())
             if not isinstance(st, M.Status):
                 continue
+            if replies is not None:
+                replies[st.node] = st
             offset, rtt = clock_offset(t0, st.stamp_ns, t1)
             if st.node not in best or rtt < best[st.node][1]:
                 best[st.node] = (offset, rtt)

@@ -80,11 +80,12 @@ def status_name(node: str) -> str:
 
 def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None,
             clocks: dict[str, tuple[int, int]] | None = None,
-            clock_rounds: int = 0) -> dict[str, Any]:
+            clock_rounds: int = 0, routers: dict[str, Any] | None = None) -> dict[str, Any]:
     """Latest status per node heard within ``seconds``: ``{node: (Status, rx time)}``.
 
     With ``clock_rounds`` > 0 the hosts' clock offsets (:func:`measure_clocks`)
-    are measured at the end and stored into ``clocks``.
+    are measured at the end and stored into ``clocks``, and each host router's
+    last clock reply (with its refusal counts) into ``routers``.
     """
     from bridge import decoding as D
     from bridge import messages as M
@@ -110,7 +111,7 @@ def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None,
                     on_update(dict(latest))
         sub.undeclare()
         if clock_rounds > 0 and clocks is not None:
-            clocks.update(measure_clocks(session, keys, clock_rounds))
+            clocks.update(measure_clocks(session, keys, clock_rounds, replies=routers))
     with lock:  # a callback still running may add a node while the caller iterates
         return dict(latest)
 
@@ -149,10 +150,12 @@ def run(args: argparse.Namespace) -> int:
     rounds = args.clock_rounds if rig.hosts else 0
     while True:
         clocks: dict[str, tuple[int, int]] = {}
-        latest = collect(keys, bus, seconds, clocks=clocks, clock_rounds=rounds)
+        routers: dict[str, Any] = {}
+        latest = collect(keys, bus, seconds, clocks=clocks, clock_rounds=rounds,
+                         routers=routers)
         now = time.monotonic()
         if rig.hosts:
-            print_hosts(rig, latest, clocks, now, args.json)
+            print_hosts(rig, latest, clocks, now, args.json, routers)
         elif args.json:
             for st, _ in latest.values():
                 print(json.dumps({"node": st.node, "watchdog": st.watchdog,
@@ -175,14 +178,27 @@ def run(args: argparse.Namespace) -> int:
         seconds = 1.0
 
 
+def format_refusals(counters: dict[str, int]) -> str | None:
+    """Return a host router's refusal line (``tls/refused``, ``acl/denied/*``), or None."""
+    if "acl/denied" not in counters and "tls/refused" not in counters:
+        return None
+    acl = ", ".join(f"{k.rsplit('/', 1)[1]} {v}" for k, v in sorted(counters.items())
+                    if k.startswith("acl/denied/"))
+    return (f"   refused by its router: {counters.get('tls/refused', 0)} TLS handshake(s), "
+            f"{counters.get('acl/denied', 0)} message(s) the access policy denies"
+            + (f" ({acl})" if acl else ""))
+
+
 def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, int]],
-                now: float, as_json: bool) -> None:
+                now: float, as_json: bool, routers: dict[str, Any] | None = None) -> None:
     """Print the nodes of a rig with ``[hosts]`` grouped by host, each host's clock first.
 
     JSON: one object per host (``host``, ``clock_offset_ms``, ``clock_rtt_ms``,
-    ``nodes``), then one per node heard (with its ``host``, or ``null`` for a
-    node the rig does not place).
+    ``refused``: a secured router's refusal counts or ``null``, ``nodes``),
+    then one per node heard (with its ``host``, or ``null`` for a node the rig
+    does not place).
     """
+    routers = routers or {}
     placed: dict[str, str] = {}
     for h in rig.hosts.values():
         for n in h.nodes:
@@ -193,6 +209,8 @@ def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, i
             print(json.dumps({"host": h.name, "endpoint": h.endpoint,
                               "clock_offset_ms": c[0] / 1e6 if c else None,
                               "clock_rtt_ms": c[1] / 1e6 if c else None,
+                              "refused": (routers[h.name].counters or None)
+                              if h.name in routers else None,
                               "nodes": [status_name(n) for n in h.nodes]}))
         for st, _ in latest.values():
             print(json.dumps({"node": st.node, "host": placed.get(st.node),
@@ -202,6 +220,8 @@ def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, i
     print(f"-- {rig.robot}: {len(rig.hosts)} host(s), {len(latest)} node(s) heard")
     for h in rig.hosts.values():
         print(format_clock(h.name, clocks.get(h.name)))
+        if h.name in routers and (line := format_refusals(routers[h.name].counters)):
+            print(line)
         for n in h.nodes:
             name = status_name(n)
             if name in latest:

@@ -260,11 +260,14 @@ def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -
     return cmd
 
 
-def clock_reply(host: str, now_ns: int) -> bytes:
-    """Payload of a clock reply: a :class:`~bridge.messages.Status` stamped with ``now_ns``."""
+def clock_reply(host: str, now_ns: int, counters: dict[str, int] | None = None) -> bytes:
+    """Payload of a clock reply: a :class:`~bridge.messages.Status` stamped with ``now_ns``.
+
+    ``counters``: the router's refusal counts (:class:`bridge.audit.AccessAudit`).
+    """
     from bridge import messages as M
 
-    return M.encode(M.Status(host, message="clock", stamp_ns=now_ns))
+    return M.encode(M.Status(host, counters=counters or {}, message="clock", stamp_ns=now_ns))
 
 
 def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
@@ -273,7 +276,11 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     The router listens on the host's endpoint; a host other than the rig's
     ``router`` also connects to the router host. Queries on
     ``lfh/<robot>/clock/<host>`` get a ``Status`` whose ``stamp_ns`` is this
-    host's wall clock (``clock()``) when the query arrived.
+    host's wall clock (``clock()``) when the query arrived. A router with the
+    rig's ``[security]`` counts what its mutual TLS and access control refuse
+    (:class:`bridge.audit.AccessAudit`: ``tls/refused``, ``acl/denied``,
+    ``acl/denied/<action>``), says the first of each kind on stderr, and puts
+    the counts into its clock replies (``lfh status`` prints them per host).
     """
     import threading
 
@@ -287,14 +294,28 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     key = rig.keys.clock(host)
+    settings = router_settings(rig, host)
+    audit = None
+    if settings.security is not None:
+        from bridge.audit import AccessAudit
+
+        said: set[str] = set()
+
+        def on_refusal(counter: str, detail: str) -> None:
+            if counter not in said:
+                said.add(counter)
+                print(f"lfh up: router {host} refused: {counter} {detail} (counted; "
+                      "lfh status shows the counts)", file=sys.stderr, flush=True)
+
+        audit = AccessAudit(on_refusal=on_refusal).start()
 
     def on_query(query: Any) -> None:
         try:
-            query.reply(key, clock_reply(host, clock()))
+            query.reply(key, clock_reply(host, clock(),
+                                         audit.counters() if audit is not None else None))
         except Exception:  # noqa: BLE001 - a failed reply must not stop the router
             pass
 
-    settings = router_settings(rig, host)
     session = zenoh.open(settings.to_zenoh())
     try:
         queryable = session.declare_queryable(key, on_query)
