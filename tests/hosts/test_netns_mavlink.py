@@ -143,7 +143,18 @@ def mav(tmp_path_factory):
             intruded[name] = json.loads(p.stdout.read().splitlines()[-1])
             p.wait(30)
         marks["t_intruders_end"] = time.time()
-        time.sleep(2.0)
+        # what each host's router refused, as lfh status reads it from its clock reply
+        routers = {}
+        for host in HOSTS:
+            st = subprocess.run([*net.exec_prefix(host), sys.executable, "-m",
+                                 "lfh_casadi.cli.main", "status", "--rig", str(rig_file),
+                                 "--host", host,
+                                 "--json", "--seconds", "1"], capture_output=True, text=True,
+                                timeout=60, cwd=tmp)
+            rows = [json.loads(line) for line in st.stdout.splitlines() if line.startswith("{")]
+            routers[host] = {r["host"]: r.get("refused") for r in rows if "clock_offset_ms" in r}
+            routers[host]["_stderr"] = st.stderr[-2000:]
+        time.sleep(1.0)
         marks["t_partition"] = time.time()
         net.partition("drone")
         time.sleep(PARTITION_S)
@@ -181,7 +192,7 @@ def mav(tmp_path_factory):
             for h, v in logs.items():
                 (Path(keep) / f"mav-up-{h}.log").write_text("".join(v))
         yield {"rig": rig, "tmp": tmp, "marks": marks, "probe": data, "vehicle": vehicle,
-               "intruders": intruded, "codes": codes, "recover": recover,
+               "intruders": intruded, "routers": routers, "codes": codes, "recover": recover,
                "logs": {h: "".join(v) for h, v in logs.items()}}
     finally:
         for p in procs:
@@ -273,6 +284,14 @@ def test_nothing_of_the_intruders_reaches_a_node(mav) -> None:
         assert r["puts"] > 0 or r["refused"] == r["attempts"], r
         assert r["received"] == {}, (name, r)
     assert got["drone-cert@operator"]["puts"] > 0, got["drone-cert@operator"]
+    # ... and the routers counted the attempts: every refused handshake at the operator's
+    # router, a link of an unnamed host wherever one got through the handshake
+    refused = mav["routers"]["operator"]
+    assert refused["operator"] is not None and refused["drone"] is not None, mav["routers"]
+    assert refused["operator"]["tls/refused"] >= nc["attempts"], refused
+    for name, host in (("unnamed-cert@operator", "operator"), ("unnamed-cert@drone", "drone")):
+        if got[name]["puts"] > 0:
+            assert refused[host]["acl/unknown_subject"] >= 1, (name, refused)
     # none of their commands reached the vehicle, none of their gains the loop
     bad = _ned(I.INTRUDER_CMD_M_S)
     sp = np.array([s[1:] for s in mav["vehicle"]["setpoints"]])
