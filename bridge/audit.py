@@ -106,19 +106,28 @@ class AccessAudit:
     def start(self) -> AccessAudit:
         """Send Zenoh's log to a pipe this object reads (before the first ``zenoh.open``).
 
-        The process's file descriptor 1 becomes the pipe's write end, so
-        anything else written to standard output goes through the reader too
-        (it is forwarded to ``forward`` unless it looks like a Zenoh log line
-        below ``WARN``).
+        The process's file descriptor 1 becomes the pipe's write end, and
+        Python's ``sys.stdout`` becomes ``sys.stderr`` (the router prints there).
+        The write end is non-blocking with a 1 MiB buffer: if the reader ever
+        falls that far behind, Zenoh's log lines are lost (and with them
+        counts), but the router's threads never wait on the audit.
         """
+        import fcntl
+
         import zenoh
 
         if self._thread is not None:
             return self
         sys.stdout.flush()
         read_fd, write_fd = os.pipe()
+        try:
+            fcntl.fcntl(write_fd, fcntl.F_SETPIPE_SZ, 1 << 20)
+        except (AttributeError, OSError):   # an older kernel's limit: the default 64 KiB
+            pass
         os.dup2(write_fd, 1)
         os.close(write_fd)
+        os.set_blocking(1, False)
+        sys.stdout = sys.stderr
         self._thread = threading.Thread(target=self._read, args=(read_fd,),
                                         name="lfh-access-audit", daemon=True)
         self._thread.start()
