@@ -58,6 +58,7 @@ A rig that spans machines names its hosts instead of ``endpoint`` and
     [security]                        # files of the bus's TLS, relative to the rig file
     ca = "certs/ca.pem"
     certs = "certs"                   # <certs>/<host>.pem and <host>.key
+    audit = true                      # routers count refusals (lfh status shows them)
 
 Every node runs on exactly one host, except ``record`` (one recorder per
 host may run). ``lfh up RIG --host NAME`` starts one host's part.
@@ -144,6 +145,9 @@ class SecurityFiles:
     ca: Path
     #: folder holding ``<host>.pem`` and ``<host>.key`` of every host
     certs: Path
+    #: the hosts' routers count what they refuse (:mod:`bridge.audit`; costs one
+    #: Zenoh trace line per forwarded message)
+    audit: bool = True
 
     def cert(self, host: str) -> Path:
         """Certificate of ``host`` (``<certs>/<host>.pem``)."""
@@ -349,9 +353,14 @@ def security_from_table(table: Any, path: Path | None) -> SecurityFiles:
     """Return the ``[security]`` files, relative to the rig file's folder."""
     if not isinstance(table, dict):
         raise ValidationError("security", f"expected a table with ca and certs, got {table!r}")
-    unknown = sorted(set(table) - {"ca", "certs"})
+    unknown = sorted(set(table) - {"ca", "certs", "audit"})
     if unknown:
-        raise ValidationError(f"security.{unknown[0]}", "unknown key; expected ca, certs")
+        raise ValidationError(f"security.{unknown[0]}", "unknown key; expected ca, certs, "
+                                                        "audit")
+    audit = table.get("audit", True)
+    if not isinstance(audit, bool):
+        raise ValidationError("security.audit", f"expected true (the routers count what they "
+                                                f"refuse) or false, got {audit!r}")
     base = Path(path).parent if path is not None else Path(".")
     out = []
     for key, example in (("ca", "certs/ca.pem"), ("certs", "certs")):
@@ -360,7 +369,7 @@ def security_from_table(table: Any, path: Path | None) -> SecurityFiles:
             raise ValidationError(f"security.{key}", f"expected a path such as {example!r}, "
                                                      f"got {v!r}")
         out.append(Path(v) if Path(v).is_absolute() else base / v)
-    return SecurityFiles(*out)
+    return SecurityFiles(*out, audit=audit)
 
 
 def supervision_from_table(table: Any, nodes: tuple[str, ...]) -> Supervision:

@@ -277,7 +277,8 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     ``router`` also connects to the router host. Queries on
     ``lfh/<robot>/clock/<host>`` get a ``Status`` whose ``stamp_ns`` is this
     host's wall clock (``clock()``) when the query arrived. A router with the
-    rig's ``[security]`` counts what its mutual TLS and access control refuse
+    rig's ``[security]`` (and ``audit``, the default) counts what its mutual
+    TLS and access control refuse
     (:class:`bridge.audit.AccessAudit`: ``tls/refused``, ``acl/denied``,
     ``acl/denied/<action>``), says the first of each kind on stderr, and puts
     the counts into its clock replies (``lfh status`` prints them per host).
@@ -296,7 +297,7 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     key = rig.keys.clock(host)
     settings = router_settings(rig, host)
     audit = None
-    if settings.security is not None:
+    if settings.security is not None and rig.security is not None and rig.security.audit:
         from bridge.audit import AccessAudit
 
         said: set[str] = set()

@@ -47,6 +47,9 @@ def test_the_example_two_host_rig_parses_with_every_table() -> None:
     assert rig.security.ca == EXAMPLE.parent / "certs" / "ca.pem"   # relative to the file
     assert rig.security.cert("drone") == EXAMPLE.parent / "certs" / "drone.pem"
     assert rig.security.key("operator") == EXAMPLE.parent / "certs" / "operator.key"
+    assert rig.security.audit is True                                # the default
+    quiet = rig_of(HOSTS + '[security]\nca = "ca.pem"\ncerts = "c"\naudit = false\n')
+    assert quiet.security.audit is False
     assert rig.supervise.policy("record") == "restart" and rig.supervise.policy("sim") == "stop"
 
 
@@ -91,6 +94,7 @@ def test_router_without_hosts_is_an_error() -> None:
     ('[security]\nca = "ca.pem"\n', "security.certs"),
     ('[security]\nca = 1\ncerts = "c"\n', "security.ca"),
     ('[security]\nca = "ca.pem"\ncerts = "c"\nkey = "k"\n', "security.key"),
+    ('[security]\nca = "ca.pem"\ncerts = "c"\naudit = "yes"\n', "security.audit"),
     ('[supervise]\nsim = "again"\n', "supervise.sim"),
     ('[supervise]\nhaptic = "stop"\n', "supervise.haptic"),        # not a node of the rig
     ('[supervise]\nmax_restarts = 0\n', "supervise.max_restarts"),
