@@ -92,6 +92,18 @@ def test_refusals_are_told_from_the_rest_of_zenohs_log(tmp_path) -> None:
     assert refusal(ALLOWED) is None
 
 
+def open_retrying(config, timeout_s: float = 30.0):
+    """``zenoh.open`` until it links (a client fails at once while the router starts up)."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > t_end:
+                raise
+            time.sleep(0.3)
+
+
 def clock_counters(session, host: str) -> dict[str, int]:
     """The refusal counts in ``host``'s clock reply."""
     for reply in session.get(KEYS.clock(host), timeout=2.0):
@@ -114,15 +126,17 @@ def test_the_hosts_router_counts_refused_handshakes_and_denied_messages(tmp_path
 
         assert wait_for_port(endpoint, 30.0), "the router does not listen"
 
-        drone = zenoh.open(BusSettings(mode="client", router=f"127.0.0.1:{port}",
-                                       security=host_security(rig["certs"], "drone")).to_zenoh())
-        operator = zenoh.open(BusSettings(
+        drone = open_retrying(BusSettings(mode="client", router=f"127.0.0.1:{port}",
+                                          security=host_security(rig["certs"],
+                                                                 "drone")).to_zenoh())
+        operator = open_retrying(BusSettings(
             mode="client", router=f"127.0.0.1:{port}",
             security=host_security(rig["certs"], "operator")).to_zenoh())
         try:
             assert wait_until(lambda: clock_counters(drone, "drone") != {}, 30.0, 0.2)
+            # counts from here on (a session of an earlier test still retrying this port
+            # would be refused too)
             base = clock_counters(drone, "drone")
-            assert base["acl/denied"] == base["tls/refused"] == base["acl/unknown_subject"] == 0
             # what the policy allows is not counted: each host's own keys
             for _ in range(50):
                 drone.put(KEYS.state.key, b"state")
@@ -147,8 +161,10 @@ def test_the_hosts_router_counts_refused_handshakes_and_denied_messages(tmp_path
                 operator.put(KEYS.constraints.key, b"rows")
                 time.sleep(0.005)
             assert wait_until(lambda: clock_counters(drone, "drone").get(
-                "acl/denied/put", 0) >= 2 * n, 15.0, 0.2), clock_counters(drone, "drone")
-            got = clock_counters(drone, "drone")
+                "acl/denied/put", 0) >= base.get("acl/denied/put", 0) + 2 * n, 15.0, 0.2), \
+                clock_counters(drone, "drone")
+            now = clock_counters(drone, "drone")
+            got = {k: v - base.get(k, 0) for k, v in now.items()}
         finally:
             drone.close()
             operator.close()
@@ -158,7 +174,7 @@ def test_the_hosts_router_counts_refused_handshakes_and_denied_messages(tmp_path
     assert got["tls/refused"] >= 2, got
     assert got["acl/unknown_subject"] >= 1, got
     assert got["acl/denied/put"] == 2 * n, got          # not the hosts' own keys
-    assert got["acl/denied"] == sum(v for k, v in got.items() if k.startswith("acl/denied/"))
+    assert now["acl/denied"] == sum(v for k, v in now.items() if k.startswith("acl/denied/"))
     # the router said so on stderr, once per kind of refusal
     said = [line for line in err.splitlines() if "refused:" in line]
     assert any("tls/refused" in line for line in said), err[-2000:]
