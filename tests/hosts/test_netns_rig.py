@@ -215,8 +215,20 @@ def test_each_recorder_keeps_what_it_received_and_counts_the_gaps(faults) -> Non
         m = re.search(r"recorder stopped;.*'received': (\d+), 'written': (\d+)", log)
         assert m, log
         received, written = int(m.group(1)), int(m.group(2))
-        in_file = sum(1 for _ in read_messages(tmp / f"{host}-flight"))
+        clock_topic = f"/lfh/{ROBOT}/clock_offsets"
+        in_file = clocks = 0
+        for msg in read_messages(tmp / f"{host}-flight"):
+            if msg.topic != clock_topic:
+                in_file += 1
+                continue
+            # the recorder's own measurements of both hosts' clocks (one kernel clock:
+            # the true offset is 0, the estimate's error at most half the round trip)
+            clocks += 1
+            c = M.decode("lfh_msgs/msg/ClockOffsets", msg.data)
+            for h, (offset, rtt) in c.offsets.items():
+                assert abs(offset) <= rtt // 2 + 50_000, (host, h, offset, rtt)
         assert received == written == in_file, (host, received, written, in_file)
+        assert clocks >= 1, (host, "no clock offsets in the recording")
 
 
 @pytest.mark.timeout(600)
