@@ -26,6 +26,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -272,6 +273,72 @@ class HostNet:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class HostProcesses:
+    """The processes a namespace test starts, the lines they print, and their stop.
+
+    ``up`` and ``probe`` start ``lfh up RIG --host H`` and ``tests.hosts.probe``
+    in a host's namespace, with a thread collecting what each prints;
+    :meth:`stop` (call it in ``finally``) sends SIGINT to what still runs (``lfh
+    up`` stops its nodes on it) and kills what does not end within 30 s.
+    """
+
+    def __init__(self, net: HostNet) -> None:
+        self.net = net
+        self.procs: list[subprocess.Popen] = []
+        self.threads: list[threading.Thread] = []
+
+    def start(self, host: str, cmd: Sequence[str], lines: list[str] | None = None,
+              **kw) -> subprocess.Popen:
+        """Start ``cmd`` in ``host``'s namespace; collect its stdout into ``lines`` if given."""
+        if lines is not None:
+            kw.setdefault("stdout", subprocess.PIPE)
+            kw.setdefault("text", True)
+        p = self.net.popen(host, cmd, **kw)
+        self.procs.append(p)
+        if lines is not None:
+            t = threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True)
+            t.start()
+            self.threads.append(t)
+        return p
+
+    def up(self, host: str, rig_file: Path, tmp: Path, lines: list[str]) -> subprocess.Popen:
+        """``lfh up RIG --host HOST --out TMP/HOST-flight`` (stdout and stderr into ``lines``)."""
+        return self.start(host, [sys.executable, "-m", "lfh_casadi.cli.main", "up",
+                                 str(rig_file), "--host", host,
+                                 "--out", str(tmp / f"{host}-flight")],
+                          lines, cwd=tmp, stderr=subprocess.STDOUT)
+
+    def probe(self, host: str, rig_file: Path, lines: list[str],
+              seconds: float = 300) -> subprocess.Popen:
+        """``tests.hosts.probe`` on ``host`` (its JSON into ``lines``), once it says ready."""
+        p = self.net.popen(host, [sys.executable, "-m", "tests.hosts.probe", str(rig_file),
+                                  host, f"{seconds:g}"],
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        assert p.stdout.readline().strip() == "ready"
+        t = threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True)
+        t.start()
+        self.threads.append(t)
+        return p
+
+    def join_readers(self, timeout_s: float = 10.0) -> None:
+        """Wait for the reader threads (their processes have ended)."""
+        for t in self.threads:
+            t.join(timeout_s)
+
+    def stop(self) -> None:
+        """SIGINT to every process still running, then kill what does not end in 30 s."""
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(10)
 
 
 def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:

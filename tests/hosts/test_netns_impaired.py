@@ -24,8 +24,6 @@ from __future__ import annotations
 import json
 import re
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -38,12 +36,12 @@ pytest.importorskip("mcap_ros2")
 
 from lfh_casadi.cli.rig import load_rig  # noqa: E402
 from tests.hosts.netns import (  # noqa: E402
-    MAVLINK_START_NED_M,
     HostNet,
+    HostProcesses,
     mavlink_two_host_rig,
     netns_unavailable,
 )
-from tests.hosts.test_netns_mavlink import _decoded_in_both, _ned, _reader  # noqa: E402
+from tests.hosts.test_netns_mavlink import _decoded_in_both, _ned, start_mavpeer  # noqa: E402
 
 ROBOT = "mav2"
 HOSTS = ("operator", "drone")
@@ -52,7 +50,6 @@ LOSS_PCT = 5.0
 IMPAIRED_S = 20.0
 #: the loop's stale time on this rig [s]: the delay, and a retransmission or two
 STALE_S = 0.5
-TAU_S = 300.0
 LAG_S = 10.0
 
 
@@ -64,39 +61,22 @@ def impaired(tmp_path_factory):
         pytest.skip(reason)
     tmp = tmp_path_factory.mktemp("impaired")
     net = HostNet(list(HOSTS), net=76, link="auto")
-    procs: list[subprocess.Popen] = []
-    threads = []
+    run = HostProcesses(net)
     try:
         rig_file = mavlink_two_host_rig(tmp, net, ROBOT)
         text = re.sub(r"(?m)^stale_s = .*$", f"stale_s = {STALE_S}", rig_file.read_text())
         rig_file.write_text(text)
         rig = load_rig(rig_file)
         assert rig.haptic.stale_s == STALE_S
-        peer = net.popen("drone", [sys.executable, "-m", "tests.hosts.mavpeer",
-                                   "udpout:127.0.0.1:14540",
-                                   ",".join(map(str, MAVLINK_START_NED_M)), str(TAU_S)],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        procs.append(peer)
-        assert peer.stdout.readline().strip() == "ready"
+        peer = start_mavpeer(run)
         logs: dict[str, list[str]] = {h: [] for h in HOSTS}
         ups = {}
         for host in HOSTS:      # the router host first
-            ups[host] = net.popen(host, [sys.executable, "-m", "lfh_casadi.cli.main", "up",
-                                         str(rig_file), "--host", host,
-                                         "--out", str(tmp / f"{host}-flight")],
-                                  cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True)
-            procs.append(ups[host])
-            threads.append(_reader(ups[host], logs[host]))
+            ups[host] = run.up(host, rig_file, tmp, logs[host])
         probe_out: dict[str, list[str]] = {h: [] for h in HOSTS}
         probes = {}
         for host in HOSTS:
-            probes[host] = net.popen(host, [sys.executable, "-m", "tests.hosts.probe",
-                                            str(rig_file), host, "300"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-            procs.append(probes[host])
-            assert probes[host].stdout.readline().strip() == "ready"
-            threads.append(_reader(probes[host], probe_out[host]))
+            probes[host] = run.probe(host, rig_file, probe_out[host])
         t_end = time.monotonic() + 120
         while time.monotonic() < t_end:
             if all("running" in "".join(logs[h]) for h in HOSTS):
@@ -124,8 +104,7 @@ def impaired(tmp_path_factory):
         peer.stdin.close()
         vehicle = json.loads(peer.stdout.read().splitlines()[-1])
         peer.wait(30)
-        for t in threads:
-            t.join(10)
+        run.join_readers()
         data = {h: json.loads(probe_out[h][-1]) for h in HOSTS}
         print(f"impairment by {net.impair}: {DELAY_MS:g} ms, {LOSS_PCT:g} % each way; "
               f"emulator {link_stats}")
@@ -133,15 +112,7 @@ def impaired(tmp_path_factory):
                "codes": codes, "impair": net.impair, "link": link_stats,
                "logs": {h: "".join(v) for h, v in logs.items()}}
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
+        run.stop()
         net.close()
 
 

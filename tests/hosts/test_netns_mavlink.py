@@ -26,7 +26,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -46,6 +45,7 @@ from tests.hosts.netns import (  # noqa: E402
     MAVLINK_POST_RADIUS_M,
     MAVLINK_START_NED_M,
     HostNet,
+    HostProcesses,
     mavlink_two_host_rig,
     netns_unavailable,
 )
@@ -59,10 +59,14 @@ TAU_S = 300.0
 LAG_S = 10.0
 
 
-def _reader(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
-    t = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    t.start()
-    return t
+def start_mavpeer(run: HostProcesses) -> subprocess.Popen:
+    """The MAVLink autopilot peer on the drone host, once it says ready."""
+    peer = run.start("drone", [sys.executable, "-m", "tests.hosts.mavpeer",
+                               "udpout:127.0.0.1:14540",
+                               ",".join(map(str, MAVLINK_START_NED_M)), str(TAU_S)],
+                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert peer.stdout.readline().strip() == "ready"
+    return peer
 
 
 def _pid(log: list[str], name: str, nth: int = -1) -> int:
@@ -82,36 +86,19 @@ def mav(tmp_path_factory):
         pytest.skip(reason)
     tmp = tmp_path_factory.mktemp("mavhosts")
     net = HostNet([*HOSTS, "intruder"])
-    procs: list[subprocess.Popen] = []
-    threads: list[threading.Thread] = []
+    run = HostProcesses(net)
     try:
         rig_file = mavlink_two_host_rig(tmp, net, ROBOT)
         rig = load_rig(rig_file)
-        peer = net.popen("drone", [sys.executable, "-m", "tests.hosts.mavpeer",
-                                   "udpout:127.0.0.1:14540",
-                                   ",".join(map(str, MAVLINK_START_NED_M)), str(TAU_S)],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        procs.append(peer)
-        assert peer.stdout.readline().strip() == "ready"
+        peer = start_mavpeer(run)
         logs: dict[str, list[str]] = {h: [] for h in HOSTS}
         ups = {}
         for host in ("operator", "drone"):      # the router host first
-            ups[host] = net.popen(host, [sys.executable, "-m", "lfh_casadi.cli.main", "up",
-                                         str(rig_file), "--host", host,
-                                         "--out", str(tmp / f"{host}-flight")],
-                                  cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True)
-            procs.append(ups[host])
-            threads.append(_reader(ups[host], logs[host]))
+            ups[host] = run.up(host, rig_file, tmp, logs[host])
         probe_out: dict[str, list[str]] = {h: [] for h in HOSTS}
         probes = {}
         for host in HOSTS:
-            probes[host] = net.popen(host, [sys.executable, "-m", "tests.hosts.probe",
-                                            str(rig_file), host, "300"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-            procs.append(probes[host])
-            assert probes[host].stdout.readline().strip() == "ready"
-            threads.append(_reader(probes[host], probe_out[host]))
+            probes[host] = run.probe(host, rig_file, probe_out[host])
         marks: dict[str, float] = {}
         t_end = time.monotonic() + 120
         while time.monotonic() < t_end:
@@ -133,9 +120,8 @@ def mav(tmp_path_factory):
                    f"tls/{net.addr[host]}:{port}", ROBOT, "5", "--ca", ca]
             if cert:
                 cmd += ["--cert", str(certs / f"{cert}.pem"), "--key", str(certs / f"{cert}.key")]
-            intruders[name] = net.popen("intruder", cmd, stdin=subprocess.PIPE,
+            intruders[name] = run.start("intruder", cmd, stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, text=True)
-            procs.append(intruders[name])
         marks["t_intruders"] = time.time()
         intruded = {}
         for name, p in intruders.items():   # each ends by itself after its 5 s
@@ -178,8 +164,7 @@ def mav(tmp_path_factory):
         peer.stdin.close()             # after the driver's last words (it holds on exit)
         vehicle = json.loads(peer.stdout.read().splitlines()[-1])
         peer.wait(30)
-        for t in threads:
-            t.join(10)
+        run.join_readers()
         data = {h: json.loads(probe_out[h][-1]) for h in HOSTS}
         recover = subprocess.run([sys.executable, "-m", "lfh_casadi.cli.record", "--recover",
                                   str(tmp / "drone-flight")], capture_output=True, text=True,
@@ -195,15 +180,7 @@ def mav(tmp_path_factory):
                "intruders": intruded, "routers": routers, "codes": codes, "recover": recover,
                "logs": {h: "".join(v) for h, v in logs.items()}}
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
+        run.stop()
         net.close()
 
 

@@ -20,7 +20,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -30,16 +29,15 @@ pytest.importorskip("zenoh")
 pytest.importorskip("rosbags")
 
 from lfh_casadi.cli.rig import load_rig  # noqa: E402
-from tests.hosts.netns import HostNet, netns_unavailable, two_host_rig  # noqa: E402
+from tests.hosts.netns import (  # noqa: E402
+    HostNet,
+    HostProcesses,
+    netns_unavailable,
+    two_host_rig,
+)
 
 ROBOT = "hosts1"
 PARTITION_S = 2.0
-
-
-def _reader(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
-    t = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    t.start()
-    return t
 
 
 def _first_after(rows: list, t0: float, pred=lambda r: True) -> float | None:
@@ -57,30 +55,18 @@ def faults(tmp_path_factory):
         pytest.skip(reason)
     tmp = tmp_path_factory.mktemp("hosts")
     net = HostNet(["operator", "drone"])
-    procs: list[subprocess.Popen] = []
-    threads: list[threading.Thread] = []
+    run = HostProcesses(net)
     try:
         rig_file = two_host_rig(tmp, net, ROBOT)
         rig = load_rig(rig_file)
         logs = {h: [] for h in ("operator", "drone")}
         ups = {}
         for host in ("drone", "operator"):  # the router host first (the other connects to it)
-            ups[host] = net.popen(host, [sys.executable, "-m", "lfh_casadi.cli.main", "up",
-                                         str(rig_file), "--host", host,
-                                         "--out", str(tmp / f"{host}-flight")],
-                                  cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True)
-            procs.append(ups[host])
-            threads.append(_reader(ups[host], logs[host]))
+            ups[host] = run.up(host, rig_file, tmp, logs[host])
         probe_out = {h: [] for h in ("operator", "drone")}
         probes = {}
         for host in ("operator", "drone"):
-            probes[host] = net.popen(host, [sys.executable, "-m", "tests.hosts.probe",
-                                            str(rig_file), host, "300"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-            procs.append(probes[host])
-            assert probes[host].stdout.readline().strip() == "ready"
-            threads.append(_reader(probes[host], probe_out[host]))
+            probes[host] = run.probe(host, rig_file, probe_out[host])
         marks: dict[str, float] = {}
 
         # wait until the drone's status reaches the operator (routers linked, nodes up)
@@ -115,8 +101,7 @@ def faults(tmp_path_factory):
         for host in ("operator", "drone"):
             ups[host].send_signal(signal.SIGINT)
         codes = {h: ups[h].wait(90) for h in ups}
-        for t in threads:
-            t.join(10)
+        run.join_readers()
         data = {h: json.loads(probe_out[h][-1]) for h in probe_out}
         keep = os.environ.get("LFH_HOSTS_KEEP")   # a folder to keep the logs in, to look at
         if keep:
@@ -127,15 +112,7 @@ def faults(tmp_path_factory):
         yield {"rig": rig, "tmp": tmp, "marks": marks, "probe": data, "codes": codes,
                "logs": {h: "".join(v) for h, v in logs.items()}, "status": st}
     finally:
-        for p in procs:
-            if p.poll() is None:  # lfh up stops its nodes on SIGINT
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
+        run.stop()
         net.close()
 
 
