@@ -433,7 +433,8 @@ def test_node_poses_carry_the_exposure_stamp_over_multicast_natnet_4_1() -> None
     delay_ms = np.array([(rx - p.stamp_ns) * 1e-6 for rx, p in got[10:]])
     assert np.all(delay_ms >= latency * 1e3), delay_ms.min()          # exposure precedes
     assert np.median(delay_ms) < latency * 1e3 + 25               # + bus and scheduling
-    assert status.rates_hz.get("latency_ms", 0) >= 20, status
+    # receive - estimated exposure: within the estimate's error (1 ms) of the peer's 20 ms
+    assert status.rates_hz.get("latency_ms", 0) >= 19, status
     assert "latency" in status.message, status
 
 
