@@ -20,9 +20,13 @@ output (where Zenoh writes it) through a pipe, and counts:
 * ``tls/refused``, the refused TLS handshakes (a link, not a message).
 
 Lines that are not refusals at ``WARN`` or above are passed on to standard
-error, the rest (Zenoh's trace of every *allowed* message) is dropped after
-parsing. The cost is Zenoh formatting one trace line per message the router
-forwards (a few per cent of a core at the rig's 1 kHz streams).
+error, the rest (Zenoh's trace of every *allowed* message) is dropped by a
+byte search, unparsed. The cost is Zenoh formatting and writing one trace
+line per message the router forwards (a few per cent of a core at the rig's
+1 kHz streams); the reader drains the pipe every ``poll_s`` (50 ms) rather
+than waking per line, so that it does not take the CPU from the router's
+threads on the message path (waking per line cost the routed ``cmd_vel``
+about 0.3 ms at p99 on a 2-core machine).
 
 One per process (Zenoh's logger can be installed once), before the first
 ``zenoh.open``. ``lfh up --host`` runs one in each secured host's router and
@@ -36,6 +40,7 @@ import os
 import re
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import IO
 
@@ -51,6 +56,8 @@ _UNKNOWN = re.compile(r"zenoh::net::routing::interceptor::access_control: (?P<zi
 _TLS = re.compile(r"zenoh_link_tls::\S+: (?P<why>.*(?:certificate|Certificate|alert|handshake"
                   r"|TLS|tls).*)")
 _LEVEL = re.compile(r"\b(TRACE|DEBUG|INFO|WARN|ERROR)\b")
+#: in every line of an allowed message, in none of a refusal
+_ALLOWED = b" is authorized to "
 
 
 def refusal(line: str) -> tuple[str, str] | None:
@@ -93,12 +100,19 @@ class AccessAudit:
     on_refusal
         Called with ``(counter, detail)`` for each refusal (from the reader
         thread), e.g. to log the first of each kind.
+    poll_s
+        The reader thread's pause between reads of the log pipe [s]: counts
+        lag by up to this, and the pipe holds what Zenoh writes meanwhile.
     """
 
     def __init__(self, forward: IO[str] | None = None,
-                 on_refusal: Callable[[str, str], None] | None = None) -> None:
+                 on_refusal: Callable[[str, str], None] | None = None,
+                 poll_s: float = 0.05) -> None:
+        if not 0.0 <= poll_s <= 1.0:
+            raise ValueError(f"poll_s: expected 0 to 1 s, got {poll_s!r}")
         self._forward = forward
         self._on_refusal = on_refusal
+        self._poll_s = float(poll_s)
         self._lock = threading.Lock()
         self._counts: dict[str, int] = {}
         self._thread: threading.Thread | None = None
@@ -150,7 +164,7 @@ class AccessAudit:
             level = _LEVEL.search(_ANSI.sub("", line))
             if level is None or level.group(1) in ("WARN", "ERROR"):
                 out = self._forward if self._forward is not None else sys.stderr
-                out.write(_ANSI.sub("", line) if not line.endswith("\n") else line)
+                out.write(_ANSI.sub("", line))
                 out.flush()
             return
         counter, detail = hit
@@ -161,10 +175,37 @@ class AccessAudit:
         if self._on_refusal is not None:
             self._on_refusal(counter, detail)
 
+    def feed_bytes(self, data: bytes) -> bytes:
+        """Count the complete lines of ``data``; return its unfinished last line.
+
+        The reader thread calls this with each chunk it reads. A line that
+        records an *allowed* message (most of them, one per message the router
+        forwards) is dropped by one byte search, before any decoding.
+        """
+        *lines, rest = data.split(b"\n")
+        for raw in lines:
+            if _ALLOWED in raw:
+                continue
+            try:
+                self.feed(raw.decode("utf-8", "replace") + "\n")
+            except Exception:  # noqa: BLE001 - the audit must never stop the router
+                pass
+        return rest
+
     def _read(self, fd: int) -> None:
-        with os.fdopen(fd, "r", encoding="utf-8", errors="replace") as pipe:
-            for line in pipe:
-                try:
-                    self.feed(line)
-                except Exception:  # noqa: BLE001 - the audit must never stop the router
-                    pass
+        # one read per poll_s, not one wake-up per line: the router's threads share
+        # the CPU with this one, and Zenoh writes a line per forwarded message
+        rest = b""
+        while True:
+            try:
+                chunk = os.read(fd, 1 << 20)
+            except OSError:
+                return
+            if not chunk:
+                if rest:
+                    self.feed_bytes(rest + b"\n")
+                return
+            rest = self.feed_bytes(rest + chunk)
+            if len(rest) > 1 << 16:   # no newline in 64 KiB: not a log line, drop it
+                rest = b""
+            time.sleep(self._poll_s)

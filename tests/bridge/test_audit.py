@@ -92,6 +92,29 @@ def test_refusals_are_told_from_the_rest_of_zenohs_log(tmp_path) -> None:
     assert refusal(ALLOWED) is None
 
 
+@pytest.mark.parametrize("cut", [1, 7, 40, 333])
+def test_chunks_cut_anywhere_count_as_whole_lines(tmp_path, cut) -> None:
+    # the reader thread gets the pipe in chunks that end anywhere, colours and all
+    warn = "\x1b[33m WARN\x1b[0m ThreadId(01) \x1b[2mzenoh::net::runtime\x1b[0m: link lost\n"
+    log = (ALLOWED * 50 + DENIED + ALLOWED * 3 + TLS + warn + DENIED).encode()
+    out = (tmp_path / "forwarded.txt").open("w")
+    audit = AccessAudit(forward=out)
+    rest = b""
+    for i in range(0, len(log), cut):
+        rest = audit.feed_bytes(rest + log[i:i + cut])
+    out.close()
+    assert rest == b""
+    assert audit.counters() == {"acl/denied": 2, "acl/denied/put": 2, "tls/refused": 1,
+                                "acl/unknown_subject": 0}
+    forwarded = (tmp_path / "forwarded.txt").read_text()
+    assert forwarded == " WARN ThreadId(01) zenoh::net::runtime: link lost\n"
+
+
+def test_poll_period_is_checked() -> None:
+    with pytest.raises(ValueError, match="poll_s"):
+        AccessAudit(poll_s=-1.0)
+
+
 def open_retrying(config, timeout_s: float = 30.0):
     """``zenoh.open`` until it links (a client fails at once while the router starts up)."""
     t_end = time.monotonic() + timeout_s

@@ -6,11 +6,12 @@ each inside its host's namespace, with HOST's certificate and the rig's
 access policy. MODE ``routed``: a client of HOST's router (the rig's
 routers carry the message, as between the rig's nodes); ``direct``: a peer
 session, the subscriber listening on ENDPOINT and the publisher connecting
-to it (no router). The publisher puts ``cmd_vel`` stamped with its wall
-clock at RATE_HZ for SECONDS, after a one-second warm-up it does not count;
-the subscriber prints ``ready`` once subscribed and, when stdin closes, one
-JSON list of the latencies [ms] (receive wall time minus stamp; every
-namespace shares the kernel's clock). Run it where no rig node runs: it
+to it (no router). The publisher puts ``cmd_vel`` (express, as the rig's
+nodes do) stamped with its wall clock at RATE_HZ for SECONDS, after a
+one-second warm-up it does not count; the subscriber prints ``ready`` once
+subscribed and, when stdin closes, one JSON list of the latencies [ms]
+(receive wall time minus stamp; every namespace shares the kernel's
+clock). Run it where no rig node runs: it
 publishes on the rig's ``cmd_vel``.
 """
 
@@ -78,7 +79,7 @@ def main(argv: list[str]) -> int:
             print(json.dumps(lat), flush=True)
             return 0
         seconds, rate = float(rest[0]), float(rest[1])
-        pub = session.declare_publisher(key)
+        pub = session.declare_publisher(key, express=True)   # as the rig's cmd_vel publishers
         t0 = time.monotonic()
         t_next = t0
         while (now := time.monotonic()) < t0 + 1.0 + seconds:
