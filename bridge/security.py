@@ -16,6 +16,7 @@ The pieces, each a plain value:
 - :class:`TlsFiles` -- the CA certificate and one host's certificate and key
   (``lfh certs RIG --out DIR`` makes them: :func:`write_rig_certs`);
 - :func:`host_publications` -- the key expressions a host may publish;
+- :func:`host_recording` -- the key expressions a host's recorder records;
 - :func:`access_control` -- the ``access_control`` section of a Zenoh
   config for a rig's hosts;
 - :func:`tls_section` -- the ``transport/link/tls`` section;
@@ -42,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bridge.keys import NAME_RE, Keys
+from bridge.keys import FAMILIES, NAME_RE, Keys
 from lfh_casadi.errors import ValidationError
 
 #: What configures security, named in every refusal.
@@ -234,6 +235,40 @@ def host_publications(robot: str, host: str, nodes: Sequence[str]) -> tuple[str,
             key = f"{prefix}/{s}"
             if key not in out:
                 out.append(key)
+    return tuple(out)
+
+
+def host_recording(robot: str, hosts: Mapping[str, Sequence[str]], host: str) -> tuple[str, ...]:
+    """Key expressions a recorder on ``host`` records (``[record] scope = "host"``).
+
+    Every key of the robot (a family as one expression, ``lfh/<robot>/image/*``)
+    except those that only other hosts' nodes publish (:data:`NODE_PUBLISHES`):
+    those hosts' recorders record them, and nothing pulls their streams across
+    the link for this one. Keys no node of the rig publishes (``gains`` from a
+    tool, ``replay``, the recorder's own ``clock_offsets``) and the ``status``
+    family (every host's nodes, 1 Hz each) stay in every host's recording.
+
+    Examples
+    --------
+    >>> hosts = {"operator": ("stylus", "record"), "drone": ("mavlink", "sdf", "record")}
+    >>> [k.split("/", 2)[2] for k in host_recording("r1", hosts, "drone")]
+    ['state', 'constraints', 'gains', 'replay', 'clock_offsets', 'image/*', 'pose/*', 'status/*']
+    """
+    hosts = _check_hosts(hosts)
+    if host not in hosts:
+        raise ValidationError("host", f"expected one of the hosts {sorted(hosts)}, got {host!r}")
+    keys = Keys(robot)
+    prefix = keys.prefix + "/"
+    mine = {k[len(prefix):] for k in host_publications(robot, host, hosts[host])}
+    theirs = {k[len(prefix):] for h, nodes in hosts.items() if h != host
+              for k in host_publications(robot, h, nodes)}
+    out = []
+    for spec in keys.specs():
+        suffix = spec.key[len(prefix):]
+        if spec.name in FAMILIES:
+            suffix = f"{spec.name}/*"
+        if spec.name == "status" or suffix in mine or suffix not in theirs:
+            out.append(prefix + suffix)
     return tuple(out)
 
 

@@ -2,8 +2,9 @@
 
 Wire format
 -----------
-Subscribes ``lfh/<robot>/**`` and writes every payload of a known key, as
-received (raw CDR, no re-encode), into a rosbag2 folder with MCAP storage
+Subscribes ``lfh/<robot>/**`` (or a host's keys, below) and writes every
+payload of a known key, as received (raw CDR, no re-encode), into a rosbag2
+folder with MCAP storage
 (:class:`bridge.recording.RecordingWriter`, chunks compressed with
 ``compression``), camera frames included. The log time of a message is its
 receive time (``time.time_ns()``). Publishes ``status/recorder``.
@@ -16,16 +17,29 @@ of the type's schema (:func:`bridge.recording.decodes_as`: about 40 µs per
 sample, 4 % of a core at 1 kHz; ``scripts/bench_record.py``).
 
 Payloads wait in a Zenoh FIFO channel (no Python on the network thread, so
-a busy writer never stalls the link); one writer thread blocks on it, writes
+a busy writer never stalls the link); a writer thread blocks on it, writes
 each payload and closes the open MCAP chunk once it is ``flush_s`` old, so a
 killed recorder loses at most about ``flush_s`` (0.1 s) of data. The node's
 thread wakes the writer every ``period_s`` with a session-local marker put
 (an attachment holding a per-process token, never sent to the bus, never
-written) so the chunk is closed on time when the bus is quiet; another
-marker ends the writer after everything queued before it. A blocking
-receive, rather than polling the channel, keeps the recorder from adding
-latency to the 1 kHz loop it records. Payloads on keys that are not the
-robot's and payloads above a key's size limit are dropped and counted.
+written) so the chunk is closed on time when the bus is quiet. On stop the
+subscribers are undeclared and each writer thread drains its channel
+before it ends. A blocking receive, rather than polling the channel, keeps
+the recorder from adding latency to the 1 kHz loop it records. Payloads on
+keys that are not the robot's and payloads above a key's size limit are
+dropped and counted.
+
+What it subscribes: ``lfh/<robot>/**``, or on a rig with hosts (``lfh up
+--host``, ``[record] scope = "host"``, the default) one subscriber per key
+of the robot except the keys only *other* hosts' nodes publish
+(:func:`bridge.security.host_recording`), each with its own channel and
+writer thread, one write at a time. A host's recorder then pulls nothing
+across the link between hosts that the host's own nodes do not: the
+operator's 1 kHz ``sample`` and ``force`` stay on the operator's host, and
+the drone host's recorder does not ask for them (on a lossy link between
+hosts, TCP's throughput is far below what 1 kHz streams need). Every key is
+in some host's recording; ``scope = "rig"`` makes every recorder record
+everything, as on one host.
 
 Samples lost before the recorder (by the sender's Zenoh queue, whose
 congestion control drops what does not fit) show as gaps in their ``seq``
@@ -68,6 +82,9 @@ from lfh_casadi.errors import ValidationError
 
 log = logging.getLogger(__name__)
 
+#: what a host's recorder records (:attr:`RecorderSettings.scope`)
+SCOPES = ("host", "rig")
+
 
 @dataclass(frozen=True)
 class RecorderSettings:
@@ -84,6 +101,10 @@ class RecorderSettings:
     compression: str = DEFAULT_COMPRESSION
     #: measure the hosts' clock offsets this often [s] (0: never)
     clock_period_s: float = 10.0
+    #: on a rig with hosts, what a host's recorder records: ``"host"``, every key
+    #: except those only other hosts publish (their own recorders record them, and
+    #: their streams never cross the link for it); ``"rig"``, every key
+    scope: str = "host"
 
     def __post_init__(self) -> None:
         if self.compression not in COMPRESSIONS:
@@ -93,6 +114,9 @@ class RecorderSettings:
                 and math.isfinite(self.clock_period_s) and self.clock_period_s >= 0):
             raise ValidationError("clock_period_s", f"expected a period >= 0 s (0: never), "
                                                     f"got {self.clock_period_s!r}")
+        if self.scope not in SCOPES:
+            raise ValidationError("scope", f"expected one of {', '.join(SCOPES)}, "
+                                           f"got {self.scope!r}")
         if not isinstance(self.out, str) or not self.out:
             raise ValidationError("out", f"expected a folder name, got {self.out!r}")
         if not (isinstance(self.channel_capacity, int) and self.channel_capacity > 0):
@@ -124,18 +148,29 @@ class Recorder(Node):
         Flush age, queue limit and compression (``out`` is not used: ``path`` is).
     bus
         Session settings.
+    subscribe
+        The key expressions to record, each its own subscriber (default: one,
+        ``lfh/<robot>/**``); :func:`bridge.security.host_recording` gives a
+        host's. They must cover ``status/recorder`` and ``clock_offsets``
+        (where the recorder's own flush and clock markers arrive).
     """
 
     def __init__(self, keys: Keys, path: str | Path,
                  settings: RecorderSettings = RecorderSettings(),
-                 bus: BusSettings | None = None, status_period_s: float = 1.0) -> None:
+                 bus: BusSettings | None = None, status_period_s: float = 1.0,
+                 subscribe: tuple[str, ...] | None = None) -> None:
         super().__init__("recorder", keys, bus, period_s=0.025, status_period_s=status_period_s)
         self.settings = settings
+        self.subscribe = (keys.all,) if subscribe is None else tuple(subscribe)
+        if not self.subscribe:
+            raise ValidationError("subscribe", "expected at least one key expression")
         self.writer = RecordingWriter(path, settings.flush_s, settings.compression)
         self.path = self.writer.path
-        self._sub: Any = None
-        self._writer_thread: threading.Thread | None = None
-        #: marks this process's own flush / stop puts (a peer cannot forge them)
+        self._subs: list[Any] = []
+        self._writer_threads: list[threading.Thread] = []
+        #: one payload at a time into the writer (one reader thread per subscriber)
+        self._write_lock = threading.Lock()
+        #: marks this process's own flush and clock puts (a peer cannot forge them)
         self._token = b"lfh-recorder:" + secrets.token_hex(16).encode()
         self.rate = RateMeter()
         self.written = 0
@@ -157,19 +192,22 @@ class Recorder(Node):
         import zenoh
 
         self.writer.open()
-        # a Zenoh FIFO channel: the network thread never waits for Python's GIL
-        self._sub = session.declare_subscriber(
-            self.keys.all, zenoh.handlers.FifoChannel(self.settings.channel_capacity))
-        self._writer_thread = threading.Thread(target=self._write_loop, name="lfh-recorder-io",
-                                               daemon=True)
-        self._writer_thread.start()
+        # Zenoh FIFO channels: the network thread never waits for Python's GIL
+        for expr in self.subscribe:
+            sub = session.declare_subscriber(
+                expr, zenoh.handlers.FifoChannel(self.settings.channel_capacity))
+            self._subs.append(sub)
+            thread = threading.Thread(target=self._write_loop, args=(sub.handler,),
+                                      name="lfh-recorder-io", daemon=True)
+            self._writer_threads.append(thread)
+            thread.start()
         if self.settings.clock_period_s > 0:
             self._clock_thread = threading.Thread(target=self._clock_loop,
                                                   name="lfh-recorder-clock", daemon=True)
             self._clock_thread.start()
 
     def _marker(self, what: bytes, key: str | None = None, payload: bytes = b"") -> None:
-        """Put a marker to this session only: flush (``b"flush"``), stop, or clock offsets."""
+        """Put a marker to this session only: flush (``b"flush"``) or clock offsets."""
         import zenoh
 
         self.session.put(key or self.keys.status(self.name).key, payload,
@@ -199,32 +237,35 @@ class Recorder(Node):
         if self.settings.flush_s:
             self._marker(b"flush")
 
-    def _write_loop(self) -> None:
-        w, sub, token = self.writer, self._sub, self._token
+    def _write_loop(self, channel: Any) -> None:
+        """Write what one subscriber's channel holds, until it is undeclared and drained."""
         while True:
             try:
-                sample = sub.recv()
-            except Exception:  # noqa: BLE001 - the subscriber is gone
+                sample = channel.recv()
+            except Exception:  # noqa: BLE001 - undeclared, and everything in it written
                 return
-            att = sample.attachment
-            if att is not None and (mark := att.to_bytes()).startswith(token):
-                if mark == token + b"stop":
-                    return
-                if mark == token + b"clock":
-                    self._write_local(sample)
-                    continue
-                try:
-                    w.flush_due()
-                except Exception:  # noqa: BLE001
-                    self.fault("fault/flush", exc_info=True)
-                continue
-            self.rate.tick()
+            with self._write_lock:
+                self._handle(sample)
+
+    def _handle(self, sample: Any) -> None:
+        w, token = self.writer, self._token
+        att = sample.attachment
+        if att is not None and (mark := att.to_bytes()).startswith(token):
+            if mark == token + b"clock":
+                self._write_local(sample)
+                return
             try:
-                self._write(sample)
-            except Exception:  # noqa: BLE001 - one bad write must not end the recording
-                self.fault("fault/write", str(sample.key_expr), exc_info=True)
-            if w.flush_s and self.written % 64 == 0:
                 w.flush_due()
+            except Exception:  # noqa: BLE001
+                self.fault("fault/flush", exc_info=True)
+            return
+        self.rate.tick()
+        try:
+            self._write(sample)
+        except Exception:  # noqa: BLE001 - one bad write must not end the recording
+            self.fault("fault/write", str(sample.key_expr), exc_info=True)
+        if w.flush_s and self.written % 64 == 0:
+            w.flush_due()
 
     def _write_local(self, sample: Any) -> None:
         """Write this recorder's own clock measurement (a session-local put)."""
@@ -276,18 +317,14 @@ class Recorder(Node):
         self._clock_stop.set()
         if self._clock_thread is not None:
             self._clock_thread.join(5.0)
-        if self._sub is not None:
-            if self._writer_thread is not None:
-                try:
-                    self._marker(b"stop")  # the writer drains what is queued, then ends
-                except Exception:  # noqa: BLE001
-                    log.warning("%s: could not stop the writer cleanly", self.name)
-                self._writer_thread.join(30.0)
+        for sub in self._subs:   # each reader drains its channel, then ends
             try:
-                self._sub.undeclare()
+                sub.undeclare()
             except Exception:  # noqa: BLE001
-                pass
-            self._sub = None
+                log.warning("%s: could not undeclare a subscriber", self.name)
+        for thread in self._writer_threads:
+            thread.join(30.0)
+        self._subs, self._writer_threads = [], []
         self.writer.close()
         log.info("%s: wrote %d messages to %s", self.name, self.written, self.path)
 

@@ -38,6 +38,9 @@ def add_arguments(p) -> None:
                    help="do not record: rebuild the summary, footer and metadata.yaml of the "
                         "recording DIR cut by a kill (the cut file is kept as <name>.mcap.cut); "
                         "a clean recording is left as it is")
+    p.add_argument("--host", metavar="NAME",
+                   help="on a rig with [hosts]: record as this host's recorder (with [record] "
+                        "scope = \"host\", not the keys only other hosts publish)")
     add_node_arguments(p)
     add_bus_arguments(p)
     p.set_defaults(func=run)
@@ -61,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     if args.compression is not None:
         settings = dataclasses.replace(settings, compression=args.compression)
     out = args.out or settings.path_for(rig.robot)
-    node = Recorder(rig.keys, out, settings, settings_from_args(args))
+    node = Recorder(rig.keys, out, settings, settings_from_args(args),
+                    subscribe=rig.recorded_keys(args.host))
     code = serve(node, args.seconds)
     print(f"lfh record: {node.written} messages in {node.path}", file=sys.stderr)
     return code

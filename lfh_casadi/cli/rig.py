@@ -231,6 +231,20 @@ class Rig:
                            self.robot, {h.name: h.nodes for h in self.hosts.values()},
                            self.router)
 
+    def recorded_keys(self, host: str | None) -> tuple[str, ...] | None:
+        """Key expressions ``host``'s recorder records; ``None``: every key of the robot.
+
+        ``[record] scope = "host"`` (the default) on a rig with hosts: the keys of
+        :func:`bridge.security.host_recording`; ``"rig"``, one host or no
+        ``host``: everything.
+        """
+        if host is None or not self.hosts or self.record.scope == "rig":
+            return None
+        from bridge.security import host_recording
+
+        self.host(host)
+        return host_recording(self.robot, {h.name: h.nodes for h in self.hosts.values()}, host)
+
     def hosts_of(self, node: str) -> tuple[str, ...]:
         """Return the hosts that run ``node`` (empty for a single-host rig)."""
         return tuple(h.name for h in self.hosts.values() if node in h.nodes)

@@ -252,6 +252,8 @@ def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -
     from bridge.config import security_args
 
     cmd = node_command(name, rig, None, rig.host(host).endpoint, out) + ["--mode", "client"]
+    if name == "record":
+        cmd += ["--host", host]    # its [record] scope
     security = rig.bus_security(host)
     if security is not None:
         if name not in rig.drivers:

@@ -241,3 +241,43 @@ def test_the_recorder_counts_samples_lost_before_it_by_their_seq(tmp_path) -> No
     got = [M.decode_sample(m.data).seq for m in R.read_messages(tmp_path / "bag")
            if m.key == KEYS.sample.key]
     assert got == sent
+
+
+def test_a_hosts_recorder_records_its_hosts_keys_and_drains_every_channel_on_stop(
+        tmp_path) -> None:
+    pytest.importorskip("zenoh")
+    from bridge.config import BusSettings, open_session
+    from bridge.nodes.recorder import Recorder
+    from bridge.security import host_recording
+    from tests.support.net import loopback_endpoint, wait_until
+
+    hosts = {"operator": ("stylus", "record"), "drone": ("mavlink", "sdf", "record")}
+    keys = host_recording(KEYS.robot, hosts, "drone")
+    ep = loopback_endpoint()
+    state = M.encode(M.State(np.zeros(3), np.zeros(3)))
+    theirs = {KEYS.sample.key: M.encode(sample(1)), KEYS.force.key: M.encode(M.Force([1, 0, 0])),
+              KEYS.cmd_vel.key: M.encode(M.VelocityCommand(np.zeros(3)))}
+    with open_session(BusSettings(listen=[ep])) as s:
+        with Recorder(KEYS, tmp_path / "bag", bus=BusSettings(connect=[ep]),
+                      subscribe=keys) as rec:
+            assert len(rec._writer_threads) == len(keys)
+            assert wait_until(lambda: rec.received > 0, 20.0, 0.05,
+                              each=lambda: s.put(KEYS.state.key, state))
+            for key, payload in theirs.items():   # only the operator's nodes publish these
+                for _ in range(50):
+                    s.put(key, payload)
+            s.put(KEYS.gains.key, M.encode(GAINS))   # no node of the rig publishes gains
+            s.put(KEYS.pose("wall").key, M.encode(M.Pose(np.zeros(3))))
+            before = rec.received
+            for _ in range(3000):   # a burst still queued when the recorder stops
+                s.put(KEYS.state.key, state)
+            s.put(KEYS.status("sdf").key, M.encode(M.Status("sdf", {}, {}, 0, "ok")))
+        received, written = rec.received, rec.written
+    per_key: dict[str, int] = {}
+    for m in R.read_messages(tmp_path / "bag"):
+        per_key[m.key] = per_key.get(m.key, 0) + 1
+    assert not set(per_key) & set(theirs), per_key
+    assert received == written == sum(per_key.values()), (received, written, per_key)
+    assert received >= before + 3000 + 1
+    assert per_key[KEYS.gains.key] == 1 and per_key[KEYS.pose("wall").key] == 1
+    assert per_key[KEYS.status("sdf").key] >= 1

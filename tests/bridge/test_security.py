@@ -18,6 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bridge import config as C
 from bridge import security as S
@@ -137,6 +139,44 @@ def test_a_host_may_publish_exactly_its_nodes_keys_and_their_status() -> None:
     # the key table names the same publishers: every key granted to a node is one of ours
     for key in (*got, *drone):
         assert KEYS.spec_for(key.replace("*", "x")) is not None, key
+
+
+_NODES = sorted(S.NODE_PUBLISHES)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.dictionaries(st.sampled_from(["operator", "drone", "mocap", "vision"]),
+                       st.lists(st.sampled_from(_NODES), max_size=4, unique=True),
+                       min_size=1, max_size=4))
+def test_hosts_recordings_cover_every_key_and_leave_out_only_other_hosts_streams(hosts) -> None:
+    from fnmatch import fnmatchcase
+
+    hosts = {h: tuple(dict.fromkeys([*nodes, "record"])) for h, nodes in hosts.items()}
+    recorded = {h: S.host_recording(ROBOT, hosts, h) for h in hosts}
+
+    def covered(key: str, exprs) -> bool:
+        return any(fnmatchcase(key, e) for e in exprs)
+
+    concrete = [s.key.replace("<", "").replace(">", "") for s in KEYS.specs()]
+    for key in concrete:    # every key is in some host's recording
+        assert any(covered(key, r) for r in recorded.values()), (key, recorded)
+    for h, exprs in recorded.items():
+        mine = S.host_publications(ROBOT, h, hosts[h])
+        theirs = {k for o in hosts if o != h for k in S.host_publications(ROBOT, o, hosts[o])}
+        for key in mine:    # a host records what its own nodes publish
+            assert covered(key.replace("*", "x"), exprs), (h, key)
+        for key in concrete:
+            if not covered(key, exprs):   # left out: only other hosts publish it
+                assert any(fnmatchcase(key, t.replace("*", "[!/]*")) or key == t
+                           for t in theirs), (h, key)
+                assert not any(fnmatchcase(key, m) for m in mine), (h, key)
+        assert covered(KEYS.status("recorder").key, exprs)      # the recorder's own markers
+        assert covered(KEYS.clock_offsets.key, exprs)
+
+
+def test_a_host_recording_names_a_host_of_the_rig() -> None:
+    with pytest.raises(ValidationError, match="host"):
+        S.host_recording(ROBOT, HOSTS, "laptop")
 
 
 def test_every_rig_node_and_driver_has_an_entry_in_the_access_policy() -> None:

@@ -341,11 +341,12 @@ class HostProcesses:
                 p.wait(10)
 
 
-def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
+def two_host_rig(tmp: Path, net: HostNet, robot: str, record_scope: str = "host") -> Path:
     """Write the bundled sim rig split over ``net``'s hosts ``operator`` and ``drone``.
 
     The simulator runs on ``drone`` (the rig's router host, port 7447), the
-    rest on ``operator`` (port 7448), one recorder on each; the rig's
+    rest on ``operator`` (port 7448), one recorder on each (``[record] scope``
+    ``record_scope``: ``"rig"`` makes each record every key); the rig's
     certificates (``lfh certs``' :func:`~bridge.security.write_rig_certs`)
     go to ``tmp/certs``, named by its ``[security]`` table (with one for
     every other host of ``net``, a certificate of the rig's CA that the rig
@@ -368,6 +369,8 @@ def two_host_rig(tmp: Path, net: HostNet, robot: str) -> Path:
              f'nodes = ["sim", "record"]\n')
     hosts += '\n[security]\nca = "certs/ca.pem"\ncerts = "certs"\n'
     text = text.replace("\n[gains]", hosts + "\n[gains]", 1)
+    assert text.count("\n[record]\n") == 1
+    text = text.replace("\n[record]\n", f'\n[record]\nscope = "{record_scope}"\n')
     # every host of net gets a rig-CA certificate (one the rig does not name: an intruder's)
     write_rig_certs({h: net.endpoint(h, 7447) for h in net.addr}, tmp / "certs")
     path = tmp / "two-host-rig.toml"

@@ -199,6 +199,10 @@ def test_state_and_force_keep_flowing_and_the_inputs_are_mostly_fresh(impaired) 
 def test_recordings_through_the_impaired_link_decode_fully_in_both_readers(impaired) -> None:
     tmp = impaired["tmp"]
     n, topics = _decoded_in_both(tmp / "operator-flight")
-    assert {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/sample"} <= topics, topics
+    assert {f"/lfh/{ROBOT}/cmd_vel", f"/lfh/{ROBOT}/sample"} <= topics, topics
+    # each host's recorder records its own host's streams ([record] scope = "host"),
+    # and pulls nothing across the link that only the other host publishes
+    assert not topics & {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/constraints"}, topics
     n, topics = _decoded_in_both(tmp / "drone-flight")
-    assert {f"/lfh/{ROBOT}/cmd_vel", f"/lfh/{ROBOT}/constraints"} <= topics, topics
+    assert {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/constraints"} <= topics, topics
+    assert not topics & {f"/lfh/{ROBOT}/{k}" for k in ("cmd_vel", "force", "sample")}, topics

@@ -295,10 +295,14 @@ def test_recordings_through_every_fault_decode_fully_in_both_readers(mav) -> Non
     assert rec.returncode == 0 and "recovered" in rec.stderr, rec.stderr
     # the operator's: through the intruders, the partition and the router restart
     n, topics = _decoded_in_both(tmp / "operator-flight")
-    assert {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/sample"} <= topics, topics
+    assert {f"/lfh/{ROBOT}/cmd_vel", f"/lfh/{ROBOT}/sample"} <= topics, topics
+    # each host's recorder records its own host's streams ([record] scope = "host"),
+    # and pulls nothing across the link that only the other host publishes
+    assert not topics & {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/constraints"}, topics
     # the drone's, cut by SIGKILL then recovered, and the one its restart began
     n, topics = _decoded_in_both(tmp / "drone-flight")
-    assert {f"/lfh/{ROBOT}/cmd_vel", f"/lfh/{ROBOT}/constraints"} <= topics, topics
+    assert {f"/lfh/{ROBOT}/state", f"/lfh/{ROBOT}/constraints"} <= topics, topics
+    assert not topics & {f"/lfh/{ROBOT}/{k}" for k in ("cmd_vel", "force", "sample")}, topics
     (again,) = [p for p in tmp.iterdir() if p.name.startswith("drone-flight-")]
     n, topics = _decoded_in_both(again)
     assert f"/lfh/{ROBOT}/state" in topics, topics

@@ -57,7 +57,8 @@ def faults(tmp_path_factory):
     net = HostNet(["operator", "drone"])
     run = HostProcesses(net)
     try:
-        rig_file = two_host_rig(tmp, net, ROBOT)
+        # each recorder records every key: the drone's marks the partition in the samples
+        rig_file = two_host_rig(tmp, net, ROBOT, record_scope="rig")
         rig = load_rig(rig_file)
         logs = {h: [] for h in ("operator", "drone")}
         ups = {}

@@ -53,6 +53,25 @@ def test_the_example_two_host_rig_parses_with_every_table() -> None:
     assert rig.supervise.policy("record") == "restart" and rig.supervise.policy("sim") == "stop"
 
 
+def test_a_hosts_recorder_records_its_scope_and_lfh_up_tells_it_its_host() -> None:
+    from lfh_casadi.cli.up import host_node_command
+
+    rig = rig_of(HOSTS, EXAMPLE)
+    assert rig.record.scope == "host"                                  # the default
+    drone = rig.recorded_keys("drone")
+    assert "lfh/r1/state" in drone and "lfh/r1/sample" not in drone   # the sim's, not the loop's
+    assert "lfh/r1/sample" in rig.recorded_keys("operator")
+    assert rig.recorded_keys(None) is None                             # no host: everything
+    assert rig_of(HOSTS + '[record]\nscope = "rig"\n').recorded_keys("drone") is None
+    assert rig_of(HOSTS.replace('router = "drone"\n', "").split("[hosts.operator]")[0]
+                  + "[gains]\nperson = { k1 = 1.0, k2 = 2.0 }\n").recorded_keys("drone") is None
+    with pytest.raises(ValidationError, match="laptop"):
+        rig.recorded_keys("laptop")
+    assert field_of(HOSTS + '[record]\nscope = "all"\n') == "scope"
+    cmd = host_node_command("record", rig, "drone")
+    assert cmd[cmd.index("--host") + 1] == "drone"
+
+
 def test_hosts_give_every_node_one_host_and_a_union_of_nodes() -> None:
     rig = rig_of(HOSTS)
     assert rig.nodes == ("stylus", "record", "sim")
