@@ -28,7 +28,8 @@ on stdin and answers each with one line (``ok``, or a JSON object for
     set ADDR DELAY_MS JITTER_MS LOSS_PCT
     partition ADDR
     heal ADDR
-    stats        # {"forwarded", "lost", "cut", "unroutable", "cpu_s", "late_us", "realtime"}
+    stats        # {"forwarded", "lost", "cut", "unroutable", "bytes_from", "cpu_s",
+                 #  "late_us", "realtime"}; bytes_from: IP bytes forwarded per sender
 
 ``late_us`` is how long after its due time (read time + the host's delay)
 each packet was written, the emulator's own added latency (p50, p99 over
@@ -116,6 +117,8 @@ class Link:
         self.last_due: dict[tuple[int, int], float] = {}
         self.seq = 0
         self.counts = {"forwarded": 0, "lost": 0, "cut": 0, "unroutable": 0}
+        #: IP bytes forwarded, by the address of the host that sent them
+        self.bytes_from = {a: 0 for a in fds}
         self.late_us: deque[float] = deque(maxlen=100_000)
         self.realtime = False
 
@@ -160,6 +163,9 @@ class Link:
             self.counts["unroutable"] += 1
             return
         self.counts["forwarded"] += 1
+        src = socket.inet_ntoa(pkt[12:16])
+        if src in self.bytes_from:
+            self.bytes_from[src] += len(pkt)
         self.late_us.append((time.monotonic() - due) * 1e6)
 
     def flush(self, now: float) -> float | None:
@@ -192,7 +198,8 @@ class Link:
                 late = sorted(self.late_us)
                 pct = [late[min(len(late) - 1, int(q * len(late)))] if late else float("nan")
                        for q in (0.5, 0.99)]
-                return json.dumps({**self.counts, "cpu_s": time.process_time(),
+                return json.dumps({**self.counts, "bytes_from": self.bytes_from,
+                                   "cpu_s": time.process_time(),
                                    "late_us": pct, "realtime": self.realtime})
             else:
                 raise ValueError(f"unknown command {op!r} (set, partition, heal, stats)")

@@ -7,7 +7,8 @@ stdin closes) logs what arrives with its wall-clock receive time, and
 prints one JSON object at the end (times in s of the wall clock; a
 stamp is the loop tick's, so windows on it do not depend on delivery):
 
-- ``force``: ``[t_rx, |F|, stamp]`` of every ``force`` message (fast CDR reader);
+- ``force``: ``[t_rx, |F|, stamp]`` of every ``force`` message (fast CDR reader), on
+  a host whose nodes publish it (``force`` and ``sample`` are not pulled across);
 - ``state``: ``[t_rx, |v|]`` of every ``state`` message;
 - ``cmd_vel``: ``[t_rx, stamp, vx, vy, vz]`` of every ``cmd_vel`` [s, m/s] (the stylus
   stamps at sending);
@@ -31,6 +32,7 @@ def main(argv: list[str]) -> int:
     from bridge import messages as M
     from bridge.cdr import read_odometry, unpack_stamped_pair
     from bridge.config import BusSettings
+    from bridge.security import host_publications
     from lfh_casadi.cli.rig import load_rig
 
     rig, host, seconds = load_rig(argv[0]), argv[1], float(argv[2])
@@ -94,11 +96,15 @@ def main(argv: list[str]) -> int:
                 raise
             time.sleep(0.5)
     try:
-        subs = [session.declare_subscriber(keys.force.key, on_force),
-                session.declare_subscriber(keys.state.key, on_state),
+        subs = [session.declare_subscriber(keys.state.key, on_state),
                 session.declare_subscriber(keys.cmd_vel.key, on_cmd),
-                session.declare_subscriber(keys.sample.key, on_sample),
                 session.declare_subscriber(keys.family("status"), on_status)]
+        # the loop's 1 kHz streams only where they are published: a probe elsewhere
+        # would pull them across the link, which no node of a real rig does
+        local = host_publications(rig.robot, host, rig.host(host).nodes)
+        for key, on in ((keys.force.key, on_force), (keys.sample.key, on_sample)):
+            if key in local:
+                subs.append(session.declare_subscriber(key, on))
         print("ready", flush=True)
         done = threading.Event()
         threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()

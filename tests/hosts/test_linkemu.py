@@ -168,7 +168,8 @@ def test_tcp_carries_data_whole_through_loss_and_delay(nets) -> None:
     emu, _ = nets
     a, b = list(emu.addr)
     data = np.random.default_rng(0).bytes(1 << 20)
-    before = emu.emulator_stats()["lost"]
+    stats0 = emu.emulator_stats()
+    before = stats0["lost"]
     server = emu.popen(b, [sys.executable, "-c", _SERVER, "9100"], stdout=subprocess.PIPE,
                        text=True)
     try:
@@ -181,7 +182,14 @@ def test_tcp_carries_data_whole_through_loss_and_delay(nets) -> None:
         assert r.returncode == 0, err
         n, digest = server.stdout.readline().split()
         assert int(n) == len(data) and digest == hashlib.sha256(data).hexdigest()
-        assert emu.emulator_stats()["lost"] - before > 20   # the kernels retransmitted
+        stats = emu.emulator_stats()
+        assert stats["lost"] - before > 20   # the kernels retransmitted
+        # the bytes the sender's kernel put on the link: the data, its resent segments and
+        # the headers; the receiver's are its ACKs (a few per cent of that)
+        sent = {h: stats["bytes_from"][emu.addr[h]] - stats0["bytes_from"][emu.addr[h]]
+                for h in (a, b)}
+        assert len(data) < sent[a] < 1.5 * len(data), sent
+        assert sent[b] < 0.2 * len(data), sent
     finally:
         server.kill()
         server.wait(10)

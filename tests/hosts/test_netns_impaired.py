@@ -12,15 +12,19 @@ kernel has it, the user-space link emulator otherwise:
 clean again. It checks, in the impaired window: the commands arrive on the
 drone host later by at least the delay (the impairment is on the path);
 the vehicle keeps receiving setpoints that follow the operator's commands
-at most of the clean rate, holding (its command timeout) at most 20 points
-more often than on the clean link; the operator's state keeps at least half
-its rate; the force keeps flowing and the loop's inputs are fresh at least
-half the time; both recordings decode fully in rosbags' AnyReader and in
-``mcap``. The bounds are loose on purpose: at 50 ms and 5 % loss each way
-TCP's loss-limited throughput (about 100 kB/s) is close to what the rig's
-1 kHz streams need, and in some runs the link backs up for seconds (seen:
-samples 4 s late, 16 % of them stale); the rig then does what it must (the
-drone holds, the force ramps to zero) and recovers.
+at most of the clean rate, holding (its command timeout) at most 5 points
+more often than on the clean link; the operator's state keeps 70 % of its
+rate; the force keeps flowing and the loop's inputs are stale at most 10 %
+of the time; both recordings decode fully in rosbags' AnyReader and in
+``mcap``, each holding its own host's streams.
+
+What crosses the link matters: at 50 ms and 5 % loss each way TCP's
+loss-limited throughput is about 100 kB/s. With each host's recorder
+recording every key (``[record] scope = "rig"``) the operator's 1 kHz
+``sample`` and ``force`` crossed too, and the link backed up for seconds
+(seen: holds 7-11 %, samples 4 s late, 16 % of them stale). With ``scope =
+"host"`` (the default) only ``cmd_vel``, ``state``, ``constraints`` and the
+status cross (seen: no holds, no stale sample).
 
 Skipped (with the reason) unless namespaces can be made (root, iproute2).
 """
@@ -89,14 +93,22 @@ def impaired(tmp_path_factory):
                 break
             time.sleep(0.5)
         marks = {"t_up": time.time()}
-        time.sleep(6.0)
+        emulated = net.impair == "linkemu"
+        time.sleep(1.0)
+        stats0 = net.emulator_stats() if emulated else {}
+        t0 = time.time()
+        time.sleep(5.0)
         marks["t_clean_end"] = time.time()
+        stats1 = net.emulator_stats() if emulated else {}
+        # what each host sends across the clean link [B/s]: the rig's own traffic
+        sent_b_s = {h: (stats1["bytes_from"][net.addr[h]] - stats0["bytes_from"][net.addr[h]])
+                    / (marks["t_clean_end"] - t0) for h in HOSTS} if emulated else {}
         for host in HOSTS:
             net.netem(host, DELAY_MS, LOSS_PCT)
         marks["t_impaired"] = time.time()
         time.sleep(IMPAIRED_S)
         marks["t_impaired_end"] = time.time()
-        link_stats = net.emulator_stats() if net.impair == "linkemu" else {}
+        link_stats = net.emulator_stats() if emulated else {}
         for host in HOSTS:
             net.netem(host)
         time.sleep(2.0)
@@ -113,8 +125,9 @@ def impaired(tmp_path_factory):
         run.join_readers()
         data = {h: json.loads(probe_out[h][-1]) for h in HOSTS}
         print(f"impairment by {net.impair}: {DELAY_MS:g} ms, {LOSS_PCT:g} % each way; "
-              f"emulator {link_stats}")
+              f"emulator {link_stats}; sent across the clean link, B/s: {sent_b_s}")
         yield {"rig": rig, "tmp": tmp, "marks": marks, "probe": data, "vehicle": vehicle,
+               "sent_b_s": sent_b_s,
                "codes": codes, "impair": net.impair, "link": link_stats,
                "logs": {h: "".join(v) for h, v in logs.items()}}
     finally:
@@ -143,6 +156,18 @@ def test_the_impairment_is_on_the_path_and_both_hosts_stop_cleanly(impaired) -> 
 
 
 @pytest.mark.timeout(600)
+def test_only_what_the_drone_hosts_nodes_use_crosses_the_link(impaired) -> None:
+    # the operator's 1 kHz streams: cmd_vel crosses (the driver's), sample and force do not
+    # (each host's recorder records its own: [record] scope = "host"). One cmd_vel is one
+    # TCP segment of about 150 bytes on a clean link; with sample and force as well the
+    # operator sent 970 kB/s (seen with scope = "rig"), 190 kB/s without
+    sent = impaired["sent_b_s"]
+    if not sent:
+        pytest.skip("the link's bytes are counted by the link emulator only")
+    assert sent["operator"] < 300 * 1000, sent
+
+
+@pytest.mark.timeout(600)
 def test_the_vehicle_follows_the_operator_and_does_not_hold(impaired) -> None:
     from bridge import messages as M
     from bridge.recording import read_messages
@@ -167,11 +192,9 @@ def test_the_vehicle_follows_the_operator_and_does_not_hold(impaired) -> None:
         assert matched >= 0.95 * len(moving), (name, matched, len(moving))
     print(f"setpoints per s {rate}, share of holds {held}")
     assert rate["impaired"] > 0.7 * rate["clean"], rate
-    # the driver holds after its command timeout (0.25 s) without cmd_vel, as it must when
-    # commands come late: at 50 ms and 5 % loss each way TCP's loss-limited throughput
-    # (about 100 kB/s) is close to what the rig's 1 kHz streams need, and in some runs the
-    # link backs up for seconds (seen: samples 4 s late). Bounded, not forbidden.
-    assert held["impaired"] <= held["clean"] + 0.20, held
+    # the driver holds after its command timeout (0.25 s) without cmd_vel: a lost segment
+    # resent once (200 ms and more) may get there, rarely
+    assert held["impaired"] <= held["clean"] + 0.05, held
 
 
 @pytest.mark.timeout(600)
@@ -180,7 +203,7 @@ def test_state_and_force_keep_flowing_and_the_inputs_are_mostly_fresh(impaired) 
     w = _windows(impaired["marks"])
     state_hz = {k: sum(1 for t, _ in op["state"] if a <= t < b) / (b - a)
                 for k, (a, b) in w.items()}
-    assert state_hz["impaired"] > 0.5 * state_hz["clean"], state_hz
+    assert state_hz["impaired"] > 0.7 * state_hz["clean"], state_hz
     a, b = w["impaired"]
     samples = [r for r in op["sample"] if a <= r[3] < b]
     stale = [r for r in samples if r[2] & 64]
@@ -188,10 +211,9 @@ def test_state_and_force_keep_flowing_and_the_inputs_are_mostly_fresh(impaired) 
     print(f"state Hz {state_hz}; impaired: {len(samples)} samples, {len(stale)} stale, "
           f"{sum(f > 0 for f in forces)} of {len(forces)} forces non-zero")
     assert len(samples) > 50 and forces
-    # TCP resends a lost segment after at least 200 ms, a twice lost one after 600 ms, and
-    # a backed-up link (see the setpoints test) delays everything: stale stretches happen
-    # (the loop then ramps the force to zero), but the inputs are fresh most of the time
-    assert len(stale) <= 0.5 * len(samples), (len(stale), len(samples), stale[:5])
+    # TCP resends a lost segment after at least 200 ms, a twice lost one after 600 ms:
+    # stale stretches may happen (the loop then ramps the force to zero), seldom
+    assert len(stale) <= 0.1 * len(samples), (len(stale), len(samples), stale[:5])
     assert max(forces) > 0.05, max(forces)
 
 
