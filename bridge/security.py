@@ -316,7 +316,10 @@ def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
         host's router forwarding the rig's traffic to the host's nodes,
         or a node of the same host), trusted like the router: what the
         host's sessions publish is checked where it leaves the host, by
-        the session it connects to.
+        the session it connects to. So is a link over a Unix socket
+        (:data:`LOCAL_PROTOCOLS`: a node and its host's router, which
+        ``lfh up`` links through a socket in a folder only the rig's user
+        may open); without ``local`` such a link carries nothing.
     """
     hosts = _check_hosts(hosts)
     if router is not None and router not in hosts:
@@ -350,6 +353,13 @@ def access_control(robot: str, hosts: Mapping[str, Sequence[str]],
         subjects.append({"id": f"host-{host}", "cert_common_names": [host]})
         policies.append({"id": f"policy-{host}", "rules": rule_ids,
                          "subjects": [f"host-{host}"]})
+    if local is not None:   # this host's own processes, through a socket file
+        rules.append({"id": "publish-local-socket", "messages": ["put", "delete"],
+                      "flows": ["ingress"], "permission": "allow", "key_exprs": [everything]})
+        subjects.append({"id": "local-socket", "link_protocols": list(LOCAL_PROTOCOLS)})
+        policies.append({"id": "policy-local-socket",
+                         "rules": ["subscribe", "deliver", "clock", "publish-local-socket"],
+                         "subjects": ["local-socket"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 

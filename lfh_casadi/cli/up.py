@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import signal
 import socket
 import subprocess
@@ -47,8 +48,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from lfh_casadi.errors import ValidationError
+
 #: timeouts must span at least this many periods of the source they watch
 TIMEOUT_PERIODS = 3.0
+#: the longest Unix socket path Linux takes (``sun_path``, 108 bytes with its NUL)
+SOCKET_PATH_MAX = 107
 
 #: what each driver drives, and the parsed arguments that hold its addresses
 DRIVER_NEEDS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -113,6 +118,21 @@ def node_command(name: str, rig: Any, listen: str | None, connect: str | None,
             cmd += ["--rig", str(rig.path)]   # the servo loop's [haptic] and [gains]
         cmd += args
     return cmd
+
+
+def wait_for_socket(path: Path, timeout_s: float) -> bool:
+    """Wait until something accepts on the Unix socket ``path``; False on timeout."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.connect(str(path))
+            return True
+        except OSError:
+            time.sleep(0.1)
+        finally:
+            s.close()
+    return False
 
 
 def wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -231,14 +251,73 @@ def router_command(rig: Any, host: str) -> list[str]:
     return [sys.executable, "-m", "lfh_casadi.cli.up", "--router", str(rig.path), host]
 
 
+def host_socket(rig: Any, host: str) -> Path:
+    """Path of the Unix socket ``host``'s router listens on for the host's own nodes.
+
+    ``$XDG_RUNTIME_DIR/lfh/<robot>-<host>.sock``, or ``/tmp/lfh-<uid>/...``
+    without it: in a folder only this user may open (mode 0700), so only
+    this user's processes on this machine reach it.
+    """
+    rig.host(host)
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    folder = Path(base) / "lfh" if base else Path(f"/tmp/lfh-{os.getuid()}")
+    path = folder / f"{rig.robot}-{host}.sock"
+    if len(os.fsencode(path)) > SOCKET_PATH_MAX:
+        raise ValidationError("XDG_RUNTIME_DIR", f"the router's socket path {str(path)!r} is "
+                                                 f"longer than {SOCKET_PATH_MAX} bytes; use a "
+                                                 f"shorter XDG_RUNTIME_DIR or robot id")
+    return path
+
+
+def local_endpoint(rig: Any, host: str) -> str:
+    """Return the endpoint the nodes of ``host`` connect to: its router's Unix socket."""
+    return f"unixsock-stream/{host_socket(rig, host)}"
+
+
+def prepare_socket(path: Path) -> None:
+    """Make the socket's folder (mode 0700) and remove a socket no router listens on.
+
+    Raises
+    ------
+    ValidationError
+        When a router already listens there, or the folder is another user's
+        or open to others.
+    """
+    import stat
+
+    folder = path.parent
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = folder.stat()
+    if st.st_uid != os.getuid() or stat.S_IMODE(st.st_mode) & 0o077:
+        raise ValidationError("socket", f"{str(folder)!r} must be this user's and closed to "
+                                        f"others (mode 0700): the host's nodes reach its "
+                                        f"router there; remove it or chmod 700 it")
+    if not path.exists():
+        return
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(str(path))
+    except OSError:
+        path.unlink()    # left by a router that died: nothing listens on it
+        return
+    finally:
+        probe.close()
+    raise ValidationError("socket", f"a router already listens on {str(path)!r}: is this "
+                                    f"host's part of the rig running already?")
+
+
 def router_settings(rig: Any, host: str) -> Any:
-    """Bus settings of ``host``'s router: listens on its endpoint, connects to the rig's router."""
+    """Bus settings of ``host``'s router: listens on its endpoint, connects to the rig's router.
+
+    It also listens on the host's Unix socket (:func:`host_socket`), for the
+    host's own nodes.
+    """
     from bridge.config import BusSettings
 
     h = rig.host(host)
     connect = () if host == rig.router else (rig.hosts[rig.router].endpoint,)
-    return BusSettings(mode="router", listen=(h.endpoint,), connect=connect,
-                       security=rig.bus_security(host))
+    return BusSettings(mode="router", listen=(h.endpoint, local_endpoint(rig, host)),
+                       connect=connect, security=rig.bus_security(host))
 
 
 def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -> list[str]:
@@ -246,12 +325,15 @@ def host_node_command(name: str, rig: Any, host: str, out: Path | None = None) -
 
     Clients, not peers: the router routes every message, so two nodes of one
     host need no direct link (peers would gossip loopback locators whose TLS
-    name checks fail). With ``[security]`` the node gets the host's TLS files
-    and the rig's access policy (``bridge.config.security_args``) and ``--robot``.
+    name checks fail). A node reaches its router over the host's Unix socket
+    (:func:`local_endpoint`): no TCP, no TLS on the machine itself. With
+    ``[security]`` the node gets the host's TLS files and the rig's access
+    policy (``bridge.config.security_args``, which trusts the socket's links
+    as the host's own) and ``--robot``.
     """
     from bridge.config import security_args
 
-    cmd = node_command(name, rig, None, rig.host(host).endpoint, out) + ["--mode", "client"]
+    cmd = node_command(name, rig, None, local_endpoint(rig, host), out) + ["--mode", "client"]
     if name == "record":
         cmd += ["--host", host]    # its [record] scope
     security = rig.bus_security(host)
@@ -298,6 +380,7 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     key = rig.keys.clock(host)
     settings = router_settings(rig, host)
+    prepare_socket(host_socket(rig, host))
     audit = None
     if settings.security is not None and rig.security is not None and rig.security.audit:
         from bridge.audit import AccessAudit
@@ -411,9 +494,10 @@ def run(args: argparse.Namespace) -> int:
         if host is not None:
             commands["router"] = router_command(rig, host.name)
             procs.start("router", commands["router"])
-            if not wait_for_port(host.endpoint, 30.0):
+            sock = host_socket(rig, host.name)
+            if not (wait_for_port(host.endpoint, 30.0) and wait_for_socket(sock, 10.0)):
                 print(f"lfh up: the router of host {host.name} does not listen on "
-                      f"{host.endpoint}", file=sys.stderr)
+                      f"{host.endpoint} and {sock}", file=sys.stderr)
                 failed = True
         for i, name in enumerate(names if not failed else ()):
             if host is not None:  # every node connects to its host's router

@@ -209,6 +209,15 @@ def test_the_policy_denies_by_default_and_names_hosts_by_certificate() -> None:
     with pytest.raises(ValidationError) as err:
         S.access_control(ROBOT, HOSTS, router="ground")
     assert err.value.field == "router"
+    # a session that knows its host trusts links over a Unix socket as that host's own
+    # (a node and its router, lfh up's socket in a 0700 folder); one that does not, none
+    local = S.access_control(ROBOT, HOSTS, router="drone", local="operator")
+    socket_subject = {"id": "local-socket", "link_protocols": list(S.LOCAL_PROTOCOLS)}
+    assert socket_subject in local["subjects"] and socket_subject not in acl["subjects"]
+    (policy,) = [p for p in local["policies"] if p["subjects"] == ["local-socket"]]
+    rules = {r["id"]: r for r in local["rules"]}
+    assert {k for r in policy["rules"] for k in rules[r]["key_exprs"]} == {
+        KEYS.all, f"{KEYS.prefix}/clock/*"}
 
 
 @pytest.mark.parametrize("kwargs, field", [

@@ -3,8 +3,8 @@
 ``python -m tests.hosts.latency sub RIG HOST MODE [ENDPOINT]`` and
 ``python -m tests.hosts.latency pub RIG HOST MODE [ENDPOINT] SECONDS RATE_HZ``,
 each inside its host's namespace, with HOST's certificate and the rig's
-access policy. MODE ``routed``: a client of HOST's router (the rig's
-routers carry the message, as between the rig's nodes); ``direct``: a peer
+access policy. MODE ``routed``: a client of HOST's router over the host's
+Unix socket (the rig's routers carry the message, as between the rig's nodes); ``direct``: a peer
 session, the subscriber listening on ENDPOINT and the publisher connecting
 to it (no router). The publisher puts ``cmd_vel`` (express, as the rig's
 nodes do) stamped with its wall clock at RATE_HZ for SECONDS, after a
@@ -27,8 +27,11 @@ def _settings(rig, host: str, mode: str, role: str, endpoint: str | None):
     from bridge.config import BusSettings
 
     security = rig.bus_security(host)
-    if mode == "routed":
-        return BusSettings(mode="client", connect=(rig.host(host).endpoint,), security=security)
+    if mode == "routed":   # as the rig's nodes: through the host's router's Unix socket
+        from lfh_casadi.cli.up import local_endpoint
+
+        return BusSettings(mode="client", connect=(local_endpoint(rig, host),),
+                           security=security)
     if mode != "direct" or endpoint is None:
         raise SystemExit(f"mode: expected 'routed' or 'direct ENDPOINT', got {mode!r}")
     if role == "sub":

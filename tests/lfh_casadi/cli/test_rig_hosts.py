@@ -9,7 +9,7 @@ import tomllib
 
 from lfh_casadi.cli.rig import DEFAULT_RESTART, load_rig, parse_rig
 from lfh_casadi.cli.status import clock_offset
-from lfh_casadi.cli.up import Restarts, restart_folder, router_settings
+from lfh_casadi.cli.up import Restarts, local_endpoint, restart_folder, router_settings
 from lfh_casadi.errors import ValidationError
 
 EXAMPLE = Path(__file__).resolve().parents[3] / "lfh_casadi" / "data" / "two-host-sim-rig.toml"
@@ -155,10 +155,49 @@ def test_each_hosts_router_listens_on_its_endpoint_and_the_others_connect_to_the
     drone = router_settings(rig, "drone")
     op = router_settings(rig, "operator")
     assert drone.mode == op.mode == "router"
-    assert drone.listen == ("tcp/127.0.0.1:7447",) and drone.connect == ()
-    assert op.listen == ("tcp/127.0.0.1:7448",) and op.connect == ("tcp/127.0.0.1:7447",)
+    # and on the host's Unix socket, for its own nodes
+    assert drone.listen == ("tcp/127.0.0.1:7447", local_endpoint(rig, "drone"))
+    assert drone.connect == ()
+    assert op.listen == ("tcp/127.0.0.1:7448", local_endpoint(rig, "operator"))
+    assert op.connect == ("tcp/127.0.0.1:7447",)
     with pytest.raises(ValidationError, match="unknown host"):
         router_settings(rig, "ground")
+
+
+def test_a_hosts_nodes_reach_its_router_through_a_socket_only_this_user_opens(
+        tmp_path, monkeypatch) -> None:
+    import os
+    import socket
+
+    from lfh_casadi.cli.up import host_node_command, host_socket, prepare_socket
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    rig = rig_of(HOSTS, EXAMPLE)
+    path = host_socket(rig, "operator")
+    assert path == tmp_path / "lfh" / "r1-operator.sock" != host_socket(rig, "drone")
+    cmd = host_node_command("stylus", rig, "operator")
+    assert cmd[cmd.index("--connect") + 1] == f"unixsock-stream/{path}"
+    prepare_socket(path)
+    assert (path.parent.stat().st_mode & 0o777) == 0o700
+    stale = socket.socket(socket.AF_UNIX)
+    stale.bind(str(path))        # a dead router's socket file: nothing listens on it
+    stale.close()
+    prepare_socket(path)
+    assert not path.exists()
+    live = socket.socket(socket.AF_UNIX)
+    live.bind(str(path))
+    live.listen(1)
+    try:
+        with pytest.raises(ValidationError, match="already listens"):
+            prepare_socket(path)
+    finally:
+        live.close()
+    os.chmod(path.parent, 0o755)
+    with pytest.raises(ValidationError, match="0700"):
+        prepare_socket(path)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", "/" + "x" * 120)
+    with pytest.raises(ValidationError, match="longer than 107"):
+        host_socket(rig, "drone")
 
 
 def test_a_router_beyond_loopback_needs_the_rigs_security_table(tmp_path) -> None:
@@ -172,7 +211,8 @@ def test_a_router_beyond_loopback_needs_the_rigs_security_table(tmp_path) -> Non
     rig = rig_of(HOSTS + '[security]\nca = "certs/ca.pem"\ncerts = "certs"\n',
                  tmp_path / "rig.toml")
     op = router_settings(rig, "operator")
-    assert op.listen == ("tls/10.0.0.1:7448",) and op.connect == ("tls/10.0.0.2:7447",)
+    assert op.listen == ("tls/10.0.0.1:7448", local_endpoint(rig, "operator"))
+    assert op.connect == ("tls/10.0.0.2:7447",)
     assert op.security.tls.cert == tmp_path / "certs" / "operator.pem"
     assert op.security.router == "drone"
     assert dict(op.security.hosts) == {"operator": ("stylus", "record"),
@@ -188,7 +228,7 @@ def test_a_host_node_gets_the_hosts_certificate_and_the_rigs_policy(tmp_path) ->
     rig = rig_of(HOSTS + '[security]\nca = "certs/ca.pem"\ncerts = "certs"\n',
                  tmp_path / "rig.toml")
     cmd = host_node_command("sim", rig, "drone")
-    assert cmd[cmd.index("--connect") + 1] == "tcp/10.0.0.2:7447"
+    assert cmd[cmd.index("--connect") + 1] == local_endpoint(rig, "drone")  # its socket
     assert cmd[cmd.index("--robot") + 1] == "r1"
     assert cmd[cmd.index("--tls-cert") + 1] == str(tmp_path / "certs" / "drone.pem")
     assert cmd[cmd.index("--acl-router") + 1] == "drone"
