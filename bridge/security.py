@@ -60,7 +60,8 @@ NODE_PUBLISHES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "sim": (("state", "constraints", "image/*"), ("sim",)),
     # the scripted stylus; with its servo loop ([stylus] loop = "servo") also the loop's keys
     "stylus": (("cmd_vel", "force", "sample"), ("stylus", "haptic")),
-    "record": ((), ("recorder",)),
+    # one recorder per host, each reporting as its own: status/recorder-<host>
+    "record": ((), ("recorder-{host}",)),
     "foxglove": ((), ("foxglove",)),
     "mocap-state": (("state",), ("mocap-state",)),
     "sdf": (("constraints",), ("sdf",)),
@@ -231,7 +232,7 @@ def host_publications(robot: str, host: str, nodes: Sequence[str]) -> tuple[str,
             raise ValidationError(f"hosts.{host}.nodes", f"unknown node {node!r}; the access "
                                                          f"policy knows {sorted(NODE_PUBLISHES)}")
         suffixes, status = NODE_PUBLISHES[node]
-        for s in (*suffixes, *(f"status/{n}" for n in status)):
+        for s in (*suffixes, *(f"status/{n.format(host=host)}" for n in status)):
             key = f"{prefix}/{s}"
             if key not in out:
                 out.append(key)
@@ -587,5 +588,6 @@ def markdown_table() -> str:
     lines = ["| node | may publish (under `lfh/<robot>/`) | and its status |", "|---|---|---|"]
     for node, (keys, status) in NODE_PUBLISHES.items():
         granted = ", ".join(f"`{k}`" for k in keys) or "—"
-        lines.append(f"| `{node}` | {granted} | {', '.join(f'`status/{s}`' for s in status)} |")
+        names = ", ".join(f"`status/{s.replace('{host}', '<host>')}`" for s in status)
+        lines.append(f"| `{node}` | {granted} | {names} |")
     return "\n".join(lines) + "\n"

@@ -7,7 +7,8 @@ payload of a known key, as received (raw CDR, no re-encode), into a rosbag2
 folder with MCAP storage
 (:class:`bridge.recording.RecordingWriter`, chunks compressed with
 ``compression``), camera frames included. The log time of a message is its
-receive time (``time.time_ns()``). Publishes ``status/recorder``.
+receive time (``time.time_ns()``). Publishes ``status/recorder`` (on a rig with
+hosts ``status/recorder-<host>``, one per host).
 
 Only payloads that decode as their key's type are written (any client can
 put bytes on the bus, and a standard reader's decode loop stops at the
@@ -151,15 +152,18 @@ class Recorder(Node):
     subscribe
         The key expressions to record, each its own subscriber (default: one,
         ``lfh/<robot>/**``); :func:`bridge.security.host_recording` gives a
-        host's. They must cover ``status/recorder`` and ``clock_offsets``
+        host's. They must cover ``status/<name>`` and ``clock_offsets``
         (where the recorder's own flush and clock markers arrive).
+    name
+        The name it reports under (``status/<name>``): ``recorder``, and
+        ``recorder-<host>`` for a host's recorder on a rig with hosts.
     """
 
     def __init__(self, keys: Keys, path: str | Path,
                  settings: RecorderSettings = RecorderSettings(),
                  bus: BusSettings | None = None, status_period_s: float = 1.0,
-                 subscribe: tuple[str, ...] | None = None) -> None:
-        super().__init__("recorder", keys, bus, period_s=0.025, status_period_s=status_period_s)
+                 subscribe: tuple[str, ...] | None = None, name: str = "recorder") -> None:
+        super().__init__(name, keys, bus, period_s=0.025, status_period_s=status_period_s)
         self.settings = settings
         self.subscribe = (keys.all,) if subscribe is None else tuple(subscribe)
         if not self.subscribe:

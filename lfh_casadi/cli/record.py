@@ -64,8 +64,11 @@ def run(args: argparse.Namespace) -> int:
     if args.compression is not None:
         settings = dataclasses.replace(settings, compression=args.compression)
     out = args.out or settings.path_for(rig.robot)
+    from lfh_casadi.cli.status import status_name
+
+    host = args.host if rig.hosts else None
     node = Recorder(rig.keys, out, settings, settings_from_args(args),
-                    subscribe=rig.recorded_keys(args.host))
+                    subscribe=rig.recorded_keys(host), name=status_name("record", host))
     code = serve(node, args.seconds)
     print(f"lfh record: {node.written} messages in {node.path}", file=sys.stderr)
     return code

@@ -73,9 +73,15 @@ def format_clock(host: str, clock: tuple[int, int] | None) -> str:
             f"(± {rtt / 2e6:.3f} ms, round trip {rtt / 1e6:.3f} ms)")
 
 
-def status_name(node: str) -> str:
-    """Return the name a rig node reports under (``record`` reports as ``recorder``)."""
-    return "recorder" if node == "record" else node
+def status_name(node: str, host: str | None = None) -> str:
+    """Return the name a rig node reports under.
+
+    ``record`` reports as ``recorder``, and on host ``host`` of a rig with
+    hosts as ``recorder-<host>`` (one recorder per host).
+    """
+    if node == "record":
+        return f"recorder-{host}" if host else "recorder"
+    return node
 
 
 def collect(keys: Any, bus: Any, seconds: float, on_update: Any = None,
@@ -202,7 +208,7 @@ def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, i
     placed: dict[str, str] = {}
     for h in rig.hosts.values():
         for n in h.nodes:
-            placed.setdefault(status_name(n), h.name)
+            placed.setdefault(status_name(n, h.name), h.name)
     if as_json:
         for h in rig.hosts.values():
             c = clocks.get(h.name)
@@ -211,7 +217,7 @@ def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, i
                               "clock_rtt_ms": c[1] / 1e6 if c else None,
                               "refused": (routers[h.name].counters or None)
                               if h.name in routers else None,
-                              "nodes": [status_name(n) for n in h.nodes]}))
+                              "nodes": [status_name(n, h.name) for n in h.nodes]}))
         for st, _ in latest.values():
             print(json.dumps({"node": st.node, "host": placed.get(st.node),
                               "watchdog": st.watchdog, "message": st.message,
@@ -223,7 +229,7 @@ def print_hosts(rig: Any, latest: dict[str, Any], clocks: dict[str, tuple[int, i
         if h.name in routers and (line := format_refusals(routers[h.name].counters)):
             print(line)
         for n in h.nodes:
-            name = status_name(n)
+            name = status_name(n, h.name)
             if name in latest:
                 st, t = latest[name]
                 print(format_status(st, now - t))

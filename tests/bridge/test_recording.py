@@ -245,7 +245,7 @@ def test_the_recorder_counts_samples_lost_before_it_by_their_seq(tmp_path) -> No
 
 def test_a_hosts_recorder_records_its_hosts_keys_and_drains_every_channel_on_stop(
         tmp_path) -> None:
-    pytest.importorskip("zenoh")
+    zenoh = pytest.importorskip("zenoh")
     from bridge.config import BusSettings, open_session
     from bridge.nodes.recorder import Recorder
     from bridge.security import host_recording
@@ -269,9 +269,13 @@ def test_a_hosts_recorder_records_its_hosts_keys_and_drains_every_channel_on_sto
             s.put(KEYS.gains.key, M.encode(GAINS))   # no node of the rig publishes gains
             s.put(KEYS.pose("wall").key, M.encode(M.Pose(np.zeros(3))))
             before = rec.received
-            for _ in range(3000):   # a burst still queued when the recorder stops
-                s.put(KEYS.state.key, state)
-            s.put(KEYS.status("sdf").key, M.encode(M.Status("sdf", {}, {}, 0, "ok")))
+            block = zenoh.CongestionControl.BLOCK    # none lost before the recorder
+            with rec._write_lock:   # the writer threads wait: the burst queues in the channels
+                for _ in range(3000):
+                    s.put(KEYS.state.key, state, congestion_control=block)
+                s.put(KEYS.status("sdf").key, M.encode(M.Status("sdf", {}, {}, 0, "ok")))
+                time.sleep(0.5)
+            # leaving the block stops the recorder at once: what is queued must be written
         received, written = rec.received, rec.written
     per_key: dict[str, int] = {}
     for m in R.read_messages(tmp_path / "bag"):

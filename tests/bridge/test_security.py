@@ -132,7 +132,7 @@ def test_only_loopback_addresses_count_as_loopback(endpoint, loopback) -> None:
 def test_a_host_may_publish_exactly_its_nodes_keys_and_their_status() -> None:
     got = S.host_publications(ROBOT, "operator", HOSTS["operator"])
     assert set(got) == {"lfh/r1/cmd_vel", "lfh/r1/gains", "lfh/r1/status/device",
-                        "lfh/r1/status/recorder"}
+                        "lfh/r1/status/recorder-operator"}
     drone = S.host_publications(ROBOT, "drone", HOSTS["drone"])
     assert "lfh/r1/state" in drone and "lfh/r1/constraints" in drone
     assert "lfh/r1/cmd_vel" not in drone and "lfh/r1/gains" not in drone
@@ -170,7 +170,7 @@ def test_hosts_recordings_cover_every_key_and_leave_out_only_other_hosts_streams
                 assert any(fnmatchcase(key, t.replace("*", "[!/]*")) or key == t
                            for t in theirs), (h, key)
                 assert not any(fnmatchcase(key, m) for m in mine), (h, key)
-        assert covered(KEYS.status("recorder").key, exprs)      # the recorder's own markers
+        assert covered(KEYS.status(f"recorder-{h}").key, exprs)  # the recorder's own markers
         assert covered(KEYS.clock_offsets.key, exprs)
 
 

@@ -185,12 +185,12 @@ def test_each_recorder_keeps_what_it_received_and_counts_the_gaps(faults) -> Non
     holes = [b - a for a, b in zip(seqs, seqs[1:], strict=False) if b - a > 1]
     assert max(holes) > 0.5 * PARTITION_S * 1000 * 0.5, holes   # the partition's samples
     gaps = [c.get("samples/gaps", 0) for t, n, _, c in faults["probe"]["drone"]["status"]
-            if n == "recorder"]
+            if n == "recorder-drone"]
     assert max(gaps) >= 1
     # nothing it received is lost: every message it took is in the file (each host's)
     for host in ("operator", "drone"):
         log = faults["logs"][host]
-        m = re.search(r"recorder stopped;.*'received': (\d+), 'written': (\d+)", log)
+        m = re.search(rf"recorder-{host} stopped;.*'received': (\d+), 'written': (\d+)", log)
         assert m, log
         received, written = int(m.group(1)), int(m.group(2))
         clock_topic = f"/lfh/{ROBOT}/clock_offsets"
@@ -222,3 +222,6 @@ def test_lfh_status_shows_both_hosts_with_a_clock_offset(faults) -> None:
         assert abs(h["clock_offset_ms"]) <= h["clock_rtt_ms"] / 2 + 0.05, h
     nodes = {r["node"]: r["host"] for r in rows if "node" in r}
     assert nodes.get("sim") == "drone", rows
+    # each host's recorder reports as its own
+    assert nodes.get("recorder-drone") == "drone", rows
+    assert nodes.get("recorder-operator") == "operator", rows

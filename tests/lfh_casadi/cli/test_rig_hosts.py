@@ -267,3 +267,26 @@ def test_lfh_up_asks_for_host_on_a_rig_with_hosts_and_refuses_it_on_one_without(
     assert "unknown host 'ground'" in capsys.readouterr().err
     assert run(_up_args(sim_rig_path(), host="drone")) == 2
     assert "names no [hosts]" in capsys.readouterr().err
+
+
+def test_lfh_status_shows_each_hosts_recorder_under_its_host(capsys) -> None:
+    import json
+
+    from bridge import messages as M
+    from lfh_casadi.cli.status import print_hosts
+
+    rig = rig_of(HOSTS)
+    latest = {f"recorder-{h}": (M.Status(f"recorder-{h}", {"messages": r}, {}, 0, f"to {h}"),
+                                10.0) for h, r in (("operator", 3000.0), ("drone", 110.0))}
+    print_hosts(rig, latest, {}, 10.5, as_json=True)
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    hosts = {r["host"]: r["nodes"] for r in rows if "endpoint" in r}
+    assert hosts == {"operator": ["stylus", "recorder-operator"],
+                     "drone": ["sim", "recorder-drone"]}
+    nodes = {r["node"]: (r["host"], r["rates_hz"]["messages"]) for r in rows if "node" in r}
+    assert nodes == {"recorder-operator": ("operator", 3000.0),
+                     "recorder-drone": ("drone", 110.0)}
+    print_hosts(rig, latest, {}, 10.5, as_json=False)
+    text = capsys.readouterr().out
+    assert text.index("recorder-operator") < text.index("== host drone") < text.index(
+        "recorder-drone"), text
