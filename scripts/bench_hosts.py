@@ -32,8 +32,9 @@ operator's loop, any rig message they received; target 0). With the
 emulator, its CPU share and own latency under the rig's traffic (that
 window, unimpaired) are a row. Then, with the rig stopped and only the two
 routers running, ``tests/hosts/latency.py`` measures ``cmd_vel`` one-way
-latency between the same namespaces through the routers and peer-to-peer
-(``--latency-s`` per path, in two turns each) with each of
+latency between the same namespaces through the routers and peer-to-peer,
+both at once (one message on each path every tick, so that both see the
+same load; ``--latency-s`` each) with each of
 ``--latency-delays`` (0, 1 and 10 ms) added on both directions (target:
 routed p99 at most 0.5 ms above direct p99 at 0 ms).
 
@@ -172,23 +173,20 @@ def _latency(net, rig_file: Path, seconds: float, delays_ms: list[float],
     for delay in delays_ms:
         for host in ("operator", "drone"):
             net.netem(host, delay)
-        out[delay] = {}
-        # routed and direct in turn, twice, so that the machine's load falls on both alike
-        for mode, extra in (("routed", []), ("direct", [direct])) * 2:
-            sub = net.popen("drone", [sys.executable, "-m", "tests.hosts.latency", "sub",
-                                      str(rig_file), "drone", mode, *extra],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-            procs.append(sub)
-            sub.stdout.readline()
-            time.sleep(1.0)
-            pub = net.popen("operator", [sys.executable, "-m", "tests.hosts.latency", "pub",
-                                         str(rig_file), "operator", mode, *extra,
-                                         f"{seconds / 2:g}", "200"])
-            procs.append(pub)
-            pub.wait(seconds + 90)
-            sub.stdin.close()
-            out[delay].setdefault(mode, []).extend(json.loads(sub.stdout.read().splitlines()[-1]))
-            sub.wait(30)
+        # both paths at once (each tick one message on each): the same load on both
+        sub = net.popen("drone", [sys.executable, "-m", "tests.hosts.latency", "sub",
+                                  str(rig_file), "drone", direct],
+                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        procs.append(sub)
+        sub.stdout.readline()
+        time.sleep(1.0)
+        pub = net.popen("operator", [sys.executable, "-m", "tests.hosts.latency", "pub",
+                                     str(rig_file), "operator", direct, f"{seconds:g}", "200"])
+        procs.append(pub)
+        pub.wait(seconds + 90)
+        sub.stdin.close()
+        out[delay] = json.loads(sub.stdout.read().splitlines()[-1])
+        sub.wait(30)
     for host in ("operator", "drone"):
         net.netem(host)
     for r in routers.values():
