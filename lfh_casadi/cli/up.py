@@ -371,6 +371,8 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
 
     import zenoh
 
+    settings = router_settings(rig, host)
+    prepare_socket(host_socket(rig, host))
     stop = threading.Event()
 
     def on_signal(_sig: int, _frame: Any) -> None:
@@ -379,8 +381,6 @@ def serve_router(rig: Any, host: str, clock: Any = time.time_ns) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     key = rig.keys.clock(host)
-    settings = router_settings(rig, host)
-    prepare_socket(host_socket(rig, host))
     audit = None
     if settings.security is not None and rig.security is not None and rig.security.audit:
         from bridge.audit import AccessAudit
@@ -451,7 +451,6 @@ def tcp_rto_advice(path: Path = TCP_RTO_MAX_SYSCTL) -> str | None:
 def run(args: argparse.Namespace) -> int:
     """Run ``lfh up``."""
     from lfh_casadi.cli.rig import load_rig, sim_rig_path
-    from lfh_casadi.errors import ValidationError
 
     rig_path = (args.rig or sim_rig_path()).resolve()
     rig = load_rig(rig_path)
@@ -461,6 +460,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.host is not None:
             host = rig.host(args.host)
+            host_socket(rig, host.name)    # a path the kernel takes
         elif rig.hosts:
             raise ValidationError("host", f"the rig spans hosts {sorted(rig.hosts)}: start "
                                           f"one host's part with --host NAME")
@@ -583,7 +583,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--router", nargs=2, metavar=("RIG", "HOST"), required=True)
     args = p.parse_args(argv)
     rig_path, host = args.router
-    return serve_router(load_rig(rig_path), host)
+    try:
+        return serve_router(load_rig(rig_path), host)
+    except ValidationError as exc:    # e.g. its socket taken by a router still running
+        print(f"lfh up: router {host}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 # ---------------------------------------------------------------- lfh up --check

@@ -165,11 +165,12 @@ def test_each_hosts_router_listens_on_its_endpoint_and_the_others_connect_to_the
 
 
 def test_a_hosts_nodes_reach_its_router_through_a_socket_only_this_user_opens(
-        tmp_path, monkeypatch) -> None:
+        tmp_path, monkeypatch, capsys) -> None:
     import os
     import socket
 
     from lfh_casadi.cli.up import host_node_command, host_socket, prepare_socket
+    from lfh_casadi.cli.up import main as up_main
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
     rig = rig_of(HOSTS, EXAMPLE)
@@ -192,6 +193,17 @@ def test_a_hosts_nodes_reach_its_router_through_a_socket_only_this_user_opens(
             prepare_socket(path)
     finally:
         live.close()
+    path.unlink()
+    live = socket.socket(socket.AF_UNIX)
+    live.bind(str(path))
+    live.listen(1)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(HOSTS.replace("10.0.0.", "127.0.0."), encoding="utf-8")
+    try:    # the router process says so and ends, before it opens anything
+        assert up_main(["--router", str(rig_file), "operator"]) == 2
+    finally:
+        live.close()
+    assert "already listens" in capsys.readouterr().err
     os.chmod(path.parent, 0o755)
     with pytest.raises(ValidationError, match="0700"):
         prepare_socket(path)
