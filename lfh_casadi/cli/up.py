@@ -16,7 +16,8 @@ A rig that names ``[hosts]`` runs one part per machine: ``lfh up RIG
 --host NAME`` starts that host's Zenoh router (a child process, ``python -m
 lfh_casadi.cli.up --router RIG NAME``) on the host's ``endpoint`` (the
 rig's ``router`` host listens; every other host's router also connects to
-it), then the host's nodes, each a Zenoh client of its own host's router. The
+it), then the host's nodes, each a Zenoh client of its own host's router
+over the host's Unix socket (:func:`host_socket`; TLS only between hosts). The
 router answers clock queries on ``lfh/<robot>/clock/<host>`` (``lfh
 status`` measures each host's clock offset with them).
 
