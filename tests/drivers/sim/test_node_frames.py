@@ -57,6 +57,20 @@ def steps_run(node: SimNode) -> int:
     return round(node.sim.state().t / node.sim.dt)
 
 
+class CountingPublisher:
+    """Wraps a node's Zenoh publisher and counts its puts (what the node sent, not what arrived)."""
+
+    def __init__(self, pub: Any) -> None:
+        self.pub, self.puts = pub, 0
+
+    def put(self, *args: Any, **kwargs: Any) -> None:
+        self.puts += 1
+        self.pub.put(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.pub, name)
+
+
 class Listener:
     """A Zenoh session on the node's endpoint keeping what arrives under ``lfh/<robot>/``.
 
@@ -123,6 +137,9 @@ def run_node(node: SimNode, listener: Listener, frames: int, timeout_s: float,
     with as few states.)
     """
     node.start()
+    # the states the node puts from here on, against the steps it runs
+    node._state_pub = listener.state_puts = CountingPublisher(node._state_pub)
+    listener.steps_at_counting = steps_run(node)
     try:
         for other in others:
             other.start()
@@ -184,10 +201,14 @@ def test_the_mujoco_sim_node_keeps_publishing_state_and_constraints(mujoco_run) 
     lst = mujoco_run["listener"]
     n_state = len(lst.t_state)
     assert n_state > 20 and lst.steps_at_first_state is not None, n_state
-    # every step the simulator ran from then on published its state (a failing camera once
-    # cost every 4th: the frame rendered in step() raised before the state was published)
-    ran = steps_run(mujoco_run["node"]) - lst.steps_at_first_state
-    assert n_state - 1 >= 0.95 * ran, (n_state, ran)
+    # every step the simulator ran put its state (a failing camera once cost every 4th: the
+    # frame rendered in step() raised before the state was put), counted at the publisher:
+    # Zenoh's congestion control may drop a state behind a camera frame on a loaded machine
+    ran = steps_run(mujoco_run["node"]) - lst.steps_at_counting
+    assert lst.state_puts.puts >= ran - 1, (lst.state_puts.puts, ran)
+    # and most of them arrived
+    arrived = steps_run(mujoco_run["node"]) - lst.steps_at_first_state
+    assert n_state - 1 >= 0.5 * arrived, (n_state, arrived)
     assert len(lst.constraints) >= 5                  # from the FPV node
     assert lst.errors == []
 
