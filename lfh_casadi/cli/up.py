@@ -121,19 +121,26 @@ def node_command(name: str, rig: Any, listen: str | None, connect: str | None,
     return cmd
 
 
+def _socket_accepts(path: Path) -> bool:
+    """Return whether something accepts connections on the Unix socket ``path``."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        s.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
 def wait_for_socket(path: Path, timeout_s: float) -> bool:
     """Wait until something accepts on the Unix socket ``path``; False on timeout."""
     t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            s.connect(str(path))
-            return True
-        except OSError:
-            time.sleep(0.1)
-        finally:
-            s.close()
-    return False
+    while not _socket_accepts(path):
+        if time.monotonic() >= t_end:
+            return False
+        time.sleep(0.1)
+    return True
 
 
 def wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -295,14 +302,9 @@ def prepare_socket(path: Path) -> None:
                                         f"router there; remove it or chmod 700 it")
     if not path.exists():
         return
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        probe.connect(str(path))
-    except OSError:
+    if not _socket_accepts(path):
         path.unlink()    # left by a router that died: nothing listens on it
         return
-    finally:
-        probe.close()
     raise ValidationError("socket", f"a router already listens on {str(path)!r}: is this "
                                     f"host's part of the rig running already?")
 

@@ -117,8 +117,8 @@ class Link:
         self.last_due: dict[tuple[int, int], float] = {}
         self.seq = 0
         self.counts = {"forwarded": 0, "lost": 0, "cut": 0, "unroutable": 0}
-        #: IP bytes forwarded, by the address of the host that sent them
-        self.bytes_from = {a: 0 for a in fds}
+        #: IP bytes forwarded, by the (packed) address of the host that sent them
+        self.bytes_from = {socket.inet_aton(a): 0 for a in fds}
         self.late_us: deque[float] = deque(maxlen=100_000)
         self.realtime = False
 
@@ -163,7 +163,7 @@ class Link:
             self.counts["unroutable"] += 1
             return
         self.counts["forwarded"] += 1
-        src = socket.inet_ntoa(pkt[12:16])
+        src = pkt[12:16]
         if src in self.bytes_from:
             self.bytes_from[src] += len(pkt)
         self.late_us.append((time.monotonic() - due) * 1e6)
@@ -198,7 +198,8 @@ class Link:
                 late = sorted(self.late_us)
                 pct = [late[min(len(late) - 1, int(q * len(late)))] if late else float("nan")
                        for q in (0.5, 0.99)]
-                return json.dumps({**self.counts, "bytes_from": self.bytes_from,
+                sent = {socket.inet_ntoa(a): n for a, n in self.bytes_from.items()}
+                return json.dumps({**self.counts, "bytes_from": sent,
                                    "cpu_s": time.process_time(),
                                    "late_us": pct, "realtime": self.realtime})
             else:
